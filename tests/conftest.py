@@ -16,7 +16,7 @@ SHARED = pathlib.Path(__file__).resolve().parents[1].parent / "shared"
 WOMD_FIXTURE = SHARED / "fixtures" / "womd" / "motion_data_one_example.tfrecord"
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def womd_fixture() -> pathlib.Path:
   """The real one-scenario WOMD record from shared/; skips where shared/ is absent."""
   if not WOMD_FIXTURE.exists():

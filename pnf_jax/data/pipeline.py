@@ -1,0 +1,307 @@
+"""The tf.data input pipeline: WOMD shards -> numpy `Batch`es.
+
+read (file-level interleave, per-process file shards) -> per-epoch seeded shuffle -> batch the
+serialized records -> one `tf.io.parse_example` per batch -> vectorised agent-centric transform
+(`transform.py`) -> prefetch -> numpy `Batch`.
+
+Order is a pure function of (files, seed, process shard): epoch e shuffles the file list and
+the records with seeds derived from (seed, e), so a resumed run skips to batch k by skipping
+raw (unparsed) records of the current epoch only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import pathlib
+import threading
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+import tensorflow as tf
+
+from pnf_jax.data import batch as batch_lib
+from pnf_jax.data import transform as transform_lib
+from pnf_jax.data import womd_spec
+
+# TF is only the input pipeline here: it must neither grab accelerators nor every CPU thread.
+tf.config.set_visible_devices([], "GPU")
+tf.config.set_visible_devices([], "TPU") if tf.config.list_physical_devices("TPU") else None
+
+
+class CorruptRecordError(IOError):
+  """A TFRecord failed its CRC or was truncated; names the file and the record index."""
+
+
+@dataclasses.dataclass
+class PipelineStats:
+  """Counters of everything the pipeline repaired or dropped (host side, cumulative)."""
+  records_read: int = 0
+  corrupt_records: int = 0  # records (and file tails) skipped under skip_corrupt
+  corrupt_files: list[str] = dataclasses.field(default_factory=list)
+  nonfinite_states: int = 0  # agent states marked invalid for NaN/inf values
+  scenarios_without_target: int = 0  # scenarios kept as scenario_valid=False rows
+
+  def as_dict(self) -> dict[str, Any]:
+    return dataclasses.asdict(self)
+
+
+def layout_from_config(data_config, use_mllm: bool) -> batch_lib.BatchLayout:
+  """The batch layout a data config describes; MLLM widths come from the vocabulary."""
+  agent_dim = scene_dim = 0
+  if use_mllm:
+    from pnf_jax.mllm import vocab  # pylint: disable=g-import-not-at-top
+    agent_dim, scene_dim = vocab.AGENT_MULTIHOT_DIM, vocab.SCENE_MULTIHOT_DIM
+  return batch_lib.BatchLayout(
+      num_targets=data_config.num_targets, num_agents=data_config.num_agents,
+      num_polylines=data_config.num_polylines,
+      points_per_polyline=data_config.points_per_polyline,
+      agent_multihot_dim=agent_dim, scene_multihot_dim=scene_dim)
+
+
+def list_files(pattern: str | Sequence[str]) -> list[str]:
+  """Sorted shard paths for a path, glob (local or gs://) or comma-separated list of either."""
+  patterns = pattern.split(",") if isinstance(pattern, str) else list(pattern)
+  files: list[str] = []
+  for p in (p.strip() for p in patterns):
+    if not p:
+      continue
+    if tf.io.gfile.isdir(p):
+      p = os.path.join(p, "*.tfrecord*")
+    matched = sorted(tf.io.gfile.glob(p))
+    matched = [m for m in matched if not m.endswith((".hidden.jsonl", ".json"))]
+    if not matched:
+      raise FileNotFoundError(f"no files match {p!r}")
+    files.extend(matched)
+  if not files:
+    raise FileNotFoundError(f"no input files in {pattern!r}")
+  return files
+
+
+def process_files(files: Sequence[str], process_index: int, process_count: int) -> list[str]:
+  """This process's share of the shards (round-robin), for multi-host input."""
+  mine = list(files)[process_index::process_count]
+  if not mine:
+    raise ValueError(f"process {process_index} of {process_count} gets none of {len(files)} "
+                     "files: use at least as many shards as processes")
+  return mine
+
+
+def _seed(seed: int, *salt: int) -> int:
+  digest = hashlib.sha256(repr((seed,) + salt).encode()).digest()
+  return int.from_bytes(digest[:7], "little")
+
+
+def check_first_record(path: str, num_roadgraph_samples: int) -> None:
+  """Fails fast, with file/key/shapes, when the first record of a shard has the wrong schema."""
+  for raw in tf.data.TFRecordDataset(path).take(1):
+    example = tf.train.Example.FromString(raw.numpy())
+    womd_spec.check_example_schema(example, num_roadgraph_samples, path, 0)
+
+
+def diagnose_schema(files: Sequence[str], num_roadgraph_samples: int) -> None:
+  """Scans records one by one (slow, error path only) and raises on the first bad one."""
+  for path in files:
+    for index, raw in enumerate(tf.data.TFRecordDataset(path)):
+      example = tf.train.Example.FromString(raw.numpy())
+      womd_spec.check_example_schema(example, num_roadgraph_samples, path, index)
+
+
+class _RecordReader:
+  """Reads one shard record by record, naming file and record on corruption.
+
+  The TFRecord reader cannot resynchronise after a bad CRC or a truncation, so under
+  `skip_corrupt` the rest of that file is skipped, and counted, and reading goes on with the
+  next file.
+  """
+
+  def __init__(self, stats: PipelineStats, skip_corrupt: bool):
+    self._stats = stats
+    self._skip = skip_corrupt
+    self._lock = threading.Lock()
+
+  def __call__(self, path: bytes) -> Iterator[bytes]:
+    path = path.decode() if isinstance(path, bytes) else path
+    index = 0
+    iterator = iter(tf.data.TFRecordDataset(path))
+    while True:
+      try:
+        record = next(iterator)
+      except StopIteration:
+        return
+      except tf.errors.DataLossError as e:
+        message = f"{path}: record {index}: {e.message.splitlines()[0]}"
+        if not self._skip:
+          raise CorruptRecordError(message + " (set data.skip_corrupt=True to skip it)") from None
+        with self._lock:
+          self._stats.corrupt_records += 1
+          self._stats.corrupt_files.append(message)
+        tf.get_logger().warning("skipping the rest of a corrupt file: %s", message)
+        return
+      index += 1
+      yield record.numpy()
+
+
+def _sidecar_reader(shard: str, sidecar_dir: str) -> tf.data.Dataset:
+  from pnf_jax.mllm import sidecar  # pylint: disable=g-import-not-at-top
+  return tf.data.TFRecordDataset(sidecar.sidecar_path(shard, sidecar_dir))
+
+
+def _parse_sidecar(serialized: tf.Tensor) -> dict[str, tf.Tensor]:
+  from pnf_jax.mllm import sidecar  # pylint: disable=g-import-not-at-top
+  return tf.io.parse_example(serialized, sidecar.sidecar_parsing_spec())
+
+
+def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayout, *,
+                  training: bool, seed: int, start_batch: int = 0, sidecar_dir: str | None = None,
+                  stats: PipelineStats | None = None,
+                  records_per_epoch: int | None = None) -> tf.data.Dataset:
+  """The tf.data pipeline over `files` (already this process's share), yielding field dicts.
+
+  training: shuffled and repeated forever, starting at batch `start_batch`.
+  not training: one pass in file order, the last batch padded with scenario_valid=False rows.
+  """
+  stats = stats if stats is not None else PipelineStats()
+  files = list(files)
+  batch_size = data_config.batch_size if training else data_config.eval_batch_size
+  reader = _RecordReader(stats, data_config.skip_corrupt)
+  use_sidecar = bool(sidecar_dir)
+
+  def read_file(path):
+    records = tf.data.Dataset.from_generator(
+        reader, args=(path,), output_signature=tf.TensorSpec([], tf.string))
+    if not use_sidecar:
+      return records
+    # Sidecars are aligned record for record with their shard; ids are checked after parsing.
+    sidecars = _sidecar_for(path)
+    return tf.data.Dataset.zip((records, sidecars))
+
+  def _sidecar_for(path):
+    return tf.data.Dataset.from_generator(
+        lambda p: (r.numpy() for r in _sidecar_reader(p.decode(), sidecar_dir)),
+        args=(path,), output_signature=tf.TensorSpec([], tf.string))
+
+  cycle = min(len(files), 16)
+  interleave = dict(cycle_length=cycle, block_length=1, deterministic=True,
+                    num_parallel_calls=cycle)
+
+  if training:
+    def epoch(e):
+      order = tf.random.experimental.stateless_shuffle(
+          tf.constant(files), seed=tf.stack([tf.constant(_seed(seed, 0), tf.int64), e]))
+      records = tf.data.Dataset.from_tensor_slices(order).interleave(read_file, **interleave)
+      shuffle_seed = tf.constant(_seed(seed, 1), tf.int64) * 1000003 + e
+      return records.shuffle(data_config.shuffle_buffer, seed=shuffle_seed,
+                             reshuffle_each_iteration=False)
+
+    first_epoch, skip = 0, start_batch * batch_size
+    if skip:
+      per_epoch = records_per_epoch or count_records(files)
+      first_epoch, skip = divmod(skip, per_epoch)
+    ds = tf.data.Dataset.range(first_epoch, 2**62).flat_map(epoch).skip(skip)
+    ds = ds.batch(batch_size, drop_remainder=True)
+  else:
+    ds = tf.data.Dataset.from_tensor_slices(files).interleave(read_file, **interleave)
+    ds = ds.batch(batch_size, drop_remainder=False)
+
+  spec = womd_spec.parsing_spec(data_config.num_roadgraph_samples)
+  num_calls = data_config.num_parallel_calls
+  num_calls = tf.data.AUTOTUNE if num_calls < 0 else num_calls
+
+  def parse_and_transform(serialized):
+    if use_sidecar:
+      serialized, side = serialized
+    parsed = tf.io.parse_example(serialized, spec)
+    out = transform_lib.transform(parsed, layout)
+    if use_sidecar:
+      side = _parse_sidecar(side)
+      with tf.control_dependencies([tf.debugging.assert_equal(
+          side["scenario/id"], parsed["scenario/id"],
+          message="MLLM sidecar out of step with its shard (scenario/id differs)")]):
+        agent_rows = tf.identity(side["mllm/agent_multihot"])  # [B,128,D_a]
+      rows = tf.gather(agent_rows, tf.maximum(out["agent_slot"], 0), batch_dims=1)
+      out["agent_multihot"] = tf.where((out["agent_slot"] >= 0)[..., None], rows, 0.0)
+      out["scene_multihot"] = side["mllm/scene_multihot"]
+    else:
+      n = tf.shape(out["agent_slot"])
+      out["agent_multihot"] = tf.zeros(tf.concat([n, [layout.agent_multihot_dim]], 0))
+      out["scene_multihot"] = tf.zeros([n[0], layout.scene_multihot_dim])
+    if not training:  # pad the final batch to a fixed size: one compiled eval step
+      out = _pad_batch(out, batch_size)
+    return out
+
+  ds = ds.map(parse_and_transform, num_parallel_calls=num_calls, deterministic=True)
+  options = tf.data.Options()
+  options.deterministic = True
+  options.threading.private_threadpool_size = max(2, min(8, os.cpu_count() or 2))
+  options.threading.max_intra_op_parallelism = 1
+  options.autotune.ram_budget = 2 * 1024**3
+  return ds.with_options(options).prefetch(2)
+
+
+def _pad_batch(fields: dict[str, tf.Tensor], size: int) -> dict[str, tf.Tensor]:
+  """Pads every field along axis 0 to `size` rows (zeros/False: padding rows are invalid)."""
+  out = {}
+  for k, v in fields.items():
+    pad = size - tf.shape(v)[0]
+    paddings = tf.concat([[[0, pad]], tf.zeros([tf.rank(v) - 1, 2], tf.int32)], axis=0)
+    padded = tf.pad(v, paddings)
+    padded.set_shape([size] + v.shape[1:].as_list())
+    out[k] = padded
+  return out
+
+
+def count_records(files: Sequence[str]) -> int:
+  """Records in `files` (raw reads, no parse), cached per file by path, size and mtime."""
+  cache_path = pathlib.Path(os.environ.get("PNF_JAX_CACHE", "~/.cache/pnf_jax")).expanduser()
+  cache_file = cache_path / "record_counts.json"
+  try:
+    cache = json.loads(cache_file.read_text())
+  except (OSError, ValueError):
+    cache = {}
+  total = 0
+  for f in files:
+    st = tf.io.gfile.stat(f)
+    key = f"{f}|{st.length}|{st.mtime_nsec}"
+    if key not in cache:
+      cache[key] = int(tf.data.TFRecordDataset(f).reduce(np.int64(0), lambda n, _: n + 1))
+    total += cache[key]
+  try:
+    cache_path.mkdir(parents=True, exist_ok=True)
+    cache_file.write_text(json.dumps(cache))
+  except OSError:
+    pass  # a read-only home only costs a recount
+  return total
+
+
+def iterate_batches(files: str | Sequence[str], data_config, layout: batch_lib.BatchLayout, *,
+                    training: bool, seed: int, start_batch: int = 0, process_index: int = 0,
+                    process_count: int = 1, sidecar_dir: str | None = None,
+                    stats: PipelineStats | None = None) -> Iterator[batch_lib.Batch]:
+  """numpy `Batch`es for this process (see `build_dataset`); `stats` is updated as it goes."""
+  stats = stats if stats is not None else PipelineStats()
+  all_files = list_files(files) if isinstance(files, str) else list(files)
+  mine = process_files(all_files, process_index, process_count)
+  check_first_record(mine[0], data_config.num_roadgraph_samples)
+  ds = build_dataset(mine, data_config, layout, training=training, seed=seed,
+                     start_batch=start_batch, sidecar_dir=sidecar_dir, stats=stats)
+  iterator = ds.as_numpy_iterator()
+  while True:
+    try:
+      fields = next(iterator)
+    except StopIteration:
+      return
+    except tf.errors.InvalidArgumentError as e:
+      if "sidecar" in str(e):
+        raise ValueError(f"MLLM sidecars in {sidecar_dir!r} do not match the shards: "
+                         f"{str(e).splitlines()[0]}") from None
+      diagnose_schema(mine, data_config.num_roadgraph_samples)
+      raise
+    valid_rows = fields["scenario_valid"]
+    real_rows = fields["scenario_id"].any(axis=-1)  # eval padding rows have an empty id
+    stats.records_read += int(real_rows.sum())
+    stats.scenarios_without_target += int((real_rows & ~valid_rows).sum())
+    stats.nonfinite_states += int(fields.pop("stats/nonfinite_states").sum())
+    yield batch_lib.Batch(**fields)

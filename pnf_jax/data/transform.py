@@ -1,0 +1,265 @@
+"""Parsed WOMD records -> agent-centric feature arrays, as TF ops on whole batches.
+
+Every function here takes the dict of a batched `tf.io.parse_example` (leading axis B) and is
+vectorised over scenarios, targets, agents and roadgraph samples: no Python loop runs per
+example. The output keys are the `Batch` field names (pnf_jax/data/batch.py).
+"""
+
+from __future__ import annotations
+
+import math
+
+import tensorflow as tf
+
+from pnf_jax.data import batch as batch_lib
+from pnf_jax.data import womd_spec
+
+_FAR = 1e9  # distance given to absent agents/segments so top-k never prefers them
+
+
+def _states(parsed: dict[str, tf.Tensor], field: str) -> tf.Tensor:
+  """[B,128,91] concatenation of past, current and future of one state field."""
+  return tf.concat([parsed[f"state/{span}/{field}"] for span in ("past", "current", "future")],
+                   axis=-1)
+
+
+def _rotate(xy: tf.Tensor, cos: tf.Tensor, sin: tf.Tensor) -> tf.Tensor:
+  """Rotates [..., 2] vectors by the angle whose cos/sin broadcast against xy[..., 0]."""
+  x, y = xy[..., 0], xy[..., 1]
+  return tf.stack([cos * x - sin * y, sin * x + cos * y], axis=-1)
+
+
+def _to_frame(xy: tf.Tensor, origin: tf.Tensor, cos: tf.Tensor, sin: tf.Tensor) -> tf.Tensor:
+  """Global points -> a frame with `origin` and heading (cos, sin); broadcasting shapes."""
+  return _rotate(xy - origin, cos, -sin)
+
+
+def _wrap_angle(a: tf.Tensor) -> tf.Tensor:
+  return tf.math.floormod(a + math.pi, 2.0 * math.pi) - math.pi
+
+
+def _finite_or(x: tf.Tensor, fill: float) -> tf.Tensor:
+  return tf.where(tf.math.is_finite(x), x, tf.cast(fill, x.dtype))
+
+
+def agent_states(parsed: dict[str, tf.Tensor]) -> dict[str, tf.Tensor]:
+  """The 91-step states of all agents, with non-finite states marked invalid and counted.
+
+  Returns gt_trajectory [B,128,91,7], gt_valid [B,128,91] and nonfinite_states [B] (states
+  that claimed to be valid but held NaN/inf in a coordinate, heading, velocity or size).
+  """
+  fields = [_states(parsed, f) for f in ("x", "y", "length", "width", "bbox_yaw", "velocity_x",
+                                         "velocity_y")]
+  traj = tf.stack(fields, axis=-1)
+  claimed_valid = _states(parsed, "valid") > 0
+  finite = tf.reduce_all(tf.math.is_finite(traj), axis=-1)
+  nonfinite = tf.reduce_sum(tf.cast(claimed_valid & ~finite, tf.int32), axis=[1, 2])
+  # Non-finite values become WOMD's -1 fill so that no NaN reaches any arithmetic.
+  traj = tf.where(finite[..., None], traj, -1.0)
+  return {"gt_trajectory": traj, "gt_valid": claimed_valid & finite,
+          "nonfinite_states": nonfinite}
+
+
+def select_targets(parsed: dict[str, tf.Tensor], gt_valid: tf.Tensor,
+                   num_targets: int) -> tuple[tf.Tensor, tf.Tensor]:
+  """The first `num_targets` tracks_to_predict valid at the current step, in slot order.
+
+  Returns target_slot [B,T] int32 (-1 padding) and target_valid [B,T] bool.
+  """
+  n = womd_spec.NUM_AGENTS
+  wanted = (parsed["state/tracks_to_predict"] > 0) & gt_valid[:, :, womd_spec.CURRENT_INDEX]
+  # Higher score for lower slot index among wanted agents: top-k keeps slot order.
+  score = tf.where(wanted, tf.cast(n - tf.range(n), tf.int32)[None, :], 0)
+  top, slot = tf.math.top_k(score, k=num_targets, sorted=True)
+  valid = top > 0
+  return tf.where(valid, slot, -1), valid
+
+
+def _gather_slots(values: tf.Tensor, slots: tf.Tensor) -> tf.Tensor:
+  """values [B,128,...] gathered at slots [B,...] (with -1 read as slot 0, masked later)."""
+  return tf.gather(values, tf.maximum(slots, 0), batch_dims=1)
+
+
+def transform(parsed: dict[str, tf.Tensor], layout: batch_lib.BatchLayout) -> dict[str, tf.Tensor]:
+  """All Batch fields (but the MLLM multi-hots) from a batched parse, plus `stats/*` counters."""
+  t, a = layout.num_targets, layout.num_agents
+  cur = womd_spec.CURRENT_INDEX
+  hist = layout.num_history
+  if hist > womd_spec.NUM_HISTORY:
+    raise ValueError(f"num_history {hist} > {womd_spec.NUM_HISTORY} steps in a WOMD record")
+  states = agent_states(parsed)
+  traj, valid = states["gt_trajectory"], states["gt_valid"]
+  target_slot, target_valid = select_targets(parsed, valid, t)
+  agent_type = tf.cast(_finite_or(parsed["state/type"], 0.0), tf.int32)
+  agent_type = tf.where((agent_type >= 0) & (agent_type < womd_spec.NUM_AGENT_TYPES), agent_type, 4)
+
+  # Target frames at the current step.
+  target_state = _gather_slots(traj[:, :, cur], target_slot)  # [B,T,7]
+  origin = target_state[..., 0:2]
+  heading = tf.where(target_valid, target_state[..., 4], 0.0)
+  origin = tf.where(target_valid[..., None], origin, 0.0)
+  cos, sin = tf.cos(heading), tf.sin(heading)
+
+  # Context agents: the nearest (at their last valid history position) to each target.
+  hist_valid = valid[:, :, cur - hist + 1:cur + 1]  # [B,128,H]
+  hist_traj = traj[:, :, cur - hist + 1:cur + 1]  # [B,128,H,7]
+  last = tf.argmax(tf.cast(hist_valid, tf.int32) * tf.range(1, hist + 1)[None, None], axis=-1,
+                   output_type=tf.int32)  # index of the last valid history step
+  ref_xy = tf.gather(hist_traj[..., 0:2], last, batch_dims=2)  # [B,128,2]
+  any_hist = tf.reduce_any(hist_valid, axis=-1)  # [B,128]
+  dist = tf.norm(ref_xy[:, None] - origin[:, :, None], axis=-1)  # [B,T,128]
+  is_self = tf.equal(tf.range(womd_spec.NUM_AGENTS)[None, None], target_slot[..., None])
+  usable = any_hist[:, None] & ~is_self & target_valid[..., None]
+  dist = tf.where(usable, dist, _FAR)
+  neg, ctx = tf.math.top_k(-dist, k=a - 1, sorted=True)
+  ctx = tf.where(neg > -_FAR, ctx, -1)
+  agent_slot = tf.concat([target_slot[..., None], ctx], axis=-1)  # [B,T,A]
+
+  g_traj = _gather_slots(hist_traj, agent_slot)  # [B,T,A,H,7]
+  g_valid = _gather_slots(hist_valid, agent_slot) & (agent_slot >= 0)[..., None]
+  g_type = _gather_slots(agent_type, agent_slot)  # [B,T,A]
+  c4, s4 = cos[:, :, None, None], sin[:, :, None, None]
+  xy = _to_frame(g_traj[..., 0:2], origin[:, :, None, None], c4, s4)
+  rel_heading = g_traj[..., 4] - heading[:, :, None, None]
+  vel = _rotate(g_traj[..., 5:7], c4, -s4)
+  type_onehot = tf.one_hot(g_type, womd_spec.NUM_AGENT_TYPES)[:, :, :, None]
+  type_onehot = tf.broadcast_to(type_onehot, tf.concat([tf.shape(xy)[:-1], [5]], 0))
+  agent_features = tf.concat([xy, tf.cos(rel_heading)[..., None], tf.sin(rel_heading)[..., None],
+                              vel, g_traj[..., 2:4], type_onehot], axis=-1)
+  agent_features = tf.where(g_valid[..., None], agent_features, 0.0)
+
+  # The target's future in its frame.
+  fut = _gather_slots(traj[:, :, cur + 1:cur + 1 + layout.num_future], target_slot)  # [B,T,F,7]
+  fut_valid = _gather_slots(valid[:, :, cur + 1:cur + 1 + layout.num_future], target_slot)
+  fut_valid &= target_valid[..., None]
+  c3, s3 = cos[:, :, None], sin[:, :, None]
+  fut_xy = _to_frame(fut[..., 0:2], origin[:, :, None], c3, s3)
+  fut_heading = _wrap_angle(fut[..., 4] - heading[..., None])
+  fut_vel = _rotate(fut[..., 5:7], c3, -s3)
+  mask3 = fut_valid[..., None]
+
+  out = {
+      "agent_features": agent_features,
+      "agent_valid": g_valid,
+      "agent_slot": agent_slot,
+      "target_future_xy": tf.where(mask3, fut_xy, 0.0),
+      "target_future_heading": tf.where(fut_valid, fut_heading, 0.0),
+      "target_future_velocity": tf.where(mask3, fut_vel, 0.0),
+      "target_future_valid": fut_valid,
+      "target_valid": target_valid,
+      "target_slot": target_slot,
+      "target_type": tf.where(target_valid, _gather_slots(agent_type, target_slot), 0),
+      "frame_origin": origin,
+      "frame_heading": heading,
+      "gt_trajectory": traj,
+      "gt_valid": valid,
+      "object_id": tf.where(agent_type > 0, tf.cast(_finite_or(parsed["state/id"], -1.0),
+                                                     tf.int32), -1),
+      "object_type": tf.where(tf.reduce_any(valid, axis=-1), agent_type, 0),
+      "scenario_id": tf.io.decode_raw(parsed["scenario/id"], tf.uint8,
+                                      fixed_length=batch_lib.SCENARIO_ID_BYTES),
+      "scenario_valid": tf.reduce_any(target_valid, axis=-1),
+      "stats/nonfinite_states": states["nonfinite_states"],
+  }
+  out.update(roadgraph_features(parsed, origin, cos, sin, target_valid, layout))
+  out.update(traffic_light_features(parsed, origin, cos, sin, layout))
+  return out
+
+
+def roadgraph_features(parsed: dict[str, tf.Tensor], origin: tf.Tensor, cos: tf.Tensor,
+                       sin: tf.Tensor, target_valid: tf.Tensor,
+                       layout: batch_lib.BatchLayout) -> dict[str, tf.Tensor]:
+  """The P nearest polyline segments (<= L points each) per target, in the target frame.
+
+  Samples are grouped into polylines by `roadgraph_samples/id` (consecutive samples with the
+  same id), and each polyline is cut into segments of at most L points. Segment distance is
+  from the target to the segment's centroid.
+  """
+  p, l = layout.num_polylines, layout.points_per_polyline
+  xyz = parsed["roadgraph_samples/xyz"]
+  n = tf.shape(xyz)[1]
+  b = tf.shape(xyz)[0]
+  xy = xyz[..., 0:2]
+  direction = parsed["roadgraph_samples/dir"][..., 0:2]
+  rg_type = tf.cast(parsed["roadgraph_samples/type"][..., 0], tf.int32)
+  rg_id = parsed["roadgraph_samples/id"][..., 0]
+  finite = tf.reduce_all(tf.math.is_finite(xy), -1) & tf.reduce_all(tf.math.is_finite(direction), -1)
+  valid = (parsed["roadgraph_samples/valid"][..., 0] > 0) & finite
+  xy = tf.where(finite[..., None], xy, 0.0)
+  direction = tf.where(finite[..., None], direction, 0.0)
+  rg_type = tf.where((rg_type >= 0) & (rg_type < womd_spec.NUM_ROADGRAPH_TYPES), rg_type, 0)
+
+  idx = tf.broadcast_to(tf.range(n)[None], [b, n])
+  prev_valid = tf.pad(valid[:, :-1], [[0, 0], [1, 0]])
+  prev_id = tf.pad(rg_id[:, :-1], [[0, 0], [1, 0]], constant_values=-1)
+  run_start = valid & (~prev_valid | tf.not_equal(rg_id, prev_id))
+  # Flat segment ids across the batch: row b uses ids [b*(n+1), (b+1)*(n+1)); id 0 of a row
+  # collects the invalid samples.
+  row_offset = (tf.range(b) * (n + 1))[:, None]
+  run_id = tf.where(valid, tf.cumsum(tf.cast(run_start, tf.int32), axis=1), 0) + row_offset
+  run_first = tf.math.unsorted_segment_min(idx, run_id, b * (n + 1))
+  pos_in_run = idx - tf.gather(run_first, run_id)
+  seg_start = run_start | (valid & tf.equal(pos_in_run % l, 0))
+  seg_id = tf.where(valid, tf.cumsum(tf.cast(seg_start, tf.int32), axis=1), 0) + row_offset
+  num_segments = b * (n + 1)
+  ones = tf.cast(valid, tf.float32)
+  count = tf.math.unsorted_segment_sum(ones, seg_id, num_segments)
+  centroid = tf.math.unsorted_segment_sum(xy * ones[..., None], seg_id, num_segments)
+  centroid = centroid / tf.maximum(count, 1.0)[:, None]
+  first = tf.math.unsorted_segment_min(idx, seg_id, num_segments)
+  count = tf.reshape(count, [b, n + 1])
+  centroid = tf.reshape(centroid, [b, n + 1, 2])
+  first = tf.reshape(first, [b, n + 1]) - row_offset
+
+  seg_dist = tf.norm(centroid[:, None] - origin[:, :, None], axis=-1)  # [B,T,n+1]
+  real = (count > 0) & tf.not_equal(tf.range(n + 1), 0)[None]
+  seg_dist = tf.where(real[:, None] & target_valid[..., None], seg_dist, _FAR)
+  k = tf.minimum(p, n + 1)
+  neg, sel = tf.math.top_k(-seg_dist, k=k, sorted=True)  # [B,T,k]
+  pad = p - k
+  neg = tf.pad(neg, [[0, 0], [0, 0], [0, pad]], constant_values=-_FAR)
+  sel = tf.pad(sel, [[0, 0], [0, 0], [0, pad]])
+  seg_ok = neg > -_FAR
+  sel_first = tf.gather(first, sel, batch_dims=1)  # [B,T,P]
+  sel_count = tf.gather(count, sel, batch_dims=1)
+  point = tf.range(l)[None, None, None]
+  point_valid = seg_ok[..., None] & (tf.cast(point, tf.float32) < sel_count[..., None])
+  sample = tf.clip_by_value(sel_first[..., None] + point, 0, n - 1)  # [B,T,P,L]
+  sample = tf.reshape(sample, [b, -1])
+  g_xy = tf.reshape(tf.gather(xy, sample, batch_dims=1), [b, -1, p, l, 2])
+  g_dir = tf.reshape(tf.gather(direction, sample, batch_dims=1), [b, -1, p, l, 2])
+  g_type = tf.reshape(tf.gather(rg_type, sample, batch_dims=1), [b, -1, p, l])
+  c4, s4 = cos[:, :, None, None], sin[:, :, None, None]
+  local_xy = _to_frame(g_xy, origin[:, :, None, None], c4, s4)
+  local_dir = _rotate(g_dir, c4, -s4)
+  features = tf.concat([local_xy, local_dir,
+                        tf.one_hot(g_type, womd_spec.NUM_ROADGRAPH_TYPES)], axis=-1)
+  return {"roadgraph_features": tf.where(point_valid[..., None], features, 0.0),
+          "roadgraph_valid": point_valid}
+
+
+def traffic_light_features(parsed: dict[str, tf.Tensor], origin: tf.Tensor, cos: tf.Tensor,
+                           sin: tf.Tensor, layout: batch_lib.BatchLayout) -> dict[str, tf.Tensor]:
+  """Traffic-light states over the H history steps with positions, per target frame."""
+  hist = layout.num_history
+
+  def history(key):
+    full = tf.concat([parsed[f"traffic_light_state/past/{key}"],
+                      parsed[f"traffic_light_state/current/{key}"]], axis=1)  # [B,11,S]
+    return full[:, womd_spec.NUM_HISTORY - hist:]
+
+  xy = tf.stack([history("x"), history("y")], axis=-1)  # [B,H,S,2]
+  state = tf.cast(history("state"), tf.int32)
+  finite = tf.reduce_all(tf.math.is_finite(xy), axis=-1)
+  valid = (history("valid") > 0) & finite
+  xy = tf.where(finite[..., None], xy, 0.0)
+  state = tf.where((state >= 0) & (state < womd_spec.NUM_TRAFFIC_LIGHT_STATES), state, 0)
+  c4, s4 = cos[:, :, None, None], sin[:, :, None, None]
+  local = _to_frame(xy[:, None], origin[:, :, None, None], c4, s4)  # [B,T,H,S,2]
+  onehot = tf.one_hot(state, womd_spec.NUM_TRAFFIC_LIGHT_STATES)[:, None]
+  onehot = tf.broadcast_to(onehot, tf.concat([tf.shape(local)[:-1],
+                                              [womd_spec.NUM_TRAFFIC_LIGHT_STATES]], 0))
+  valid = tf.broadcast_to(valid[:, None], tf.shape(local)[:-1])
+  features = tf.concat([local, onehot], axis=-1)
+  return {"traffic_light_features": tf.where(valid[..., None], features, 0.0),
+          "traffic_light_valid": valid}

@@ -1,0 +1,135 @@
+"""The agent-centric transform on the real WOMD record."""
+
+import numpy as np
+import pytest
+import tensorflow as tf
+
+from pnf_jax.data import batch as batch_lib
+from pnf_jax.data import transform, womd_spec
+
+LAYOUT = batch_lib.BatchLayout(num_agents=16, num_polylines=64, points_per_polyline=10)
+
+
+@pytest.fixture(scope="module")
+def parsed_and_fields(womd_fixture):
+  path = womd_fixture
+  raw = next(iter(tf.data.TFRecordDataset(str(path))))
+  parsed = tf.io.parse_example(tf.stack([raw]), womd_spec.parsing_spec(20000))
+  fields = {k: v.numpy() for k, v in transform.transform(parsed, LAYOUT).items()}
+  return {k: v.numpy() for k, v in parsed.items()}, fields
+
+
+def _to_global(xy, origin, heading):
+  c, s = np.cos(heading)[..., None], np.sin(heading)[..., None]
+  x, y = xy[..., 0:1], xy[..., 1:2]
+  return np.concatenate([c * x - s * y, s * x + c * y], -1) + origin
+
+
+def test_targets_are_the_tracks_to_predict(parsed_and_fields):
+  parsed, f = parsed_and_fields
+  ttp = np.flatnonzero(parsed["state/tracks_to_predict"][0] > 0)
+  assert len(ttp) == 8
+  np.testing.assert_array_equal(f["target_slot"][0], ttp)
+  assert f["target_valid"].all() and f["scenario_valid"].all()
+  np.testing.assert_array_equal(f["target_type"][0], parsed["state/type"][0, ttp].astype(int))
+  assert list(f["target_type"][0]).count(1) == 7 and list(f["target_type"][0]).count(3) == 1
+
+
+def test_each_target_sits_at_its_origin_heading_plus_x(parsed_and_fields):
+  _, f = parsed_and_fields
+  current = f["agent_features"][0, :, 0, -1]  # [T,13]
+  np.testing.assert_allclose(current[:, 0:2], 0.0, atol=1e-4)
+  np.testing.assert_allclose(current[:, 2], 1.0, atol=1e-6)  # cos
+  np.testing.assert_allclose(current[:, 3], 0.0, atol=1e-6)  # sin
+  assert f["agent_valid"][0, :, 0, -1].all()
+  np.testing.assert_array_equal(f["agent_slot"][0, :, 0], f["target_slot"][0])
+
+
+def test_future_goes_back_to_the_raw_record(parsed_and_fields):
+  parsed, f = parsed_and_fields
+  slots = f["target_slot"][0]
+  raw_xy = np.stack([parsed["state/future/x"][0, slots], parsed["state/future/y"][0, slots]], -1)
+  raw_valid = parsed["state/future/valid"][0, slots] > 0
+  np.testing.assert_array_equal(f["target_future_valid"][0], raw_valid)
+  back = _to_global(f["target_future_xy"][0], f["frame_origin"][0][:, None],
+                    f["frame_heading"][0][:, None])
+  np.testing.assert_allclose(back[raw_valid], raw_xy[raw_valid], atol=2e-3)
+  raw_heading = parsed["state/future/bbox_yaw"][0, slots]
+  delta = np.angle(np.exp(1j * (f["target_future_heading"][0] + f["frame_heading"][0][:, None]
+                                - raw_heading)))
+  assert np.abs(delta[raw_valid]).max() < 1e-4
+  np.testing.assert_allclose(f["frame_origin"][0, :, 0], parsed["state/current/x"][0, slots, 0])
+
+
+def test_context_agents_are_the_nearest_distinct_ones(parsed_and_fields):
+  parsed, f = parsed_and_fields
+  slots = f["agent_slot"][0]  # [T,A]
+  hist_valid = np.concatenate([parsed["state/past/valid"], parsed["state/current/valid"]], -1)[0] > 0
+  for t in range(slots.shape[0]):
+    row = slots[t][slots[t] >= 0]
+    assert len(set(row.tolist())) == len(row)
+    assert hist_valid[row].any(axis=-1).all()
+    # Distances (in the target frame, at each agent's last valid step) never decrease.
+    feats, valid = f["agent_features"][0, t], f["agent_valid"][0, t]
+    last = valid.shape[1] - 1 - np.argmax(valid[:, ::-1], axis=1)
+    d = np.hypot(feats[np.arange(len(last)), last, 0], feats[np.arange(len(last)), last, 1])
+    real = slots[t] >= 0
+    assert np.all(np.diff(d[real][1:]) >= -1e-3)
+  assert (f["agent_features"][~f["agent_valid"]] == 0).all()
+
+
+def test_roadgraph_segments_come_from_single_polylines(parsed_and_fields):
+  parsed, f = parsed_and_fields
+  xyz = parsed["roadgraph_samples/xyz"][0]
+  ids = parsed["roadgraph_samples/id"][0, :, 0]
+  rg_type = parsed["roadgraph_samples/type"][0, :, 0]
+  valid = f["roadgraph_valid"][0]  # [T,P,L]
+  assert valid.any(axis=-1).all()  # the real map has far more than 64 segments near each target
+  t = 3
+  back = _to_global(f["roadgraph_features"][0, t, ..., 0:2], f["frame_origin"][0, t],
+                    f["frame_heading"][0, t])
+  # Each point matches a raw sample; within a segment all samples share one id and type.
+  for p in range(valid.shape[1]):
+    pts = back[p][valid[t, p]]
+    d = np.linalg.norm(xyz[None, :, :2] - pts[:, None], axis=-1)
+    assert d.min(axis=1).max() < 2e-3
+    # Coincident samples of other polylines exist (lanes meet): one id must explain all points.
+    candidates = [set(ids[row < 2e-3].tolist()) for row in d]
+    common = set.intersection(*candidates)
+    assert common
+    onehot = f["roadgraph_features"][0, t, p, valid[t, p], 4:]
+    ok = False
+    for polyline in common:  # some maps repeat a polyline under two ids: one must fit exactly
+      members = np.flatnonzero(ids == polyline)
+      match = members[np.linalg.norm(xyz[members, None, :2] - pts[None], axis=-1).argmin(0)]
+      ok |= bool(np.all(np.diff(match) == 1) and
+                 np.array_equal(onehot.argmax(-1), rg_type[match]))  # consecutive, same type
+    assert ok
+  centroid = np.stack([np.where(valid[t], back[..., i], 0).sum(-1) / valid[t].sum(-1).clip(1)
+                       for i in range(2)], -1)
+  d = np.linalg.norm(centroid - f["frame_origin"][0, t], axis=-1)
+  assert np.all(np.diff(d) >= -1e-3)
+  assert valid.sum(-1).max() <= LAYOUT.points_per_polyline
+
+
+def test_traffic_lights_keep_every_valid_state(parsed_and_fields):
+  parsed, f = parsed_and_fields
+  raw_valid = np.concatenate([parsed["traffic_light_state/past/valid"],
+                              parsed["traffic_light_state/current/valid"]], 1)[0] > 0
+  for t in range(8):
+    np.testing.assert_array_equal(f["traffic_light_valid"][0, t], raw_valid)
+  state = f["traffic_light_features"][0, 0, -1, :, 2:].argmax(-1)
+  raw_state = parsed["traffic_light_state/current/state"][0, 0]
+  np.testing.assert_array_equal(state[raw_valid[-1]], raw_state[raw_valid[-1]])
+  assert raw_valid[-1].sum() == 11
+
+
+def test_ground_truth_and_ids_for_the_metrics(parsed_and_fields):
+  parsed, f = parsed_and_fields
+  assert f["gt_trajectory"].shape == (1, 128, 91, 7)
+  np.testing.assert_allclose(f["gt_trajectory"][0, :, 10, 0], parsed["state/current/x"][0, :, 0])
+  present = parsed["state/type"][0] > 0
+  np.testing.assert_array_equal(f["object_id"][0][present], parsed["state/id"][0][present])
+  assert (f["object_id"][0][~present] == -1).all()
+  assert bytes(f["scenario_id"][0]).rstrip(b"\0") == parsed["scenario/id"][0]
+  assert f["stats/nonfinite_states"][0] == 0
