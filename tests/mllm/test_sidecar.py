@@ -1,0 +1,46 @@
+"""Sidecar shards: the contract the lead's pipeline reads (names, spec, order, atomic write)."""
+
+import os
+
+import numpy as np
+import pytest
+import tensorflow as tf
+
+from pnf_jax.mllm import sidecar, vocab
+
+
+def test_path_and_spec():
+  p = sidecar.sidecar_path("/data/womd/training.tfrecord-00001-of-01000", "/side")
+  assert p == "/side/mllm-training.tfrecord-00001-of-01000"
+  spec = sidecar.sidecar_parsing_spec()
+  assert spec["mllm/agent_multihot"].shape == [128, vocab.AGENT_MULTIHOT_DIM]
+  assert spec["mllm/scene_multihot"].shape == [vocab.SCENE_MULTIHOT_DIM]
+
+
+def test_write_read_parse_with_tf(tmp_path):
+  rng = np.random.default_rng(0)
+  agent = (rng.random((3, 128, vocab.AGENT_MULTIHOT_DIM)) < 0.1).astype(np.float32)
+  scene = (rng.random((3, vocab.SCENE_MULTIHOT_DIM)) < 0.3).astype(np.float32)
+  path = str(tmp_path / "mllm-x.tfrecord-00000-of-00001")
+  sidecar.write_shard(path, ["a", "b", "c"], agent, scene)
+  assert os.listdir(tmp_path) == [os.path.basename(path)]  # no temporary left behind
+  parsed = tf.io.parse_example(list(tf.data.TFRecordDataset(path).as_numpy_iterator()),
+                               sidecar.sidecar_parsing_spec())
+  np.testing.assert_array_equal(parsed["mllm/agent_multihot"].numpy(), agent)
+  ids, a, s = sidecar.read_shard(path)
+  assert ids == ["a", "b", "c"]
+  np.testing.assert_array_equal(s, scene)
+  with pytest.raises(ValueError, match="agent_multihot"):
+    sidecar.write_shard(path, ["a"], agent[:1, :5], scene[:1])
+
+
+def test_alignment_and_manifest(tmp_path):
+  sidecar.check_aligned(["a", "b"], ["a", "b"], "s")
+  with pytest.raises(sidecar.SidecarMismatch, match="record 1 is scenario 'c'"):
+    sidecar.check_aligned(["a", "b"], ["a", "c"], "s")
+  with pytest.raises(sidecar.SidecarMismatch, match="1 records, its shard has 2"):
+    sidecar.check_aligned(["a", "b"], ["a"], "s")
+  assert sidecar.read_manifest(str(tmp_path)) is None
+  sidecar.write_manifest(str(tmp_path), {"vocab_version": "old", "simulated": True})
+  with pytest.raises(sidecar.SidecarMismatch, match="vocab_version"):
+    sidecar.check_manifest_layout(sidecar.read_manifest(str(tmp_path)))
