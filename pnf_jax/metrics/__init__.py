@@ -1,0 +1,1 @@
+"""Official-equivalent motion-forecasting metrics: WOMD (`womd`) and nuScenes (`nuscenes`)."""

@@ -1,0 +1,228 @@
+"""Streaming WOMD metrics: pool per-group records over batches, devices and hosts.
+
+Every official number is a pooled mean over groups (minADE, minFDE, miss rate, overlap rate)
+or an AP over pooled samples (mAP, soft mAP) per (object type, step configuration), so the
+accumulator keeps the per-group records of the valid groups (a few dozen bytes each; 44k
+scenarios x 8 targets is ~20 MB) and reduces only when asked. Keeping the records (not running
+sums) is what lets `result` evaluate any subset of scenarios (the hardest split, jackknife
+standard errors) and makes merging exact: concatenation, in any order.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from pnf_jax.metrics import womd_config as cfg
+from pnf_jax.metrics.average_precision import average_precision
+from pnf_jax.metrics.womd_groups import GroupRecords
+
+_FIELDS = tuple(f.name for f in dataclasses.fields(GroupRecords) if f.name != "valid")
+
+
+def _exact_mean(values: np.ndarray) -> float:
+  """Mean in float64, summed in sorted order so it does not depend on the record order."""
+  if values.size == 0:
+    return 0.0  # the op reports 0.0, not NaN, for an empty breakdown
+  return float(np.sum(np.sort(values.astype(np.float64))) / values.size)
+
+
+class MotionMetricsAccumulator:
+  """Pools `GroupRecords` of many batches; `result()` gives the official breakdown dict."""
+
+  def __init__(self, config: cfg.MotionMetricsConfig | None = None):
+    self.config = config or cfg.challenge_config()
+    self._chunks: list[dict[str, np.ndarray]] = []
+    self._scenario_ids: list[str] = []
+    self._scenario_index: dict[str, int] = {}
+
+  # ---- building -------------------------------------------------------------------------
+  def add(self, records: GroupRecords, scenario_ids: Sequence[str],
+          scenario_valid=None) -> None:
+    """Adds one batch of records ([B,M,...], numpy or jax arrays; pulled to the host).
+
+    Args:
+      records: output of `womd_groups.group_records` for B scenario rows.
+      scenario_ids: B scenario ids (strings), one per row.
+      scenario_valid: optional [B] bool; False rows (eval padding) are ignored.
+    """
+    host = {name: np.asarray(getattr(records, name)) for name in ("valid",) + _FIELDS}
+    b = host["valid"].shape[0]
+    if len(scenario_ids) != b:
+      raise ValueError(f"{len(scenario_ids)} scenario ids for {b} rows")
+    keep_row = np.ones(b, bool) if scenario_valid is None else np.asarray(scenario_valid, bool)
+    rows = np.array([self._index_of(s) if keep_row[i] else -1
+                     for i, s in enumerate(scenario_ids)], np.int64)
+    m = host["valid"].shape[1]
+    keep = host["valid"] & keep_row[:, None]
+    chunk = {name: host[name][keep] for name in _FIELDS}
+    chunk["scenario"] = np.broadcast_to(rows[:, None], (b, m))[keep]
+    self._chunks.append(chunk)
+
+  def _index_of(self, scenario_id: str) -> int:
+    if scenario_id not in self._scenario_index:
+      self._scenario_index[scenario_id] = len(self._scenario_ids)
+      self._scenario_ids.append(scenario_id)
+    return self._scenario_index[scenario_id]
+
+  def merge(self, other: "MotionMetricsAccumulator") -> "MotionMetricsAccumulator":
+    """Adds another accumulator's records (another shard, device or host) to this one."""
+    if other.config != self.config:
+      raise ValueError("cannot merge accumulators with different metric configs")
+    remap = np.array([self._index_of(s) for s in other._scenario_ids] + [-1], np.int64)
+    for chunk in other._chunks:
+      chunk = dict(chunk)
+      chunk["scenario"] = remap[chunk["scenario"]]
+      self._chunks.append(chunk)
+    return self
+
+  @classmethod
+  def merged(cls, parts: Iterable["MotionMetricsAccumulator"]) -> "MotionMetricsAccumulator":
+    parts = list(parts)
+    out = cls(parts[0].config if parts else None)
+    for p in parts:
+      out.merge(p)
+    return out
+
+  # ---- reading --------------------------------------------------------------------------
+  @property
+  def scenario_ids(self) -> list[str]:
+    return list(self._scenario_ids)
+
+  def records(self) -> dict[str, np.ndarray]:
+    """All pooled group records, flattened to [G,...] (`scenario` indexes `scenario_ids`)."""
+    names = _FIELDS + ("scenario",)
+    if not self._chunks:
+      c, r = len(self.config.step_configurations), self.config.max_predictions
+      empty = {"min_ade": (0, c), "min_fde": (0, c), "min_ade_valid": (0, c),
+               "min_fde_valid": (0, c), "miss": (0, c), "has_result": (0, c),
+               "overlap": (0, c), "mode_score": (0, r), "mode_valid": (0, r),
+               "mode_tp": (0, c, r), "mode_soft_keep": (0, c, r)}
+      return {n: np.zeros(empty.get(n, (0,)), np.float32 if "score" in n or n in (
+          "min_ade", "min_fde") else (bool if n in empty else np.int64)) for n in names}
+    recs = {n: np.concatenate([ch[n] for ch in self._chunks]) for n in names}
+    valid = recs["scenario"] >= 0
+    return {n: v[valid] for n, v in recs.items()}
+
+  def save(self, path: str) -> None:
+    """Writes the per-group records and scenario ids to an .npz (reload with `load`)."""
+    recs = self.records()
+    np.savez_compressed(path, scenario_ids=np.array(self._scenario_ids, dtype=str), **recs)
+
+  @classmethod
+  def load(cls, path: str, config: cfg.MotionMetricsConfig | None = None
+           ) -> "MotionMetricsAccumulator":
+    data = np.load(path)
+    out = cls(config)
+    for s in data["scenario_ids"].tolist():
+      out._index_of(s)
+    out._chunks.append({n: data[n] for n in _FIELDS + ("scenario",)})
+    return out
+
+  def result(self, scenario_ids: Iterable[str] | None = None) -> dict[str, dict[str, float]]:
+    """The official breakdowns (and `leaderboard`), optionally over a subset of scenarios.
+
+    Returns:
+      {"TYPE_VEHICLE_5": {"minADE": ..., "minFDE": ..., "MissRate": ..., "OverlapRate": ...,
+      "mAP": ..., "SoftmAP": ...}, ..., "leaderboard": {...}}. A type with no group gets -1
+      for every metric, as the op reports it.
+    """
+    recs = self.records()
+    if scenario_ids is not None:
+      wanted = np.array([self._scenario_index[s] for s in scenario_ids
+                         if s in self._scenario_index], np.int64)
+      keep = np.isin(recs["scenario"], wanted)
+      recs = {n: v[keep] for n, v in recs.items()}
+    out = {}
+    for type_name, type_id in cfg.REPORTED_TYPES:
+      of_type = recs["object_type"] == type_id
+      for c, step in enumerate(self.config.step_configurations):
+        name = f"TYPE_{type_name}_{step.measurement_step}"
+        out[name] = (_breakdown(recs, of_type, c) if of_type.any()
+                     else {m: -1.0 for m in cfg.METRIC_NAMES})
+    out["leaderboard"] = leaderboard_average(out, self.config)
+    return out
+
+  def per_scenario(self) -> dict[str, np.ndarray]:
+    """Per-scenario means of the group metrics, pooled over the scenario's groups.
+
+    Returns:
+      {"scenario_id": [S] str, "num_groups": [S], and for each of minADE, minFDE, MissRate,
+      OverlapRate: [S, C] float64 (NaN where the scenario has no sample at that step) plus
+      "<metric>_mean": [S], the mean over the C steps of the available values.}
+    """
+    recs = self.records()
+    s = len(self._scenario_ids)
+    c = len(self.config.step_configurations)
+    out = {"scenario_id": np.array(self._scenario_ids, dtype=object),
+           "num_groups": np.bincount(recs["scenario"], minlength=s)}
+    columns = {"minADE": ("min_ade", "min_ade_valid"), "minFDE": ("min_fde", "min_fde_valid"),
+               "MissRate": ("miss", "has_result"), "OverlapRate": ("overlap", None)}
+    for metric, (value, valid) in columns.items():
+      v = recs[value].astype(np.float64)
+      ok = np.ones_like(v, bool) if valid is None else recs[valid]
+      table = np.full((s, c), np.nan)
+      for j in range(c):
+        total = np.bincount(recs["scenario"], weights=np.where(ok[:, j], v[:, j], 0), minlength=s)
+        count = np.bincount(recs["scenario"], weights=ok[:, j], minlength=s)
+        with np.errstate(invalid="ignore", divide="ignore"):
+          table[:, j] = np.where(count > 0, total / np.maximum(count, 1), np.nan)
+      out[metric] = table
+      with np.errstate(invalid="ignore"):
+        out[f"{metric}_mean"] = np.nanmean(np.where(np.isnan(table), np.nan, table), axis=1) \
+            if s else np.zeros(0)
+    return out
+
+
+def _breakdown(recs, of_type, c) -> dict[str, float]:
+  """The six metrics of one (object type, step configuration)."""
+  ade_ok = of_type & recs["min_ade_valid"][:, c]
+  fde_ok = of_type & recs["min_fde_valid"][:, c]
+  miss_ok = of_type & recs["has_result"][:, c]
+  values = {
+      "minADE": _exact_mean(recs["min_ade"][ade_ok, c]),
+      "minFDE": _exact_mean(recs["min_fde"][fde_ok, c]),
+      "MissRate": _exact_mean(recs["miss"][miss_ok, c]),
+      "OverlapRate": _exact_mean(recs["overlap"][of_type, c]),
+      "mAP": _mean_ap(recs, miss_ok, c, soft=False),
+      "SoftmAP": _mean_ap(recs, miss_ok, c, soft=True),
+  }
+  # The op returns float32.
+  return {k: float(np.float32(v)) for k, v in values.items()}
+
+
+def _mean_ap(recs, counted, c, soft: bool) -> float:
+  """Mean AP over the trajectory-type buckets that have at least one sample."""
+  aps = []
+  for bucket in range(cfg.NUM_TRAJECTORY_TYPES):
+    groups = counted & (recs["trajectory_type"] == bucket)
+    if not groups.any():
+      continue
+    score = recs["mode_score"][groups]  # [g,R]
+    tp = recs["mode_tp"][groups, c]  # [g,R]
+    take = recs["mode_soft_keep"][groups, c] if soft else recs["mode_valid"][groups]
+    if not take.any():
+      continue
+    aps.append(average_precision(score[take], tp[take], int(groups.sum())))
+  return float(np.mean(aps)) if aps else 0.0
+
+
+def leaderboard_average(breakdowns: dict[str, dict[str, float]],
+                        config: cfg.MotionMetricsConfig | None = None) -> dict[str, float]:
+  """The challenge's headline numbers: mean over the 3 horizons, then over present types.
+
+  A type the op reported as -1 (no prediction group) is left out of the type average.
+  """
+  config = config or cfg.challenge_config()
+  out = {}
+  for metric in cfg.METRIC_NAMES:
+    per_type = []
+    for type_name, _ in cfg.REPORTED_TYPES:
+      vals = [breakdowns[f"TYPE_{type_name}_{s.measurement_step}"][metric]
+              for s in config.step_configurations]
+      if all(v != -1.0 for v in vals):
+        per_type.append(float(np.mean(vals)))
+    out[metric] = float(np.mean(per_type)) if per_type else -1.0
+  return out
