@@ -1,0 +1,194 @@
+"""Checkpoints: every orbax call of the project lives here, so an orbax API move stays local.
+
+A checkpoint holds two items:
+  * `state`: the train state pytree (step, parameters, other model state, optimizer state, EMA),
+    saved with `StandardSave` and restored onto the mesh's shardings;
+  * `data`: a small JSON record of the input position (`DataPosition`), so that a restarted run
+    reads exactly the batches an uninterrupted run would have read next.
+
+Kept on disk: the `max_to_keep` latest checkpoints (to resume) plus the best one by the
+configured evaluation metric (to evaluate or predict with `checkpoint_step="best"`). Saves are
+asynchronous; a run killed mid-save leaves only an orbax tmp folder, which restore ignores, so
+the previous checkpoint is used. On one host orbax's preemption helpers do not apply, so SIGTERM
+is caught by `PreemptionGuard` and the loop makes a final forced save.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import signal
+import threading
+from typing import Any, Optional
+
+import jax
+import orbax.checkpoint as ocp
+
+_STATE, _DATA = "state", "data"
+
+
+@dataclasses.dataclass(frozen=True)
+class DataPosition:
+  """Where the input stream stands after a checkpointed step.
+
+  Attributes:
+    step: optimizer steps done.
+    batches_consumed: batches this process has read from `iterate_batches` (its `start_batch`
+      on resume).
+    data_seed: the shuffle seed of the training stream; a resume with another seed would not
+      reproduce the uninterrupted run.
+    process_count: processes feeding the run; per-process streams depend on it.
+  """
+  step: int
+  batches_consumed: int
+  data_seed: int
+  process_count: int
+
+
+class Checkpointer:
+  """Saves and restores train states under `directory` (one sub-folder per step)."""
+
+  def __init__(self, directory: str, *, max_to_keep: int, best_metric: str = "",
+               best_mode: str = "min", async_save: bool = True):
+    """Opens (or creates) the checkpoint folder.
+
+    Args:
+      directory: the folder of step sub-folders.
+      max_to_keep: how many of the latest checkpoints to keep.
+      best_metric: key of the metrics dict passed to `save` that ranks checkpoints; '' keeps no
+        best checkpoint beyond the latest ones.
+      best_mode: 'min' (lower is better, e.g. minADE) or 'max' (e.g. mAP).
+      async_save: write in a background thread while training continues.
+    """
+    if best_mode not in ("min", "max"):
+      raise ValueError(f"best_mode must be 'min' or 'max', got {best_mode!r}")
+    if max_to_keep < 1:
+      raise ValueError(f"max_to_keep must be >= 1, got {max_to_keep}")
+    self._best_metric = best_metric
+    policies: list[Any] = [ocp.checkpoint_managers.LatestN(n=max_to_keep)]
+    best_fn = None
+    if best_metric:
+      best_fn = lambda metrics: float(metrics[best_metric])  # noqa: E731
+      policies.append(ocp.checkpoint_managers.BestN(
+          get_metric_fn=best_fn, reverse=best_mode == "min", n=1,
+          keep_checkpoints_without_metrics=False))
+    options = ocp.CheckpointManagerOptions(
+        preservation_policy=ocp.checkpoint_managers.AnyPreservationPolicy(policies),
+        best_fn=best_fn, best_mode=best_mode,
+        enable_async_checkpointing=async_save, create=True)
+    self._manager = ocp.CheckpointManager(os.path.abspath(directory), options=options,
+                                          item_names=(_STATE, _DATA))
+
+  @property
+  def directory(self) -> str:
+    return os.fspath(self._manager.directory)
+
+  def all_steps(self) -> list[int]:
+    return list(self._manager.all_steps())
+
+  def latest_step(self) -> Optional[int]:
+    return self._manager.latest_step()
+
+  def best_step(self) -> Optional[int]:
+    """The best step by `best_metric` among checkpoints saved with metrics (else the latest)."""
+    if not self._best_metric:
+      return self.latest_step()
+    return self._manager.best_step()
+
+  def resolve_step(self, which: str) -> int:
+    """Turns 'latest', 'best' or a step number (as a string) into a saved step.
+
+    Raises:
+      FileNotFoundError: if there is no such checkpoint.
+    """
+    if which == "latest":
+      step = self.latest_step()
+    elif which == "best":
+      step = self.best_step()
+    else:
+      step = int(which)
+      if step not in self.all_steps():
+        step = None
+    if step is None:
+      raise FileNotFoundError(f"no checkpoint {which!r} in {self.directory} "
+                              f"(saved steps: {self.all_steps()})")
+    return step
+
+  def save(self, step: int, state: Any, position: DataPosition,
+           metrics: Optional[dict[str, float]] = None, force: bool = False) -> None:
+    """Starts saving `state` at `step` (returns before the write ends when async)."""
+    if metrics is not None:
+      metrics = {k: float(v) for k, v in metrics.items()}
+    self._manager.save(
+        step, args=ocp.args.Composite(**{
+            _STATE: ocp.args.StandardSave(state),
+            _DATA: ocp.args.JsonSave(dataclasses.asdict(position))}),
+        metrics=metrics, force=force)
+
+  def restore(self, step: int, abstract_state: Any) -> tuple[Any, DataPosition]:
+    """Restores the state saved at `step` onto the shardings of `abstract_state`.
+
+    Args:
+      step: a saved step.
+      abstract_state: a pytree of `jax.ShapeDtypeStruct` with `sharding` set, e.g. from
+        `jax.eval_shape` of the state constructor.
+    """
+    restored = self._manager.restore(
+        step, args=ocp.args.Composite(**{
+            _STATE: ocp.args.StandardRestore(abstract_state),
+            _DATA: ocp.args.JsonRestore()}))
+    return restored[_STATE], DataPosition(**restored[_DATA])
+
+  def wait_until_finished(self) -> None:
+    """Blocks until every pending asynchronous save is on disk."""
+    self._manager.wait_until_finished()
+
+  def close(self) -> None:
+    self._manager.wait_until_finished()
+    self._manager.close()
+
+  def __enter__(self) -> "Checkpointer":
+    return self
+
+  def __exit__(self, *exc) -> None:
+    self.close()
+
+
+def with_sharding(abstract_tree: Any, sharding: jax.sharding.Sharding) -> Any:
+  """Attaches `sharding` to every leaf of an abstract (ShapeDtypeStruct) pytree."""
+  return jax.tree.map(
+      lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), abstract_tree)
+
+
+class PreemptionGuard:
+  """Turns SIGTERM into a flag the training loop polls, so it can save before exiting.
+
+  Only the main thread may install signal handlers; elsewhere the guard is inert (and says so).
+  The previous handler is restored on exit.
+  """
+
+  def __init__(self):
+    self._event = threading.Event()
+    self._previous = None
+
+  @property
+  def requested(self) -> bool:
+    return self._event.is_set()
+
+  def _handle(self, signum, frame) -> None:
+    del frame
+    logging.warning("Received signal %d: saving a final checkpoint and stopping.", signum)
+    self._event.set()
+
+  def __enter__(self) -> "PreemptionGuard":
+    if threading.current_thread() is threading.main_thread():
+      self._previous = signal.signal(signal.SIGTERM, self._handle)
+    else:
+      logging.warning("Not on the main thread: SIGTERM will not trigger a final checkpoint.")
+    return self
+
+  def __exit__(self, *exc) -> None:
+    if self._previous is not None:
+      signal.signal(signal.SIGTERM, self._previous)
+      self._previous = None
