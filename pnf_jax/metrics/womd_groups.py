@@ -94,48 +94,59 @@ def _chosen_mode(xp, score, max_predictions):
 
 
 def _overlap_steps(xp, inputs: MotionInputs, chosen, gt_f, config, dtype):
-  """[B,M,S] bool: the chosen mode's box of some masked agent overlaps another object."""
+  """[B,M,S] bool: the chosen mode's box of some masked agent overlaps another object.
+
+  Predicted box: centre = predicted point, heading from the predicted points, length and
+  width from the agent's own GT at the same step (even an invalid, -1 filled one). Other
+  objects: every agent valid at the current step and at that step whose object id differs.
+  """
   pred = inputs.prediction_trajectory
-  b, m, k, n, s, _ = pred.shape
   cur = config.current_track_step
   steps = config.prediction_to_track_steps()
   sel = xp.take_along_axis(pred, chosen[:, :, None, None, None, None], axis=2)[:, :, 0]
   centre = sel.astype(dtype)  # [B,M,N,S,2]
-  heading = geo.prediction_headings(xp, centre)  # [B,M,N,S]
-  own_len, own_wid = gt_f[..., 2].astype(dtype), gt_f[..., 3].astype(dtype)
-
-  gt = inputs.ground_truth_trajectory
-  gt_o = gt[:, :, steps, :].astype(dtype)  # [B,A,S,7]
-  valid_o = inputs.ground_truth_is_valid[:, :, steps] & inputs.ground_truth_is_valid[:, :, cur:cur + 1]
+  box = (centre, geo.prediction_headings(xp, centre), gt_f[..., 2].astype(dtype),
+         gt_f[..., 3].astype(dtype))
+  gt_o = xp.swapaxes(inputs.ground_truth_trajectory[:, :, steps, :], 1, 2)  # [B,S,A,7]
+  valid_o = xp.swapaxes(inputs.ground_truth_is_valid[:, :, steps]
+                        & inputs.ground_truth_is_valid[:, :, cur:cur + 1], 1, 2)  # [B,S,A]
   own_id = _gather_agents(xp, inputs.object_id, inputs.track_index)  # [B,M,N]
+  if xp is np:
+    return _overlap_steps_sparse(box, gt_o, valid_o, own_id, inputs, dtype)
+  o = gt_o[:, None, None].astype(dtype)  # [B,1,1,S,A,7]
   # [B,M,N,S,A]: candidate object, valid at current and at the step, not the agent itself.
-  other_ok = (xp.swapaxes(valid_o, 1, 2)[:, None, None]
+  other_ok = (valid_o[:, None, None]
               & (inputs.object_id[:, None, None, None, :] != own_id[..., None, None])
               & inputs.slot_mask[..., None, None])
-  o = xp.swapaxes(gt_o, 1, 2)[:, None, None]  # [B,1,1,S,A,7]
-  args = (centre[..., None, :], heading[..., None], own_len[..., None], own_wid[..., None],
-          o[..., :2], o[..., 4], o[..., 2], o[..., 3])
-  if xp is np:
-    hit = _overlap_sparse(args, other_ok)
-  else:
-    hit = geo.boxes_overlap(xp, *args) & other_ok
+  c1, h1, l1, w1 = box
+  hit = geo.boxes_overlap(xp, c1[..., None, :], h1[..., None], l1[..., None], w1[..., None],
+                          o[..., :2], o[..., 4], o[..., 2], o[..., 3]) & other_ok
   return xp.any(hit, axis=(2, 4))  # [B,M,S]
 
 
-def _overlap_sparse(args, candidate):
+def _overlap_steps_sparse(box, gt_o, valid_o, own_id, inputs, dtype):
   """numpy: the exact test only on pairs whose bounding circles meet (most pairs do not)."""
-  c1, h1, l1, w1, c2, h2, l2, w2 = args
-  shape = candidate.shape
-  r = geo.bounding_radius(np, l1, w1) + geo.bounding_radius(np, l2, w2)
-  d2 = np.sum(np.square(c1 - c2), axis=-1)
-  near = candidate & (d2 <= np.square(r * (1 + 1e-9) + 1e-9))
-  where = np.nonzero(near)
-  hit = np.zeros(shape, bool)
-  if where[0].size:
-    pick = lambda x: np.broadcast_to(x, shape + x.shape[len(shape):])[where]
-    hit[where] = geo.boxes_overlap(np, pick(c1), pick(h1), pick(l1), pick(w1),
-                                   pick(c2), pick(h2), pick(l2), pick(w2))
-  return hit
+  c1, h1, l1, w1 = box
+  b, m, n, s = h1.shape
+  # Conservative float32 circle pre-filter (slack far above float32 rounding).
+  r1 = geo.bounding_radius(np, np.abs(l1), np.abs(w1)).astype(np.float32)  # [B,M,N,S]
+  r2 = geo.bounding_radius(np, np.abs(gt_o[..., 2]), np.abs(gt_o[..., 3]))  # [B,S,A]
+  x1, y1 = c1[..., 0].astype(np.float32), c1[..., 1].astype(np.float32)
+  dx = x1[..., None] - gt_o[:, None, None, :, :, 0]
+  dy = y1[..., None] - gt_o[:, None, None, :, :, 1]
+  reach = r1[..., None] + r2[:, None, None] + np.float32(1e-3)
+  near = (dx * dx + dy * dy) <= reach * reach * np.float32(1.001)  # [B,M,N,S,A]
+  bi, mi, ni, si, ai = np.nonzero(near)
+  ok = (valid_o[bi, si, ai] & inputs.slot_mask[bi, mi, ni]
+        & (inputs.object_id[bi, ai] != own_id[bi, mi, ni]))
+  bi, mi, ni, si, ai = bi[ok], mi[ok], ni[ok], si[ok], ai[ok]
+  other = gt_o[bi, si, ai].astype(dtype)
+  hit = geo.boxes_overlap(np, c1[bi, mi, ni, si], h1[bi, mi, ni, si], l1[bi, mi, ni, si],
+                          w1[bi, mi, ni, si], other[:, :2], other[:, 4], other[:, 2],
+                          other[:, 3])
+  out = np.zeros((b, m, s), bool)
+  out[bi[hit], mi[hit], si[hit]] = True
+  return out
 
 
 def _first_hits(xp, hit, score, valid):
