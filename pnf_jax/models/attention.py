@@ -1,0 +1,104 @@
+"""Pre-layer-norm transformer layers shared by the encoder and the decoder.
+
+Shapes: B examples, Q queries, K keys, D model width, H heads.
+Key masks are [B, K] bool (True = a real token). Masked keys get a large finite negative
+logit, so a query whose keys are all padding attends uniformly (never NaN); callers zero the
+padded inputs first, so even then the result does not depend on padded values.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+_MASKED_LOGIT = -1e9
+
+
+def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array, key_mask: jax.Array | None,
+                          dropout: nnx.Dropout | None = None,
+                          deterministic: bool = True) -> jax.Array:
+  """Softmax attention. q [B,Q,H,Dh], k/v [B,K,H,Dh], key_mask [B,K] or None -> [B,Q,H,Dh].
+
+  The softmax runs in float32 whatever the compute dtype.
+  """
+  use_dropout = dropout is not None and dropout.rate > 0.0 and not deterministic
+  if not use_dropout:
+    # The fused path (no probability matrix is kept for dropout).
+    mask = None if key_mask is None else key_mask[:, None, None, :]
+    return jax.nn.dot_product_attention(q, k, v, mask=mask)
+  scale = q.shape[-1] ** -0.5
+  logits = jnp.einsum("bqhd,bkhd->bhqk", q * jnp.asarray(scale, q.dtype), k,
+                      preferred_element_type=jnp.float32)
+  if key_mask is not None:
+    logits = jnp.where(key_mask[:, None, None, :], logits, _MASKED_LOGIT)
+  probs = jax.nn.softmax(logits, axis=-1)
+  probs = dropout(probs, deterministic=deterministic)
+  return jnp.einsum("bhqk,bkhd->bqhd", probs.astype(v.dtype), v)
+
+
+class Mlp(nnx.Module):
+  """LayerNorm -> Linear -> GELU -> Linear (the residual is added by the caller)."""
+
+  def __init__(self, d_model: int, ffn_dim: int, *, dtype, rngs: nnx.Rngs):
+    self.norm = nnx.LayerNorm(d_model, dtype=dtype, rngs=rngs)
+    self.fc1 = nnx.Linear(d_model, ffn_dim, dtype=dtype, rngs=rngs)
+    self.fc2 = nnx.Linear(ffn_dim, d_model, dtype=dtype, rngs=rngs)
+
+  def __call__(self, x: jax.Array) -> jax.Array:
+    return self.fc2(jax.nn.gelu(self.fc1(self.norm(x))))
+
+
+class AttentionLayer(nnx.Module):
+  """Pre-LN multi-head attention with residual, then a pre-LN MLP with residual.
+
+  Self-attention when `cross=False` (one fused QKV projection), otherwise cross-attention from
+  queries to a separate key/value sequence (fused KV projection of the normalised keys).
+  """
+
+  def __init__(self, d_model: int, num_heads: int, ffn_dim: int, *, cross: bool, dropout: float,
+               attention_dropout: float, dtype, rngs: nnx.Rngs):
+    if d_model % num_heads:
+      raise ValueError(f"d_model {d_model} is not divisible by num_heads {num_heads}")
+    self.num_heads = num_heads
+    self.cross = cross
+    self.q_norm = nnx.LayerNorm(d_model, dtype=dtype, rngs=rngs)
+    if cross:
+      self.kv_norm = nnx.LayerNorm(d_model, dtype=dtype, rngs=rngs)
+      self.q_proj = nnx.Linear(d_model, d_model, dtype=dtype, rngs=rngs)
+      self.kv_proj = nnx.Linear(d_model, 2 * d_model, dtype=dtype, rngs=rngs)
+    else:
+      self.qkv_proj = nnx.Linear(d_model, 3 * d_model, dtype=dtype, rngs=rngs)
+    self.out_proj = nnx.Linear(d_model, d_model, dtype=dtype, rngs=rngs)
+    self.mlp = Mlp(d_model, ffn_dim, dtype=dtype, rngs=rngs)
+    self.attention_dropout = nnx.Dropout(attention_dropout, rngs=rngs)
+    self.dropout = nnx.Dropout(dropout, rngs=rngs)
+
+  def _heads(self, x: jax.Array) -> jax.Array:
+    return x.reshape(*x.shape[:-1], self.num_heads, x.shape[-1] // self.num_heads)
+
+  def __call__(self, x: jax.Array, context: jax.Array | None = None,
+               context_mask: jax.Array | None = None, *, deterministic: bool) -> jax.Array:
+    """x [B,Q,D]; context [B,K,D] and context_mask [B,K] for cross-attention -> [B,Q,D]."""
+    h = self.q_norm(x)
+    if self.cross:
+      q = self.q_proj(h)
+      k, v = jnp.split(self.kv_proj(self.kv_norm(context)), 2, axis=-1)
+      mask = context_mask
+    else:
+      q, k, v = jnp.split(self.qkv_proj(h), 3, axis=-1)
+      mask = None
+    o = dot_product_attention(self._heads(q), self._heads(k), self._heads(v), mask,
+                              self.attention_dropout, deterministic)
+    x = x + self.dropout(self.out_proj(o.reshape(x.shape[:-1] + (-1,))),
+                         deterministic=deterministic)
+    return x + self.dropout(self.mlp(x), deterministic=deterministic)
+
+
+def layer_call(deterministic: bool, remat: bool):
+  """Returns call(layer, x, context, mask), rematerialised in the backward pass when `remat`."""
+
+  def call(layer, x, context, mask):
+    return layer(x, context, mask, deterministic=deterministic)
+
+  return nnx.remat(call) if remat else call

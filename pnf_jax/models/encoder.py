@@ -1,0 +1,117 @@
+"""Wayformer scene encoder: per-modality tokens, then a latent-query (Perceiver) encoder.
+
+Shapes: E = B*T examples (one per target), A agents, H history steps, P polylines, L points per
+polyline, S traffic lights, N = A*H + P*L (+ H*S) input tokens, M latents, D model width.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from pnf_jax.data.batch import BatchLayout
+from pnf_jax.models.attention import AttentionLayer, layer_call
+
+
+def _masked(x: jax.Array, valid: jax.Array) -> jax.Array:
+  """Zeroes padded rows, so nothing downstream can depend on (or be NaN from) padded values."""
+  return jnp.where(valid[..., None], x, 0.0)
+
+
+class SceneTokenizer(nnx.Module):
+  """Projects each modality into D and adds learned (zero-initialised) position embeddings.
+
+  Modalities: the target's own history, the other agents' histories (interactions), roadgraph
+  points (one token per point) and traffic-light states per step (optional).
+  """
+
+  def __init__(self, layout: BatchLayout, d_model: int, *, use_traffic_lights: bool, dtype,
+               rngs: nnx.Rngs):
+    self.dtype = dtype
+    self.use_traffic_lights = use_traffic_lights
+    lin = lambda n: nnx.Linear(n, d_model, dtype=dtype, rngs=rngs)  # noqa: E731
+    zeros = lambda *s: nnx.Param(jnp.zeros(s, jnp.float32))  # noqa: E731
+    self.target_proj = lin(layout.agent_feature_dim)
+    self.interaction_proj = lin(layout.agent_feature_dim)
+    self.roadgraph_proj = lin(layout.roadgraph_feature_dim)
+    self.agent_embedding = zeros(layout.num_agents, d_model)  # which agent slot
+    self.time_embedding = zeros(layout.num_history, d_model)  # which history step
+    self.point_embedding = zeros(layout.points_per_polyline, d_model)  # index along a polyline
+    if use_traffic_lights:
+      self.light_proj = lin(layout.traffic_light_feature_dim)
+      self.light_time_embedding = zeros(layout.num_history, d_model)
+
+  def __call__(self, agent_features, agent_valid, roadgraph_features, roadgraph_valid,
+               light_features, light_valid, agent_offset=None):
+    """Returns tokens [E,N,D] and their validity [E,N].
+
+    Args:
+      agent_features: [E,A,H,Fa]; agent_valid [E,A,H].
+      roadgraph_features: [E,P,L,Fr]; roadgraph_valid [E,P,L].
+      light_features: [E,H,S,Fl]; light_valid [E,H,S] (ignored without traffic lights).
+      agent_offset: optional [E,A,D] added to every token of each agent (the PnF agent path).
+    """
+    e = agent_features.shape[0]
+    dt = self.dtype
+    agents = _masked(agent_features, agent_valid).astype(dt)
+    agent_tokens = jnp.concatenate([
+        jax.nn.selu(self.target_proj(agents[:, :1])),
+        jax.nn.selu(self.interaction_proj(agents[:, 1:])),
+    ], axis=1)
+    agent_tokens = (agent_tokens + self.agent_embedding[...].astype(dt)[:, None]
+                    + self.time_embedding[...].astype(dt))
+    if agent_offset is not None:
+      agent_tokens = agent_tokens + agent_offset.astype(dt)[:, :, None, :]
+    roads = _masked(roadgraph_features, roadgraph_valid).astype(dt)
+    road_tokens = jax.nn.selu(self.roadgraph_proj(roads)) + self.point_embedding[...].astype(dt)
+    tokens = [agent_tokens.reshape(e, -1, agent_tokens.shape[-1]),
+              road_tokens.reshape(e, -1, road_tokens.shape[-1])]
+    valid = [agent_valid.reshape(e, -1), roadgraph_valid.reshape(e, -1)]
+    if self.use_traffic_lights:
+      lights = _masked(light_features, light_valid).astype(dt)
+      light_tokens = (jax.nn.selu(self.light_proj(lights))
+                      + self.light_time_embedding[...].astype(dt)[:, None])
+      tokens.append(light_tokens.reshape(e, -1, light_tokens.shape[-1]))
+      valid.append(light_valid.reshape(e, -1))
+    return jnp.concatenate(tokens, axis=1), jnp.concatenate(valid, axis=1)
+
+
+class LatentEncoder(nnx.Module):
+  """M learned latents cross-attend to the input tokens, then self-attend.
+
+  Cross-attention layer i runs before self-attention layer i for i < num_cross_attention_layers
+  (both counts are read from the config; neither is fixed here).
+  """
+
+  def __init__(self, d_model: int, num_heads: int, ffn_dim: int, num_latents: int,
+               num_cross_attention_layers: int, num_self_attention_layers: int, *,
+               dropout: float, attention_dropout: float, remat: bool, dtype, rngs: nnx.Rngs):
+    if num_cross_attention_layers < 1:
+      raise ValueError("the encoder needs at least one cross-attention layer")
+    if num_cross_attention_layers > max(num_self_attention_layers, 1):
+      raise ValueError("num_cross_attention_layers must not exceed num_self_attention_layers")
+    self.dtype = dtype
+    self.remat = remat
+    self.latents = nnx.Param(0.02 * jax.random.normal(rngs.params(), (num_latents, d_model)))
+    kw = dict(dropout=dropout, attention_dropout=attention_dropout, dtype=dtype, rngs=rngs)
+    self.cross_layers = nnx.List([
+        AttentionLayer(d_model, num_heads, ffn_dim, cross=True, **kw)
+        for _ in range(num_cross_attention_layers)])
+    self.self_layers = nnx.List([
+        AttentionLayer(d_model, num_heads, ffn_dim, cross=False, **kw)
+        for _ in range(num_self_attention_layers)])
+
+  def __call__(self, tokens: jax.Array, token_valid: jax.Array, *,
+               deterministic: bool) -> jax.Array:
+    """tokens [E,N,D], token_valid [E,N] -> latents [E,M,D]."""
+    call = layer_call(deterministic, self.remat)
+    x = jnp.broadcast_to(self.latents[...].astype(self.dtype),
+                         (tokens.shape[0],) + self.latents.shape)
+    for i in range(max(len(self.self_layers), len(self.cross_layers))):
+      if i < len(self.cross_layers):
+        x = call(self.cross_layers[i], x, tokens, token_valid)
+      if i < len(self.self_layers):
+        x = call(self.self_layers[i], x, None, None)
+    return x
+

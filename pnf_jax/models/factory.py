@@ -1,0 +1,24 @@
+"""`create_model(model_config, layout, rngs=...)`: the one place a model is built from a config."""
+
+from __future__ import annotations
+
+from flax import nnx
+from ml_collections import config_dict
+
+from pnf_jax.data.batch import BatchLayout
+from pnf_jax.models.wayformer import Wayformer
+
+MODELS = {"wayformer": Wayformer}
+
+
+def create_model(model_config: config_dict.ConfigDict, layout: BatchLayout, *,
+                 rngs: nnx.Rngs) -> nnx.Module:
+  """Builds the model named by `model_config.name` for batches of `layout`.
+
+  Use it functionally: `graphdef, state = nnx.split(model)` and `nnx.merge` inside a plain
+  `jax.jit` step. Dropout draws from `rngs.dropout` when present (else `rngs.default`); its
+  counter lives in the split state, so a train step returns the updated non-Param state too.
+  """
+  if model_config.name not in MODELS:
+    raise ValueError(f"unknown model {model_config.name!r}; expected one of {tuple(MODELS)}")
+  return MODELS[model_config.name](model_config, layout, rngs=rngs)

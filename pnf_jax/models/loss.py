@@ -1,0 +1,94 @@
+"""Winner-takes-all GMM loss: bivariate Gaussian NLL of the closest mode + mode cross-entropy.
+
+Shapes: B scenarios, T targets, K modes, F future steps. A target counts when it is a real
+target in a real scenario with at least one valid future step; steps count when valid.
+Every division is by a clamped count and every padded value is replaced before use, so the
+loss and its gradient are finite on any valid batch (one valid step, all-padding rows).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from ml_collections import config_dict
+
+from pnf_jax.data.batch import Batch
+from pnf_jax.models.outputs import Prediction
+
+
+def step_weights(batch: Batch) -> jax.Array:
+  """[B,T,F] float32: 1 on the future steps that are supervised."""
+  valid = (batch.target_future_valid & batch.target_valid[..., None]
+           & batch.scenario_valid[:, None, None])
+  return valid.astype(jnp.float32)
+
+
+def closest_mode(means: jax.Array, future_xy: jax.Array, weights: jax.Array) -> jax.Array:
+  """[B,T] int32: the mode with the smallest summed displacement over the weighted steps.
+
+  means [B,T,K,F,2], future_xy [B,T,F,2], weights [B,T,F].
+  """
+  diff = jax.lax.stop_gradient(means) - future_xy[:, :, None]
+  dist = jnp.sqrt(jnp.sum(jnp.square(diff), axis=-1) + 1e-12)  # [B,T,K,F]
+  return jnp.argmin(jnp.sum(dist * weights[:, :, None], axis=-1), axis=-1)
+
+
+def gaussian_nll(gmm_step: jax.Array, target_xy: jax.Array, config: config_dict.ConfigDict):
+  """Bivariate normal NLL (without the constant log 2 pi) per step, with the usual clipping.
+
+  gmm_step [...,5], target_xy [...,2] -> [...]. log sigma is clipped to
+  [log_std_min, log_std_max] and rho to [-rho_limit, rho_limit].
+  """
+  dx = target_xy[..., 0] - gmm_step[..., 0]
+  dy = target_xy[..., 1] - gmm_step[..., 1]
+  log_sx = jnp.clip(gmm_step[..., 2], config.log_std_min, config.log_std_max)
+  log_sy = jnp.clip(gmm_step[..., 3], config.log_std_min, config.log_std_max)
+  rho = jnp.clip(gmm_step[..., 4], -config.rho_limit, config.rho_limit)
+  one_minus_rho2 = 1.0 - jnp.square(rho)
+  ux = dx * jnp.exp(-log_sx)
+  uy = dy * jnp.exp(-log_sy)
+  quad = (jnp.square(ux) + jnp.square(uy) - 2.0 * rho * ux * uy) / (2.0 * one_minus_rho2)
+  return log_sx + log_sy + 0.5 * jnp.log(one_minus_rho2) + quad
+
+
+def compute_loss(prediction: Prediction, batch: Batch,
+                 loss_config: config_dict.ConfigDict) -> tuple[jax.Array, dict[str, jax.Array]]:
+  """Returns (scalar loss, metrics) averaged over the counted targets.
+
+  loss = regression_weight * sum_f NLL(winner, f) + classification_weight * CE(logits, winner).
+  Metrics: loss, nll, classification, min_ade / min_fde (of the winning mode, metres),
+  num_targets.
+  """
+  weights = step_weights(batch)  # [B,T,F]
+  future_xy = jnp.where(weights[..., None] > 0, batch.target_future_xy, 0.0)
+  target_weight = (jnp.sum(weights, axis=-1) > 0).astype(jnp.float32)  # [B,T]
+  num_targets = jnp.sum(target_weight)
+  denom = jnp.maximum(num_targets, 1.0)
+
+  gmm = prediction.gmm.astype(jnp.float32)
+  winner = closest_mode(gmm[..., :2], future_xy, weights)  # [B,T]
+  best = jnp.take_along_axis(gmm, winner[:, :, None, None, None], axis=2)[:, :, 0]  # [B,T,F,5]
+  nll = jnp.sum(gaussian_nll(best, future_xy, loss_config) * weights, axis=-1)  # [B,T]
+
+  logits = prediction.mode_logits.astype(jnp.float32)
+  log_probs = jax.nn.log_softmax(logits, axis=-1)
+  ce = -jnp.take_along_axis(log_probs, winner[..., None], axis=-1)[..., 0]  # [B,T]
+
+  per_target = loss_config.regression_weight * nll + loss_config.classification_weight * ce
+  loss = jnp.sum(per_target * target_weight) / denom
+
+  err = jnp.sqrt(jnp.sum(jnp.square(jax.lax.stop_gradient(best[..., :2]) - future_xy), -1)
+                 + 1e-12) * weights  # [B,T,F]
+  ade = jnp.sum(err, -1) / jnp.maximum(jnp.sum(weights, -1), 1.0)
+  # FDE at the last valid step of each target.
+  last = jnp.argmax(weights * jnp.arange(1, weights.shape[-1] + 1), axis=-1)
+  fde = jnp.take_along_axis(err, last[..., None], axis=-1)[..., 0]
+  metrics = {
+      "loss": loss,
+      "nll": jnp.sum(nll * target_weight) / denom,
+      "classification": jnp.sum(ce * target_weight) / denom,
+      "min_ade": jnp.sum(ade * target_weight) / denom,
+      "min_fde": jnp.sum(fde * target_weight) / denom,
+      "num_targets": num_targets,
+  }
+  return loss, metrics

@@ -1,0 +1,29 @@
+"""What a forecasting model returns."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass
+class Prediction:
+  """A Gaussian mixture over each target's future, in the target frame.
+
+  Shapes: B scenarios, T targets, K modes, F future steps.
+
+  Attributes:
+    gmm: [B,T,K,F,5] float32 per step: mean x, mean y, log sigma x, log sigma y (unclipped;
+      the loss and aggregation clip them), correlation rho in (-1, 1).
+    mode_logits: [B,T,K] float32, unnormalised log-probabilities of the modes.
+  """
+  gmm: Any
+  mode_logits: Any
+
+  @property
+  def means(self) -> jax.Array:
+    """[B,T,K,F,2] mode trajectories (the GMM means)."""
+    return self.gmm[..., :2]

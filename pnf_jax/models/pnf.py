@@ -1,0 +1,113 @@
+"""Plug-and-Forecast fusion: MLLM multi-hots -> embeddings added through a gain.
+
+Agent level (VSA answers x_i, [.., D_a]):  z_i = emb_a(x_i),  alpha_i = g_a(z_i),
+  f_i' = f_i + alpha_i * z_i, added to every input token of agent i before the encoder.
+Scene level (SC answers x_S, [.., D_s]):   z_S = emb_S(x_S),  alpha_S = g_S(z_S),
+  f_S' = f_S + alpha_S * z_S, added to every encoder output token before the decoder.
+
+emb_* are linear maps without bias, so an unanswered agent or scene (all-zero multi-hot)
+gives z = 0 and adds exactly nothing: missing annotations degrade to the baseline model.
+The gain g is one of (the paper's ablation):
+  "learned":  tanh(MLP(z)), a 2-layer MLP to one scalar per agent / scene;
+  "constant": tanh(c) with one learned scalar c per path, not conditioned on z;
+  "none":     1 (plain addition).
+Reasoning groups (type, signal, intention, scene) are switched by masking the multi-hot
+columns that `pnf_jax.mllm.vocab` assigns to each group.
+
+The module only needs the feature width it adds into, so it plugs into any encoder/decoder
+that has per-agent tokens and a scene encoding (the MotionLM model reuses it).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from pnf_jax.mllm import vocab
+
+GAINS = ("none", "constant", "learned")
+
+
+class Gain(nnx.Module):
+  """Scalar gain in (-1, 1) per embedding row: z [..., D] -> [..., 1]."""
+
+  def __init__(self, kind: str, dim: int, hidden_dim: int, *, rngs: nnx.Rngs):
+    if kind not in GAINS:
+      raise ValueError(f"unknown PnF gain {kind!r}; expected one of {GAINS}")
+    self.kind = kind
+    if kind == "learned":
+      self.fc1 = nnx.Linear(dim, hidden_dim, rngs=rngs)
+      self.fc2 = nnx.Linear(hidden_dim, 1, rngs=rngs)
+    elif kind == "constant":
+      # tanh(0.5) ~ 0.46: starts open, learns how much to let through.
+      self.logit = nnx.Param(jnp.full((), 0.5, jnp.float32))
+
+  def __call__(self, z: jax.Array) -> jax.Array:
+    if self.kind == "learned":
+      return jnp.tanh(self.fc2(jax.nn.relu(self.fc1(z))))
+    if self.kind == "constant":
+      return jnp.tanh(self.logit[...]).astype(z.dtype) * jnp.ones(z.shape[:-1] + (1,), z.dtype)
+    return jnp.ones(z.shape[:-1] + (1,), z.dtype)
+
+
+class GatedEmbedding(nnx.Module):
+  """x [..., in_dim] -> alpha * emb(mask * x) [..., dim], zero where x is zero."""
+
+  def __init__(self, in_dim: int, dim: int, column_mask: np.ndarray, gain: str,
+               gain_hidden_dim: int, *, rngs: nnx.Rngs):
+    self.embed = nnx.Linear(in_dim, dim, use_bias=False, rngs=rngs)
+    self.gain = Gain(gain, dim, gain_hidden_dim, rngs=rngs)
+    # Static (hashable) column indices kept by the enabled groups; None keeps every column.
+    kept = tuple(int(i) for i in np.flatnonzero(column_mask))
+    self.kept_columns = None if len(kept) == in_dim else kept
+    self.in_dim = in_dim
+
+  def __call__(self, x: jax.Array, dtype=jnp.float32) -> jax.Array:
+    x = x.astype(jnp.float32)
+    if self.kept_columns is not None:
+      mask = np.zeros(self.in_dim, np.float32)
+      mask[list(self.kept_columns)] = 1.0
+      x = x * mask
+    z = self.embed(x)
+    return (self.gain(z) * z).astype(dtype)
+
+
+class PnfFusion(nnx.Module):
+  """The agent-level and scene-level PnF paths for a model of width `dim`."""
+
+  def __init__(self, dim: int, agent_multihot_dim: int, scene_multihot_dim: int, *,
+               gain: str = "learned", gain_hidden_dim: int = 8, groups: Sequence[str] = vocab.GROUPS,
+               use_agent: bool = True, use_scene: bool = True, rngs: nnx.Rngs):
+    groups = tuple(groups)
+    for g in groups:
+      if g not in vocab.GROUPS:
+        raise ValueError(f"unknown PnF group {g!r}; known: {vocab.GROUPS}")
+    agent = scene = None
+    if use_agent and agent_multihot_dim > 0:
+      _check_width("agent_multihot_dim", agent_multihot_dim, vocab.AGENT_MULTIHOT_DIM)
+      agent = GatedEmbedding(agent_multihot_dim, dim, vocab.agent_group_mask(groups), gain,
+                             gain_hidden_dim, rngs=rngs)
+    if use_scene and scene_multihot_dim > 0:
+      _check_width("scene_multihot_dim", scene_multihot_dim, vocab.SCENE_MULTIHOT_DIM)
+      scene = GatedEmbedding(scene_multihot_dim, dim, vocab.scene_group_mask(groups), gain,
+                             gain_hidden_dim, rngs=rngs)
+    self.agent = nnx.data(agent)
+    self.scene = nnx.data(scene)
+
+  def agent_offset(self, agent_multihot: jax.Array, dtype=jnp.float32) -> jax.Array | None:
+    """[..., A, D_a] -> [..., A, dim] to add to agent i's features (None if the path is off)."""
+    return None if self.agent is None else self.agent(agent_multihot, dtype)
+
+  def scene_offset(self, scene_multihot: jax.Array, dtype=jnp.float32) -> jax.Array | None:
+    """[..., D_s] -> [..., dim] to add to the scene encoding (None if the path is off)."""
+    return None if self.scene is None else self.scene(scene_multihot, dtype)
+
+
+def _check_width(name: str, got: int, want: int) -> None:
+  if got != want:
+    raise ValueError(f"BatchLayout.{name}={got} but pnf_jax.mllm.vocab defines {want} columns; "
+                     "rebuild the sidecars with the current vocabulary")

@@ -1,0 +1,121 @@
+"""Model configurations (ml_collections only): `get_model_config(preset)`.
+
+Presets:
+  paper: the paper's Wayformer size (about 7.3M parameters without PnF; see
+    `tools/model_summary.py --preset paper`), with PnF enabled and the learned gain.
+  unitraj_parity: the sizes of UniTraj's public Wayformer (d_model 256, 4 heads, FFN 1024,
+    192 latents, 1 cross + 2 self-attention encoder layers, 8 decoder layers, 64 queries),
+    PnF off, no traffic-light tokens, so it does the same work as UniTraj on the same shapes
+    (`bench/train_step.py --preset unitraj_parity` feeds UniTraj's input shapes).
+  tiny: a few thousand parameters for tests.
+
+Every size here is read by the model (`pnf_jax.models.factory.create_model`); the input sizes
+(agents, steps, polylines, future length, multi-hot widths) come from the `BatchLayout`.
+"""
+
+from __future__ import annotations
+
+from ml_collections import config_dict
+
+PRESETS = ("paper", "unitraj_parity", "tiny")
+PNF_GAINS = ("none", "constant", "learned")
+# Reasoning-type groups of the MLLM vocabulary (`pnf_jax.mllm.vocab`) that PnF can switch.
+PNF_GROUPS = ("type", "signal", "intention", "scene")
+
+
+def _base_config() -> config_dict.ConfigDict:
+  c = config_dict.ConfigDict()
+  c.name = "wayformer"
+  c.d_model = 256
+  c.num_heads = 4
+  c.ffn_dim = 1024
+  c.dropout = 0.1  # residual dropout in every attention layer and MLP
+  c.attention_dropout = 0.0  # dropout on attention probabilities
+  # "float32" or "bfloat16": the dtype of matrix products and activations (params stay f32).
+  c.compute_dtype = "float32"
+  c.remat = False  # rematerialise each transformer layer in the backward pass
+
+  c.encoder = config_dict.ConfigDict()
+  c.encoder.num_latents = 192
+  # Perceiver-style early fusion: cross-attention layer i (from the latents to all input
+  # tokens) runs before self-attention layer i, for i < num_cross_attention_layers.
+  c.encoder.num_cross_attention_layers = 1
+  c.encoder.num_self_attention_layers = 2
+  c.encoder.use_traffic_lights = True
+  c.encoder.fusion = "early"  # the only fusion implemented
+
+  c.decoder = config_dict.ConfigDict()
+  c.decoder.num_modes = 64  # K learned mode queries
+  # Each decoder layer: cross-attention from the queries to the encoding, then self-attention
+  # among the queries (both with an MLP), as in UniTraj's Perceiver decoder.
+  c.decoder.num_layers = 8
+
+  c.pnf = config_dict.ConfigDict()
+  c.pnf.enabled = False
+  c.pnf.gain = "learned"  # one of PNF_GAINS
+  c.pnf.gain_hidden_dim = 8  # hidden width of the 2-layer gain MLP f_a / f_S
+  c.pnf.agent = True  # the agent-level (VSA) path
+  c.pnf.scene = True  # the scene-level (SC) path
+  c.pnf.groups = list(PNF_GROUPS)  # enabled reasoning groups; other columns are masked out
+
+  c.loss = config_dict.ConfigDict()
+  c.loss.regression_weight = 1.0
+  c.loss.classification_weight = 1.0
+  c.loss.log_std_min = -1.609  # sigma >= 0.2 m
+  c.loss.log_std_max = 5.0
+  c.loss.rho_limit = 0.5
+
+  c.aggregation = config_dict.ConfigDict()
+  c.aggregation.num_output_modes = 6
+  c.aggregation.method = "nms"  # "nms" (MTR-style) or "multipath" (NMS seeds + k-means refit)
+  c.aggregation.nms_threshold = 2.5  # metres between endpoints for suppression
+  c.aggregation.multipath_iterations = 3
+  c.aggregation.temperature = 1.0  # mode probabilities = softmax(logits / temperature)
+  return c
+
+
+def get_model_config(preset: str = "paper") -> config_dict.ConfigDict:
+  """Returns the model ConfigDict of `preset` (one of PRESETS)."""
+  c = _base_config()
+  if preset == "paper":
+    c.encoder.num_self_attention_layers = 2
+    c.decoder.num_layers = 3
+    c.pnf.enabled = True
+  elif preset == "unitraj_parity":
+    c.encoder.use_traffic_lights = False
+    c.attention_dropout = 0.1  # UniTraj drops attention probabilities (p=0.1)
+    c.dropout = 0.0
+  elif preset == "tiny":
+    c.d_model = 32
+    c.num_heads = 2
+    c.ffn_dim = 64
+    c.dropout = 0.0
+    c.encoder.num_latents = 8
+    c.encoder.num_cross_attention_layers = 1
+    c.encoder.num_self_attention_layers = 1
+    c.decoder.num_modes = 8
+    c.decoder.num_layers = 1
+    c.pnf.enabled = True
+    c.pnf.gain_hidden_dim = 4
+  else:
+    raise ValueError(f"unknown model preset {preset!r}; expected one of {PRESETS}")
+  return c
+
+
+def default_input_sizes(preset: str) -> dict:
+  """BatchLayout sizes a preset is summarised and benchmarked with when no data config is given.
+
+  unitraj_parity reproduces UniTraj's shapes: 32 context agents + the target over 21 history
+  steps and 384 polylines of 30 points (33*21 + 384*30 = 12,213 tokens), 60 future steps, one
+  target per example. The others use the WOMD layout (the multi-hot widths come from the
+  vocabulary when PnF is on).
+  """
+  if preset == "unitraj_parity":
+    return dict(num_targets=1, num_agents=33, num_history=21, num_future=60, num_polylines=384,
+                points_per_polyline=30)
+  if preset == "tiny":
+    return dict(num_targets=2, num_agents=4, num_history=3, num_future=6, num_polylines=3,
+                points_per_polyline=4, num_traffic_lights=2)
+  if preset == "paper":
+    return {}
+  raise ValueError(f"unknown model preset {preset!r}; expected one of {PRESETS}")

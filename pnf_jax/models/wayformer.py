@@ -1,0 +1,74 @@
+"""Wayformer (early fusion, latent-query encoder) with a GMM decoder and the PnF plug-in.
+
+Flow per target: tokens (+ PnF agent offsets) -> latent encoder -> (+ PnF scene offset) ->
+GMM decoder. B scenarios of T targets are run as E = B*T independent examples.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+from ml_collections import config_dict
+
+from pnf_jax.data.batch import Batch, BatchLayout
+from pnf_jax.models.decoder import GmmDecoder
+from pnf_jax.models.encoder import LatentEncoder, SceneTokenizer
+from pnf_jax.models.outputs import Prediction
+from pnf_jax.models.pnf import PnfFusion
+
+_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+
+class Wayformer(nnx.Module):
+  """`model(batch, deterministic=...) -> Prediction` in each target's frame."""
+
+  def __init__(self, config: config_dict.ConfigDict, layout: BatchLayout, *, rngs: nnx.Rngs):
+    if config.encoder.fusion != "early":
+      raise ValueError(f"encoder.fusion={config.encoder.fusion!r}: only 'early' is implemented")
+    if config.compute_dtype not in _DTYPES:
+      raise ValueError(f"compute_dtype must be one of {tuple(_DTYPES)}")
+    dtype = _DTYPES[config.compute_dtype]
+    self.dtype = dtype
+    d = config.d_model
+    common = dict(dropout=config.dropout, attention_dropout=config.attention_dropout,
+                  remat=config.remat, dtype=dtype, rngs=rngs)
+    self.tokenizer = SceneTokenizer(layout, d, use_traffic_lights=config.encoder.use_traffic_lights,
+                                    dtype=dtype, rngs=rngs)
+    self.encoder = LatentEncoder(d, config.num_heads, config.ffn_dim, config.encoder.num_latents,
+                                 config.encoder.num_cross_attention_layers,
+                                 config.encoder.num_self_attention_layers, **common)
+    self.decoder = GmmDecoder(d, config.num_heads, config.ffn_dim, config.decoder.num_modes,
+                              config.decoder.num_layers, layout.num_future, **common)
+    pnf = None
+    if config.pnf.enabled:
+      pnf = PnfFusion(d, layout.agent_multihot_dim, layout.scene_multihot_dim,
+                      gain=config.pnf.gain, gain_hidden_dim=config.pnf.gain_hidden_dim,
+                      groups=tuple(config.pnf.groups), use_agent=config.pnf.agent,
+                      use_scene=config.pnf.scene, rngs=rngs)
+    self.pnf = nnx.data(pnf)
+
+  def encode(self, batch: Batch, *, deterministic: bool) -> jax.Array:
+    """The scene encoding [B*T, M, D] that the decoder reads (PnF scene offset included)."""
+    b, t = batch.target_valid.shape
+    flat = lambda x: x.reshape((b * t,) + x.shape[2:])  # noqa: E731
+    agent_offset = None
+    if self.pnf is not None:
+      agent_offset = self.pnf.agent_offset(flat(batch.agent_multihot), self.dtype)
+    tokens, valid = self.tokenizer(
+        flat(batch.agent_features), flat(batch.agent_valid), flat(batch.roadgraph_features),
+        flat(batch.roadgraph_valid), flat(batch.traffic_light_features),
+        flat(batch.traffic_light_valid), agent_offset)
+    encoding = self.encoder(tokens, valid, deterministic=deterministic)
+    if self.pnf is not None:
+      scene = self.pnf.scene_offset(batch.scene_multihot, self.dtype)  # [B, D]
+      if scene is not None:
+        encoding = encoding + jnp.repeat(scene, t, axis=0)[:, None, :]
+    return encoding
+
+  def __call__(self, batch: Batch, *, deterministic: bool) -> Prediction:
+    b, t = batch.target_valid.shape
+    gmm, logits = self.decoder(self.encode(batch, deterministic=deterministic),
+                               deterministic=deterministic)
+    return Prediction(gmm=gmm.reshape((b, t) + gmm.shape[1:]),
+                      mode_logits=logits.reshape(b, t, -1))

@@ -1,0 +1,44 @@
+"""Shared set-up for the model tests: the tiny preset on a tiny layout, called functionally."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import numpy as np
+from flax import nnx
+
+from pnf_jax.data.batch import Batch, BatchLayout, random_batch
+from pnf_jax.mllm import vocab
+from pnf_jax.models import presets
+from pnf_jax.models.factory import create_model
+
+LAYOUT = BatchLayout(num_targets=2, num_agents=4, num_history=3, num_future=6, num_polylines=3,
+                     points_per_polyline=4, num_traffic_lights=2,
+                     agent_multihot_dim=vocab.AGENT_MULTIHOT_DIM,
+                     scene_multihot_dim=vocab.SCENE_MULTIHOT_DIM)
+
+
+def tiny_config(**pnf):
+  config = presets.get_model_config("tiny")
+  config.pnf.update(pnf)
+  return config
+
+
+def build(config, layout: BatchLayout = LAYOUT, seed: int = 0):
+  model = create_model(config, layout, rngs=nnx.Rngs(seed))
+  return nnx.split(model)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def forward(graphdef, state, batch: Batch):
+  return nnx.merge(graphdef, state)(batch, deterministic=True)
+
+
+def batch(seed: int = 0, layout: BatchLayout = LAYOUT, batch_size: int = 2) -> Batch:
+  b = random_batch(layout, batch_size, seed=seed, valid_fraction=0.7)
+  rng = np.random.default_rng(seed)
+  # Sparse multi-hots like real answers (random_batch fills floats with normals).
+  b.agent_multihot = (rng.random(b.agent_multihot.shape) < 0.2).astype(np.float32)
+  b.scene_multihot = (rng.random(b.scene_multihot.shape) < 0.2).astype(np.float32)
+  return b

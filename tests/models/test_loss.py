@@ -1,0 +1,71 @@
+"""The WTA GMM loss: closed form, winner choice and NaN safety on edge-case batches."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.scipy.stats import multivariate_normal
+
+from pnf_jax.data.batch import BatchLayout, random_batch, zeros_batch
+from pnf_jax.models import presets
+from pnf_jax.models.loss import compute_loss, gaussian_nll
+from pnf_jax.models.outputs import Prediction
+
+CONFIG = presets.get_model_config("tiny").loss
+LAYOUT = BatchLayout(num_targets=2, num_agents=2, num_history=2, num_future=5, num_polylines=1,
+                     points_per_polyline=1, num_traffic_lights=1)
+
+
+def _prediction(rng, b=2, k=3):
+  gmm = rng.normal(size=(b, LAYOUT.num_targets, k, LAYOUT.num_future, 5)).astype(np.float32)
+  gmm[..., 2:4] *= 0.3
+  gmm[..., 4] = np.tanh(gmm[..., 4])
+  return Prediction(gmm=jnp.asarray(gmm), mode_logits=jnp.asarray(rng.normal(size=gmm.shape[:3])))
+
+
+def test_nll_matches_the_bivariate_normal_density():
+  rng = np.random.default_rng(0)
+  step = np.array([0.3, -1.2, 0.4, -0.2, 0.35], np.float32)
+  xy = rng.normal(size=2).astype(np.float32)
+  sx, sy, rho = np.exp(step[2]), np.exp(step[3]), step[4]
+  cov = np.array([[sx * sx, rho * sx * sy], [rho * sx * sy, sy * sy]])
+  want = -multivariate_normal.logpdf(xy, step[:2], cov) - np.log(2 * np.pi)
+  np.testing.assert_allclose(gaussian_nll(jnp.asarray(step), jnp.asarray(xy), CONFIG), want,
+                             rtol=1e-5)
+
+
+def test_winner_is_the_closest_mode_and_loss_averages_valid_targets():
+  rng = np.random.default_rng(1)
+  batch = random_batch(LAYOUT, 2, seed=1)
+  batch.target_future_valid[:] = True
+  batch.target_valid[:] = True
+  batch.scenario_valid[:] = True
+  pred = _prediction(rng)
+  gmm = np.array(pred.gmm)
+  gmm[:, :, 1, :, :2] = batch.target_future_xy + 0.01  # mode 1 sits on the ground truth
+  pred = Prediction(gmm=jnp.asarray(gmm), mode_logits=pred.mode_logits)
+  loss, metrics = compute_loss(pred, batch, CONFIG)
+  nll = gaussian_nll(jnp.asarray(gmm[:, :, 1]), jnp.asarray(batch.target_future_xy), CONFIG).sum(-1)
+  ce = -jax.nn.log_softmax(pred.mode_logits, -1)[..., 1]
+  np.testing.assert_allclose(loss, jnp.mean(nll + ce), rtol=1e-5)
+  assert metrics["min_ade"] < 0.02 and metrics["num_targets"] == 4
+
+
+def test_edge_case_batches_give_finite_loss_and_gradients():
+  rng = np.random.default_rng(2)
+  one_step = random_batch(LAYOUT, 2, seed=2)
+  one_step.target_future_valid[:] = False
+  one_step.target_future_valid[0, 0, 3] = True  # a single valid future step overall
+  one_step.target_future_xy[~one_step.target_future_valid] = np.nan  # padding may be garbage
+  padding = zeros_batch(LAYOUT, 2)  # all-invalid rows (a padded final eval batch)
+  pred = _prediction(rng)
+  big = dataclasses.replace(pred, gmm=pred.gmm.at[..., 2:4].set(-50.0))  # sigma beyond the clip
+  grad = jax.jit(jax.value_and_grad(lambda p, b: compute_loss(p, b, CONFIG)[0]))
+  for p, b in ((pred, one_step), (pred, padding), (big, one_step)):
+    value, g = grad(p, b)
+    assert np.isfinite(value)
+    assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(g))
+  assert grad(pred, padding)[0] == 0.0
+  _, metrics = compute_loss(pred, one_step, CONFIG)
+  assert metrics["num_targets"] == 1 and np.isfinite(metrics["min_fde"])

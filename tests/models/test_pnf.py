@@ -1,0 +1,63 @@
+"""PnF fusion: zero multi-hots reduce to the baseline; gains; group masking; size overhead."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from flax import nnx
+
+from pnf_jax.mllm import vocab
+from pnf_jax.models import presets
+from pnf_jax.models.summary import abstract_model, preset_layout, total_and_pnf
+from tests.models import helpers
+
+
+def _baseline_with_same_weights(pnf_graphdef, pnf_state):
+  """The same model without PnF, its weights copied from the PnF model."""
+  graphdef, state = helpers.build(helpers.tiny_config(enabled=False), seed=123)
+  pnf_flat = dict(nnx.to_flat_state(pnf_state))
+  flat = nnx.to_flat_state(state)
+  copied = [(path, pnf_flat[path]) for path, _ in flat]
+  return graphdef, nnx.from_flat_state(copied)
+
+
+@pytest.mark.parametrize("gain", ["learned", "constant", "none"])
+def test_zero_multihots_equal_the_model_without_pnf(gain):
+  graphdef, state = helpers.build(helpers.tiny_config(enabled=True, gain=gain))
+  base_graphdef, base_state = _baseline_with_same_weights(graphdef, state)
+  batch = helpers.batch(seed=3)
+  zero = dataclasses.replace(batch, agent_multihot=np.zeros_like(batch.agent_multihot),
+                             scene_multihot=np.zeros_like(batch.scene_multihot))
+  with_pnf = helpers.forward(graphdef, state, zero)
+  without = helpers.forward(base_graphdef, base_state, zero)
+  np.testing.assert_allclose(with_pnf.gmm, without.gmm, rtol=1e-6, atol=1e-6)
+  np.testing.assert_allclose(with_pnf.mode_logits, without.mode_logits, rtol=1e-6, atol=1e-6)
+  # ... while real answers do change the forecast (the plug-in is connected).
+  answered = helpers.forward(graphdef, state, batch)
+  assert not np.allclose(answered.gmm, without.gmm, atol=1e-4)
+
+
+def test_disabled_groups_are_masked_out():
+  groups = [g for g in vocab.GROUPS if g != "signal"]
+  graphdef, state = helpers.build(helpers.tiny_config(enabled=True, groups=groups))
+  batch = helpers.batch(seed=4)
+  base = helpers.forward(graphdef, state, batch)
+  signal = dataclasses.replace(batch, agent_multihot=np.array(batch.agent_multihot))
+  signal.agent_multihot[..., vocab.agent_group_columns("signal")] = 1.0
+  np.testing.assert_allclose(helpers.forward(graphdef, state, signal).gmm, base.gmm, atol=1e-6)
+  typed = dataclasses.replace(batch, agent_multihot=np.array(batch.agent_multihot))
+  typed.agent_multihot[..., vocab.agent_group_columns("type")] = 1.0
+  assert not np.allclose(helpers.forward(graphdef, state, typed).gmm, base.gmm, atol=1e-4)
+
+
+def test_pnf_overhead_of_the_paper_model_is_small():
+  config = presets.get_model_config("paper")
+  total, pnf = total_and_pnf(abstract_model(config, preset_layout("paper", config)))
+  assert pnf > 0
+  assert pnf / (total - pnf) < 0.005, (total, pnf)
+
+
+def test_width_mismatch_with_the_vocabulary_is_a_clear_error():
+  layout = dataclasses.replace(helpers.LAYOUT, agent_multihot_dim=vocab.AGENT_MULTIHOT_DIM + 1)
+  with pytest.raises(ValueError, match="agent_multihot_dim"):
+    helpers.build(helpers.tiny_config(enabled=True), layout=layout)

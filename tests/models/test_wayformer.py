@@ -1,0 +1,101 @@
+"""Shapes, masks, config depth and gradients of the Wayformer model (tiny preset)."""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+from flax import nnx
+
+from pnf_jax.models import presets
+from pnf_jax.models.loss import compute_loss
+from pnf_jax.models.summary import abstract_model, parameter_counts, preset_layout
+from tests.models import helpers
+
+
+@pytest.fixture(scope="module")
+def tiny():
+  return helpers.build(helpers.tiny_config())
+
+
+def test_output_shapes_and_range(tiny):
+  graphdef, state = tiny
+  pred = helpers.forward(graphdef, state, helpers.batch())
+  lay = helpers.LAYOUT
+  k = presets.get_model_config("tiny").decoder.num_modes
+  assert pred.gmm.shape == (2, lay.num_targets, k, lay.num_future, 5)
+  assert pred.mode_logits.shape == (2, lay.num_targets, k)
+  assert np.all(np.isfinite(pred.gmm)) and np.all(np.abs(pred.gmm[..., 4]) < 1)
+
+
+def _scramble_padding(batch, rng):
+  """Writes garbage (huge values and NaN) into every padded agent step, point and light."""
+  out = dataclasses.replace(batch)
+  for feat, valid in (("agent_features", "agent_valid"), ("roadgraph_features", "roadgraph_valid"),
+                      ("traffic_light_features", "traffic_light_valid")):
+    x = np.array(getattr(batch, feat))
+    pad = ~np.asarray(getattr(batch, valid))
+    garbage = rng.normal(size=x.shape).astype(np.float32) * 1e4
+    garbage.flat[::7] = np.nan
+    x[pad] = garbage[pad]
+    setattr(out, feat, x)
+  return out
+
+
+def test_padded_values_do_not_move_the_output(tiny):
+  graphdef, state = tiny
+  batch = helpers.batch(seed=1)
+  batch.agent_valid[1, 1] = False  # a target with no context at all ...
+  batch.roadgraph_valid[1, 1] = False  # ... and no roadgraph
+  batch.traffic_light_valid[1, 1] = False
+  batch.agent_valid[1, 1, 0, -1] = True  # (it still has its current step)
+  base = helpers.forward(graphdef, state, batch)
+  moved = helpers.forward(graphdef, state, _scramble_padding(batch, np.random.default_rng(0)))
+  np.testing.assert_allclose(moved.gmm, base.gmm, rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(moved.mode_logits, base.mode_logits, rtol=1e-5, atol=1e-5)
+  # The masks are what hides them: changing a valid point does move the output.
+  changed = dataclasses.replace(batch, roadgraph_features=np.array(batch.roadgraph_features))
+  p, l = np.argwhere(batch.roadgraph_valid[0, 0])[0]
+  changed.roadgraph_features[0, 0, p, l, :2] += 5.0
+  assert not np.allclose(helpers.forward(graphdef, state, changed).gmm[0, 0], base.gmm[0, 0])
+
+
+def test_every_configured_depth_is_built():
+  config = presets.get_model_config("tiny")
+  config.encoder.num_self_attention_layers = 3
+  config.encoder.num_cross_attention_layers = 2
+  config.decoder.num_layers = 2
+  counts = parameter_counts(abstract_model(config, helpers.LAYOUT), depth=3)
+  layers = {k.rsplit("/", 1)[0]: 0 for k in counts}
+  for k in counts:
+    layers[k.rsplit("/", 1)[0]] += 1
+  assert layers["encoder/self_layers"] == 3 and layers["encoder/cross_layers"] == 2
+  assert layers["decoder/self_layers"] == 2 and layers["decoder/cross_layers"] == 2
+
+
+def test_preset_sizes():
+  for preset, low, high in (("paper", 7.2e6, 7.45e6), ("unitraj_parity", 15.0e6, 15.4e6)):
+    config = presets.get_model_config(preset)
+    config.pnf.enabled = False
+    total = sum(parameter_counts(abstract_model(config, preset_layout(preset, config))).values())
+    assert low < total < high, (preset, total)
+
+
+def test_gradients_are_finite_and_reach_every_parameter(tiny):
+  graphdef, state = tiny
+  graphdef, params, rest = nnx.split(nnx.merge(graphdef, state), nnx.Param, ...)
+  config = presets.get_model_config("tiny")
+  batch = helpers.batch(seed=2)
+
+  @jax.jit
+  def grad_fn(params):
+    def loss_fn(p):
+      pred = nnx.merge(graphdef, p, rest)(batch, deterministic=True)
+      return compute_loss(pred, batch, config.loss)[0]
+    return jax.grad(loss_fn)(params)
+
+  grads = grad_fn(params)
+  leaves = [np.asarray(g) for g in jax.tree.leaves(grads)]
+  assert all(np.all(np.isfinite(g)) for g in leaves)
+  # Zero-initialised embeddings and all weights receive a signal (the mask does not cut paths).
+  assert sum(bool(np.any(g != 0)) for g in leaves) == len(leaves)
