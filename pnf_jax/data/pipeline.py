@@ -16,6 +16,7 @@ import hashlib
 import json
 import os
 import pathlib
+import re
 import threading
 from typing import Any, Iterator, Sequence
 
@@ -132,7 +133,8 @@ class _RecordReader:
       except StopIteration:
         return
       except tf.errors.DataLossError as e:
-        message = f"{path}: record {index}: {e.message.splitlines()[0]}"
+        reason = re.sub(r"\{\{.*?\}\}|\[Op:.*", "", e.message.splitlines()[0]).strip()
+        message = f"{path}: record {index}: {reason}"
         if not self._skip:
           raise CorruptRecordError(message + " (set data.skip_corrupt=True to skip it)") from None
         with self._lock:
@@ -156,8 +158,8 @@ def _parse_sidecar(serialized: tf.Tensor) -> dict[str, tf.Tensor]:
 
 def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayout, *,
                   training: bool, seed: int, start_batch: int = 0, sidecar_dir: str | None = None,
-                  stats: PipelineStats | None = None,
-                  records_per_epoch: int | None = None) -> tf.data.Dataset:
+                  stats: PipelineStats | None = None, records_per_epoch: int | None = None,
+                  threadpool_size: int | None = None) -> tf.data.Dataset:
   """The tf.data pipeline over `files` (already this process's share), yielding field dicts.
 
   training: shuffled and repeated forever, starting at batch `start_batch`.
@@ -235,7 +237,7 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
   ds = ds.map(parse_and_transform, num_parallel_calls=num_calls, deterministic=True)
   options = tf.data.Options()
   options.deterministic = True
-  options.threading.private_threadpool_size = max(2, min(8, os.cpu_count() or 2))
+  options.threading.private_threadpool_size = threadpool_size or max(2, min(8, os.cpu_count() or 2))
   options.threading.max_intra_op_parallelism = 1
   options.autotune.ram_budget = 2 * 1024**3
   return ds.with_options(options).prefetch(2)
@@ -293,6 +295,11 @@ def iterate_batches(files: str | Sequence[str], data_config, layout: batch_lib.B
       fields = next(iterator)
     except StopIteration:
       return
+    except tf.errors.UnknownError as e:  # raised inside a reader generator
+      found = re.search(r"CorruptRecordError: (.*?)(?:\n|$)", str(e))
+      if found:
+        raise CorruptRecordError(found.group(1)) from None
+      raise
     except tf.errors.InvalidArgumentError as e:
       if "sidecar" in str(e):
         raise ValueError(f"MLLM sidecars in {sidecar_dir!r} do not match the shards: "

@@ -207,14 +207,17 @@ def roadgraph_features(parsed: dict[str, tf.Tensor], origin: tf.Tensor, cos: tf.
   centroid = tf.math.unsorted_segment_sum(xy * ones[..., None], seg_id, num_segments)
   centroid = centroid / tf.maximum(count, 1.0)[:, None]
   first = tf.math.unsorted_segment_min(idx, seg_id, num_segments)
-  count = tf.reshape(count, [b, n + 1])
-  centroid = tf.reshape(centroid, [b, n + 1, 2])
-  first = tf.reshape(first, [b, n + 1]) - row_offset
+  # Segment ids are dense (a cumsum), so only the first max-count slots of a row are used:
+  # distances and top-k run over real segments (~1-2k per scene), not over n slots.
+  used = tf.reduce_max(seg_id - row_offset) + 1
+  count = tf.reshape(count, [b, n + 1])[:, :used]
+  centroid = tf.reshape(centroid, [b, n + 1, 2])[:, :used]
+  first = tf.reshape(first, [b, n + 1])[:, :used] - row_offset
 
-  seg_dist = tf.norm(centroid[:, None] - origin[:, :, None], axis=-1)  # [B,T,n+1]
-  real = (count > 0) & tf.not_equal(tf.range(n + 1), 0)[None]
+  seg_dist = tf.norm(centroid[:, None] - origin[:, :, None], axis=-1)  # [B,T,used]
+  real = (count > 0) & tf.not_equal(tf.range(used), 0)[None]
   seg_dist = tf.where(real[:, None] & target_valid[..., None], seg_dist, _FAR)
-  k = tf.minimum(p, n + 1)
+  k = tf.minimum(p, used)
   neg, sel = tf.math.top_k(-seg_dist, k=k, sorted=True)  # [B,T,k]
   pad = p - k
   neg = tf.pad(neg, [[0, 0], [0, 0], [0, pad]], constant_values=-_FAR)
@@ -226,16 +229,18 @@ def roadgraph_features(parsed: dict[str, tf.Tensor], origin: tf.Tensor, cos: tf.
   point_valid = seg_ok[..., None] & (tf.cast(point, tf.float32) < sel_count[..., None])
   sample = tf.clip_by_value(sel_first[..., None] + point, 0, n - 1)  # [B,T,P,L]
   sample = tf.reshape(sample, [b, -1])
-  g_xy = tf.reshape(tf.gather(xy, sample, batch_dims=1), [b, -1, p, l, 2])
-  g_dir = tf.reshape(tf.gather(direction, sample, batch_dims=1), [b, -1, p, l, 2])
-  g_type = tf.reshape(tf.gather(rg_type, sample, batch_dims=1), [b, -1, p, l])
+  # One gather of a packed [B,n,5] table (x, y, dir x, dir y, type) instead of three.
+  packed = tf.concat([xy, direction, tf.cast(rg_type, tf.float32)[..., None]], axis=-1)
+  g = tf.reshape(tf.gather(packed, sample, batch_dims=1), [b, -1, p, l, 5])
   c4, s4 = cos[:, :, None, None], sin[:, :, None, None]
-  local_xy = _to_frame(g_xy, origin[:, :, None, None], c4, s4)
-  local_dir = _rotate(g_dir, c4, -s4)
+  mask = tf.cast(point_valid, tf.float32)[..., None]
+  local_xy = _to_frame(g[..., 0:2], origin[:, :, None, None], c4, s4) * mask
+  local_dir = _rotate(g[..., 2:4], c4, -s4) * mask
+  # Invalid points get type -1, whose one-hot is all zeros: no masking pass over the result.
+  g_type = tf.where(point_valid, tf.cast(g[..., 4], tf.int32), -1)
   features = tf.concat([local_xy, local_dir,
                         tf.one_hot(g_type, womd_spec.NUM_ROADGRAPH_TYPES)], axis=-1)
-  return {"roadgraph_features": tf.where(point_valid[..., None], features, 0.0),
-          "roadgraph_valid": point_valid}
+  return {"roadgraph_features": features, "roadgraph_valid": point_valid}
 
 
 def traffic_light_features(parsed: dict[str, tf.Tensor], origin: tf.Tensor, cos: tf.Tensor,

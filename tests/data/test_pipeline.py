@@ -1,0 +1,179 @@
+"""The tf.data pipeline: order, resume, eval padding, sharding and bad input."""
+
+import os
+
+import ml_collections
+import numpy as np
+import pytest
+
+from pnf_jax.data import pipeline, womd_spec
+from tests.data import womd_records
+
+
+def data_config(**overrides):
+  cfg = dict(num_roadgraph_samples=20000, num_targets=8, num_agents=8, num_polylines=16,
+             points_per_polyline=10, batch_size=2, eval_batch_size=3, shuffle_buffer=4, seed=0,
+             skip_corrupt=False, parse_batch_size=8, num_parallel_calls=2)
+  cfg.update(overrides)
+  return ml_collections.ConfigDict(cfg)
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory, womd_fixture):
+  """3 shards x 3 records, each scenario with its own id (real content, renamed)."""
+  (example,) = womd_records.read_examples(womd_fixture)
+  root = tmp_path_factory.mktemp("shards")
+  paths = []
+  for s in range(3):
+    examples = [womd_records.variant(example, lambda f: None, scenario_id=f"s{s}r{r}")
+                for r in range(3)]
+    paths.append(str(womd_records.write_records(root / f"train.tfrecord-{s:05d}-of-00003",
+                                                examples)))
+  return paths
+
+
+def _ids(batches):
+  return [i for b in batches for i, v in zip(b.scenario_ids(), b.scenario_valid) if i]
+
+
+def _take(iterator, n):
+  return [next(iterator) for _ in range(n)]
+
+
+def test_eval_is_one_padded_pass_over_every_scenario(shards):
+  cfg = data_config()
+  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  stats = pipeline.PipelineStats()
+  batches = list(pipeline.iterate_batches(",".join(shards), cfg, layout, training=False, seed=0,
+                                          stats=stats))
+  assert len(batches) == 3  # 9 scenarios in batches of 3
+  for b in batches:
+    b.validate(layout)
+  assert sorted(_ids(batches)) == sorted(f"s{s}r{r}" for s in range(3) for r in range(3))
+  assert stats.records_read == 9 and stats.scenarios_without_target == 0
+
+
+def test_eval_pads_the_last_batch_with_invalid_rows(shards):
+  cfg = data_config(eval_batch_size=4)
+  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  batches = list(pipeline.iterate_batches(shards, cfg, layout, training=False, seed=0))
+  assert [b.batch_size for b in batches] == [4, 4, 4]
+  last = batches[-1]
+  np.testing.assert_array_equal(last.scenario_valid, [True, False, False, False])
+  assert not last.target_valid[1:].any() and not last.gt_valid[1:].any()
+
+
+def test_training_order_is_deterministic_per_seed_and_resumes_exactly(shards):
+  cfg = data_config()
+  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  run = lambda seed, start=0: pipeline.iterate_batches(
+      shards, cfg, layout, training=True, seed=seed, start_batch=start)
+  first = _ids(_take(run(0), 9))  # 18 records: two epochs of 9
+  assert first == _ids(_take(run(0), 9))
+  assert first != _ids(_take(run(1), 9))
+  assert sorted(first[:9]) == sorted(first[9:])  # each epoch sees each scenario once
+  assert first[:9] != first[9:]  # and epochs are shuffled differently
+  # Resuming at batch 5 (in the second epoch) continues exactly where an unbroken run is.
+  assert _ids(_take(run(0, start=5), 4)) == first[10:18]
+
+
+def test_process_shards_are_disjoint_and_cover_all_files(shards):
+  parts = [pipeline.process_files(shards, i, 2) for i in range(2)]
+  assert sorted(parts[0] + parts[1]) == sorted(shards) and not set(parts[0]) & set(parts[1])
+  with pytest.raises(ValueError, match="gets none"):
+    pipeline.process_files(shards, 3, 4)
+
+
+def test_globs_and_directories(shards, tmp_path):
+  directory = os.path.dirname(shards[0])
+  assert pipeline.list_files(directory) == sorted(shards)
+  assert pipeline.list_files(os.path.join(directory, "train.tfrecord-0000[01]*")) == sorted(shards)[:2]
+  with pytest.raises(FileNotFoundError, match="no files match"):
+    pipeline.list_files(str(tmp_path / "nothing-*"))
+
+
+def _corrupt_copy(src, dst, mode):
+  raw = open(src, "rb").read()
+  third = len(raw) // 3
+  data = bytearray(raw)
+  if mode == "crc":
+    data[third + 5000] ^= 0xFF  # inside record 1's payload
+  else:
+    data = data[:2 * third + 1000]  # record 2 truncated
+  open(dst, "wb").write(bytes(data))
+  return str(dst)
+
+
+@pytest.mark.parametrize("mode,good", [("crc", 1), ("truncated", 2)])
+def test_corrupt_record_names_file_and_record_or_is_skipped_and_counted(shards, tmp_path, mode,
+                                                                        good):
+  bad = _corrupt_copy(shards[0], tmp_path / "bad.tfrecord", mode)
+  cfg = data_config()
+  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  with pytest.raises(pipeline.CorruptRecordError) as err:
+    list(pipeline.iterate_batches([bad, shards[1]], cfg, layout, training=False, seed=0))
+  assert "bad.tfrecord" in str(err.value) and f"record {good}" in str(err.value)
+  cfg = data_config(skip_corrupt=True)
+  stats = pipeline.PipelineStats()
+  batches = list(pipeline.iterate_batches([bad, shards[1]], cfg, layout, training=False, seed=0,
+                                          stats=stats))
+  assert len(_ids(batches)) == good + 3
+  assert stats.corrupt_records == 1 and "bad.tfrecord: record" in stats.corrupt_files[0]
+
+
+def test_schema_error_names_file_record_key_and_shapes(womd_fixture, tmp_path):
+  (example,) = womd_records.read_examples(womd_fixture)
+  def shorten(f):
+    del f["roadgraph_samples/type"].int64_list.value[-10:]
+  path = womd_records.write_records(tmp_path / "schema.tfrecord",
+                                    [example, womd_records.variant(example, shorten)])
+  cfg = data_config(eval_batch_size=2)
+  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  with pytest.raises(womd_spec.SchemaError) as err:
+    list(pipeline.iterate_batches(str(path), cfg, layout, training=False, seed=0))
+  message = str(err.value)
+  assert "schema.tfrecord: record 1" in message and "roadgraph_samples/type" in message
+  assert "[20000, 1]" in message and "19990" in message
+
+
+def test_v12_record_with_v10_config_fails_fast_with_the_fix(womd_fixture, tmp_path):
+  (example,) = womd_records.read_examples(womd_fixture)
+  def grow(f):
+    for key, per in (("xyz", 3), ("dir", 3)):
+      f[f"roadgraph_samples/{key}"].float_list.value.extend([0.0] * 10000 * per)
+    for key in ("type", "id", "valid"):
+      f[f"roadgraph_samples/{key}"].int64_list.value.extend([0] * 10000)
+  path = womd_records.write_records(tmp_path / "v12.tfrecord", [womd_records.variant(example, grow)])
+  cfg = data_config()
+  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  with pytest.raises(womd_spec.SchemaError, match="num_roadgraph_samples=30000"):
+    next(pipeline.iterate_batches(str(path), cfg, layout, training=False, seed=0))
+  cfg = data_config(num_roadgraph_samples=30000)
+  (batch,) = list(pipeline.iterate_batches(str(path), cfg, layout, training=False, seed=0))
+  assert batch.scenario_valid[0] and batch.roadgraph_valid[0].any()
+
+
+def test_nan_states_become_invalid_and_no_target_scenarios_are_counted(womd_fixture, tmp_path):
+  (example,) = womd_records.read_examples(womd_fixture)
+  ttp = np.flatnonzero(np.array(example.features.feature["state/tracks_to_predict"].int64_list.value) > 0)
+  def poison(f):
+    f["state/current/x"].float_list.value[int(ttp[0])] = float("nan")
+    f["state/past/y"].float_list.value[int(ttp[1]) * 10 + 3] = float("inf")
+  def no_targets(f):
+    f["state/tracks_to_predict"].int64_list.value[:] = [0] * 128
+  path = womd_records.write_records(tmp_path / "nan.tfrecord", [
+      womd_records.variant(example, poison, "nan"),
+      womd_records.variant(example, no_targets, "empty")])
+  cfg = data_config(eval_batch_size=2)
+  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  stats = pipeline.PipelineStats()
+  (batch,) = list(pipeline.iterate_batches(str(path), cfg, layout, training=False, seed=0,
+                                           stats=stats))
+  assert stats.nonfinite_states == 2 and stats.scenarios_without_target == 1
+  np.testing.assert_array_equal(batch.scenario_valid, [True, False])
+  # The NaN target is no longer valid at the current step, so it is not a target any more.
+  assert int(ttp[0]) not in batch.target_slot[0] and int(ttp[1]) in batch.target_slot[0]
+  assert not batch.gt_valid[0, ttp[0], 10] and not batch.gt_valid[0, ttp[1], 3]
+  for field in ("agent_features", "roadgraph_features", "gt_trajectory", "target_future_xy"):
+    assert np.isfinite(getattr(batch, field)).all()
+  assert not batch.target_valid[1].any()
