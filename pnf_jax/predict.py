@@ -1,0 +1,129 @@
+"""The predictions file written by `python -m pnf_jax.main --mode=predict`.
+
+Format: one numpy `.npz` archive (`np.load(path)`), one row per predicted target (padding
+targets and padding scenarios are dropped), in eval-split order:
+
+  scenario_id    [R]          str   WOMD scenario/id
+  object_id      [R]          int32 WOMD state/id of the target
+  object_type    [R]          int32 WOMD state/type (1 vehicle, 2 pedestrian, 3 cyclist)
+  target_slot    [R]          int32 the target's index among the scenario's 128 agent slots
+  trajectory     [R,6,80,2]   float32 the 6 predicted modes, GLOBAL frame (m), 10 Hz, the 80
+                              future steps (GT indices 11..90); the 2 Hz points of the WOMD
+                              metrics are future indices 4, 9, ..., 79
+  score          [R,6]        float32 mode confidences as the aggregation returns them
+  gt_trajectory  [R,91,7]     float32 the target's ground truth, global frame, columns
+                              (x, y, length, width, heading, velocity_x, velocity_y)
+  gt_valid       [R,91]       bool
+  metadata       []           str   JSON: format version, checkpoint step, eval files, model config
+
+With the target's ground truth in the file, per-target metrics (minADE, minFDE, miss rate, mAP
+buckets) and per-agent reports such as the hardest-split need no dataset; the overlap rate needs
+the other agents' boxes and so the dataset. `read_predictions` loads the file back.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from typing import Any, Mapping, Optional
+
+import numpy as np
+
+from pnf_jax.data.batch import Batch
+
+FORMAT_VERSION = "pnf-predictions-1"
+
+
+def target_frame_to_global(xy: np.ndarray, origin: np.ndarray, heading: np.ndarray
+                           ) -> np.ndarray:
+  """Maps target-frame points [..., 2] to the global frame.
+
+  Args:
+    xy: [B,T,...,2] points in each target's frame.
+    origin: [B,T,2] global position of each frame's origin.
+    heading: [B,T] global heading of each frame's +x axis.
+  """
+  extra = xy.ndim - 3
+  cos = np.cos(heading).reshape(heading.shape + (1,) * extra)
+  sin = np.sin(heading).reshape(heading.shape + (1,) * extra)
+  x, y = xy[..., 0], xy[..., 1]
+  out = np.stack([cos * x - sin * y, sin * x + cos * y], axis=-1)
+  return (out + origin.reshape(origin.shape[:2] + (1,) * extra + (2,))).astype(np.float32)
+
+
+@dataclasses.dataclass
+class Predictions:
+  """The content of a predictions file (see the module docstring for shapes)."""
+  scenario_id: np.ndarray
+  object_id: np.ndarray
+  object_type: np.ndarray
+  target_slot: np.ndarray
+  trajectory: np.ndarray
+  score: np.ndarray
+  gt_trajectory: np.ndarray
+  gt_valid: np.ndarray
+  metadata: dict[str, Any]
+
+  def __len__(self) -> int:
+    return len(self.scenario_id)
+
+
+class PredictionWriter:
+  """Collects predictions batch by batch and writes the `.npz` file on `close()`."""
+
+  def __init__(self, path: str, metadata: Optional[Mapping[str, Any]] = None):
+    self.path = path
+    self._metadata = {"format": FORMAT_VERSION, **dict(metadata or {})}
+    self._rows: dict[str, list[np.ndarray]] = {f.name: [] for f in dataclasses.fields(
+        Predictions) if f.name != "metadata"}
+
+  def add(self, batch: Batch, trajectories: np.ndarray, scores: np.ndarray) -> None:
+    """Adds one batch: `trajectories` [B,T,6,80,2] and `scores` [B,T,6] in the target frame."""
+    keep = np.asarray(batch.target_valid) & np.asarray(batch.scenario_valid)[:, None]
+    b, t = np.nonzero(keep)
+    slot = np.asarray(batch.target_slot)[b, t]
+    global_xy = target_frame_to_global(np.asarray(trajectories, np.float32),
+                                       np.asarray(batch.frame_origin),
+                                       np.asarray(batch.frame_heading))
+    ids = np.array(batch.scenario_ids(), dtype=object)
+    self._rows["scenario_id"].append(ids[b].astype(str))
+    self._rows["object_id"].append(np.asarray(batch.object_id)[b, slot].astype(np.int32))
+    self._rows["object_type"].append(np.asarray(batch.object_type)[b, slot].astype(np.int32))
+    self._rows["target_slot"].append(slot.astype(np.int32))
+    self._rows["trajectory"].append(global_xy[b, t])
+    self._rows["score"].append(np.asarray(scores, np.float32)[b, t])
+    self._rows["gt_trajectory"].append(np.asarray(batch.gt_trajectory)[b, slot])
+    self._rows["gt_valid"].append(np.asarray(batch.gt_valid)[b, slot])
+
+  def close(self) -> None:
+    os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
+    arrays = {k: np.concatenate(v) if v else np.zeros((0,)) for k, v in self._rows.items()}
+    arrays["metadata"] = np.array(json.dumps(self._metadata, sort_keys=True))
+    tmp = self.path + ".tmp.npz"
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, self.path)
+
+  def __enter__(self) -> "PredictionWriter":
+    return self
+
+  def __exit__(self, exc_type, *exc) -> None:
+    if exc_type is None:  # a failed run leaves no half-written file
+      self.close()
+
+
+def read_predictions(path: str) -> Predictions:
+  """Loads a predictions file.
+
+  Raises:
+    ValueError: if the file is not in this format.
+  """
+  with np.load(path, allow_pickle=False) as data:
+    if "metadata" not in data:
+      raise ValueError(f"{path}: not a pnf_jax predictions file (no metadata)")
+    metadata = json.loads(str(data["metadata"]))
+    if metadata.get("format") != FORMAT_VERSION:
+      raise ValueError(f"{path}: format {metadata.get('format')!r}, expected {FORMAT_VERSION}")
+    fields = {f.name: data[f.name] for f in dataclasses.fields(Predictions)
+              if f.name != "metadata"}
+  return Predictions(metadata=metadata, **fields)

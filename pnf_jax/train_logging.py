@@ -1,0 +1,157 @@
+"""What a run reports: TensorBoard event files, a terminal progress bar, metrics JSON files.
+
+Layout under the workdir:
+  tensorboard/             event files (tf.summary): train scalars, eval metrics, param count
+  eval/metrics_<tag>_<step>.json  one file per evaluation (see `write_metrics_json`)
+  eval/metrics.jsonl       the same records appended, one line per evaluation
+Only process 0 writes; other processes get inert writers.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from typing import Any, Mapping, Optional
+
+import jax
+import numpy as np
+import tqdm
+
+
+def _is_writer_process() -> bool:
+  return jax.process_index() == 0
+
+
+class ScalarWriter:
+  """Writes scalars to TensorBoard event files under `logdir` (process 0 only).
+
+  Uses TF's core `tf.summary.write` with the scalar/text plugin metadata, so no `tensorboard`
+  package is needed to write (only to view: `pip install tensorboard`).
+  """
+
+  def __init__(self, logdir: str, enabled: bool = True):
+    self._writer = None
+    if enabled and _is_writer_process():
+      import tensorflow as tf  # the input pipeline already needs TF; keep it out of import time
+      from tensorflow.core.framework import summary_pb2  # pylint: disable=g-import-not-at-top
+      self._tf = tf
+      self._metadata = {
+          plugin: summary_pb2.SummaryMetadata(
+              plugin_data=summary_pb2.SummaryMetadata.PluginData(plugin_name=plugin))
+          for plugin in ("scalars", "text")}
+      self._writer = tf.summary.create_file_writer(logdir)
+
+  def write_scalars(self, step: int, scalars: Mapping[str, Any]) -> None:
+    if self._writer is None:
+      return
+    with self._writer.as_default(step=step):
+      for name, value in scalars.items():
+        value = float(value)
+        if math.isfinite(value):
+          self._tf.summary.write(name, self._tf.constant(value, self._tf.float32),
+                                 metadata=self._metadata["scalars"])
+
+  def write_text(self, step: int, name: str, text: str) -> None:
+    if self._writer is None:
+      return
+    with self._writer.as_default(step=step):
+      self._tf.summary.write(name, self._tf.constant(text), metadata=self._metadata["text"])
+
+  def flush(self) -> None:
+    if self._writer is not None:
+      self._writer.flush()
+
+  def close(self) -> None:
+    if self._writer is not None:
+      self._writer.close()
+      self._writer = None
+
+
+def _jsonable(value: Any) -> Any:
+  if isinstance(value, Mapping):
+    return {str(k): _jsonable(v) for k, v in value.items()}
+  if isinstance(value, (list, tuple)):
+    return [_jsonable(v) for v in value]
+  if isinstance(value, (np.generic, np.ndarray, jax.Array)):
+    value = np.asarray(value)
+    return value.item() if value.ndim == 0 else value.tolist()
+  if isinstance(value, float) and not math.isfinite(value):
+    return None  # JSON has no NaN / inf
+  return value
+
+
+def write_metrics_json(workdir: str, tag: str, step: int, metrics: Mapping[str, Any],
+                       extra: Optional[Mapping[str, Any]] = None) -> Optional[str]:
+  """Writes one evaluation's metrics to `eval/metrics_<tag>_<step>.json` and `eval/metrics.jsonl`.
+
+  The record is {"tag", "step", "time", "metrics": {...}, **extra}; non-finite numbers become
+  null. Returns the JSON path (None on processes other than 0).
+  """
+  if not _is_writer_process():
+    return None
+  directory = os.path.join(workdir, "eval")
+  os.makedirs(directory, exist_ok=True)
+  record = {"tag": tag, "step": int(step), "time": time.time(), "metrics": _jsonable(metrics),
+            **_jsonable(dict(extra or {}))}
+  path = os.path.join(directory, f"metrics_{tag}_{int(step)}.json")
+  tmp = path + ".tmp"
+  with open(tmp, "w") as f:
+    json.dump(record, f, indent=1, sort_keys=True)
+  os.replace(tmp, path)  # a reader never sees half a file
+  with open(os.path.join(directory, "metrics.jsonl"), "a") as f:
+    f.write(json.dumps(record, sort_keys=True) + "\n")
+  return path
+
+
+class Progress:
+  """A terminal progress bar with ETA over optimizer steps, and a throughput meter.
+
+  `update(step)` moves the bar; `rates(step)` returns steps/s and examples/s since the last
+  call (for the logged scalars).
+  """
+
+  def __init__(self, total_steps: int, start_step: int, examples_per_step: int,
+               enabled: bool = True, description: str = "train"):
+    self._examples_per_step = examples_per_step
+    self._bar = None
+    if enabled and _is_writer_process():
+      self._bar = tqdm.tqdm(total=total_steps, initial=start_step, desc=description,
+                            unit="step", dynamic_ncols=True, file=sys.stderr,
+                            mininterval=1.0 if sys.stderr.isatty() else 10.0)
+    self._last_step, self._last_time = start_step, time.perf_counter()
+    self._shown = start_step
+
+  def update(self, step: int, postfix: Optional[Mapping[str, float]] = None) -> None:
+    if self._bar is None:
+      return
+    self._bar.update(step - self._shown)
+    self._shown = step
+    if postfix:
+      self._bar.set_postfix({k: f"{float(v):.4g}" for k, v in postfix.items()}, refresh=False)
+
+  def rates(self, step: int) -> dict[str, float]:
+    now = time.perf_counter()
+    elapsed = max(now - self._last_time, 1e-9)
+    steps = step - self._last_step
+    self._last_step, self._last_time = step, now
+    return {"steps_per_sec": steps / elapsed,
+            "examples_per_sec": steps * self._examples_per_step / elapsed}
+
+  def reset_clock(self, step: int) -> None:
+    """Restarts the rate clock (e.g. after an evaluation, so it is not counted as training)."""
+    self._last_step, self._last_time = step, time.perf_counter()
+
+  def write(self, message: str) -> None:
+    """Prints a line without breaking the bar."""
+    if self._bar is not None:
+      self._bar.write(message, file=sys.stderr)
+    elif _is_writer_process():
+      print(message, file=sys.stderr)
+
+  def close(self) -> None:
+    if self._bar is not None:
+      self._bar.close()
+      self._bar = None
