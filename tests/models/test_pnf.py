@@ -1,6 +1,9 @@
 """PnF fusion: zero multi-hots reduce to the baseline; gains; group masking; size overhead."""
 
 import dataclasses
+import pathlib
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -51,8 +54,14 @@ def test_disabled_groups_are_masked_out():
 
 
 def test_pnf_overhead_of_the_paper_model_is_small():
+  """Through tools/model_summary.py, whose last line users (and this test) parse."""
+  root = pathlib.Path(__file__).resolve().parents[2]
+  out = subprocess.run([sys.executable, str(root / "tools" / "model_summary.py"), "--preset=paper"],
+                       check=True, capture_output=True, text=True, cwd=root).stdout
+  last = dict(kv.split("=") for kv in out.strip().splitlines()[-1].split())
+  total, pnf = int(last["total_params"]), int(last["pnf_params"])
   config = presets.get_model_config("paper")
-  total, pnf = total_and_pnf(abstract_model(config, preset_layout("paper", config)))
+  assert (total, pnf) == total_and_pnf(abstract_model(config, preset_layout("paper", config)))
   assert pnf > 0
   assert pnf / (total - pnf) < 0.005, (total, pnf)
 

@@ -1,0 +1,42 @@
+"""Prints a model's parameter table per module and a final `total_params=N pnf_params=M` line.
+
+  python tools/model_summary.py --config=configs/womd_wayformer.py
+  python tools/model_summary.py --preset=unitraj_parity   # a preset with its default layout
+
+With --config the layout comes from config.data (`pnf_jax.data.pipeline.layout_from_config`).
+Nothing is initialised (jax.eval_shape), so even large models print in seconds.
+"""
+
+from __future__ import annotations
+
+from absl import app, flags
+from ml_collections import config_flags
+
+from pnf_jax.models import presets, summary
+
+_CONFIG = config_flags.DEFINE_config_file("config", None, "Experiment config file.",
+                                          lock_config=True)
+_PRESET = flags.DEFINE_enum("preset", None, presets.PRESETS,
+                            "Summarise a model preset with its default layout instead.")
+_DEPTH = flags.DEFINE_integer("depth", 2, "Module path components per table row.")
+
+
+def main(argv):
+  del argv
+  if (_CONFIG.value is None) == (_PRESET.value is None):
+    raise app.UsageError("give exactly one of --config or --preset")
+  if _PRESET.value is not None:
+    model_config = presets.get_model_config(_PRESET.value)
+    layout = summary.preset_layout(_PRESET.value, model_config)
+  else:
+    from pnf_jax.data import pipeline  # pylint: disable=g-import-not-at-top
+    config = _CONFIG.value
+    model_config = config.model
+    layout = pipeline.layout_from_config(config.data, use_mllm=config.model.pnf.enabled)
+  model = summary.abstract_model(model_config, layout)
+  print(f"layout: {layout}")
+  print(summary.format_table(model, _DEPTH.value))
+
+
+if __name__ == "__main__":
+  app.run(main)
