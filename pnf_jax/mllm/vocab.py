@@ -54,6 +54,8 @@ class Question:
     group: the ablation group (one of GROUPS).
     header_aliases: other column headers a model may write (compared after normalisation).
     answer_aliases: other spellings mapped to a canonical answer (after normalisation).
+    time_varying: the true answer can change within seconds (signals, intentions, occlusion,
+      an approaching intersection); what a delayed annotation (latency study) gets wrong.
   """
   name: str
   header: str
@@ -62,6 +64,7 @@ class Question:
   group: str
   header_aliases: tuple[str, ...] = ()
   answer_aliases: tuple[tuple[str, str], ...] = ()
+  time_varying: bool = False
 
   @property
   def choices(self) -> tuple[str, ...]:
@@ -94,15 +97,17 @@ class QuestionSet:
     return {q.name: UNSURE for q in self.questions}
 
 
-def _yes_no(name: str, header: str, text: str, group: str, aliases: Sequence[str] = ()) -> Question:
-  return Question(name, header, text, YES_NO_UNSURE, group, tuple(aliases))
+def _yes_no(name: str, header: str, text: str, group: str, aliases: Sequence[str] = (),
+            time_varying: bool = True) -> Question:
+  return Question(name, header, text, YES_NO_UNSURE, group, tuple(aliases),
+                  time_varying=time_varying)
 
 
 _NEXT_3S = "In the next 3 seconds, will it"
 VEHICLE = QuestionSet("vehicle", (
     _yes_no("emergency_vehicle", "Emergency Vehicle?",
             "Is the vehicle an emergency vehicle or first responder?", GROUP_TYPE,
-            ("Emergency", "EV", "Emergency Vehicle", "First Responder")),
+            ("Emergency", "EV", "Emergency Vehicle", "First Responder"), time_varying=False),
     Question("vehicle_type", "Vehicle Type", "What type of vehicle is it?",
              ("SEDAN", "TRUCK", "BUS", "SUV", "OTHER"), GROUP_TYPE,
              ("Type", "Car Type", "Vehicle Class"),
@@ -117,7 +122,8 @@ VEHICLE = QuestionSet("vehicle", (
               ("RIGHT TURN SIGNAL", "TURN SIGNAL"), ("BRAKE LIGHT", "BRAKE LIGHTS"),
               ("BRAKE", "BRAKE LIGHTS"), ("BRAKES", "BRAKE LIGHTS"),
               ("HAZARD LIGHT", "HAZARD LIGHTS"), ("HAZARDS", "HAZARD LIGHTS"),
-              ("HAZARD", "HAZARD LIGHTS"), ("NO SIGNAL", "NONE"), ("OFF", "NONE"))),
+              ("HAZARD", "HAZARD LIGHTS"), ("NO SIGNAL", "NONE"), ("OFF", "NONE")),
+             time_varying=True),
     _yes_no("keep_forward", "Keep Forward", f"{_NEXT_3S} keep going forward?", GROUP_INTENTION,
             ("Forward", "Go Straight", "Keep Straight")),
     _yes_no("slow_down", "Slow Down", f"{_NEXT_3S} slow down?", GROUP_INTENTION,
@@ -138,7 +144,7 @@ PEDESTRIAN = QuestionSet("pedestrian", (
             ("Jaywalking", "Jaywalk", "Jay Walk")),
     _yes_no("micromobility", "Micromobility",
             "Is the pedestrian on a micromobility vehicle, such as a scooter or skateboard?",
-            GROUP_TYPE, ("Micro Mobility", "Scooter")),
+            GROUP_TYPE, ("Micro Mobility", "Scooter"), time_varying=False),
     _yes_no("walk_sidewalk", "Walk on Sidewalk", f"{_NEXT_3S_PED} walk on the sidewalk?",
             GROUP_INTENTION, ("Walk Sidewalk", "Sidewalk", "Walking on Sidewalk")),
     _yes_no("cross", "Cross", f"{_NEXT_3S_PED} cross the road?", GROUP_INTENTION,

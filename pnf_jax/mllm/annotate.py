@@ -1,0 +1,583 @@
+"""The MLLM precompute: WOMD (or synthetic) shards -> cached MLLM answers -> sidecar shards.
+
+Per scenario: VSA requests for the agents to annotate (the `tracks_to_predict` targets and,
+per target, its `num_context_agents` nearest vehicles/pedestrians), one request per class and
+up to `max_agents_per_request` agents (nearest to the SDC first), plus one SC request. The SDC
+itself is never asked (the cameras are on it) and neither are cyclists/others (no prompt yet:
+a cyclist prompt is a change in vocab.py and WOMD_TYPE_TO_CLASS).
+
+Latency study (`time_offset_s` = k): everything is taken at step t0 - 10k of the record
+(clipped to its first step: a WOMD record holds 1 s of history, so k=2 uses step 0 as k=1
+does): which agents exist and are chosen, their positions in the prompt and the images; the
+simulated backend additionally makes time-varying answers stale (see backends/simulated.py).
+The resulting sidecar is consumed at t0, as in the paper's latency study.
+
+Execution: a producer reads shards with tf.data (one batched parse per 256 records), plans
+requests, serves cache hits and queues misses for `concurrency` workers; each worker runs
+the single retry policy under the pool-wide limiter, parses, and commits the answer before
+taking the next. A shard's sidecar is written (atomically) once all its requests are
+answered; a stopped run (cost ceiling, per-day quota, bad key/model, Ctrl-C) writes no
+partial sidecar and loses no answer: re-running the same command continues.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import dataclasses
+import os
+import random
+import signal
+import threading
+import time
+from typing import Any, Protocol, Sequence
+
+import numpy as np
+import tensorflow as tf
+
+from pnf_jax.data import womd_spec
+from pnf_jax.mllm import cache as cache_lib
+from pnf_jax.mllm import encode, parse, prompts, retry, sidecar, vocab
+from pnf_jax.mllm.backends import base
+
+SIMULATED_LABEL = "SIMULATED MLLM answers (from synthetic hidden variables, no model called)"
+_READ_KEYS = ("scenario/id", "state/type", "state/tracks_to_predict", "state/is_sdc")
+_STEP_FIELDS = ("x", "y", "bbox_yaw", "speed", "valid")
+
+
+@dataclasses.dataclass
+class ScenarioArrays:
+  """What the precompute needs of R records, at the annotation step (t0 - 10k).
+
+  Attributes:
+    scenario_ids: R strings.
+    agent_type: [R,128] int32 WOMD state/type.
+    valid: [R,128] bool, valid at the annotation step.
+    xy: [R,128,2] float32, global position at the annotation step.
+    yaw: [R,128] float32.
+    speed: [R,128] float32.
+    is_target: [R,128] bool, tracks_to_predict.
+    is_sdc: [R,128] bool.
+    step: the annotation step index in 0..10.
+  """
+  scenario_ids: list[str]
+  agent_type: np.ndarray
+  valid: np.ndarray
+  xy: np.ndarray
+  yaw: np.ndarray
+  speed: np.ndarray
+  is_target: np.ndarray
+  is_sdc: np.ndarray
+  step: int
+
+  def __len__(self) -> int:
+    return len(self.scenario_ids)
+
+
+def annotation_step(time_offset_s: int) -> int:
+  """History index (0..10, 10 = current) of what is known k seconds before t0."""
+  if time_offset_s < 0:
+    raise ValueError(f"time_offset_s must be >= 0, got {time_offset_s}")
+  return max(0, womd_spec.CURRENT_INDEX - 10 * int(time_offset_s))
+
+
+def read_shard_arrays(path: str, time_offset_s: int = 0, parse_batch_size: int = 256
+                      ) -> ScenarioArrays:
+  """Reads one shard's agent tables with tf.data (a batched parse of the needed keys only)."""
+  full = womd_spec.parsing_spec()
+  keys = list(_READ_KEYS) + [f"state/{span}/{f}" for span in ("past", "current")
+                             for f in _STEP_FIELDS]
+  spec = {k: full[k] for k in keys}
+  ds = tf.data.TFRecordDataset(path).batch(parse_batch_size).map(
+      lambda x: tf.io.parse_example(x, spec), num_parallel_calls=tf.data.AUTOTUNE)
+  parts = collections.defaultdict(list)
+  try:
+    for b in ds.as_numpy_iterator():
+      for k, v in b.items():
+        parts[k].append(v)
+  except tf.errors.OpError as e:
+    raise IOError(f"{path}: cannot read/parse its records ({type(e).__name__}: "
+                  f"{e.message.splitlines()[0] if e.message else e})") from e
+  step = annotation_step(time_offset_s)
+  if not parts:
+    z = np.zeros((0, womd_spec.NUM_AGENTS))
+    return ScenarioArrays([], z.astype(np.int32), z.astype(bool), np.zeros((0, 128, 2)),
+                          z, z, z.astype(bool), z.astype(bool), step)
+  cat = {k: np.concatenate(v) for k, v in parts.items()}
+  hist = {f: np.concatenate([cat[f"state/past/{f}"], cat[f"state/current/{f}"]], axis=-1)[:, :, step]
+          for f in _STEP_FIELDS}
+  return ScenarioArrays(
+      scenario_ids=[s.decode() for s in cat["scenario/id"]],
+      agent_type=cat["state/type"].astype(np.int32),
+      valid=hist["valid"] > 0,
+      xy=np.stack([hist["x"], hist["y"]], axis=-1).astype(np.float32),
+      yaw=hist["bbox_yaw"].astype(np.float32), speed=hist["speed"].astype(np.float32),
+      is_target=cat["state/tracks_to_predict"] > 0, is_sdc=cat["state/is_sdc"] > 0, step=step)
+
+
+def askable(a: ScenarioArrays) -> np.ndarray:
+  """[R,128] bool: valid agents of an asked class, the SDC excluded."""
+  classes = np.isin(a.agent_type, list(vocab.WOMD_TYPE_TO_CLASS))
+  return a.valid & classes & ~a.is_sdc
+
+
+def select_agents(a: ScenarioArrays, num_context_agents: int) -> np.ndarray:
+  """[R,128] bool: the targets plus each target's nearest askable agents (vectorised)."""
+  ok = askable(a)
+  targets = a.is_target & ok
+  selected = targets.copy()
+  k = min(num_context_agents, womd_spec.NUM_AGENTS - 1)
+  if k <= 0 or len(a) == 0:
+    return selected
+  d = np.linalg.norm(a.xy[:, :, None, :] - a.xy[:, None, :, :], axis=-1)  # [R,128,128]
+  d = np.where(ok[:, None, :], d, np.inf)
+  idx = np.arange(womd_spec.NUM_AGENTS)
+  d[:, idx, idx] = np.inf  # not oneself
+  near = np.argpartition(d, k - 1, axis=-1)[..., :k]  # [R,128,k]
+  near_d = np.take_along_axis(d, near, axis=-1)
+  take = targets[:, :, None] & np.isfinite(near_d)
+  rows = np.broadcast_to(np.arange(len(a))[:, None, None], near.shape)
+  selected[rows[take], near[take]] = True
+  return selected
+
+
+def agent_notes(a: ScenarioArrays, r: int, slots: Sequence[int]) -> list[str]:
+  """Locating descriptions in the SDC frame ("12 m ahead, 3 m to the left, 5 m/s")."""
+  sdc = np.flatnonzero(a.is_sdc[r])
+  if len(sdc) and a.valid[r, sdc[0]]:
+    origin, yaw = a.xy[r, sdc[0]], float(a.yaw[r, sdc[0]])
+  else:
+    origin, yaw = np.zeros(2, np.float32), 0.0
+  c, s = np.cos(yaw), np.sin(yaw)
+  rel = a.xy[r, list(slots)] - origin
+  fwd = rel[:, 0] * c + rel[:, 1] * s
+  left = -rel[:, 0] * s + rel[:, 1] * c
+  notes = []
+  for f, l, v in zip(fwd, left, a.speed[r, list(slots)]):
+    fb = f"{abs(f):.0f} m {'ahead' if f >= 0 else 'behind'}"
+    lr = f"{abs(l):.0f} m to the {'left' if l >= 0 else 'right'}"
+    notes.append(f"{fb}, {lr}, moving at {max(v, 0.0):.0f} m/s")
+  return notes
+
+
+class ImageSource(Protocol):
+  """Images for a request (the visual-prompts issue provides a real one)."""
+
+  def vsa_images(self, shard: str, record: int, scenario_id: str, slots: Sequence[int],
+                 step: int) -> tuple[bytes, ...]: ...
+
+  def sc_images(self, shard: str, record: int, scenario_id: str, step: int
+                ) -> tuple[bytes, ...]: ...
+
+
+class NoImages:
+  """Text-only requests (the simulated backend needs no images)."""
+
+  def vsa_images(self, shard, record, scenario_id, slots, step):
+    return ()
+
+  def sc_images(self, shard, record, scenario_id, step):
+    return ()
+
+
+@dataclasses.dataclass
+class PlannedRequest:
+  record: int
+  request: base.MLLMRequest
+  key: str = ""
+
+
+def plan_requests(shard: str, a: ScenarioArrays, c, images: ImageSource | None = None
+                  ) -> list[PlannedRequest]:
+  """The VSA and SC requests of one shard, in record order."""
+  images = images or NoImages()
+  selected = select_agents(a, c.num_context_agents)
+  # Nearest to the SDC first: the order the prompt states and the answers follow.
+  sdc_xy = np.where(a.is_sdc[..., None], a.xy, 0.0).sum(axis=1)  # [R,2]
+  dist = np.linalg.norm(a.xy - sdc_xy[:, None, :], axis=-1)
+  chunk = max(1, int(c.max_agents_per_request))
+  out = []
+  for r, sid in enumerate(a.scenario_ids):
+    for type_id, cls in vocab.WOMD_TYPE_TO_CLASS.items():
+      slots = np.flatnonzero(selected[r] & (a.agent_type[r] == type_id))
+      if not len(slots):
+        continue
+      slots = slots[np.argsort(dist[r, slots], kind="stable")]
+      for i in range(0, len(slots), chunk):
+        part = tuple(int(s) for s in slots[i:i + chunk])
+        imgs = tuple(images.vsa_images(shard, r, sid, part, a.step))
+        rp = prompts.render_vsa(cls, agent_notes(a, r, part), c.mode,
+                                num_images_per_agent=len(imgs) // max(len(part), 1))
+        out.append(PlannedRequest(r, base.MLLMRequest(
+            kind=cls, mode=c.mode, prompt=rp.text, schema=rp.schema, images=imgs,
+            num_agents=len(part), scenario_id=sid, agent_slots=part,
+            time_offset_s=int(c.time_offset_s), prompt_version=rp.version)))
+    imgs = tuple(images.sc_images(shard, r, sid, a.step))
+    rp = prompts.render_sc(c.mode, num_images=len(imgs))
+    out.append(PlannedRequest(r, base.MLLMRequest(
+        kind=prompts.KIND_SCENE, mode=c.mode, prompt=rp.text, schema=rp.schema, images=imgs,
+        scenario_id=sid, time_offset_s=int(c.time_offset_s), prompt_version=rp.version)))
+  return out
+
+
+def estimate_tokens(req: base.MLLMRequest, c) -> tuple[int, int]:
+  """(input, output) token estimate of a request not made yet (~4 characters a token)."""
+  e = c.estimate
+  inp = len(req.prompt) // 4 + e.tokens_per_image * len(req.images)
+  if req.kind == prompts.KIND_SCENE:
+    return inp, e.output_tokens_sc
+  return inp, e.output_tokens_vsa_base + e.output_tokens_vsa_per_agent * req.num_agents
+
+
+@dataclasses.dataclass
+class Report:
+  """What a run did. `requests_made` counts every attempt (each one is billed)."""
+  backend: str = ""
+  model: str = ""
+  simulated: bool = False
+  dry_run: bool = False
+  shards: int = 0
+  shards_written: int = 0
+  shards_incomplete: int = 0
+  records: int = 0
+  requests_planned: int = 0
+  cache_hits: int = 0
+  answered: int = 0  # new answers stored by this run
+  failed: int = 0  # requests that failed for good (sidecar rows stay zero)
+  duplicates: int = 0  # answers that were already stored (must stay 0)
+  requests_made: int = 0
+  retries: int = 0
+  rate_limited: int = 0
+  errors: dict[str, int] = dataclasses.field(default_factory=dict)
+  cost: float = 0.0
+  input_tokens: int = 0
+  output_tokens: int = 0
+  estimated_input_tokens: int = 0
+  estimated_output_tokens: int = 0
+  estimated_cost: float = 0.0
+  responses: int = 0  # answers used for the sidecars (hits + new)
+  responses_with_defects: int = 0
+  defects: dict[str, int] = dataclasses.field(default_factory=dict)
+  stopped: str = ""  # why the run stopped early ("" = it finished)
+  seconds: float = 0.0
+
+  @property
+  def finished(self) -> bool:
+    return not self.stopped and self.shards_incomplete == 0
+
+  def table(self) -> str:
+    rows = [("backend", f"{self.backend} ({self.model})" + (" [SIMULATED]" if self.simulated
+                                                             else ""))]
+    rows += [(f.name, getattr(self, f.name)) for f in dataclasses.fields(self)
+             if f.name not in ("backend", "model", "simulated", "defects", "errors")]
+    rows += [("errors", dict(self.errors) or "-"),
+             ("defects", ", ".join(f"{k}={v}" for k, v in sorted(self.defects.items())) or "-")]
+    width = max(len(str(k)) for k, _ in rows)
+    lines = [f"{str(k).ljust(width)}  {v:.4f}" if isinstance(v, float) else
+             f"{str(k).ljust(width)}  {v}" for k, v in rows]
+    if self.simulated:
+      lines.insert(0, SIMULATED_LABEL)
+    return "\n".join(lines)
+
+
+@dataclasses.dataclass
+class _Shard:
+  path: str
+  arrays: ScenarioArrays
+  planned: list[PlannedRequest]
+  results: dict[int, cache_lib.CachedAnswer] = dataclasses.field(default_factory=dict)
+  remaining: int = 0
+  failed: int = 0
+  incomplete: bool = False
+  defects: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+
+
+class _Stop:
+  def __init__(self):
+    self.reason = ""
+
+  def set(self, reason: str) -> None:
+    if not self.reason:
+      self.reason = reason
+
+
+def _defects_for(resp_text: str | None, finish: str, kind: str, mode: str, n: int
+                 ) -> tuple[list[dict[str, str]], dict[str, int]]:
+  answers, defects = parse.parse_response(kind, mode, resp_text, n)
+  if finish == base.FINISH_SAFETY:
+    defects["blocked"] += 1
+  elif finish == base.FINISH_MAX_TOKENS:
+    defects["truncated"] += 1
+  return answers, dict(defects)
+
+
+def _settings(c, backend: base.Backend) -> dict[str, Any]:
+  return {"vocab_version": vocab.VOCAB_VERSION, "agent_multihot_dim": vocab.AGENT_MULTIHOT_DIM,
+          "scene_multihot_dim": vocab.SCENE_MULTIHOT_DIM, "prompt_version": prompts.PROMPT_VERSION,
+          "backend": backend.original.name if hasattr(backend, "original") else backend.name,
+          "model": backend.model, "params": backend.params, "simulated": backend.simulated,
+          "label": SIMULATED_LABEL if backend.simulated else "", "mode": c.mode,
+          "time_offset_s": int(c.time_offset_s), "num_context_agents": c.num_context_agents,
+          "max_agents_per_request": c.max_agents_per_request}
+
+
+class Annotator:
+  """Runs the precompute over shards. See the module docstring."""
+
+  def __init__(self, backend: base.Backend, cache: cache_lib.ResponseCache, c,
+               sidecar_dir: str, images: ImageSource | None = None):
+    self.backend, self.cache, self.c = backend, cache, c
+    self.sidecar_dir = sidecar_dir
+    self.images = images or NoImages()
+    self.policy = retry.RetryPolicy.from_config(c.retry)
+    self.report = Report(backend=backend.name, model=backend.model, simulated=backend.simulated)
+    self._stats = retry.AttemptStats()
+    self._defects: collections.Counter = collections.Counter()
+    self._manifest_shards: dict[str, Any] = {}
+    self._lock = threading.Lock()
+
+  def _check_manifest(self) -> None:
+    m = sidecar.read_manifest(self.sidecar_dir)
+    if m is None:
+      return
+    want = _settings(self.c, self.backend)
+    diff = {k: (m.get(k), v) for k, v in want.items() if m.get(k) != v}
+    if diff:
+      raise ValueError(f"{self.sidecar_dir} holds sidecars made with other settings "
+                       f"{ {k: a for k, (a, _) in diff.items()} }; this run uses "
+                       f"{ {k: b for k, (_, b) in diff.items()} }: use another --sidecar_dir")
+    self._manifest_shards = dict(m.get("shards", {}))
+
+  def _write_manifest(self) -> None:
+    info = _settings(self.c, self.backend)
+    info["shards"] = self._manifest_shards
+    info["defects"] = dict(sum((collections.Counter(s.get("defects", {}))
+                                for s in self._manifest_shards.values()), collections.Counter()))
+    sidecar.write_manifest(self.sidecar_dir, info)
+
+  def _use(self, st: _Shard, i: int, a: cache_lib.CachedAnswer) -> None:
+    if a.parser_version != parse.PARSER_VERSION:  # a parser change: re-parse the raw text
+      req = st.planned[i].request
+      a.answers, a.defects = _defects_for(a.text, a.finish_reason, req.kind, req.mode,
+                                          req.num_agents)
+      a.parser_version = parse.PARSER_VERSION
+      self.cache.update_parse(a.key, a.answers, a.defects, a.parser_version)
+    st.results[i] = a
+    st.defects.update(a.defects)
+    self._defects.update(a.defects)
+    self.report.responses += 1
+    self.report.responses_with_defects += bool(a.defects)
+
+  def _finalize(self, st: _Shard) -> None:
+    a = st.arrays
+    agent = np.zeros((len(a), womd_spec.NUM_AGENTS, vocab.AGENT_MULTIHOT_DIM), np.float32)
+    scene = np.zeros((len(a), vocab.SCENE_MULTIHOT_DIM), np.float32)
+    for i, p in enumerate(st.planned):
+      ans = st.results.get(i)
+      if ans is None:
+        continue  # failed for good: stays zero ("never answered")
+      if p.request.kind == prompts.KIND_SCENE:
+        scene[p.record] = encode.encode_scene(ans.answers[0])
+      else:
+        encode.encode_agents_into(agent[p.record], p.request.agent_slots, p.request.kind,
+                                  ans.answers)
+    sidecar.write_shard(sidecar.sidecar_path(st.path, self.sidecar_dir), a.scenario_ids, agent,
+                        scene)
+    self.backend.release_shard(st.path)
+    with self._lock:  # two shards may finish at once (finalize runs in worker threads)
+      self._manifest_shards[os.path.basename(st.path)] = {
+          "records": len(a), "requests": len(st.planned), "failed": st.failed,
+          "defects": dict(st.defects)}
+      self._write_manifest()
+      self.report.shards_written += 1
+
+  def _load(self, path: str, dry_run: bool) -> _Shard:
+    arrays = read_shard_arrays(path, int(self.c.time_offset_s))
+    if not dry_run:
+      self.backend.prepare_shard(path, arrays.scenario_ids)
+    planned = plan_requests(path, arrays, self.c, self.images)
+    for p in planned:
+      p.key = cache_lib.request_key(self.backend.identity(), p.request,
+                                    self.backend.request_identity(p.request))
+    return _Shard(path, arrays, planned)
+
+  async def _answer(self, st: _Shard, i: int) -> None:
+    p = st.planned[i]
+    req = p.request
+    t0 = time.perf_counter()
+    attempts_before = self._stats.attempts
+    resp = await retry.call_with_retry(
+        lambda: self.backend.generate(req), self.policy, self.limiter, self._stats,
+        tokens=sum(estimate_tokens(req, self.c)), rng=self._rng,
+        what=f"{req.kind} request of {req.scenario_id}")
+    answers, defects = _defects_for(resp.text, resp.finish_reason, req.kind, req.mode,
+                                    req.num_agents)
+    cost = self.backend.cost(resp.usage)
+    a = cache_lib.CachedAnswer(
+        key=p.key, text=resp.text, answers=answers, defects=defects,
+        parser_version=parse.PARSER_VERSION, usage=resp.usage, cost=cost,
+        latency_s=time.perf_counter() - t0, model_version=resp.model_version,
+        finish_reason=resp.finish_reason, block_reason=resp.block_reason,
+        attempts=self._stats.attempts - attempts_before, backend=self.backend.name,
+        model=self.backend.model, kind=req.kind, mode=req.mode, scenario_id=req.scenario_id)
+    if self.cache.put(a):
+      self.report.answered += 1
+    else:
+      self.report.duplicates += 1
+    self.report.cost += cost
+    self.report.input_tokens += resp.usage.input_tokens
+    self.report.output_tokens += resp.usage.output_tokens + resp.usage.thought_tokens
+    self._use(st, i, a)
+
+  async def _worker(self, queue: asyncio.Queue, stop: _Stop, pbar) -> None:
+    while True:
+      item = await queue.get()
+      if item is None:
+        return
+      st, i = item
+      if stop.reason:
+        st.incomplete = True
+        continue
+      try:
+        await self._answer(st, i)
+      except (retry.QuotaExhausted, retry.JobFatal) as e:
+        stop.set(f"{type(e).__name__}: {e}")
+        st.incomplete = True
+        continue
+      except retry.RequestFailed as e:
+        p = st.planned[i]
+        self.cache.record_failure(p.key, self.backend.name, self.backend.model,
+                                  p.request.scenario_id, e.status, str(e))
+        st.failed += 1
+        self.report.failed += 1
+      st.remaining -= 1
+      self._tick(pbar)
+      if st.remaining == 0 and not st.incomplete:
+        await asyncio.to_thread(self._finalize, st)
+
+  def _tick(self, pbar, n: int = 1) -> None:
+    if pbar is None:
+      return
+    pbar.update(n)
+    if pbar.n % 50 == 0 or n > 1:
+      pbar.set_postfix(cost=f"${self.report.cost:.2f}", hits=self.report.cache_hits,
+                       failed=self.report.failed, refresh=False)
+
+  async def run_async(self, shards: Sequence[str], dry_run: bool = False) -> Report:
+    self._check_manifest()
+    c = self.c
+    self.limiter = retry.RateLimiter(c.requests_per_minute, c.tokens_per_minute)
+    self._rng = random.Random()
+    stop = _Stop()
+    queue: asyncio.Queue = asyncio.Queue(maxsize=max(4 * c.concurrency, 64))
+    pbar = None
+    if c.progress and not dry_run:
+      from tqdm import tqdm  # pylint: disable=g-import-not-at-top
+      pbar = tqdm(total=0, unit="req", desc="annotate" + (" [SIMULATED]" if
+                                                            self.backend.simulated else ""))
+    loop = asyncio.get_running_loop()
+    installed = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+      try:  # first signal: drain in-flight requests and stop; a second one kills
+        loop.add_signal_handler(sig, self._on_signal, stop, loop, sig)
+        installed.append(sig)
+      except (NotImplementedError, RuntimeError, ValueError):
+        pass
+    workers = [asyncio.create_task(self._worker(queue, stop, pbar))
+               for _ in range(0 if dry_run else c.concurrency)]
+    est_cost_each = 0.0
+    try:
+      for path in shards:
+        if stop.reason:
+          break
+        st = await asyncio.to_thread(self._load, path, dry_run)
+        self.report.shards += 1
+        self.report.records += len(st.arrays)
+        self.report.requests_planned += len(st.planned)
+        hits = self.cache.get_many([p.key for p in st.planned])
+        misses = [i for i, p in enumerate(st.planned) if p.key not in hits]
+        for i, p in enumerate(st.planned):
+          if p.key in hits:
+            self._use(st, i, hits[p.key])
+        self.report.cache_hits += len(st.planned) - len(misses)
+        if dry_run:
+          for i in misses:
+            ti, to = estimate_tokens(st.planned[i].request, c)
+            self.report.estimated_input_tokens += ti
+            self.report.estimated_output_tokens += to
+          continue
+        if pbar is not None:
+          pbar.total += len(st.planned)
+          self._tick(pbar, len(st.planned) - len(misses))
+        st.remaining = len(misses)
+        if not misses:
+          await asyncio.to_thread(self._finalize, st)
+          continue
+        for i in misses:
+          if c.max_cost and self.report.cost + est_cost_each * queue.qsize() >= c.max_cost:
+            stop.set(f"cost ceiling: ${self.report.cost:.2f} of max_cost ${c.max_cost:.2f} "
+                     "spent; re-run with a higher --mllm.max_cost to continue")
+          if stop.reason:
+            st.incomplete = True
+            break
+          if not est_cost_each:
+            ti, to = estimate_tokens(st.planned[i].request, c)
+            est_cost_each = self.backend.cost(base.Usage(ti, to))
+          await queue.put((st, i))
+    finally:
+      for _ in workers:
+        await queue.put(None)
+      await asyncio.gather(*workers)
+      for sig in installed:
+        loop.remove_signal_handler(sig)
+      if pbar is not None:
+        pbar.close()
+      await self.backend.aclose()
+    self._finish(dry_run, stop)
+    return self.report
+
+  def _on_signal(self, stop: _Stop, loop, sig) -> None:
+    stop.set(f"interrupted by signal {sig.name}: in-flight requests were finished")
+    loop.remove_signal_handler(sig)  # a second signal takes the default action
+
+  def _finish(self, dry_run: bool, stop: _Stop) -> None:
+    r = self.report
+    r.dry_run = dry_run
+    r.stopped = stop.reason
+    r.requests_made = self._stats.attempts
+    r.retries = self._stats.retries
+    r.rate_limited = self._stats.rate_limited
+    r.errors = dict(self._stats.errors)
+    r.defects = dict(self._defects)
+    r.shards_incomplete = 0 if dry_run else r.shards - r.shards_written
+    if dry_run:
+      r.estimated_cost = self.backend.cost(base.Usage(r.estimated_input_tokens,
+                                                      r.estimated_output_tokens))
+
+  def run(self, shards: Sequence[str], dry_run: bool = False) -> Report:
+    t0 = time.perf_counter()
+    report = asyncio.run(self.run_async(shards, dry_run))
+    report.seconds = time.perf_counter() - t0
+    return report
+
+
+def expand_inputs(spec: str) -> list[str]:
+  """Shard paths from a path, a glob or a comma list (sorted, duplicates removed)."""
+  out: list[str] = []
+  for part in [p.strip() for p in spec.split(",") if p.strip()]:
+    matches = tf.io.gfile.glob(part) if any(ch in part for ch in "*?[") else [part]
+    out += sorted(m for m in matches if not m.endswith((".hidden.jsonl", ".json")) and
+                  not os.path.basename(m).startswith(sidecar.SIDECAR_PREFIX))
+  if not out:
+    raise FileNotFoundError(f"no input shards match {spec!r}")
+  return list(dict.fromkeys(out))
+
+
+def annotate(shards: Sequence[str], sidecar_dir: str, c, *, dry_run: bool = False,
+             images: ImageSource | None = None, backend: base.Backend | None = None) -> Report:
+  """Library entry point (tools/annotate.py is a thin wrapper)."""
+  from pnf_jax.mllm.backends import factory  # pylint: disable=g-import-not-at-top
+  backend = backend or factory.create_backend(c)
+  path = c.cache_path or os.path.join(sidecar_dir, "mllm_cache.sqlite")
+  with cache_lib.ResponseCache(path) as cache:
+    return Annotator(backend, cache, c, sidecar_dir, images).run(shards, dry_run)

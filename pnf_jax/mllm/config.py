@@ -1,0 +1,47 @@
+"""`config.mllm`: backend, prompts, precompute and simulated-backend knobs."""
+
+from __future__ import annotations
+
+import ml_collections
+
+from pnf_jax.mllm import prompts
+
+
+def get_mllm_config() -> ml_collections.ConfigDict:
+  c = ml_collections.ConfigDict()
+  # Backend: "simulated" (synthetic data only), "gemini", "openai" (OpenAI, vLLM, Ollama) or
+  # "replay" (cache only; replay_backend names the backend whose answers are replayed).
+  c.backend = "simulated"
+  c.replay_backend = "simulated"
+  c.model = ""  # model id, e.g. a current Gemini Flash model or "Qwen/Qwen2.5-VL-7B-Instruct"
+  c.base_url = ""  # e.g. http://localhost:8000/v1 for vLLM; "" = the SDK's default
+  c.api_key_env = ""  # "" = GOOGLE_API_KEY/GEMINI_API_KEY (gemini), OPENAI_API_KEY (openai)
+  c.api_version = "v1"  # gemini
+  c.mode = prompts.MODE_TABLE  # "table" (paper: CoT + <ANSWER> table) or "json" (schema)
+  c.temperature = 0.0
+  c.max_output_tokens = 2048
+  # Precompute.
+  c.num_context_agents = 4  # nearest agents per target annotated besides the targets
+  c.max_agents_per_request = 8  # agents of one class per VSA request (more: several requests)
+  c.time_offset_s = 0  # latency study: annotate with what was known k s earlier (0, 1, 2)
+  c.concurrency = 16  # requests in flight
+  c.requests_per_minute = 0.0  # 0 = no limit
+  c.tokens_per_minute = 0.0  # 0 = no limit
+  c.cache_path = ""  # "" = <sidecar_dir>/mllm_cache.sqlite
+  c.max_cost = 0.0  # USD ceiling for new requests of this run; 0 = none
+  c.progress = True
+  c.retry = ml_collections.ConfigDict(dict(
+      max_attempts=6, base_delay_s=1.0, max_delay_s=60.0, jitter=0.5, max_retry_after_s=600.0,
+      timeout_s=120.0))
+  # Prices in USD per million tokens: set them from your provider's current price list (the
+  # dry run and the cost ceiling use them). Zero means "unknown": costs print as 0.
+  c.pricing = ml_collections.ConfigDict(dict(input_per_mtok=0.0, output_per_mtok=0.0))
+  # Token estimate for the dry run when no answer is cached yet.
+  c.estimate = ml_collections.ConfigDict(dict(
+      tokens_per_image=258, output_tokens_vsa_per_agent=120, output_tokens_vsa_base=150,
+      output_tokens_sc=180))
+  c.simulated = ml_collections.ConfigDict(dict(
+      accuracy=0.85, unsure_rate=0.1, hallucination_rate=0.02, format_defect_rate=0.1,
+      stale_per_second=1.0 / 3.0, seed=0, delay_s=0.0, transient_error_rate=0.0,
+      request_log=""))
+  return c
