@@ -146,9 +146,13 @@ class _RecordReader:
       yield record.numpy()
 
 
-def _sidecar_reader(shard: str, sidecar_dir: str) -> tf.data.Dataset:
+def _sidecar_file(shard: str, sidecar_dir: str) -> str:
   from pnf_jax.mllm import sidecar  # pylint: disable=g-import-not-at-top
-  return tf.data.TFRecordDataset(sidecar.sidecar_path(shard, sidecar_dir))
+  path = sidecar.sidecar_path(shard, sidecar_dir)
+  if not tf.io.gfile.exists(path):
+    raise FileNotFoundError(f"no MLLM sidecar for {shard}: expected {path} "
+                            "(run tools/annotate.py, or leave data.sidecar_dir empty)")
+  return path
 
 
 def _parse_sidecar(serialized: tf.Tensor) -> dict[str, tf.Tensor]:
@@ -171,19 +175,16 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
   reader = _RecordReader(stats, data_config.skip_corrupt)
   use_sidecar = bool(sidecar_dir)
 
-  def read_file(path):
+  file_names = tf.constant(files)
+  sidecars = tf.constant([_sidecar_file(f, sidecar_dir) for f in files] if use_sidecar else [""])
+
+  def read_file(index):
     records = tf.data.Dataset.from_generator(
-        reader, args=(path,), output_signature=tf.TensorSpec([], tf.string))
+        reader, args=(tf.gather(file_names, index),), output_signature=tf.TensorSpec([], tf.string))
     if not use_sidecar:
       return records
     # Sidecars are aligned record for record with their shard; ids are checked after parsing.
-    sidecars = _sidecar_for(path)
-    return tf.data.Dataset.zip((records, sidecars))
-
-  def _sidecar_for(path):
-    return tf.data.Dataset.from_generator(
-        lambda p: (r.numpy() for r in _sidecar_reader(p.decode(), sidecar_dir)),
-        args=(path,), output_signature=tf.TensorSpec([], tf.string))
+    return tf.data.Dataset.zip((records, tf.data.TFRecordDataset(tf.gather(sidecars, index))))
 
   cycle = min(len(files), 16)
   interleave = dict(cycle_length=cycle, block_length=1, deterministic=True,
@@ -192,7 +193,7 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
   if training:
     def epoch(e):
       order = tf.random.experimental.stateless_shuffle(
-          tf.constant(files), seed=tf.stack([tf.constant(_seed(seed, 0), tf.int64), e]))
+          tf.range(len(files)), seed=tf.stack([tf.constant(_seed(seed, 0), tf.int64), e]))
       records = tf.data.Dataset.from_tensor_slices(order).interleave(read_file, **interleave)
       shuffle_seed = tf.constant(_seed(seed, 1), tf.int64) * 1000003 + e
       return records.shuffle(data_config.shuffle_buffer, seed=shuffle_seed,
@@ -205,16 +206,14 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
     ds = tf.data.Dataset.range(first_epoch, 2**62).flat_map(epoch).skip(skip)
     ds = ds.batch(batch_size, drop_remainder=True)
   else:
-    ds = tf.data.Dataset.from_tensor_slices(files).interleave(read_file, **interleave)
+    ds = tf.data.Dataset.range(len(files)).interleave(read_file, **interleave)
     ds = ds.batch(batch_size, drop_remainder=False)
 
   spec = womd_spec.parsing_spec(data_config.num_roadgraph_samples)
   num_calls = data_config.num_parallel_calls
   num_calls = tf.data.AUTOTUNE if num_calls < 0 else num_calls
 
-  def parse_and_transform(serialized):
-    if use_sidecar:
-      serialized, side = serialized
+  def parse_and_transform(serialized, side=None):
     parsed = tf.io.parse_example(serialized, spec)
     out = transform_lib.transform(parsed, layout)
     if use_sidecar:

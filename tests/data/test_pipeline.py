@@ -177,3 +177,45 @@ def test_nan_states_become_invalid_and_no_target_scenarios_are_counted(womd_fixt
   for field in ("agent_features", "roadgraph_features", "gt_trajectory", "target_future_xy"):
     assert np.isfinite(getattr(batch, field)).all()
   assert not batch.target_valid[1].any()
+
+
+def _write_sidecars(shards, directory, corrupt_order=False):
+  from pnf_jax.mllm import sidecar, vocab
+  for s, shard in enumerate(shards):
+    ids = [f"s{s}r{r}" for r in range(3)]
+    if corrupt_order:
+      ids = ids[::-1]
+    agent = np.zeros((3, 128, vocab.AGENT_MULTIHOT_DIM), np.float32)
+    agent[:, :, 0] = np.arange(128)[None] + 1000 * np.arange(3)[:, None]  # encodes the slot
+    scene = np.full((3, vocab.SCENE_MULTIHOT_DIM), s, np.float32)
+    sidecar.write_shard(sidecar.sidecar_path(shard, str(directory)), ids, agent, scene)
+
+
+def test_sidecars_are_zipped_in_and_gathered_per_context_agent(shards, tmp_path):
+  _write_sidecars(shards, tmp_path)
+  cfg = data_config()
+  layout = pipeline.layout_from_config(cfg, use_mllm=True)
+  batches = list(pipeline.iterate_batches(shards, cfg, layout, training=False, seed=0,
+                                          sidecar_dir=str(tmp_path)))
+  for b in batches:
+    b.validate(layout)
+    for row, sid in enumerate(b.scenario_ids()):
+      if not sid:
+        continue
+      record = int(sid[-1])
+      slots = b.agent_slot[row]
+      expected = np.where(slots >= 0, slots + 1000 * record, 0)
+      np.testing.assert_array_equal(b.agent_multihot[row, ..., 0], expected)
+      assert (b.scene_multihot[row] == int(sid[1])).all()
+
+
+def test_misaligned_or_missing_sidecars_are_clear_errors(shards, tmp_path):
+  cfg = data_config()
+  layout = pipeline.layout_from_config(cfg, use_mllm=True)
+  with pytest.raises(FileNotFoundError, match="no MLLM sidecar"):
+    next(pipeline.iterate_batches(shards, cfg, layout, training=False, seed=0,
+                                  sidecar_dir=str(tmp_path)))
+  _write_sidecars(shards, tmp_path, corrupt_order=True)
+  with pytest.raises(ValueError, match="do not match the shards"):
+    list(pipeline.iterate_batches(shards, cfg, layout, training=False, seed=0,
+                                  sidecar_dir=str(tmp_path)))
