@@ -75,4 +75,7 @@ def case_suite() -> list[dict]:
         seed, batch=2 + seed % 3, agents=5 + seed % 4, groups=1 + seed % 3,
         per_group=2 if seed % 4 == 3 else 1, modes=[6, 8, 4, 6, 1, 6][seed % 6],
         duplicate_ids=seed % 5 == 4, negative_scores=seed % 6 == 5))
+  for seed in range(100, 104):  # larger pools for mAP
+    cases.append(random_case(seed, batch=6, agents=12, groups=5, modes=6,
+                             per_group=2 if seed == 103 else 1))
   return cases

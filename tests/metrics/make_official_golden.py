@@ -1,0 +1,61 @@
+"""Regenerates tests/metrics/data/womd_official_*.{npz,json} with the official WOMD op.
+
+Cases: the random suite of womd_cases.py and every hand-built scene of test_womd_rules.py.
+
+Needs a Python 3.10 environment with the official wheel (see official_op_runner.py):
+  python tests/metrics/make_official_golden.py /path/to/py310/bin/python
+The inputs are stored (not regenerated from seeds at test time) so the comparison does not
+depend on numpy's random streams.
+"""
+
+import os
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+
+HERE = pathlib.Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parents[1]))
+
+from tests.metrics.womd_cases import case_suite  # noqa: E402
+
+CASES = HERE / "data" / "womd_official_cases.npz"
+OUTPUTS = HERE / "data" / "womd_official_outputs.json"
+
+
+def rule_scenes() -> list[dict]:
+  """The hand-built scenes of test_womd_rules.py, with the op's default ids made explicit."""
+  import pytest  # pylint: disable=import-outside-toplevel
+  from pnf_jax.metrics import womd  # pylint: disable=import-outside-toplevel
+  from tests.metrics import womd_scenes  # pylint: disable=import-outside-toplevel
+  pytest.main(["-q", "-p", "no:cacheprovider", str(HERE / "test_womd_rules.py")])
+  out = []
+  for case in womd_scenes.RECORDED:
+    case = dict(case)
+    b, a = case["object_type"].shape
+    case.setdefault("object_id", np.broadcast_to(np.arange(a), (b, a)).copy())
+    case.setdefault("scenario_id", np.array([str(i) for i in range(b)]))
+    try:
+      womd.motion_metrics(**case)
+    except ValueError:
+      continue  # the op would abort on these
+    out.append(case)
+  return out
+
+
+def main(official_python: str) -> None:
+  cases = case_suite() + rule_scenes()
+  flat = {"num_cases": np.array(len(cases))}
+  for i, case in enumerate(cases):
+    for key, value in case.items():
+      flat[f"{i}/{key}"] = value
+  np.savez_compressed(CASES, **flat)
+  env = {"PATH": os.environ.get("PATH", "/usr/bin:/bin"), "TF_CPP_MIN_LOG_LEVEL": "3"}
+  subprocess.run([official_python, str(HERE / "official_op_runner.py"), str(CASES),
+                  str(OUTPUTS)], check=True, env=env)
+  print(f"wrote {CASES} and {OUTPUTS} ({len(cases)} cases)")
+
+
+if __name__ == "__main__":
+  main(sys.argv[1])
