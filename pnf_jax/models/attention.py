@@ -40,10 +40,10 @@ def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array, key_mask: ja
 class Mlp(nnx.Module):
   """LayerNorm -> Linear -> GELU -> Linear (the residual is added by the caller)."""
 
-  def __init__(self, d_model: int, ffn_dim: int, *, dtype, rngs: nnx.Rngs):
-    self.norm = nnx.LayerNorm(d_model, dtype=dtype, rngs=rngs)
-    self.fc1 = nnx.Linear(d_model, ffn_dim, dtype=dtype, rngs=rngs)
-    self.fc2 = nnx.Linear(ffn_dim, d_model, dtype=dtype, rngs=rngs)
+  def __init__(self, d_model: int, ffn_dim: int, *, rngs: nnx.Rngs):
+    self.norm = nnx.LayerNorm(d_model, rngs=rngs)
+    self.fc1 = nnx.Linear(d_model, ffn_dim, rngs=rngs)
+    self.fc2 = nnx.Linear(ffn_dim, d_model, rngs=rngs)
 
   def __call__(self, x: jax.Array) -> jax.Array:
     return self.fc2(jax.nn.gelu(self.fc1(self.norm(x))))
@@ -57,20 +57,20 @@ class AttentionLayer(nnx.Module):
   """
 
   def __init__(self, d_model: int, num_heads: int, ffn_dim: int, *, cross: bool, dropout: float,
-               attention_dropout: float, dtype, rngs: nnx.Rngs):
+               attention_dropout: float, rngs: nnx.Rngs):
     if d_model % num_heads:
       raise ValueError(f"d_model {d_model} is not divisible by num_heads {num_heads}")
     self.num_heads = num_heads
     self.cross = cross
-    self.q_norm = nnx.LayerNorm(d_model, dtype=dtype, rngs=rngs)
+    self.q_norm = nnx.LayerNorm(d_model, rngs=rngs)
     if cross:
-      self.kv_norm = nnx.LayerNorm(d_model, dtype=dtype, rngs=rngs)
-      self.q_proj = nnx.Linear(d_model, d_model, dtype=dtype, rngs=rngs)
-      self.kv_proj = nnx.Linear(d_model, 2 * d_model, dtype=dtype, rngs=rngs)
+      self.kv_norm = nnx.LayerNorm(d_model, rngs=rngs)
+      self.q_proj = nnx.Linear(d_model, d_model, rngs=rngs)
+      self.kv_proj = nnx.Linear(d_model, 2 * d_model, rngs=rngs)
     else:
-      self.qkv_proj = nnx.Linear(d_model, 3 * d_model, dtype=dtype, rngs=rngs)
-    self.out_proj = nnx.Linear(d_model, d_model, dtype=dtype, rngs=rngs)
-    self.mlp = Mlp(d_model, ffn_dim, dtype=dtype, rngs=rngs)
+      self.qkv_proj = nnx.Linear(d_model, 3 * d_model, rngs=rngs)
+    self.out_proj = nnx.Linear(d_model, d_model, rngs=rngs)
+    self.mlp = Mlp(d_model, ffn_dim, rngs=rngs)
     self.attention_dropout = nnx.Dropout(attention_dropout, rngs=rngs)
     self.dropout = nnx.Dropout(dropout, rngs=rngs)
 

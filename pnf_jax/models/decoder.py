@@ -16,20 +16,19 @@ class GmmDecoder(nnx.Module):
   """Each layer: cross-attention from the queries to the encoding, then self-attention."""
 
   def __init__(self, d_model: int, num_heads: int, ffn_dim: int, num_modes: int, num_layers: int,
-               num_future: int, *, dropout: float, attention_dropout: float, remat: bool, dtype,
+               num_future: int, *, dropout: float, attention_dropout: float, remat: bool,
                rngs: nnx.Rngs):
     if num_layers < 1:
       raise ValueError("the decoder needs at least one layer")
-    self.dtype = dtype
     self.remat = remat
     self.num_future = num_future
     self.queries = nnx.Param(0.1 * jax.random.normal(rngs.params(), (num_modes, d_model)))
-    kw = dict(dropout=dropout, attention_dropout=attention_dropout, dtype=dtype, rngs=rngs)
+    kw = dict(dropout=dropout, attention_dropout=attention_dropout, rngs=rngs)
     self.cross_layers = nnx.List([AttentionLayer(d_model, num_heads, ffn_dim, cross=True, **kw)
                                   for _ in range(num_layers)])
     self.self_layers = nnx.List([AttentionLayer(d_model, num_heads, ffn_dim, cross=False, **kw)
                                  for _ in range(num_layers)])
-    self.norm = nnx.LayerNorm(d_model, dtype=dtype, rngs=rngs)
+    self.norm = nnx.LayerNorm(d_model, rngs=rngs)
     # Heads in float32: their outputs are metres and log-scales.
     self.trajectory_head = nnx.Linear(d_model, num_future * 5, rngs=rngs)
     self.logit_head = nnx.Linear(d_model, 1, rngs=rngs)
@@ -38,7 +37,7 @@ class GmmDecoder(nnx.Module):
     """encoding [E,M,D] -> (gmm [E,K,F,5], mode_logits [E,K]); rho squashed into (-1, 1)."""
     call = layer_call(deterministic, self.remat)
     e = encoding.shape[0]
-    x = jnp.broadcast_to(self.queries[...].astype(self.dtype), (e,) + self.queries.shape)
+    x = jnp.broadcast_to(self.queries[...].astype(encoding.dtype), (e,) + self.queries.shape)
     for cross, self_attention in zip(self.cross_layers, self.self_layers):
       x = call(cross, x, encoding, None)
       x = call(self_attention, x, None, None)

@@ -26,11 +26,10 @@ class SceneTokenizer(nnx.Module):
   points (one token per point) and traffic-light states per step (optional).
   """
 
-  def __init__(self, layout: BatchLayout, d_model: int, *, use_traffic_lights: bool, dtype,
+  def __init__(self, layout: BatchLayout, d_model: int, *, use_traffic_lights: bool,
                rngs: nnx.Rngs):
-    self.dtype = dtype
     self.use_traffic_lights = use_traffic_lights
-    lin = lambda n: nnx.Linear(n, d_model, dtype=dtype, rngs=rngs)  # noqa: E731
+    lin = lambda n: nnx.Linear(n, d_model, rngs=rngs)  # noqa: E731
     zeros = lambda *s: nnx.Param(jnp.zeros(s, jnp.float32))  # noqa: E731
     self.target_proj = lin(layout.agent_feature_dim)
     self.interaction_proj = lin(layout.agent_feature_dim)
@@ -53,7 +52,7 @@ class SceneTokenizer(nnx.Module):
       agent_offset: optional [E,A,D] added to every token of each agent (the PnF agent path).
     """
     e = agent_features.shape[0]
-    dt = self.dtype
+    dt = agent_features.dtype  # the compute dtype is the inputs' (see pnf_jax.train_step)
     agents = _masked(agent_features, agent_valid).astype(dt)
     agent_tokens = jnp.concatenate([
         jax.nn.selu(self.target_proj(agents[:, :1])),
@@ -86,15 +85,14 @@ class LatentEncoder(nnx.Module):
 
   def __init__(self, d_model: int, num_heads: int, ffn_dim: int, num_latents: int,
                num_cross_attention_layers: int, num_self_attention_layers: int, *,
-               dropout: float, attention_dropout: float, remat: bool, dtype, rngs: nnx.Rngs):
+               dropout: float, attention_dropout: float, remat: bool, rngs: nnx.Rngs):
     if num_cross_attention_layers < 1:
       raise ValueError("the encoder needs at least one cross-attention layer")
     if num_cross_attention_layers > max(num_self_attention_layers, 1):
       raise ValueError("num_cross_attention_layers must not exceed num_self_attention_layers")
-    self.dtype = dtype
     self.remat = remat
     self.latents = nnx.Param(0.02 * jax.random.normal(rngs.params(), (num_latents, d_model)))
-    kw = dict(dropout=dropout, attention_dropout=attention_dropout, dtype=dtype, rngs=rngs)
+    kw = dict(dropout=dropout, attention_dropout=attention_dropout, rngs=rngs)
     self.cross_layers = nnx.List([
         AttentionLayer(d_model, num_heads, ffn_dim, cross=True, **kw)
         for _ in range(num_cross_attention_layers)])
@@ -106,7 +104,7 @@ class LatentEncoder(nnx.Module):
                deterministic: bool) -> jax.Array:
     """tokens [E,N,D], token_valid [E,N] -> latents [E,M,D]."""
     call = layer_call(deterministic, self.remat)
-    x = jnp.broadcast_to(self.latents[...].astype(self.dtype),
+    x = jnp.broadcast_to(self.latents[...].astype(tokens.dtype),
                          (tokens.shape[0],) + self.latents.shape)
     for i in range(max(len(self.self_layers), len(self.cross_layers))):
       if i < len(self.cross_layers):

@@ -31,8 +31,6 @@ def _base_config() -> config_dict.ConfigDict:
   c.ffn_dim = 1024
   c.dropout = 0.1  # residual dropout in every attention layer and MLP
   c.attention_dropout = 0.0  # dropout on attention probabilities
-  # "float32" or "bfloat16": the dtype of matrix products and activations (params stay f32).
-  c.compute_dtype = "float32"
   c.remat = False  # rematerialise each transformer layer in the backward pass
 
   c.encoder = config_dict.ConfigDict()

@@ -1,5 +1,8 @@
 """Wayformer (early fusion, latent-query encoder) with a GMM decoder and the PnF plug-in.
 
+Precision follows the inputs and parameters: the train/eval steps cast both to the compute
+dtype (`pnf_jax.train_step`); softmax, the output heads and the loss run in float32.
+
 Flow per target: tokens (+ PnF agent offsets) -> latent encoder -> (+ PnF scene offset) ->
 GMM decoder. B scenarios of T targets are run as E = B*T independent examples.
 """
@@ -17,24 +20,17 @@ from pnf_jax.models.encoder import LatentEncoder, SceneTokenizer
 from pnf_jax.models.outputs import Prediction
 from pnf_jax.models.pnf import PnfFusion
 
-_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
-
-
 class Wayformer(nnx.Module):
   """`model(batch, deterministic=...) -> Prediction` in each target's frame."""
 
   def __init__(self, config: config_dict.ConfigDict, layout: BatchLayout, *, rngs: nnx.Rngs):
     if config.encoder.fusion != "early":
       raise ValueError(f"encoder.fusion={config.encoder.fusion!r}: only 'early' is implemented")
-    if config.compute_dtype not in _DTYPES:
-      raise ValueError(f"compute_dtype must be one of {tuple(_DTYPES)}")
-    dtype = _DTYPES[config.compute_dtype]
-    self.dtype = dtype
     d = config.d_model
     common = dict(dropout=config.dropout, attention_dropout=config.attention_dropout,
-                  remat=config.remat, dtype=dtype, rngs=rngs)
+                  remat=config.remat, rngs=rngs)
     self.tokenizer = SceneTokenizer(layout, d, use_traffic_lights=config.encoder.use_traffic_lights,
-                                    dtype=dtype, rngs=rngs)
+                                    rngs=rngs)
     self.encoder = LatentEncoder(d, config.num_heads, config.ffn_dim, config.encoder.num_latents,
                                  config.encoder.num_cross_attention_layers,
                                  config.encoder.num_self_attention_layers, **common)
@@ -54,14 +50,14 @@ class Wayformer(nnx.Module):
     flat = lambda x: x.reshape((b * t,) + x.shape[2:])  # noqa: E731
     agent_offset = None
     if self.pnf is not None:
-      agent_offset = self.pnf.agent_offset(flat(batch.agent_multihot), self.dtype)
+      agent_offset = self.pnf.agent_offset(flat(batch.agent_multihot), batch.agent_features.dtype)
     tokens, valid = self.tokenizer(
         flat(batch.agent_features), flat(batch.agent_valid), flat(batch.roadgraph_features),
         flat(batch.roadgraph_valid), flat(batch.traffic_light_features),
         flat(batch.traffic_light_valid), agent_offset)
     encoding = self.encoder(tokens, valid, deterministic=deterministic)
     if self.pnf is not None:
-      scene = self.pnf.scene_offset(batch.scene_multihot, self.dtype)  # [B, D]
+      scene = self.pnf.scene_offset(batch.scene_multihot, encoding.dtype)  # [B, D]
       if scene is not None:
         encoding = encoding + jnp.repeat(scene, t, axis=0)[:, None, :]
     return encoding
