@@ -169,8 +169,13 @@ def _answer_region(text: str, defects: Defects) -> tuple[str, bool]:
     return text, False
   if len(opens) > 1:
     defects["multiple_answer_blocks"] += 1
-  start = opens[-1].end()
-  close = _CLOSE_TAG.search(text, start)
+  # The last block that holds a table (a model may mention the tags in prose afterwards).
+  blocks = []
+  for m in opens:
+    close = _CLOSE_TAG.search(text, m.end())
+    blocks.append((m.end(), close))
+  start, close = next(((b, c) for b, c in reversed(blocks)
+                       if "|" in text[b:c.start() if c else len(text)]), blocks[-1])
   if close is None:
     defects["missing_close_tag"] += 1
     return text[start:], True
