@@ -204,10 +204,12 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
       per_epoch = records_per_epoch or count_records(files)
       first_epoch, skip = divmod(skip, per_epoch)
     ds = tf.data.Dataset.range(first_epoch, 2**62).flat_map(epoch).skip(skip)
-    ds = ds.batch(batch_size, drop_remainder=True)
   else:
     ds = tf.data.Dataset.range(len(files)).interleave(read_file, **interleave)
-    ds = ds.batch(batch_size, drop_remainder=False)
+  # Parse in chunks of parse_batch_size so that several map calls run in parallel on a large
+  # batch, then re-assemble the batch.
+  chunk = min(data_config.parse_batch_size, batch_size)
+  ds = ds.batch(chunk, drop_remainder=False)
 
   spec = womd_spec.parsing_spec(data_config.num_roadgraph_samples)
   num_calls = data_config.num_parallel_calls
@@ -229,11 +231,13 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
       n = tf.shape(out["agent_slot"])
       out["agent_multihot"] = tf.zeros(tf.concat([n, [layout.agent_multihot_dim]], 0))
       out["scene_multihot"] = tf.zeros([n[0], layout.scene_multihot_dim])
-    if not training:  # pad the final batch to a fixed size: one compiled eval step
-      out = _pad_batch(out, batch_size)
     return out
 
   ds = ds.map(parse_and_transform, num_parallel_calls=num_calls, deterministic=True)
+  if chunk != batch_size:
+    ds = ds.rebatch(batch_size, drop_remainder=training)
+  if not training:  # pad the final batch to a fixed size: one compiled eval step
+    ds = ds.map(lambda out: _pad_batch(out, batch_size))
   options = tf.data.Options()
   options.deterministic = True
   options.threading.private_threadpool_size = threadpool_size or max(2, min(8, os.cpu_count() or 2))

@@ -13,7 +13,7 @@ from tests.data import womd_records
 def data_config(**overrides):
   cfg = dict(num_roadgraph_samples=20000, num_targets=8, num_agents=8, num_polylines=16,
              points_per_polyline=10, batch_size=2, eval_batch_size=3, shuffle_buffer=4, seed=0,
-             skip_corrupt=False, parse_batch_size=8, num_parallel_calls=2)
+             skip_corrupt=False, parse_batch_size=2, num_parallel_calls=2)
   cfg.update(overrides)
   return ml_collections.ConfigDict(cfg)
 
@@ -64,7 +64,7 @@ def test_eval_pads_the_last_batch_with_invalid_rows(shards):
 
 
 def test_training_order_is_deterministic_per_seed_and_resumes_exactly(shards):
-  cfg = data_config()
+  cfg = data_config(parse_batch_size=1)  # also covers re-assembling parsed chunks
   layout = pipeline.layout_from_config(cfg, use_mllm=False)
   run = lambda seed, start=0: pipeline.iterate_batches(
       shards, cfg, layout, training=True, seed=seed, start_batch=start)
