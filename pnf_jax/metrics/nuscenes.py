@@ -18,9 +18,11 @@ MAX_MODES = 25
 def ranked_modes(probabilities: np.ndarray) -> np.ndarray:
   """[B,M] -> [B,M] mode indices, most probable first, as `flip(argsort(p))` ranks them.
 
-  The devkit's argsort is the default (not guaranteed stable, but stable on the machine it
-  was run on), so equal probabilities go to the *higher* mode index first; a stable sort
-  makes that deterministic here.
+  The devkit calls numpy's default argsort, so equal probabilities go to the *higher* mode
+  index first wherever that sort is stable (always for up to 16 modes). For more modes with
+  tied probabilities the default introsort's tie order differs between numpy versions (1.24
+  and 2.4 disagree), so no fixed rule reproduces "the devkit"; a stable sort keeps the
+  documented rule and makes the result deterministic.
   """
   return np.flip(np.argsort(probabilities, axis=-1, kind="stable"), axis=-1)
 

@@ -80,3 +80,16 @@ def test_matches_a_per_agent_transcription_of_the_devkit(seed, m):
       rows[f"MissRateTopK_2_{k}"].append(float(np.all(top.max(axis=1) >= 2.0)))
   for key, values in rows.items():
     assert got[key] == pytest.approx(np.mean(values), rel=1e-12)
+
+
+def test_matches_stored_devkit_outputs():
+  """Outputs of nuscenes-devkit 1.2.0 itself (make_nuscenes_golden.py) on stored inputs."""
+  import json
+  import pathlib
+  data_dir = pathlib.Path(__file__).resolve().parent / "data"
+  data = np.load(data_dir / "nuscenes_devkit_cases.npz")
+  want = json.loads((data_dir / "nuscenes_devkit_outputs.json").read_text())
+  assert len(want) == int(data["n"]) > 5
+  for i, expected in enumerate(want):
+    got = nuscenes.prediction_metrics(data[f"{i}/pred"], data[f"{i}/prob"], data[f"{i}/gt"])
+    assert got == pytest.approx(expected, rel=1e-12), i
