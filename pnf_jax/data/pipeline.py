@@ -258,6 +258,21 @@ def _pad_batch(fields: dict[str, tf.Tensor], size: int) -> dict[str, tf.Tensor]:
   return out
 
 
+def _count_by_headers(path: str, size: int) -> int:
+  """Counts TFRecords by hopping over their length headers: 12 bytes read per record."""
+  count, offset = 0, 0
+  with tf.io.gfile.GFile(path, "rb") as f:
+    while offset < size:
+      f.seek(offset)
+      header = f.read(8)
+      if len(header) < 8:
+        break
+      # Record framing: uint64 length, uint32 length CRC, data, uint32 data CRC.
+      offset += 8 + 4 + int.from_bytes(header, "little") + 4
+      count += offset <= size
+  return count
+
+
 def count_records(files: Sequence[str]) -> int:
   """Records in `files` (raw reads, no parse), cached per file by path, size and mtime."""
   cache_path = pathlib.Path(os.environ.get("PNF_JAX_CACHE", "~/.cache/pnf_jax")).expanduser()
@@ -271,7 +286,7 @@ def count_records(files: Sequence[str]) -> int:
     st = tf.io.gfile.stat(f)
     key = f"{f}|{st.length}|{st.mtime_nsec}"
     if key not in cache:
-      cache[key] = int(tf.data.TFRecordDataset(f).reduce(np.int64(0), lambda n, _: n + 1))
+      cache[key] = _count_by_headers(f, st.length)
     total += cache[key]
   try:
     cache_path.mkdir(parents=True, exist_ok=True)
