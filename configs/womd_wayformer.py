@@ -1,0 +1,198 @@
+r"""Wayformer + Plug-and-Forecast on the Waymo Open Motion Dataset.
+
+Run (with no data path set, this is the one-command synthetic demo; see pnf_jax/demo.py):
+
+  python -m pnf_jax.main --config=configs/womd_wayformer.py --workdir=/tmp/pnf
+
+On real WOMD shards and their MLLM sidecars:
+
+  python -m pnf_jax.main --config=configs/womd_wayformer.py --workdir=/tmp/pnf \
+    --config.data.train_files='/data/womd/training/training_tfexample.tfrecord-*' \
+    --config.data.eval_files='/data/womd/validation/validation_tfexample.tfrecord-*' \
+    --config.data.sidecar_dir=/data/womd/sidecars
+
+Variants: `get_config(arg)` takes comma-separated tokens, e.g.
+`--config=configs/womd_wayformer.py:baseline` or `...:gain=constant,tiny`:
+  baseline          no PnF (no MLLM features; sidecars are not read)
+  gain=G            PnF gain ablation, G in none | constant | learned (default learned)
+  groups=A+B        PnF uses only these reasoning groups (type, signal, intention, scene)
+  no_G              PnF without reasoning group G (e.g. no_signal)
+  delay=S           MLLM answers from images S seconds old (0, 1 or 2; default 0)
+  preset=P          model preset (paper, unitraj_parity, tiny; default paper)
+  tiny              tiny model, batches and run lengths for tests
+"""
+
+from __future__ import annotations
+
+from ml_collections import config_dict
+
+from pnf_jax.data.synthetic.config import get_synthetic_config
+from pnf_jax.mllm.config import get_mllm_config
+from pnf_jax.models import presets
+
+_GAINS = presets.PNF_GAINS
+_GROUPS = presets.PNF_GROUPS
+_DELAYS = (0, 1, 2)
+
+
+def _data_config() -> config_dict.ConfigDict:
+  """The input pipeline (keys fixed by the project's contracts)."""
+  c = config_dict.ConfigDict()
+  c.train_files = ""  # path, glob or comma list; "" = the synthetic demo
+  c.eval_files = ""
+  c.sidecar_dir = ""  # MLLM sidecar shards; "" = none (PnF runs then need the demo)
+  c.num_roadgraph_samples = 20000
+  c.num_targets = 8
+  c.num_agents = 32
+  c.num_polylines = 256
+  c.points_per_polyline = 20
+  c.batch_size = 32  # global (all processes); split evenly over processes and devices
+  c.eval_batch_size = 32  # global, like batch_size
+  c.shuffle_buffer = 256
+  c.seed = 0  # shuffle order; with the step, fixes the data position on resume
+  c.skip_corrupt = False
+  c.parse_batch_size = 8
+  c.num_parallel_calls = -1  # -1: tf.data autotune
+  return c
+
+
+def _train_config() -> config_dict.ConfigDict:
+  c = config_dict.ConfigDict()
+  c.num_steps = 200_000
+  c.learning_rate = 2e-4  # peak, after warmup
+  c.warmup_steps = 1000
+  c.lr_schedule = "cosine"  # "cosine" or "step"
+  c.lr_end_fraction = 0.01  # cosine: final lr as a fraction of the peak
+  c.lr_step_boundaries = [0.6, 0.8]  # step: fractions of num_steps where lr is multiplied
+  c.lr_step_factor = 0.5  # step: multiplier at each boundary
+  c.adam_b1 = 0.9
+  c.adam_b2 = 0.999
+  c.weight_decay = 0.01
+  c.grad_clip_norm = 1.0  # 0: no clipping
+  c.ema_decay = 0.0  # 0: no EMA; e.g. 0.999 evaluates an EMA of the parameters
+  c.seed = 0  # parameter initialisation and dropout
+  # "float32" or "bfloat16" (accelerators): the step casts parameters and float inputs to it;
+  # the float32 master parameters, the loss and the optimizer stay float32.
+  c.compute_dtype = "float32"
+  c.num_devices = -1  # devices of the data-parallel mesh; -1: all
+  c.prefetch = 2  # batches placed on the devices ahead of the step
+  c.log_every_steps = 100
+  c.eval_every_steps = 10_000  # the last step is always evaluated
+  return c
+
+
+def _eval_config() -> config_dict.ConfigDict:
+  c = config_dict.ConfigDict()
+  c.max_batches = -1  # -1: the whole eval split
+  # Which checkpoint `--mode=evaluate` / `--mode=predict` use: "latest", "best" or a step.
+  c.checkpoint = "best"
+  return c
+
+
+def _checkpoint_config() -> config_dict.ConfigDict:
+  c = config_dict.ConfigDict()
+  c.every_steps = 2000  # also saved after every evaluation and at the end
+  c.max_to_keep = 3  # latest checkpoints kept for resuming (the best one is kept besides)
+  c.best_metric = "minADE"  # leaderboard-average metric ranking checkpoints; "" = none
+  c.best_mode = "min"  # "min" or "max" (e.g. for mAP)
+  c.async_save = True
+  return c
+
+
+def _logging_config() -> config_dict.ConfigDict:
+  c = config_dict.ConfigDict()
+  c.tensorboard = True
+  c.progress_bar = True
+  return c
+
+
+def _demo_config() -> config_dict.ConfigDict:
+  """Sizes of the synthetic demo: two small runs that fit in minutes on a laptop CPU."""
+  c = config_dict.ConfigDict()
+  c.data_dir = ""  # synthetic dataset cache; "" = $PNF_JAX_CACHE or ~/.cache/pnf_jax
+  c.num_train_scenarios = 2000
+  c.num_eval_scenarios = 400
+  c.seed = 0  # of the generated scenes
+  c.model_preset = "tiny"
+  c.d_model = 64
+  c.num_latents = 16
+  c.num_modes = 16
+  c.num_steps = 600
+  c.learning_rate = 2e-3
+  c.warmup_steps = 50
+  c.batch_size = 16
+  c.eval_batch_size = 32
+  c.eval_every_steps = 300
+  c.num_targets = 4
+  c.num_agents = 16
+  c.num_polylines = 64
+  c.points_per_polyline = 10
+  return c
+
+
+def get_config(arg: str = "") -> config_dict.ConfigDict:
+  """The experiment config; `arg` selects a variant (see the module docstring)."""
+  tokens = [t.strip() for t in (arg or "").split(",") if t.strip()]
+  options = dict(t.split("=", 1) if "=" in t else (t, "") for t in tokens)
+
+  config = config_dict.ConfigDict()
+  config.data = _data_config()
+  config.model = presets.get_model_config(options.pop("preset", "paper"))
+  config.model.pnf.enabled = True
+  config.train = _train_config()
+  config.eval = _eval_config()
+  config.checkpoint = _checkpoint_config()
+  config.logging = _logging_config()
+  config.mllm = get_mllm_config()
+  config.synthetic = get_synthetic_config()
+  config.demo = _demo_config()
+
+  if "baseline" in options:
+    options.pop("baseline")
+    config.model.pnf.enabled = False
+  if "gain" in options:
+    gain = options.pop("gain")
+    if gain not in _GAINS:
+      raise ValueError(f"gain={gain!r}: expected one of {_GAINS}")
+    config.model.pnf.gain = gain
+  if "groups" in options:
+    groups = options.pop("groups").split("+")
+    unknown = set(groups) - set(_GROUPS)
+    if unknown:
+      raise ValueError(f"groups: unknown {sorted(unknown)}; expected some of {_GROUPS}")
+    config.model.pnf.groups = [g for g in _GROUPS if g in groups]
+  for group in _GROUPS:
+    if f"no_{group}" in options:
+      options.pop(f"no_{group}")
+      config.model.pnf.groups = [g for g in config.model.pnf.groups if g != group]
+  if "delay" in options:
+    delay = int(options.pop("delay"))
+    if delay not in _DELAYS:
+      raise ValueError(f"delay={delay}: expected one of {_DELAYS}")
+    config.mllm.time_offset_s = delay
+  if "tiny" in options:
+    options.pop("tiny")
+    _make_tiny(config)
+  if options:
+    raise ValueError(f"unknown config variant(s) {sorted(options)} in {arg!r}")
+  return config
+
+
+def _make_tiny(config: config_dict.ConfigDict) -> None:
+  """A few-second run for tests: tiny model, batches and run length."""
+  pnf = config.model.pnf.to_dict()
+  config.model = presets.get_model_config("tiny")
+  config.model.pnf.update(pnf)
+  d = config.data
+  d.num_targets, d.num_agents, d.num_polylines, d.points_per_polyline = 2, 8, 16, 4
+  d.batch_size = d.eval_batch_size = 8
+  d.shuffle_buffer = 16
+  t = config.train
+  t.num_steps, t.warmup_steps, t.log_every_steps, t.eval_every_steps = 6, 2, 2, 3
+  t.learning_rate = 1e-3
+  config.checkpoint.every_steps = 2
+  config.checkpoint.max_to_keep = 2
+  config.logging.progress_bar = False
+  dm = config.demo
+  dm.num_steps, dm.warmup_steps, dm.eval_every_steps = 4, 1, 2
+  dm.batch_size = dm.eval_batch_size = 8

@@ -1,0 +1,359 @@
+"""Training and evaluation: `train_and_evaluate(config, workdir)`, `evaluate`, `predict`.
+
+Reads top to bottom:
+  1. the run's set-up (mesh, batch layout, model, optimizer) from the config;
+  2. the data streams (this process's share of the files);
+  3. evaluation over a split: the official-compatible WOMD metrics;
+  4. the training loop: resume, jitted steps, logging, evaluation, checkpoints, SIGTERM;
+  5. `evaluate` and `predict` for a saved checkpoint.
+
+Workdir layout: `config.json`, `checkpoints/<step>/`, `tensorboard/`, `eval/metrics_*.json`,
+`predictions/` (see pnf_jax/predict.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import logging
+import os
+from typing import Any, Iterator, Optional
+
+import jax
+import ml_collections
+import numpy as np
+from flax import nnx
+
+from pnf_jax import checkpoint as ckpt_lib
+from pnf_jax import parallel
+from pnf_jax import predict as predict_lib
+from pnf_jax import train_logging
+from pnf_jax import train_step as step_lib
+from pnf_jax.data import pipeline
+from pnf_jax.data.batch import Batch, BatchLayout
+from pnf_jax.metrics import womd
+from pnf_jax.models import aggregation, factory, loss as loss_lib
+
+
+# ----------------------------------------------------------------------------------------------
+# 1. Set-up
+# ----------------------------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class Run:
+  """What every mode derives from the config before touching data or checkpoints."""
+  config: ml_collections.ConfigDict
+  mesh: jax.sharding.Mesh
+  layout: BatchLayout
+  graphdef: nnx.GraphDef
+  tx: Any
+  schedule: Any
+  create_state: Any  # () -> TrainState at step 0, jitted onto the mesh
+  abstract_state: Any  # TrainState of ShapeDtypeStructs with the replicated sharding
+
+  @property
+  def uses_mllm(self) -> bool:
+    return bool(self.config.model.pnf.enabled)
+
+
+def setup_run(config: ml_collections.ConfigDict) -> Run:
+  """Builds the mesh, the layout and the model/optimizer constructors (no arrays yet)."""
+  mesh = parallel.make_mesh(config.train.num_devices)
+  layout = pipeline.layout_from_config(config.data, use_mllm=bool(config.model.pnf.enabled))
+  tx, schedule = step_lib.make_optimizer(config.train)
+  use_ema = config.train.ema_decay > 0
+
+  def create_state() -> step_lib.TrainState:
+    model = factory.create_model(config.model, layout, rngs=nnx.Rngs(config.train.seed))
+    return step_lib.init_train_state(model, tx, use_ema)[1]
+
+  # The graph definition is static; take it from an abstract model (no parameters are made).
+  abstract_model = nnx.eval_shape(
+      lambda: factory.create_model(config.model, layout, rngs=nnx.Rngs(config.train.seed)))
+  graphdef = nnx.split(abstract_model, nnx.Param, ...)[0]
+  replicated = parallel.replicated(mesh)
+  abstract_state = ckpt_lib.with_sharding(jax.eval_shape(create_state), replicated)
+  return Run(config=config, mesh=mesh, layout=layout, graphdef=graphdef, tx=tx,
+             schedule=schedule, create_state=jax.jit(create_state, out_shardings=replicated),
+             abstract_state=abstract_state)
+
+
+def make_checkpointer(config: ml_collections.ConfigDict, workdir: str) -> ckpt_lib.Checkpointer:
+  c = config.checkpoint
+  return ckpt_lib.Checkpointer(os.path.join(workdir, "checkpoints"), max_to_keep=c.max_to_keep,
+                               best_metric=c.best_metric, best_mode=c.best_mode,
+                               async_save=c.async_save)
+
+
+def jit_train_step(run: Run):
+  """The whole optimizer step as one jitted function over the mesh (state donated)."""
+  loss_fn = functools.partial(_loss, loss_config=run.config.model.loss)
+  step = step_lib.make_train_step(run.graphdef, run.tx, run.schedule, loss_fn,
+                                  ema_decay=run.config.train.ema_decay,
+                                  compute_dtype=run.config.train.compute_dtype)
+  replicated = parallel.replicated(run.mesh)
+  return jax.jit(step, out_shardings=(replicated, replicated), donate_argnums=0)
+
+
+def jit_eval_step(run: Run):
+  """Model + mode aggregation as one jitted function: (params, model_state, batch) -> modes."""
+  aggregate = functools.partial(_aggregate, agg_config=run.config.model.aggregation)
+  step = step_lib.make_eval_step(run.graphdef, aggregate,
+                                 compute_dtype=run.config.train.compute_dtype)
+  sharded = parallel.batch_sharded(run.mesh)
+  return jax.jit(step, out_shardings=(sharded, sharded))
+
+
+def _loss(prediction, batch, loss_config):
+  return loss_lib.compute_loss(prediction, batch, loss_config)
+
+
+def _aggregate(prediction, agg_config):
+  return aggregation.aggregate_modes(prediction, agg_config)
+
+
+# ----------------------------------------------------------------------------------------------
+# 2. Data
+# ----------------------------------------------------------------------------------------------
+
+def _process_data_config(data_config: ml_collections.ConfigDict, mesh) -> ml_collections.ConfigDict:
+  """This process's view of config.data: batch sizes divided by the number of processes."""
+  local = ml_collections.ConfigDict(data_config.to_dict())
+  local.batch_size = parallel.process_local_batch_size(data_config.batch_size, mesh)
+  local.eval_batch_size = parallel.process_local_batch_size(data_config.eval_batch_size, mesh)
+  return local
+
+
+def train_batches(run: Run, start_batch: int) -> Iterator[Batch]:
+  """The endless shuffled training stream of this process, from batch `start_batch`."""
+  c = run.config.data
+  return pipeline.iterate_batches(
+      c.train_files, _process_data_config(c, run.mesh), run.layout, training=True, seed=c.seed,
+      start_batch=start_batch, process_index=jax.process_index(),
+      process_count=jax.process_count(), sidecar_dir=_sidecar_dir(run))
+
+
+def eval_batches(run: Run) -> Iterator[Batch]:
+  """One pass over this process's share of the eval split (last batch padded)."""
+  c = run.config.data
+  batches = pipeline.iterate_batches(
+      c.eval_files, _process_data_config(c, run.mesh), run.layout, training=False, seed=c.seed,
+      process_index=jax.process_index(), process_count=jax.process_count(),
+      sidecar_dir=_sidecar_dir(run))
+  max_batches = run.config.eval.max_batches
+  for i, batch in enumerate(batches):
+    if 0 <= max_batches <= i:
+      return
+    yield batch
+
+
+def _sidecar_dir(run: Run) -> Optional[str]:
+  if not run.uses_mllm:
+    return None
+  if not run.config.data.sidecar_dir:
+    raise ValueError("PnF is enabled (config.model.pnf.enabled) but config.data.sidecar_dir is "
+                     "empty: precompute the MLLM sidecars (pnf_jax.mllm) or run the baseline")
+  return run.config.data.sidecar_dir
+
+
+# ----------------------------------------------------------------------------------------------
+# 3. Evaluation
+# ----------------------------------------------------------------------------------------------
+
+def infer(run: Run, eval_step, state: step_lib.TrainState
+          ) -> Iterator[tuple[Batch, Batch, jax.Array, jax.Array]]:
+  """(host batch, device batch, trajectories [B,T,6,F,2], scores [B,T,6]) over the eval split.
+
+  Trajectories and scores are global (sharded) arrays in the target frame.
+  """
+  params, model_state = state.eval_params(), state.model_state
+  with parallel.DevicePrefetcher(eval_batches(run), parallel.batch_sharded(run.mesh),
+                                 size=run.config.train.prefetch) as stream:
+    for host_batch, batch in stream:
+      trajectories, scores = eval_step(params, model_state, batch)
+      yield host_batch, batch, trajectories, scores
+
+
+def evaluate_state(run: Run, eval_step, state: step_lib.TrainState, workdir: str
+                   ) -> dict[str, float]:
+  """The WOMD metrics of `state` on the eval split, flattened for logging.
+
+  Keys: the leaderboard averages (`minADE`, `minFDE`, `MissRate`, `OverlapRate`, `mAP`,
+  `SoftmAP`), every per-type/horizon breakdown as `TYPE_VEHICLE_5/minADE`, ...;
+  `num_scenarios`.
+  """
+  accumulator = womd.MotionMetricsAccumulator()
+  for host_batch, batch, trajectories, scores in infer(run, eval_step, state):
+    # Per-group records are computed on the devices; only they come back to the host.
+    records = womd.batch_group_records(batch, trajectories, scores)
+    accumulator.add(jax.tree.map(parallel.to_local, records), host_batch.scenario_ids(),
+                    host_batch.scenario_valid)
+  accumulator = _merge_over_processes(accumulator, workdir)
+  return flatten_metrics(accumulator)
+
+
+def flatten_metrics(accumulator: womd.MotionMetricsAccumulator) -> dict[str, float]:
+  """Leaderboard averages and per-breakdown values as one flat dict."""
+  result = accumulator.result()
+  flat = dict(result.pop("leaderboard"))
+  for breakdown, values in result.items():
+    flat.update({f"{breakdown}/{k}": v for k, v in values.items()})
+  flat["num_scenarios"] = float(len(accumulator.scenario_ids))
+  return flat
+
+
+def _merge_over_processes(accumulator, workdir: str):
+  """On several hosts, process 0 pools every process's records (exchanged through workdir)."""
+  if jax.process_count() == 1:
+    return accumulator
+  from jax.experimental import multihost_utils  # pylint: disable=g-import-not-at-top
+  directory = os.path.join(workdir, "eval", "records")
+  os.makedirs(directory, exist_ok=True)
+  accumulator.save(os.path.join(directory, f"process{jax.process_index()}.npz"))
+  multihost_utils.sync_global_devices("eval records written")
+  parts = [womd.MotionMetricsAccumulator.load(os.path.join(directory, f"process{i}.npz"))
+           for i in range(jax.process_count())]
+  multihost_utils.sync_global_devices("eval records read")
+  return womd.MotionMetricsAccumulator.merged(parts)
+
+
+# ----------------------------------------------------------------------------------------------
+# 4. Training
+# ----------------------------------------------------------------------------------------------
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[str, float]:
+  """Trains `config.model` on `config.data.train_files`, evaluating on `eval_files`.
+
+  Resumes from the latest checkpoint in `workdir/checkpoints` if there is one, reading the
+  same batches an uninterrupted run would have read. Returns the final evaluation metrics.
+  """
+  os.makedirs(workdir, exist_ok=True)
+  _write_config(config, workdir)
+  run = setup_run(config)
+  c = config.train
+  train_step, eval_step = jit_train_step(run), jit_eval_step(run)
+
+  checkpointer = make_checkpointer(config, workdir)
+  state, start = _restore_or_init(run, checkpointer)
+  writer = train_logging.ScalarWriter(os.path.join(workdir, "tensorboard"),
+                                      enabled=config.logging.tensorboard)
+  num_params = step_lib.count_params(state.params)
+  writer.write_scalars(start.step, {"model/param_count": num_params})
+  logging.info("Model: %d parameters; starting at step %d on %d device(s).", num_params,
+               start.step, run.mesh.devices.size)
+  progress = train_logging.Progress(c.num_steps, start.step, config.data.batch_size,
+                                    enabled=config.logging.progress_bar)
+
+  eval_metrics: dict[str, float] = {}
+  step = start.step
+  with ckpt_lib.PreemptionGuard() as guard, parallel.DevicePrefetcher(
+      train_batches(run, start.batches_consumed), parallel.batch_sharded(run.mesh),
+      size=c.prefetch) as stream, checkpointer:
+    while step < c.num_steps:
+      _, batch = next(stream)
+      state, metrics = train_step(state, batch)
+      step += 1
+      progress.update(step)
+
+      if step % c.log_every_steps == 0 or step == c.num_steps:
+        metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
+        if not np.isfinite(metrics["loss"]):
+          raise FloatingPointError(f"loss is {metrics['loss']} at step {step}; the last "
+                                   f"checkpoint is step {checkpointer.latest_step()}")
+        writer.write_scalars(step, {**{f"train/{k}": v for k, v in metrics.items()},
+                                    **{f"train/{k}": v for k, v in progress.rates(step).items()}})
+        progress.update(step, postfix={"loss": metrics["loss"]})
+
+      evaluated = step % c.eval_every_steps == 0 or step == c.num_steps
+      if evaluated:
+        eval_metrics = evaluate_state(run, eval_step, state, workdir)
+        writer.write_scalars(step, {f"eval/{k}": v for k, v in eval_metrics.items()})
+        train_logging.write_metrics_json(workdir, "eval", step, eval_metrics,
+                                         extra={"num_params": num_params})
+        progress.write(f"step {step}: " + _summary(eval_metrics))
+        progress.reset_clock(step)
+
+      if (evaluated or guard.requested or step % config.checkpoint.every_steps == 0):
+        position = ckpt_lib.DataPosition(step=step, batches_consumed=step,
+                                         data_seed=config.data.seed,
+                                         process_count=jax.process_count())
+        checkpointer.save(step, state, position, metrics=eval_metrics if evaluated else None,
+                          force=guard.requested)
+      if guard.requested:
+        progress.write(f"Stopped by SIGTERM at step {step}; checkpoint saved.")
+        break
+    if not eval_metrics and not guard.requested:  # resumed a finished run: report it again
+      eval_metrics = evaluate_state(run, eval_step, state, workdir)
+    writer.flush()
+  writer.close()
+  progress.close()
+  return eval_metrics
+
+
+def _restore_or_init(run: Run, checkpointer: ckpt_lib.Checkpointer
+                     ) -> tuple[step_lib.TrainState, ckpt_lib.DataPosition]:
+  """The latest checkpoint's state and data position, or a fresh state at step 0."""
+  latest = checkpointer.latest_step()
+  if latest is None:
+    return run.create_state(), ckpt_lib.DataPosition(
+        step=0, batches_consumed=0, data_seed=run.config.data.seed,
+        process_count=jax.process_count())
+  state, position = checkpointer.restore(latest, run.abstract_state)
+  if (position.data_seed, position.process_count) != (run.config.data.seed,
+                                                       jax.process_count()):
+    logging.warning("Resuming with data seed %d / %d processes, saved with %d / %d: the data "
+                    "order will differ from an uninterrupted run.", run.config.data.seed,
+                    jax.process_count(), position.data_seed, position.process_count)
+  logging.info("Resumed from %s at step %d.", checkpointer.directory, position.step)
+  return state, position
+
+
+def _write_config(config: ml_collections.ConfigDict, workdir: str) -> None:
+  if jax.process_index() == 0:
+    with open(os.path.join(workdir, "config.json"), "w") as f:
+      f.write(config.to_json_best_effort(indent=1, sort_keys=True))
+
+
+def _summary(metrics: dict[str, float]) -> str:
+  keys = ("minADE", "minFDE", "MissRate", "mAP", "SoftmAP")
+  return ", ".join(f"{k} {metrics[k]:.4f}" for k in keys if k in metrics)
+
+
+# ----------------------------------------------------------------------------------------------
+# 5. A saved checkpoint: evaluate, predict
+# ----------------------------------------------------------------------------------------------
+
+def _restore_for_inference(config, workdir) -> tuple[Run, step_lib.TrainState, int]:
+  run = setup_run(config)
+  with make_checkpointer(config, workdir) as checkpointer:
+    step = checkpointer.resolve_step(str(config.eval.checkpoint))
+    state, _ = checkpointer.restore(step, run.abstract_state)
+  return run, state, step
+
+
+def evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[str, float]:
+  """Evaluates the checkpoint `config.eval.checkpoint` of `workdir` on the eval split."""
+  run, state, step = _restore_for_inference(config, workdir)
+  metrics = evaluate_state(run, jit_eval_step(run), state, workdir)
+  path = train_logging.write_metrics_json(workdir, "evaluate", step, metrics,
+                                          extra={"eval_files": config.data.eval_files})
+  print(f"checkpoint step {step}: {_summary(metrics)}\nmetrics: {path}")
+  return metrics
+
+
+def predict(config: ml_collections.ConfigDict, workdir: str) -> str:
+  """Writes the predictions of checkpoint `config.eval.checkpoint` on the eval split.
+
+  Returns the path of the file (format: pnf_jax/predict.py), one per process.
+  """
+  run, state, step = _restore_for_inference(config, workdir)
+  path = os.path.join(workdir, "predictions",
+                      f"predictions_step{step}_process{jax.process_index()}.npz")
+  with predict_lib.PredictionWriter(path, metadata={
+      "checkpoint_step": step, "eval_files": config.data.eval_files,
+      "model": json.loads(config.model.to_json_best_effort())}) as writer:
+    for host_batch, _, trajectories, scores in infer(run, jit_eval_step(run), state):
+      writer.add(host_batch, parallel.to_local(trajectories), parallel.to_local(scores))
+  print(f"predictions: {path}")
+  return path

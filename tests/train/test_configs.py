@@ -1,0 +1,89 @@
+"""Every config variant builds, does what its name says, and every key is read by the code."""
+
+import pathlib
+import re
+
+import pytest
+from ml_collections import config_dict
+
+from configs import womd_wayformer
+
+REPO = pathlib.Path(__file__).resolve().parents[2]
+# Files that define config keys (a key written there is not a key read).
+DEFINITIONS = {"pnf_jax/models/presets.py", "pnf_jax/mllm/config.py",
+               "pnf_jax/data/synthetic/config.py"}
+VARIANTS = ["", "baseline", "gain=none", "gain=constant", "gain=learned", "groups=signal",
+            "groups=type+scene", "no_intention", "delay=0", "delay=1", "delay=2",
+            "preset=unitraj_parity", "tiny", "baseline,tiny", "gain=constant,no_scene,tiny"]
+
+
+def _leaves(config, prefix=""):
+  for key, value in config.items():
+    path = f"{prefix}{key}"
+    if isinstance(value, config_dict.ConfigDict):
+      yield from _leaves(value, path + ".")
+    else:
+      yield path
+
+
+def _code() -> str:
+  files = [p for p in (REPO / "pnf_jax").rglob("*.py")
+           if str(p.relative_to(REPO)) not in DEFINITIONS]
+  files += list((REPO / "tools").glob("*.py"))
+  return "\n".join(p.read_text() for p in files)
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_every_key_is_read_by_the_code(variant):
+  code = _code()
+  config = womd_wayformer.get_config(variant)
+  unread = []
+  for path in _leaves(config):
+    name = path.rsplit(".", 1)[-1]
+    # An attribute read (`c.name`) or an item read (`c["name"]`, `c.get("name")`).
+    pattern = rf"\.{name}\b|[\"']{name}[\"']"
+    if not re.search(pattern, code):
+      unread.append(path)
+  assert not unread, f"config keys that no code reads (typos?): {unread}"
+
+
+def test_default_is_pnf_and_baseline_is_not():
+  assert womd_wayformer.get_config().model.pnf.enabled
+  assert not womd_wayformer.get_config("baseline").model.pnf.enabled
+
+
+@pytest.mark.parametrize("gain", ["none", "constant", "learned"])
+def test_gain_ablation(gain):
+  assert womd_wayformer.get_config(f"gain={gain}").model.pnf.gain == gain
+
+
+def test_group_ablations():
+  assert womd_wayformer.get_config("groups=scene+type").model.pnf.groups == ["type", "scene"]
+  groups = womd_wayformer.get_config("no_signal").model.pnf.groups
+  assert "signal" not in groups and len(groups) == 3
+
+
+@pytest.mark.parametrize("delay", [0, 1, 2])
+def test_mllm_delay(delay):
+  assert womd_wayformer.get_config(f"delay={delay}").mllm.time_offset_s == delay
+
+
+def test_tiny_keeps_the_pnf_options_and_shrinks_everything():
+  tiny = womd_wayformer.get_config("gain=constant,no_scene,tiny")
+  paper = womd_wayformer.get_config()
+  assert tiny.model.pnf.gain == "constant" and "scene" not in tiny.model.pnf.groups
+  assert tiny.model.d_model < paper.model.d_model
+  assert tiny.train.num_steps < 100 and tiny.data.batch_size <= 8
+
+
+@pytest.mark.parametrize("bad", ["gain=big", "groups=weather", "delay=3", "baselin", "preset=x"])
+def test_unknown_variants_are_errors(bad):
+  with pytest.raises(ValueError):
+    womd_wayformer.get_config(bad)
+
+
+def test_batch_sizes_split_over_the_test_devices():
+  for variant in VARIANTS:
+    config = womd_wayformer.get_config(variant)
+    assert config.data.batch_size % 8 == 0 and config.data.eval_batch_size % 8 == 0, variant
+    assert config.demo.batch_size % 8 == 0 and config.demo.eval_batch_size % 8 == 0, variant
