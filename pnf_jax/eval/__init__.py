@@ -1,0 +1,1 @@
+"""Evaluation reports: standard errors, the hardest split and comparison tables."""

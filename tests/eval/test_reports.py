@@ -1,0 +1,86 @@
+"""Standard errors, the hardest split and comparison tables on hand-built runs."""
+
+import json
+
+import numpy as np
+import pytest
+
+from pnf_jax.eval import hardest, report, stderr, tables
+from pnf_jax.metrics import womd
+from tests.metrics.womd_scenes import future_2hz, scene, stack_scenes, track
+
+DATASET = "synthetic WOMD-format data (test)"
+
+
+def run(offsets, types=None):
+  """One scenario per offset: a straight vehicle predicted `offset` metres to its side."""
+  scenes = []
+  for i, dy in enumerate(offsets):
+    gt = track(y0=0.0, speed=8.0)
+    pred = future_2hz(gt)[None, None, None] + np.array([0.0, dy], np.float32)
+    scenes.append(scene([gt], pred, types=None if types is None else [types[i]]))
+  inputs = stack_scenes(*scenes)
+  inputs["scenario_id"] = np.array([f"sc{i:02d}" for i in range(len(offsets))])
+  return womd.motion_metrics_accumulator(**inputs)
+
+
+def test_delete_one_jackknife_of_a_mean_is_std_over_sqrt_n():
+  offsets = np.random.default_rng(0).uniform(0, 4, 12)
+  acc = run(offsets)
+  se = stderr.jackknife_standard_errors(acc, num_blocks=12)["leaderboard"]
+  # One group per scenario, ADE = offset at every horizon: the headline is a plain mean.
+  assert se["minADE"] == pytest.approx(np.std(offsets, ddof=1) / np.sqrt(12), rel=1e-5)
+  assert se["minFDE"] == pytest.approx(se["minADE"], rel=1e-5)
+  blocks = stderr.jackknife_standard_errors(acc, num_blocks=4, seed=1)["leaderboard"]
+  assert 0 < blocks["minADE"] < 3 * se["minADE"]  # block jackknife: same scale
+  with pytest.raises(ValueError):
+    stderr.jackknife_standard_errors(run([1.0]))
+
+
+def test_hardest_split_is_top_fraction_of_reference_minade_and_uses_same_subset():
+  offsets = np.arange(20, dtype=float) * 0.2  # sc19 worst, then sc18
+  base, better = run(offsets), run(offsets * 0.5)
+  assert hardest.hardest_scenarios(base, 0.1) == ["sc19", "sc18"]
+  subset, res = hardest.hardest_split_results({"base": base, "better": better}, "base", 0.1)
+  assert subset == ["sc19", "sc18"]
+  assert res["base"]["leaderboard"]["minADE"] == pytest.approx((3.8 + 3.6) / 2, rel=1e-5)
+  assert res["better"]["leaderboard"]["minADE"] == pytest.approx((1.9 + 1.8) / 2, rel=1e-5)
+  with pytest.raises(ValueError, match="lacks"):
+    hardest.hardest_split_results({"base": base, "short": run(offsets[:5])}, "base")
+
+
+def test_comparison_table_deltas_breakdowns_markdown_and_json():
+  types = [1, 2] * 5
+  base = run(np.full(10, 2.0), types).result()
+  pnf = run(np.full(10, 1.0), types).result()
+  table = tables.comparison({"+PnF": pnf, "Wayformer": base}, "Wayformer", DATASET,
+                            stderrs={"Wayformer": {"minADE": 0.01}}, title="t")
+  assert table["runs"] == ["Wayformer", "+PnF"]
+  assert table["delta_percent"]["+PnF"]["leaderboard"]["minADE"] == pytest.approx(-50.0)
+  assert table["values"]["Wayformer"]["PEDESTRIAN"]["minADE"] == pytest.approx(2.0)
+  assert table["values"]["Wayformer"]["CYCLIST"]["minADE"] == -1.0  # absent type
+  assert table["values"]["+PnF"]["8s"]["MissRate"] == 0.0
+  md = tables.to_markdown(table, ("leaderboard", "PEDESTRIAN", "CYCLIST", "3s"))
+  assert DATASET in md and "| Δ +PnF | -50.00% (better)" in md and "±0.010" in md
+  assert "**CYCLIST**" in md and "| Wayformer | - |" in md
+  back = json.loads(tables.to_json(table))
+  assert back["delta_percent"]["+PnF"]["CYCLIST"]["minADE"] is None  # NaN -> null
+  with pytest.raises(ValueError, match="baseline"):
+    tables.comparison({"a": base}, "b", DATASET)
+
+
+def test_report_cli_writes_markdown_and_json(tmp_path, capsys):
+  offsets = np.linspace(0.1, 3.0, 20)
+  run(offsets).save(tmp_path / "base.npz")
+  run(offsets * 0.8).save(tmp_path / "pnf.npz")
+  report.main(["--run", f"Wayformer={tmp_path / 'base.npz'}", "--run",
+               f"+PnF={tmp_path / 'pnf.npz'}", "--baseline", "Wayformer", "--dataset", DATASET,
+               "--out", str(tmp_path / "out" / "womd"), "--stderr-blocks", "5"])
+  md = (tmp_path / "out" / "womd.md").read_text()
+  data = json.loads((tmp_path / "out" / "womd.json").read_text())
+  assert "Hardest 10% of scenarios by Wayformer's minADE (2 scenarios)" in md
+  assert data["hardest_scenarios"] == ["sc19", "sc18"]
+  assert data["overall"]["delta_percent"]["+PnF"]["leaderboard"]["minADE"] == pytest.approx(
+      -20.0, rel=1e-4)
+  assert data["overall"]["stderr"]["Wayformer"]["minADE"] > 0
+  assert DATASET in capsys.readouterr().out
