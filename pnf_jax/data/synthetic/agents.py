@@ -1,0 +1,287 @@
+"""Agent sampling: vehicles (with types, sizes, dynamics and hidden plans), parked cars,
+pedestrians, cyclists and emergency vehicles placed on a map's routes and paths."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from pnf_jax.data.synthetic import behaviour, geometry as geo, maps
+
+# Vehicle types: (MLLM word, weight, length range, width range, height range, a_max range).
+VEHICLE_TYPES = (
+    ("SEDAN", 0.45, (4.3, 4.9), (1.78, 1.95), (1.40, 1.55), (1.5, 2.5)),
+    ("SUV", 0.28, (4.6, 5.2), (1.88, 2.05), (1.65, 1.90), (1.4, 2.2)),
+    ("TRUCK", 0.10, (6.0, 10.0), (2.30, 2.60), (2.80, 3.80), (0.8, 1.4)),
+    ("BUS", 0.05, (10.5, 12.8), (2.50, 2.60), (3.00, 3.30), (0.7, 1.2)),
+    ("OTHER", 0.12, (5.2, 6.0), (1.95, 2.10), (1.80, 2.20), (1.2, 2.0)),
+)
+MANEUVER_WEIGHTS = {"straight": 0.5, "left": 0.2, "right": 0.2, "uturn": 0.06,
+                    "lane_change": 0.25, "driveway": 0.12}
+
+
+@dataclasses.dataclass
+class AgentMeta:
+  """Per-agent facts that are not dynamics (N agents).
+
+  Attributes:
+    agent_class: [N] "vehicle", "pedestrian" or "cyclist".
+    vehicle_type: [N] MLLM word ("" for non-vehicles).
+    height: [N] box height (m).
+    maneuver: [N] route manoeuvre or pedestrian path kind.
+    signal_s: [N,2] arc-length span with the turn signal on (nan none).
+    signal_t: [N,2] time span with the turn signal on (pull-outs; nan none).
+    hazard: [N] hazard lights on; micromobility: [N].
+    crossing_s: [N,2] arc-length span of a pedestrian's road crossing (nan none).
+    priority: [N] higher survives an overlap (interesting agents).
+  """
+  agent_class: np.ndarray
+  vehicle_type: np.ndarray
+  height: np.ndarray
+  maneuver: np.ndarray
+  signal_s: np.ndarray
+  signal_t: np.ndarray
+  hazard: np.ndarray
+  micromobility: np.ndarray
+  crossing_s: np.ndarray
+  priority: np.ndarray
+
+  def subset(self, keep: np.ndarray) -> "AgentMeta":
+    return AgentMeta(**{f.name: getattr(self, f.name)[keep] for f in dataclasses.fields(self)})
+
+
+class _Builder:
+  """Accumulates agents as rows of plain values; `build` pads the paths into arrays."""
+
+  def __init__(self):
+    self.rows = []
+
+  def add(self, path, **kw):
+    self.rows.append(dict(path=path, **kw))
+
+  def build(self):
+    k = max(len(r["path"]) for r in self.rows)
+    paths = []
+    for r in self.rows:
+      p = r["path"]
+      if len(p) < k:
+        p = geo.extend(p, (k - len(p)) * maps.PATH_SPACING + 1e-3, maps.PATH_SPACING)[:k]
+      paths.append(p)
+    path = np.stack(paths)
+    d = np.diff(path, axis=1)
+    heading = np.arctan2(d[..., 1], d[..., 0])
+    heading = np.concatenate([heading, heading[:, -1:]], axis=1)
+    curv = np.abs(np.gradient(np.unwrap(heading, axis=1), axis=1)) / maps.PATH_SPACING
+    curv = np.maximum.reduce([curv, np.roll(curv, 1, 1), np.roll(curv, -1, 1)])  # smooth
+    col = lambda key, default=np.nan: np.array([r.get(key, default) for r in self.rows])
+    a_lat = col("a_lat")
+    vlim = np.minimum(col("limit")[:, None], np.sqrt(a_lat[:, None] / np.maximum(curv, 1e-4)))
+    gate = np.stack([r.get("gate", np.full((2, 2), np.nan)) for r in self.rows])
+    spec = behaviour.AgentSpecs(
+        path=path, path_heading=heading, path_vlim=vlim, s=col("s"), v=col("v"),
+        kind=col("kind").astype(np.int64), length=col("length"), width=col("width"),
+        v_des=col("v_des"), headway=col("headway"), gap_min=col("gap_min"), a_max=col("a_max"),
+        b_comf=col("b_comf"), b_max=col("b_max"), jerk=col("jerk"), stop_s=col("stop_s", np.inf),
+        light=col("light", -1).astype(np.int64), stop_sign=col("stop_sign", False).astype(bool),
+        end_s=col("end_s", np.inf), hold_s=col("hold_s", np.inf), t_go=col("t_go", np.inf),
+        gate=gate, slow_t=col("slow_t", np.inf), slow_v=col("slow_v", np.inf),
+        is_ev=col("is_ev", False).astype(bool), parked=col("parked", False).astype(bool))
+    meta = AgentMeta(
+        agent_class=col("agent_class", "").astype(object), vehicle_type=col("vehicle_type", "").astype(object),
+        height=col("height"), maneuver=col("maneuver", "straight").astype(object),
+        signal_s=np.stack([r.get("signal_s", (np.nan, np.nan)) for r in self.rows]).astype(float),
+        signal_t=np.stack([r.get("signal_t", (np.nan, np.nan)) for r in self.rows]).astype(float),
+        hazard=col("hazard", False).astype(bool), micromobility=col("micromobility", False).astype(bool),
+        crossing_s=np.stack([r.get("crossing_s", (np.nan, np.nan)) for r in self.rows]).astype(float),
+        priority=col("priority", 0.0))
+    return spec, meta
+
+
+def _vehicle_params(rng, type_row, limit, weather_factor, extra_headway):
+  name, _, lr, wr, hr, ar = type_row
+  heavy = name in ("TRUCK", "BUS")
+  return dict(
+      agent_class="vehicle", vehicle_type=name, kind=behaviour.KIND_VEHICLE,
+      length=rng.uniform(*lr), width=rng.uniform(*wr), height=rng.uniform(*hr),
+      a_max=rng.uniform(*ar), b_comf=rng.uniform(1.5, 2.2) if heavy else rng.uniform(1.8, 3.0),
+      b_max=6.0 if heavy else 7.5, jerk=rng.uniform(1.5, 4.0),
+      headway=rng.uniform(1.0, 1.8) + extra_headway, gap_min=rng.uniform(1.5, 3.0),
+      v_des=limit * rng.uniform(0.85, 1.12) * weather_factor * (0.9 if heavy else 1.0),
+      a_lat=(rng.uniform(1.6, 2.2) if heavy else rng.uniform(2.0, 3.2)) * weather_factor,
+      limit=limit * 1.3)
+
+
+def _pick_type(rng, highway: bool, allowed=None):
+  rows = [r for r in VEHICLE_TYPES if allowed is None or r[0] in allowed]
+  w = np.array([r[1] * (2.0 if highway and r[0] == "TRUCK" else 1.0) for r in rows])
+  return rows[int(rng.choice(len(rows), p=w / w.sum()))]
+
+
+def sample_agents(rng, m: maps.MapData, cfg, weather: str, time_of_day: str):
+  """Places agents on the map; returns (AgentSpecs, AgentMeta)."""
+  wf = float(cfg.weather_speed_factor[weather])
+  extra_t = float(cfg.weather_extra_headway_s[weather])
+  highway = m.kind == "highway"
+  b = _Builder()
+  lo, hi = cfg.vehicles_per_lane
+  warm_t = -cfg.warmup_steps * behaviour.DT  # simulation starts here (seconds)
+  first_light = m.light_states(np.array([warm_t]))[0] if m.lights else None
+  has_ev = rng.random() < cfg.emergency_vehicle_probability
+  for lane_id, routes in m.routes.items():
+    if any(r is routes[0] for r in m.bike_routes):
+      continue
+    inbound = np.isfinite(routes[0].stop_s) or len(routes) > 1
+    count = int(rng.integers(lo, hi + 1)) if inbound else int(rng.integers(0, 3))
+    if count == 0:
+      continue
+    limit_s = min(r.start_limit for r in routes)
+    limit_s = limit_s if np.isfinite(limit_s) else 0.7 * geo.arc_length(routes[0].xy)[-1] - maps.EXTENSION_M
+    limit_s = max(limit_s, 10.0)
+    positions = np.sort(rng.uniform(0.0, limit_s, size=count))[::-1]
+    front_s, front_v = np.inf, None
+    for s0 in positions:
+      row = _vehicle_params(rng, _pick_type(rng, highway), m.speed_limit, wf, extra_t)
+      if np.isfinite(front_s):
+        s0 = min(s0, front_s - row["length"] / 2 - row["gap_min"] - 2.0)
+        if s0 < 0:
+          break
+      # Route choice, U-turns and lane changes only for cars and SUVs.
+      options = [r for r in routes if r.start_limit >= s0 or not np.isfinite(r.start_limit)]
+      if row["vehicle_type"] not in ("SEDAN", "SUV"):
+        options = [r for r in options if r.maneuver not in ("uturn", "driveway")] or options
+      if not options:
+        continue
+      w = np.array([MANEUVER_WEIGHTS.get(r.maneuver, 0.1) for r in options])
+      w = np.where([r.maneuver == "uturn" for r in options], cfg.uturn_probability, w)
+      w = np.where([r.maneuver == "lane_change" for r in options], cfg.lane_change_probability, w)
+      w = np.where([r.maneuver == "driveway" for r in options], cfg.driveway_turn_probability, w)
+      route = options[int(rng.choice(len(options), p=w / w.sum()))]
+      v0 = row["v_des"] * rng.uniform(0.6, 1.0)
+      room = front_s - s0 - row["length"] / 2 - row["gap_min"] if np.isfinite(front_s) else np.inf
+      red = route.light >= 0 and first_light[route.light] != maps.LIGHT_GO
+      if red or route.stop_sign:
+        room = min(room, route.stop_s - s0 - row["length"] / 2)
+      if room < 0 and (red or route.stop_sign):
+        room = np.inf  # already past the line
+      v0 = min(v0, np.sqrt(2 * row["b_comf"] * max(room, 0.0)))
+      if front_v is not None:
+        v0 = min(v0, front_v + 2.0)
+      row.update(s=s0, v=v0, stop_s=route.stop_s, light=route.light, stop_sign=route.stop_sign,
+                 end_s=route.end_s, maneuver=route.maneuver,
+                 priority=1.0 if route.maneuver != "straight" else 0.5)
+      if route.maneuver != "straight" and np.isfinite(route.maneuver_s[0]):
+        if rng.random() > 0.08:  # a few drivers never signal
+          lead = rng.uniform(20.0, 55.0) if route.maneuver != "lane_change" else rng.uniform(8, 30)
+          row["signal_s"] = (route.maneuver_s[0] - lead, route.maneuver_s[1])
+      elif rng.random() < 0.015:  # and a few forget a signal on
+        row["signal_s"] = (-1e9, 1e9)
+      if route.maneuver in ("straight", "lane_change") and rng.random() < cfg.planned_slowdown_probability:
+        # The hidden plan: brake from slow_t (around the current step) to a lower speed.
+        row["slow_t"] = rng.uniform(0.6, 3.5)
+        row["slow_v"] = row["v_des"] * rng.uniform(0.0, 0.55)
+        row["jerk"] = rng.uniform(1.0, 2.5)
+        row["priority"] = 1.0
+      b.add(route.xy, **row)
+      front_s, front_v = s0, v0
+  # Parked cars; some pull out (turn signal first), some have hazard lights on.
+  for spot, heading, route in m.parking:
+    row = _vehicle_params(rng, _pick_type(rng, False, ("SEDAN", "SUV", "OTHER")), m.speed_limit, wf, extra_t)
+    row["length"] = min(row["length"], 5.3)
+    pull = rng.random() < cfg.pull_out_probability
+    row.update(s=0.0, v=0.0, parked=True, hold_s=0.0, maneuver="parked", priority=0.2)
+    if pull:
+      t_go = rng.uniform(0.3, 6.0)
+      row.update(t_go=t_go, maneuver="pull_out", priority=1.0,
+                 gate=np.stack([spot, route.xy[min(len(route.xy) - 1, 40)]]))
+      if rng.random() > 0.1:
+        row["signal_t"] = (t_go - rng.uniform(1.5, 4.0), t_go + 4.0)
+      b.add(route.xy, **row)
+    else:
+      row["hazard"] = rng.random() < cfg.hazard_probability
+      b.add(_stub_path(spot, heading), **row)
+  # Cyclists: on bike lanes, else on the curb lane as slow vehicles.
+  if rng.random() < cfg.cyclist_probability:
+    routes = m.bike_routes or [r for rs in m.routes.values() for r in rs
+                               if r.maneuver in ("straight", "right") and not highway]
+    for _ in range(int(rng.integers(1, 3)) if routes else 0):
+      route = routes[int(rng.integers(len(routes)))]
+      total = geo.arc_length(route.xy)[-1] - maps.EXTENSION_M
+      limit_s = route.start_limit if np.isfinite(route.start_limit) else 0.6 * total
+      v_des = rng.uniform(3.5, 7.0) * wf
+      b.add(route.xy, agent_class="cyclist", kind=behaviour.KIND_CYCLIST, length=rng.uniform(1.6, 1.9),
+            width=rng.uniform(0.6, 0.8), height=rng.uniform(1.6, 1.9), a_max=1.0, b_comf=1.5,
+            b_max=4.0, jerk=3.0, headway=1.0, gap_min=1.0, v_des=v_des, a_lat=2.0, limit=v_des,
+            s=rng.uniform(0, max(limit_s, 1.0)), v=v_des * rng.uniform(0.7, 1.0), stop_s=route.stop_s,
+            light=route.light, stop_sign=route.stop_sign, maneuver=route.maneuver, priority=0.9)
+  # Pedestrians.
+  if m.ped_paths:
+    lo_p, hi_p = cfg.pedestrian_count
+    scale = (0.5 if time_of_day == "NIGHT" else 1.0) * (0.6 if weather in ("RAINY", "SNOWY") else 1.0)
+    count = int(rng.integers(lo_p, hi_p + 1) * scale)
+    kinds = np.array([p.kind for p in m.ped_paths])
+    kind_w = {"walk": 0.35, "turn": 0.15, "cross": 0.35, "jaywalk": 0.15}
+    w = np.array([kind_w[k] / max((kinds == k).sum(), 1) for k in kinds])
+    for _ in range(count):
+      p = m.ped_paths[int(rng.choice(len(m.ped_paths), p=w / w.sum()))]
+      _add_pedestrian(rng, b, p, cfg, wf)
+  spec, meta = b.build()
+  if has_ev:
+    cars = np.flatnonzero((meta.agent_class == "vehicle") & ~spec.parked & (spec.v > 3.0))
+    if len(cars):
+      e = int(rng.choice(cars))
+      spec.is_ev[e] = True
+      spec.v_des[e] = m.speed_limit * rng.uniform(1.25, 1.45)
+      spec.a_max[e] = 3.0
+      spec.path_vlim[e] = spec.path_vlim[e] * 1.3
+      spec.slow_t[e] = np.inf
+      meta.priority[e] = 3.0
+  return spec, meta
+
+
+def _stub_path(spot, heading):
+  """A short straight path for a car that stays in its parking spot."""
+  return np.asarray(spot, float)[None] + geo.unit(heading)[None] * maps.PATH_SPACING * np.arange(12)[:, None]
+
+
+def _add_pedestrian(rng, b: _Builder, p: maps.PedPath, cfg, wf):
+  micro = rng.random() < cfg.micromobility_probability
+  v_des = (rng.uniform(2.5, 5.0) if micro else rng.uniform(0.9, 1.7)) * (0.5 + 0.5 * wf)
+  xy = geo.offset(p.xy, rng.uniform(-0.5, 0.5)) if p.kind in ("walk", "turn") else p.xy
+  total = geo.arc_length(xy)[-1]
+  row = dict(agent_class="pedestrian", kind=behaviour.KIND_PEDESTRIAN, micromobility=micro,
+             length=rng.uniform(0.9, 1.3) if micro else rng.uniform(0.45, 0.9),
+             width=rng.uniform(0.45, 0.8), height=rng.uniform(1.5, 1.9), a_max=1.5 if micro else 1.0,
+             b_comf=1.5, b_max=3.0, jerk=5.0, headway=0.5, gap_min=0.3, v_des=v_des, a_lat=3.0,
+             limit=v_des, maneuver=p.kind, priority=0.8)
+  if p.kind in ("cross", "jaywalk"):
+    cross_len = float(np.linalg.norm(p.crossing[1] - p.crossing[0]))
+    row["crossing_s"] = (p.curb_s, p.curb_s + cross_len)
+    mode = rng.choice(["waiting", "approaching", "crossing"], p=[0.5, 0.3, 0.2])
+    u = rng.random()
+    # The hidden decision: cross soon after the current step (1 s), later, or not at all.
+    if u < cfg.pedestrian_cross_probability:
+      t_go = rng.uniform(0.6, 4.0)
+    elif u < cfg.pedestrian_cross_probability + 0.2:
+      t_go = rng.uniform(4.5, 8.0)
+    else:
+      t_go = np.inf
+    if mode == "waiting":
+      row.update(s=p.curb_s, v=0.0, hold_s=p.curb_s, t_go=t_go, gate=p.crossing, priority=1.5)
+    elif mode == "approaching":
+      row.update(s=max(p.curb_s - v_des * rng.uniform(1.0, 6.0), 0.0), v=v_des, hold_s=p.curb_s,
+                 t_go=t_go, gate=p.crossing, priority=1.5)
+    else:
+      row.update(s=p.curb_s + rng.uniform(0.0, 0.6) * cross_len, v=v_des)
+    b.add(xy, **row)
+    return
+  if p.kind == "turn":
+    s0 = max(p.turn_s - v_des * rng.uniform(0.5, 6.0), 0.0)
+  else:
+    s0 = rng.uniform(0.0, max(total - 30.0, 1.0))
+  row.update(s=s0, v=v_des * rng.uniform(0.8, 1.0))
+  if rng.random() < 0.15:  # stops on the sidewalk (phone, shop window) at a hidden moment
+    row.update(hold_s=s0 + v_des * rng.uniform(1.5, 4.5), t_go=np.inf)
+  if rng.random() < 0.08:  # standing still throughout
+    row.update(v=0.0, hold_s=s0, t_go=np.inf)
+  b.add(xy, **row)

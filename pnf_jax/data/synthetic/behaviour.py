@@ -1,0 +1,320 @@
+"""Agent dynamics: every agent follows a fixed path; numpy vectorised over agents per step.
+
+Longitudinal control is the intelligent driver model (IDM+ form: the minimum of the free-road
+and the interaction terms) against the nearest obstacle on the path ahead (another agent, a red
+light's stop line, a stop sign until released, a hold point such as a kerb or a parking spot
+until its release time, the end of a driveway). Hidden plans enter here: a planned slow-down
+switches the desired speed at `slow_t` with a low jerk (the brake light comes on with the
+command, before the deceleration shows), holds release at `t_go` (a waiting pedestrian, a parked
+car pulling out), and vehicles near an emergency vehicle stop and pull to the right.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from pnf_jax.data.synthetic import maps
+
+DT = 0.1
+KIND_VEHICLE, KIND_PEDESTRIAN, KIND_CYCLIST = 0, 1, 2
+LOOKAHEAD_POINTS = 16
+
+
+@dataclasses.dataclass
+class AgentSpecs:
+  """Per-agent paths, parameters and hidden plans, N agents, K path points.
+
+  Attributes:
+    path: [N,K,2] path points every maps.PATH_SPACING metres.
+    path_heading: [N,K] heading (rad) along the path.
+    path_vlim: [N,K] speed limit along the path (lane limit and curvature), m/s.
+    s: [N] initial arc length; v: [N] initial speed.
+    kind: [N] KIND_*; length, width: [N] box size.
+    v_des, headway, gap_min, a_max, b_comf, b_max, jerk: [N] driver parameters.
+    stop_s, light, stop_sign: [N] stop line arc length, light index (-1), stop-sign flag.
+    end_s: [N] arc length where the agent must rest (inf none).
+    hold_s, t_go: [N] hold point and release time in seconds (inf: never released).
+    gate: [N,2,2] road crossing a held pedestrian checks for approaching vehicles (nan none).
+    slow_t, slow_v: [N] planned slow-down start time (inf none) and its target speed.
+    is_ev: [N] emergency vehicle; parked: [N] stationary parked car (no brake lights).
+  """
+  path: np.ndarray
+  path_heading: np.ndarray
+  path_vlim: np.ndarray
+  s: np.ndarray
+  v: np.ndarray
+  kind: np.ndarray
+  length: np.ndarray
+  width: np.ndarray
+  v_des: np.ndarray
+  headway: np.ndarray
+  gap_min: np.ndarray
+  a_max: np.ndarray
+  b_comf: np.ndarray
+  b_max: np.ndarray
+  jerk: np.ndarray
+  stop_s: np.ndarray
+  light: np.ndarray
+  stop_sign: np.ndarray
+  end_s: np.ndarray
+  hold_s: np.ndarray
+  t_go: np.ndarray
+  gate: np.ndarray
+  slow_t: np.ndarray
+  slow_v: np.ndarray
+  is_ev: np.ndarray
+  parked: np.ndarray
+
+  @property
+  def num_agents(self) -> int:
+    return len(self.s)
+
+  def subset(self, keep: np.ndarray) -> "AgentSpecs":
+    return AgentSpecs(**{f.name: getattr(self, f.name)[keep] for f in dataclasses.fields(self)})
+
+
+@dataclasses.dataclass
+class Rollout:
+  """Simulated states, N agents, T recorded steps.
+
+  Attributes:
+    xy: [N,T,2]; heading: [N,T]; speed: [N,T]; velocity: [N,T,2].
+    accel_cmd: [N,T] commanded acceleration; brake_light: [N,T] bool.
+    s: [N,T] arc length on the path; released_at: [N] time the hold was released (inf never).
+    leader: [N,T] index of the agent constraining each one (-1 none).
+    yielding: [N,T] bool, stopping for an emergency vehicle.
+    light_states: [T,L] traffic-light states.
+  """
+  xy: np.ndarray
+  heading: np.ndarray
+  speed: np.ndarray
+  velocity: np.ndarray
+  accel_cmd: np.ndarray
+  brake_light: np.ndarray
+  s: np.ndarray
+  leader: np.ndarray
+  yielding: np.ndarray
+  light_states: np.ndarray
+
+
+def _gather(table: np.ndarray, s: np.ndarray) -> np.ndarray:
+  """Linear interpolation of the per-agent path table [N,K,C] at arc lengths s [N] or [N,J]."""
+  k = table.shape[1]
+  idx = np.clip(s * (1.0 / maps.PATH_SPACING), 0.0, k - 1.001)
+  i0 = idx.astype(np.int64)
+  f = (idx - i0)[..., None]
+  rows = np.arange(table.shape[0]).reshape((-1,) + (1,) * (s.ndim - 1))
+  a = table[rows, i0]
+  return a + (table[rows, i0 + 1] - a) * f
+
+
+# Columns of the path table.
+_X, _Y, _H, _NX, _NY, _VLIM = range(6)
+
+
+def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: int,
+             substeps: int = 2) -> Rollout:
+  """Simulates warmup + num_steps steps of DT (each integrated as `1/substeps` fewer, longer
+  steps for speed, positions re-interpolated at DT); returns the last num_steps."""
+  n = spec.num_agents
+  dt = DT * substeps
+  total = (warmup + num_steps + substeps - 1) // substeps + 1
+  times = (np.arange(total) * substeps - warmup) * DT
+  lights = map_data.light_states(times)
+  heading_unwrapped = np.unwrap(spec.path_heading, axis=1)
+  table = np.stack([spec.path[..., 0], spec.path[..., 1], heading_unwrapped,
+                    -np.sin(spec.path_heading), np.cos(spec.path_heading), spec.path_vlim], -1)
+  s, v = spec.s.astype(np.float64).copy(), spec.v.astype(np.float64).copy()
+  a_prev = np.zeros(n)
+  lat = np.zeros(n)
+  lat_target = np.zeros(n)
+  is_ped = spec.kind == KIND_PEDESTRIAN
+  released = np.zeros(n, bool)  # hold points passed
+  sign_done = ~spec.stop_sign.astype(bool)
+  any_sign = not sign_done.all()
+  dwell = np.zeros(n)
+  arrival = np.full(n, np.inf)
+  yield_wall = np.full(n, np.inf)
+  yielding = np.zeros(n, bool)
+  path_end = (spec.path.shape[1] - 1) * maps.PATH_SPACING - 1.0
+  ev_idx = np.flatnonzero(spec.is_ev)
+  steps_j = np.arange(1, LOOKAHEAD_POINTS + 1, dtype=np.float64)
+  rec = {k: np.zeros((total, n)) for k in ("s", "lat", "accel_cmd", "leader", "brake", "yield")}
+  margin = np.where(spec.is_ev, 0.1, 0.4)
+  half_len, half_wid = 0.5 * spec.length, 0.5 * spec.width
+  gated = np.isfinite(spec.hold_s) & np.isfinite(spec.gate[:, 0, 0])
+  has_hold = np.isfinite(spec.hold_s)
+  has_light = spec.light >= 0
+  light_idx = np.maximum(spec.light, 0)
+  can_light = has_light & ~spec.is_ev
+  ped_margin_all = np.where(is_ped, 0.8, 0.0)
+  sqrt_ab = 2.0 * np.sqrt(spec.a_max * spec.b_comf)
+  static_wall = np.minimum(spec.end_s, path_end)
+  for step in range(total):
+    t = times[step]
+    parked_now = spec.parked & ~released
+    drives = ~is_ped & ~parked_now
+    cur = _gather(table, s)
+    pos = cur[:, :2] + lat[:, None] * cur[:, 3:5]
+    head = cur[:, _H]
+    ch, sh = np.cos(head), np.sin(head)
+    # Lookahead along each path: spacing grows with speed.
+    spacing = np.clip(0.25 * v + 0.8, 1.0, 4.0)
+    d = spacing[:, None] * steps_j[None, :]  # [N,J]
+    ahead_tab = _gather(table, s[:, None] + d)  # [N,J,C]
+    v_allow = np.sqrt(ahead_tab[..., _VLIM] ** 2 + (1.4 * spec.b_comf)[:, None] * d).min(1)
+    v_goal = np.minimum(np.minimum(spec.v_des, v_allow), cur[:, _VLIM])
+    v_goal = np.where(t >= spec.slow_t, np.minimum(v_goal, spec.slow_v), v_goal)
+    # --- obstacles: other agents on the path ahead (sparse candidate pairs) ---
+    dx = pos[None, :, 0] - pos[:, None, 0]
+    dy = pos[None, :, 1] - pos[:, None, 1]
+    along0 = dx * ch[:, None] + dy * sh[:, None]
+    reach = (4.0 * v + 20.0)[:, None]
+    cand = (along0 > -3.0) & (along0 < reach) & (np.abs(dx) < reach + 5) & (np.abs(dy) < reach + 5)
+    cand &= drives[:, None]
+    np.fill_diagonal(cand, False)
+    gap = np.full(n, np.inf)
+    lead_v = np.zeros(n)
+    leader = np.full(n, -1.0)
+    ii, jj = np.nonzero(cand)
+    if len(ii):
+      q = ahead_tab[ii]  # [P,J,C]
+      hq = q[..., _H]
+      lat_i = lat[ii, None]
+      qx = q[..., _X] + lat_i * q[..., _NX]
+      qy = q[..., _Y] + lat_i * q[..., _NY]
+      ex = pos[jj, 0, None] - qx
+      ey = pos[jj, 1, None] - qy
+      cq, sq = np.cos(hq), np.sin(hq)
+      along = ex * cq + ey * sq
+      across = ey * cq - ex * sq
+      dh = head[jj, None] - hq
+      cdh, sdh = np.abs(np.cos(dh)), np.abs(np.sin(dh))
+      hl, hw = half_len[jj, None], half_wid[jj, None]
+      ext_l = hl * cdh + hw * sdh
+      ext_w = hl * sdh + hw * cdh
+      pm = ped_margin_all[jj]
+      hit = (np.abs(across) < (half_wid[ii] + margin[ii] + pm)[:, None] + ext_w) & (
+          np.abs(along) < 0.5 * spacing[ii, None] + ext_l)
+      any_hit = hit.any(1)
+      if any_hit.any():
+        ii, jj, hit, along, ext_l, dh, pm = (x[any_hit] for x in (ii, jj, hit, along, ext_l, dh, pm))
+        first = np.argmax(hit, axis=1)
+        r = np.arange(len(ii))
+        g = d[ii, first] + along[r, first] - ext_l[r, first] - half_len[ii] - pm
+        vj = v[jj] * np.cos(dh[r, first])
+        order = np.lexsort((g, ii))  # nearest obstacle per agent
+        ii_s = ii[order]
+        sel = order[np.concatenate([[True], ii_s[1:] != ii_s[:-1]])]
+        gap[ii[sel]] = g[sel]
+        lead_v[ii[sel]] = np.maximum(vj[sel], 0.0)
+        leader[ii[sel]] = jj[sel]
+    # --- walls: stop lines, holds, emergency-vehicle yielding, path ends ---
+    wall = static_wall
+    if can_light.any():
+      state = lights[step][light_idx]
+      to_line = spec.stop_s - s - half_len
+      red = (state == maps.LIGHT_STOP) & (to_line > v * v / (1.6 * spec.b_max))
+      yellow = (state == maps.LIGHT_CAUTION) & (to_line > v * v / (2 * spec.b_comf))
+      light_wall = can_light & (red | yellow) & (to_line > -0.5)
+      wall = np.where(light_wall, np.minimum(wall, spec.stop_s), wall)
+    if any_sign:
+      to_line = spec.stop_s - s - half_len
+      at_line = ~sign_done & (to_line < 3.0) & (v < 0.3)
+      arrival = np.where(at_line & ~np.isfinite(arrival), t, arrival)
+      dwell = np.where(at_line, dwell + dt, dwell)
+      ready = ~sign_done & (dwell >= 1.0)
+      if ready.any():
+        inbox = drives & (np.hypot(pos[:, 0] - map_data.box_center[0],
+                                   pos[:, 1] - map_data.box_center[1]) < map_data.box_radius)
+        if not inbox.any():
+          sign_done[np.flatnonzero(ready)[np.argmin(arrival[ready])]] = True
+      sign_done |= spec.is_ev & (to_line < 0.5)
+      any_sign = not sign_done.all()
+      wall = np.where(~sign_done, np.minimum(wall, spec.stop_s), wall)
+    hold = has_hold & ~released
+    if hold.any():
+      due = hold & (t >= spec.t_go)
+      if (due & gated).any():
+        due &= ~(gated & _crossing_blocked(spec.gate, pos, v, spec.length, drives))
+      released |= due
+      hold &= ~due
+      wall = np.where(hold, np.minimum(wall, spec.hold_s + half_len), wall)
+    for e in ev_idx:
+      ex_, ey_ = pos[:, 0] - pos[e, 0], pos[:, 1] - pos[e, 1]
+      ahead = ex_ * ch[e] + ey_ * sh[e]
+      trigger = drives & ~spec.is_ev & (np.hypot(ex_, ey_) < 70.0) & (ahead > -4.0) & ~yielding
+      stop_at = s + np.maximum(v * v / (2 * spec.b_comf), 3.0) + half_len
+      same_dir = ch * ch[e] + sh * sh[e] > 0.3
+      yield_wall = np.where(trigger, stop_at, yield_wall)
+      lat_target = np.where(trigger, np.where(same_dir, -1.3, -0.8), lat_target)
+      yielding |= trigger
+      passed = yielding & (ahead < -12.0)
+      yielding &= ~passed
+      yield_wall = np.where(passed, np.inf, yield_wall)
+      lat_target = np.where(passed, 0.0, lat_target)
+      lat_target[e] = 1.0
+    if ev_idx.size:
+      wall = np.minimum(wall, np.where(yielding, yield_wall, np.inf))
+    wall_gap = wall - s - half_len
+    # --- IDM+ ---
+    ratio = v / np.maximum(v_goal, 0.05)
+    a_free = np.maximum(spec.a_max * (1.0 - ratio ** 4), -spec.b_comf)
+    s_lead = spec.gap_min + np.maximum(0.0, v * spec.headway + v * (v - lead_v) / sqrt_ab)
+    a_lead = spec.a_max * (1.0 - (s_lead / np.maximum(gap, 0.05)) ** 2)
+    s_wall = spec.gap_min + np.maximum(0.0, v * spec.headway + v * v / sqrt_ab)
+    a_wall = spec.a_max * (1.0 - (s_wall / np.maximum(wall_gap + 0.3 * spec.gap_min, 0.05)) ** 2)
+    a_cmd = np.minimum(np.minimum(a_free, a_lead), a_wall)
+    a_cmd = np.clip(a_cmd, -spec.b_max, spec.a_max)
+    # Comfortable changes are jerk limited (brake lights lead the deceleration); urgent ones not.
+    lo = np.where(a_cmd < -spec.b_comf - 0.5, -np.inf, -spec.jerk * dt)
+    a = a_prev + np.clip(a_cmd - a_prev, lo, 3.0 * dt)
+    v_new = np.maximum(v + a * dt, 0.0)
+    room = np.maximum(np.minimum(gap, wall_gap) - 0.05, 0.0)
+    ds = np.minimum(0.5 * (v + v_new) * dt, room)
+    a_prev = np.where(v_new <= 0.0, 0.0, a)
+    rec["s"][step] = s
+    rec["lat"][step] = lat
+    rec["accel_cmd"][step] = a_cmd
+    rec["leader"][step] = leader
+    rec["brake"][step] = ~parked_now & ~is_ped & ((a_cmd < -0.35) | (v < 0.2))
+    rec["yield"][step] = yielding
+    s = s + ds
+    v = np.where(ds < room, v_new, np.minimum(v_new, ds / dt))
+    lat = lat + np.clip(lat_target - lat, -0.08 * substeps, 0.08 * substeps)
+  # Back to DT: interpolate arc length and lateral offset, hold the discrete signals.
+  fine_t = np.arange(warmup, warmup + num_steps) * DT
+  coarse_t = np.arange(total) * dt
+  w_idx = np.clip(np.floor(fine_t / dt + 1e-9).astype(np.int64), 0, total - 2)
+  frac = (fine_t - coarse_t[w_idx]) / dt
+  lerp = lambda x: (x[w_idx] + (x[w_idx + 1] - x[w_idx]) * frac[:, None]).T  # [N,T]
+  s_f, lat_f = lerp(rec["s"]), lerp(rec["lat"])
+  held = lambda x: x[w_idx].T
+  tab = _gather(table, s_f)
+  xy = tab[..., :2] + lat_f[..., None] * tab[..., 3:5]
+  heading = tab[..., _H]
+  speed = np.gradient(s_f, DT, axis=1)
+  speed = np.maximum(speed, 0.0)
+  velocity = np.gradient(xy, DT, axis=1)
+  velocity = np.where((speed < 0.05)[..., None], 0.0, velocity)
+  heading = np.arctan2(np.sin(heading), np.cos(heading))
+  light_f = map_data.light_states((np.arange(num_steps)) * DT)
+  return Rollout(xy=xy, heading=heading, speed=speed, velocity=velocity,
+                 accel_cmd=held(rec["accel_cmd"]), brake_light=held(rec["brake"]).astype(bool),
+                 s=s_f, leader=held(rec["leader"]).astype(np.int64),
+                 yielding=held(rec["yield"]).astype(bool), light_states=light_f)
+
+
+def _crossing_blocked(gate, pos, v, length, drives) -> np.ndarray:
+  """[N] whether a moving vehicle is close to each agent's road crossing segment."""
+  a, b = gate[:, 0], gate[:, 1]  # [N,2]
+  ab = b - a
+  denom = np.maximum(np.sum(ab * ab, -1), 1e-6)
+  ap = pos[None, :, :] - a[:, None, :]  # [N ped, N veh, 2]
+  t = np.clip(np.einsum("ijk,ik->ij", ap, ab) / denom[:, None], 0.0, 1.0)
+  closest = a[:, None, :] + t[..., None] * ab[:, None, :]
+  dist = np.linalg.norm(pos[None] - closest, axis=-1)
+  danger = drives[None, :] & (v[None, :] > 0.5) & (dist < np.maximum(8.0, 3.0 * v)[None, :] + length[None, :])
+  return np.where(np.isfinite(a[:, 0]), danger.any(1), False)

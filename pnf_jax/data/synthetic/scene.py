@@ -1,0 +1,206 @@
+"""One synthetic scenario: map, agents, simulation, the SDC's view, targets and hidden labels.
+
+`sample_scenario(seed_sequence, cfg, scenario_id)` returns a `Scenario` whose `features` are the
+WOMD tf.Example arrays (keys and shapes of `womd_spec.feature_shapes`) and whose `hidden` is the
+JSON record of the hidden variables (see `hidden.py`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from pnf_jax.data import womd_spec
+from pnf_jax.data.synthetic import agents as agents_lib
+from pnf_jax.data.synthetic import behaviour, geometry as geo, hidden, maps, roadgraph, sensor
+
+CLASS_TO_TYPE = {"vehicle": womd_spec.TYPE_VEHICLE, "pedestrian": womd_spec.TYPE_PEDESTRIAN,
+                 "cyclist": womd_spec.TYPE_CYCLIST}
+
+
+@dataclasses.dataclass
+class Scenario:
+  """A generated scenario.
+
+  Attributes:
+    scenario_id: str, at most 32 utf-8 bytes, prefixed "syn".
+    features: WOMD key -> numpy array (shapes of womd_spec.feature_shapes, flattened on write).
+    hidden: the hidden-variable record (scenario_id, scene, agents by slot, generator facts).
+  """
+  scenario_id: str
+  features: dict
+  hidden: dict
+
+
+def _weighted(rng, weights) -> str:
+  keys = list(weights.keys())
+  p = np.array([float(weights[k]) for k in keys])
+  return keys[int(rng.choice(len(keys), p=p / p.sum()))]
+
+
+def _simulate_clean(rng, m, spec, meta, cfg):
+  """Simulates; agents that overlap another or exceed physical limits are removed and the
+  scene re-simulated (twice at most), so the output has neither."""
+  for attempt in range(3):
+    ro = behaviour.simulate(spec, m, womd_spec.NUM_STEPS, cfg.warmup_steps)
+    bad = sensor.implausible_agents(ro, spec, meta)
+    if not bad.any():
+      return spec, meta, ro
+    keep = ~bad
+    spec, meta = spec.subset(keep), meta.subset(keep)
+    if attempt == 2 or spec.num_agents == 0:
+      break
+  ro = behaviour.simulate(spec, m, womd_spec.NUM_STEPS, cfg.warmup_steps) if attempt < 2 else ro
+  # Last resort: drop what is still implausible without simulating again.
+  bad = sensor.implausible_agents(ro, spec, meta)
+  keep = ~bad
+  return spec.subset(keep), meta.subset(keep), _subset_rollout(ro, keep)
+
+
+def _subset_rollout(ro, keep):
+  fields = {}
+  for f in dataclasses.fields(ro):
+    x = getattr(ro, f.name)
+    fields[f.name] = x if f.name == "light_states" else x[keep]
+  return behaviour.Rollout(**fields)
+
+
+def sample_scenario(seed: np.random.SeedSequence, cfg, scenario_id: str) -> Scenario:
+  """Generates one scenario, deterministic for `seed`."""
+  if len(scenario_id.encode("utf-8")) > 32:
+    raise ValueError(f"scenario id {scenario_id!r} is longer than 32 bytes")
+  rng = np.random.default_rng(seed)
+  for _ in range(20):
+    kind = _weighted(rng, cfg.map_weights)
+    m = maps.sample_map(rng, kind, cfg)
+    weather = _weighted(rng, cfg.weather_weights)
+    time_of_day = _weighted(rng, cfg.time_of_day_weights)
+    if weather == "DARK":
+      time_of_day = "NIGHT"
+    spec, meta = agents_lib.sample_agents(rng, m, cfg, weather, time_of_day)
+    spec, meta, ro = _simulate_clean(rng, m, spec, meta, cfg)
+    sdc = sensor.choose_sdc(rng, ro, spec, meta, m)
+    if sdc >= 0:
+      break
+  else:
+    raise RuntimeError("could not sample a scenario with a self-driving car")
+  c = womd_spec.CURRENT_INDEX
+  visible, occluded_fraction = sensor.observe(rng, ro, spec, meta, sdc, cfg)
+  # Keep agents seen at least once, nearest the SDC first if there are too many.
+  seen = np.flatnonzero(visible.any(1))
+  dist = np.linalg.norm(ro.xy[seen, c] - ro.xy[sdc, c], axis=1)
+  seen = seen[np.argsort(dist)][:womd_spec.NUM_AGENTS]
+  labels = hidden.agent_labels(ro, spec, meta, m, sdc, occluded_fraction,
+                               weather=weather, time_of_day=time_of_day)
+  targets = sensor.choose_targets(rng, seen, visible, labels, meta, sdc, cfg.max_targets)
+  interest = sensor.objects_of_interest(ro, visible, seen, sdc)
+  slots = rng.permutation(len(seen))  # slot of each kept agent
+  agent_at_slot = np.full(womd_spec.NUM_AGENTS, -1)
+  agent_at_slot[slots] = seen
+  features = _state_features(rng, ro, spec, meta, visible, agent_at_slot, sdc, targets, interest,
+                             labels)
+  pose = _global_pose(rng)
+  _apply_pose(features, pose)
+  features.update(roadgraph.roadgraph_features(m, pose, ro.xy[sdc, c], cfg))
+  features.update(roadgraph.traffic_light_features(m, ro.light_states, pose))
+  features["scenario/id"] = np.array([scenario_id.encode("utf-8")], dtype=object)
+  scene = hidden.scene_labels(ro, spec, m, sdc, weather, time_of_day)
+  record = {
+      "scenario_id": scenario_id,
+      "scene": scene,
+      "agents": {str(int(slot)): labels[int(a)] for slot, a in enumerate(agent_at_slot)
+                 if a >= 0 and visible[a, c]},
+      "generator": "pnf_jax.data.synthetic (synthetic, not real WOMD)",
+      "map_kind": kind,
+  }
+  return Scenario(scenario_id=scenario_id, features=features, hidden=record)
+
+
+def _state_features(rng, ro, spec, meta, visible, agent_at_slot, sdc, targets, interest, labels):
+  n, g = womd_spec.NUM_AGENTS, womd_spec.NUM_STEPS
+  valid = np.zeros((n, g), bool)
+  have = agent_at_slot >= 0
+  idx = np.maximum(agent_at_slot, 0)
+  valid[have] = visible[agent_at_slot[have]]
+  heading = ro.heading[idx]
+  speed = ro.speed[idx]
+  vel = ro.velocity[idx]
+  vel_yaw = np.where(speed > 0.2, np.arctan2(vel[..., 1], vel[..., 0]), heading)
+  height = meta.height[idx]
+  per_step = {
+      "x": ro.xy[idx, :, 0], "y": ro.xy[idx, :, 1], "z": np.repeat(0.5 * height[:, None], g, 1),
+      "bbox_yaw": heading, "vel_yaw": vel_yaw, "velocity_x": vel[..., 0], "velocity_y": vel[..., 1],
+      "speed": speed, "length": np.repeat(spec.length[idx, None], g, 1),
+      "width": np.repeat(spec.width[idx, None], g, 1), "height": np.repeat(height[:, None], g, 1),
+  }
+  jitter = rng.integers(-60, 60, size=g)
+  jitter[0] = 0
+  times = (np.arange(g) * 100_000 + jitter).astype(np.int64)
+  out = {}
+  spans = {"past": slice(0, womd_spec.NUM_PAST), "current": slice(womd_spec.CURRENT_INDEX,
+                                                                   womd_spec.CURRENT_INDEX + 1),
+           "future": slice(womd_spec.NUM_HISTORY, g)}
+  for span, sl in spans.items():
+    v = valid[:, sl]
+    for key, arr in per_step.items():
+      out[f"state/{span}/{key}"] = np.where(v, arr[:, sl], -1.0).astype(np.float32)
+    out[f"state/{span}/valid"] = v.astype(np.int64)
+    out[f"state/{span}/timestamp_micros"] = np.where(v, times[None, sl], -1).astype(np.int64)
+  ids = np.full(n, -1.0, np.float32)
+  ids[have] = rng.choice(np.arange(1, 1000), size=int(have.sum()), replace=False)
+  types = np.full(n, -1.0, np.float32)
+  types[have] = [CLASS_TO_TYPE[meta.agent_class[a]] for a in agent_at_slot[have]]
+  as_flag = lambda agents_set: np.where(have, np.isin(agent_at_slot, list(agents_set)), -1).astype(np.int64)
+  out["state/id"] = ids
+  out["state/type"] = types
+  out["state/is_sdc"] = as_flag([sdc])
+  out["state/tracks_to_predict"] = as_flag(targets)
+  out["state/objects_of_interest"] = as_flag(interest)
+  difficulty = np.where(have, 0, -1).astype(np.int64)
+  for a in targets:
+    slot = int(np.flatnonzero(agent_at_slot == a)[0])
+    lab = labels[int(a)]
+    hard = any(lab.get(q) == "YES" for q in ("turn", "u_turn", "cross", "heavy_occlusion", "jaywalking"))
+    difficulty[slot] = 2 if hard or not valid[slot, womd_spec.NUM_HISTORY:].all() else 1
+  out["state/difficulty_level"] = difficulty
+  return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Pose:
+  """Local map frame -> global frame: rotation, translation, ground plane z = z0 + g . xy."""
+  theta: float
+  offset: np.ndarray
+  z0: float
+  slope: np.ndarray
+
+  def xy(self, p: np.ndarray) -> np.ndarray:
+    c, s = np.cos(self.theta), np.sin(self.theta)
+    return np.stack([c * p[..., 0] - s * p[..., 1], s * p[..., 0] + c * p[..., 1]], -1) + self.offset
+
+  def ground(self, p_local: np.ndarray) -> np.ndarray:
+    return self.z0 + p_local[..., 0] * self.slope[0] + p_local[..., 1] * self.slope[1]
+
+
+def _global_pose(rng) -> Pose:
+  return Pose(theta=float(rng.uniform(-np.pi, np.pi)), offset=rng.uniform(-3000, 3000, size=2),
+              z0=float(rng.uniform(-60.0, 250.0)), slope=rng.normal(0.0, 0.01, size=2))
+
+
+def _apply_pose(f: dict, pose: Pose) -> None:
+  """Moves the agent states of `f` (local frame) to the global frame, in place."""
+  for span in ("past", "current", "future"):
+    valid = f[f"state/{span}/valid"].astype(bool)
+    local = np.stack([f[f"state/{span}/x"], f[f"state/{span}/y"]], -1)
+    glob = pose.xy(local)
+    z = pose.ground(local) + f[f"state/{span}/z"]
+    vel = np.stack([f[f"state/{span}/velocity_x"], f[f"state/{span}/velocity_y"]], -1)
+    c, s = np.cos(pose.theta), np.sin(pose.theta)
+    vel_g = np.stack([c * vel[..., 0] - s * vel[..., 1], s * vel[..., 0] + c * vel[..., 1]], -1)
+    wrap = lambda a: np.arctan2(np.sin(a + pose.theta), np.cos(a + pose.theta))
+    updates = {"x": glob[..., 0], "y": glob[..., 1], "z": z, "velocity_x": vel_g[..., 0],
+               "velocity_y": vel_g[..., 1], "bbox_yaw": wrap(f[f"state/{span}/bbox_yaw"]),
+               "vel_yaw": wrap(f[f"state/{span}/vel_yaw"])}
+    for key, arr in updates.items():
+      f[f"state/{span}/{key}"] = np.where(valid, arr, -1.0).astype(np.float32)

@@ -1,0 +1,190 @@
+"""What the self-driving car sees and what is kept: plausibility filtering, the SDC, track
+validity (range, occlusion by vehicles, dropouts), targets and objects of interest."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pnf_jax.data import womd_spec
+from pnf_jax.data.synthetic import behaviour
+
+# Physical limits per class: (min accel, max accel, max speed, max yaw rate), SI units.
+LIMITS = {"vehicle": (-9.0, 5.0, 45.0, 1.6), "cyclist": (-6.0, 3.5, 14.0, 2.5),
+          "pedestrian": (-4.0, 4.0, 6.5, 7.0)}
+
+
+def box_corners(xy: np.ndarray, heading: np.ndarray, length, width) -> np.ndarray:
+  """[...,4,2] corners of oriented boxes."""
+  c, s = np.cos(heading)[..., None], np.sin(heading)[..., None]
+  lx = np.array([0.5, -0.5, -0.5, 0.5]) * np.asarray(length)[..., None]
+  wy = np.array([0.5, 0.5, -0.5, -0.5]) * np.asarray(width)[..., None]
+  return np.stack([xy[..., None, 0] + c * lx - s * wy, xy[..., None, 1] + s * lx + c * wy], -1)
+
+
+def overlapping_pairs(xy, heading, length, width) -> np.ndarray:
+  """[P,2] agent index pairs whose boxes overlap at some step (separating-axis test).
+
+  xy [N,T,2], heading [N,T], length/width [N].
+  """
+  n = xy.shape[0]
+  radius = 0.5 * np.hypot(length, width)
+  dist = np.linalg.norm(xy[:, None] - xy[None, :], axis=-1)  # [N,N,T]
+  close = dist < (radius[:, None] + radius[None, :])[..., None]
+  close &= np.triu(np.ones((n, n), bool), 1)[..., None]
+  i, j, t = np.nonzero(close)
+  if len(i) == 0:
+    return np.zeros((0, 2), np.int64)
+  ci = box_corners(xy[i, t], heading[i, t], length[i], width[i])
+  cj = box_corners(xy[j, t], heading[j, t], length[j], width[j])
+  separated = np.zeros(len(i), bool)
+  for h in (heading[i, t], heading[j, t]):
+    for axis in (np.stack([np.cos(h), np.sin(h)], -1), np.stack([-np.sin(h), np.cos(h)], -1)):
+      pi = np.einsum("pkc,pc->pk", ci, axis)
+      pj = np.einsum("pkc,pc->pk", cj, axis)
+      separated |= (pi.max(1) < pj.min(1)) | (pj.max(1) < pi.min(1))
+  pairs = np.stack([i[~separated], j[~separated]], -1)
+  return np.unique(pairs, axis=0) if len(pairs) else pairs
+
+
+def implausible_agents(ro, spec, meta) -> np.ndarray:
+  """[N] agents to remove: one of each overlapping pair, and any beyond physical limits."""
+  n = spec.num_agents
+  bad = np.zeros(n, bool)
+  accel = np.diff(ro.speed, axis=1) / behaviour.DT
+  yaw = np.diff(np.unwrap(ro.heading, axis=1), axis=1) / behaviour.DT
+  moving = ro.speed[:, 1:] > 0.3
+  for cls, (a_lo, a_hi, v_hi, w_hi) in LIMITS.items():
+    m = meta.agent_class == cls
+    bad |= m & ((accel.min(1) < a_lo) | (accel.max(1) > a_hi) | (ro.speed.max(1) > v_hi)
+                | (np.abs(np.where(moving, yaw, 0.0)).max(1) > w_hi))
+  pairs = overlapping_pairs(ro.xy, ro.heading, spec.length, spec.width)
+  for i, j in pairs:
+    if bad[i] or bad[j]:
+      continue
+    bad[i if meta.priority[i] < meta.priority[j] else j] = True
+  return bad
+
+
+def choose_sdc(rng, ro, spec, meta, m) -> int:
+  """A moving or queued vehicle near the map centre (-1 if none)."""
+  c = womd_spec.CURRENT_INDEX
+  near = np.linalg.norm(ro.xy[:, c] - m.box_center, axis=1) < 45.0
+  cand = np.flatnonzero((meta.agent_class == "vehicle") & ~spec.parked & ~spec.is_ev & near
+                        & (meta.vehicle_type != "BUS"))
+  if len(cand) == 0:
+    return -1
+  return int(rng.choice(cand))
+
+
+def _ray_blocked(origin, target, corners) -> np.ndarray:
+  """Whether segments origin->target cross convex boxes.
+
+  origin [T,2], target [T,A,R,2], corners [T,B,4,2] -> [T,A,R,B].
+  """
+  # Liang-Barsky against each box in its own frame.
+  c0, c1, c3 = corners[:, :, 0], corners[:, :, 1], corners[:, :, 3]
+  center = 0.5 * (corners[:, :, 0] + corners[:, :, 2])  # [T,B,2]
+  ax_l = c0 - c1
+  ax_w = c0 - c3
+  half_l = 0.5 * np.linalg.norm(ax_l, axis=-1)
+  half_w = 0.5 * np.linalg.norm(ax_w, axis=-1)
+  ax_l = ax_l / np.maximum(2 * half_l[..., None], 1e-6)
+  ax_w = ax_w / np.maximum(2 * half_w[..., None], 1e-6)
+  p0 = origin[:, None, None, None, :] - center[:, None, None, :, :]  # [T,1,1,B,2]
+  dvec = target[:, :, :, None, :] - origin[:, None, None, None, :]  # [T,A,R,1,2]
+  t_lo = np.zeros(np.broadcast_shapes(p0.shape[:-1], dvec.shape[:-1]))
+  t_hi = np.ones_like(t_lo)
+  for ax, half in ((ax_l, half_l), (ax_w, half_w)):
+    a = ax[:, None, None]
+    h = half[:, None, None]
+    pos = np.sum(p0 * a, -1)
+    vel = np.sum(dvec * a, -1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+      ta = (-h - pos) / vel
+      tb = (h - pos) / vel
+    inside = np.abs(pos) <= h
+    parallel = np.abs(vel) < 1e-9
+    lo = np.where(parallel, np.where(inside, -np.inf, np.inf), np.minimum(ta, tb))
+    hi = np.where(parallel, np.where(inside, np.inf, -np.inf), np.maximum(ta, tb))
+    t_lo = np.maximum(t_lo, lo)
+    t_hi = np.minimum(t_hi, hi)
+  return t_lo < t_hi
+
+
+def observe(rng, ro, spec, meta, sdc: int, cfg):
+  """Returns (visible [N,91] bool, occluded_fraction [N] at the current step)."""
+  n, g = ro.xy.shape[:2]
+  rel = ro.xy - ro.xy[sdc][None]
+  dist = np.linalg.norm(rel, axis=-1)
+  visible = dist < cfg.sensor_range_m
+  blockers = np.flatnonzero((meta.agent_class == "vehicle") & (spec.width > 1.5))
+  blockers = blockers[blockers != sdc]
+  occluded_fraction = np.zeros(n)
+  if len(blockers):
+    corners = box_corners(ro.xy[blockers].transpose(1, 0, 2), ro.heading[blockers].T,
+                          spec.length[blockers][None], spec.width[blockers][None])  # [T,B,4,2]
+    # Three sight points per agent: centre and the two sides as seen from the SDC.
+    perp = np.stack([-rel[..., 1], rel[..., 0]], -1) / np.maximum(dist[..., None], 1e-6)
+    half = 0.45 * spec.width[:, None, None]
+    pts = np.stack([ro.xy, ro.xy + perp * half, ro.xy - perp * half], 2)  # [N,T,3,2]
+    blocked = _ray_blocked(ro.xy[sdc], pts.transpose(1, 0, 2, 3), corners)  # [T,N,3,B]
+    self_block = blockers[None, None, None, :] == np.arange(n)[None, :, None, None]
+    blocked = (blocked & ~self_block).any(-1).transpose(1, 0, 2)  # [N,T,3]
+    hidden = blocked.all(-1) & (dist > cfg.occlusion_min_distance_m)
+    visible &= ~hidden
+    occluded_fraction = blocked[:, womd_spec.CURRENT_INDEX].mean(-1)
+  # Random tracking dropouts.
+  for a in np.flatnonzero(rng.random(n) < cfg.dropout_probability):
+    start = int(rng.integers(0, g - 2))
+    visible[a, start:start + int(rng.integers(2, 9))] = False
+  visible[sdc] = True
+  return visible, occluded_fraction
+
+
+def choose_targets(rng, seen, visible, labels, meta, sdc, max_targets) -> list[int]:
+  """Up to `max_targets` agents with valid current and mostly valid future, favouring a mix of
+  classes and the behaviours the hidden variables are about."""
+  c = womd_spec.CURRENT_INDEX
+  future_ok = visible[:, womd_spec.NUM_HISTORY:].mean(1) >= 0.75
+  cand = [int(a) for a in seen if a != sdc and visible[a, c] and future_ok[a] and visible[a, :c].sum() >= 3]
+  if not cand:
+    return []
+  score = {}
+  for a in cand:
+    lab = labels[a]
+    s = rng.random()
+    s += 1.5 * sum(lab.get(q) == "YES" for q in ("turn", "u_turn", "cross", "emergency_vehicle"))
+    s += 1.0 * sum(lab.get(q) == "YES" for q in ("slow_down", "jaywalking", "waiting"))
+    s += 0.5 * (lab.get("signal") not in (None, "NONE"))
+    s -= 1.5 * (lab.get("parked") == "YES")
+    s += 0.8 * (meta.agent_class[a] != "vehicle")
+    score[a] = s
+  chosen = []
+  for cls in ("pedestrian", "cyclist"):  # at least one of each when there is one
+    of_cls = [a for a in cand if meta.agent_class[a] == cls]
+    if of_cls:
+      chosen.append(max(of_cls, key=score.get))
+  for a in sorted(cand, key=score.get, reverse=True):
+    if len(chosen) >= max_targets:
+      break
+    if a not in chosen:
+      chosen.append(a)
+  return chosen[:max_targets]
+
+
+def objects_of_interest(ro, visible, seen, sdc) -> list[int]:
+  """The most interacting pair (one brakes for the other most often), or none."""
+  c = womd_spec.CURRENT_INDEX
+  ok = np.zeros(ro.xy.shape[0], bool)
+  ok[seen] = visible[seen, c]
+  counts = {}
+  braking = ro.accel_cmd[:, c:] < -1.0
+  for i in np.flatnonzero(ok):
+    leaders = ro.leader[i, c:][braking[i]]
+    for j in np.unique(leaders[leaders >= 0]):
+      if ok[j]:
+        counts[(int(i), int(j))] = int((leaders == j).sum())
+  if not counts:
+    return []
+  i, j = max(counts, key=counts.get)
+  return [i, j] if counts[(i, j)] >= 5 else []

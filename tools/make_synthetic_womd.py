@@ -1,0 +1,53 @@
+"""Generates a synthetic WOMD-format dataset (tf.Example shards + hidden variables).
+
+  python tools/make_synthetic_womd.py --out /tmp/syn --num_scenarios 1000 --num_shards 8 \
+      --seed 0 --split train [--workers 2] [--num_roadgraph_samples 20000]
+
+Writes DIR/{split}.tfrecord-XXXXX-of-YYYYY and DIR/{split}.tfrecord-XXXXX-of-YYYYY.hidden.jsonl.
+The data is synthetic (scenario ids start with "syn"); label any result on it as such.
+Train and validation use disjoint seeds for the same --seed. Re-running keeps finished shards.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+
+import tqdm  # noqa: E402
+
+from pnf_jax.data.synthetic import config as config_lib  # noqa: E402
+from pnf_jax.data.synthetic import writer  # noqa: E402
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--out", required=True, help="output directory")
+  p.add_argument("--num_scenarios", type=int, required=True)
+  p.add_argument("--num_shards", type=int, default=1)
+  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--split", choices=sorted(writer.SPLIT_CODES), default="train")
+  p.add_argument("--workers", type=int, default=min(os.cpu_count() or 1, 8),
+                 help="generator processes (default: the CPU count, at most 8)")
+  p.add_argument("--num_roadgraph_samples", type=int, default=None,
+                 help="roadgraph length per record (20000 = v1.0/v1.1 layout, 30000 = v1.2+)")
+  args = p.parse_args(argv)
+  cfg = config_lib.get_synthetic_config()
+  if args.num_roadgraph_samples:
+    cfg.num_roadgraph_samples = args.num_roadgraph_samples
+  writer.scenario_id(args.split, args.seed, max(args.num_scenarios - 1, 0))  # fails early if too long
+  start = time.time()
+  with tqdm.tqdm(total=args.num_scenarios, unit="scenario", desc=f"synthetic {args.split}") as bar:
+    paths = writer.write_dataset(args.out, args.split, args.num_scenarios, args.num_shards, args.seed,
+                                 cfg, num_workers=args.workers, progress=bar.update)
+  took = time.time() - start
+  print(f"wrote {args.num_scenarios} synthetic scenarios in {len(paths)} shards to {args.out} "
+        f"({took:.1f} s, {args.num_scenarios / max(took, 1e-9):.1f} scenarios/s)")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
