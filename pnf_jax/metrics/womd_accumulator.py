@@ -95,16 +95,22 @@ class MotionMetricsAccumulator:
     """All pooled group records, flattened to [G,...] (`scenario` indexes `scenario_ids`)."""
     names = _FIELDS + ("scenario",)
     if not self._chunks:
-      c, r = len(self.config.step_configurations), self.config.max_predictions
-      empty = {"min_ade": (0, c), "min_fde": (0, c), "min_ade_valid": (0, c),
-               "min_fde_valid": (0, c), "miss": (0, c), "has_result": (0, c),
-               "overlap": (0, c), "mode_score": (0, r), "mode_valid": (0, r),
-               "mode_tp": (0, c, r), "mode_soft_keep": (0, c, r)}
-      return {n: np.zeros(empty.get(n, (0,)), np.float32 if "score" in n or n in (
-          "min_ade", "min_fde") else (bool if n in empty else np.int64)) for n in names}
-    recs = {n: np.concatenate([ch[n] for ch in self._chunks]) for n in names}
-    valid = recs["scenario"] >= 0
-    return {n: v[valid] for n, v in recs.items()}
+      return self._empty_records()
+    if len(self._chunks) > 1:  # consolidate once; later calls reuse it
+      recs = {n: np.concatenate([ch[n] for ch in self._chunks]) for n in names}
+      valid = recs["scenario"] >= 0
+      self._chunks = [{n: v[valid] for n, v in recs.items()}]
+    return dict(self._chunks[0])
+
+  def _empty_records(self) -> dict[str, np.ndarray]:
+    c, r = len(self.config.step_configurations), self.config.max_predictions
+    f32, i64 = np.float32, np.int64
+    shapes = {"object_type": ((0,), i64), "trajectory_type": ((0,), i64),
+              "scenario": ((0,), i64), "mode_score": ((0, r), f32),
+              "mode_valid": ((0, r), bool), "mode_tp": ((0, c, r), bool),
+              "mode_soft_keep": ((0, c, r), bool), "min_ade": ((0, c), f32),
+              "min_fde": ((0, c), f32)}
+    return {n: np.zeros(*shapes.get(n, ((0, c), bool))) for n in _FIELDS + ("scenario",)}
 
   def save(self, path: str) -> None:
     """Writes the per-group records and scenario ids to an .npz (reload with `load`)."""
@@ -170,10 +176,23 @@ class MotionMetricsAccumulator:
         with np.errstate(invalid="ignore", divide="ignore"):
           table[:, j] = np.where(count > 0, total / np.maximum(count, 1), np.nan)
       out[metric] = table
-      with np.errstate(invalid="ignore"):
-        out[f"{metric}_mean"] = np.nanmean(np.where(np.isnan(table), np.nan, table), axis=1) \
-            if s else np.zeros(0)
+      counts = np.sum(~np.isnan(table), axis=1)
+      out[f"{metric}_mean"] = np.where(
+          counts > 0, np.nansum(table, axis=1) / np.maximum(counts, 1), np.nan)
     return out
+
+  def write_per_scenario(self, path: str) -> None:
+    """Writes `per_scenario()` as CSV: scenario_id, num_groups, <metric>_<step>, ..."""
+    table = self.per_scenario()
+    steps = [s.measurement_step for s in self.config.step_configurations]
+    metrics = ("minADE", "minFDE", "MissRate", "OverlapRate")
+    header = ["scenario_id", "num_groups"] + [f"{m}_{s}" for m in metrics for s in steps]
+    with open(path, "w", encoding="utf-8") as f:
+      f.write(",".join(header) + "\n")
+      for i, sid in enumerate(table["scenario_id"]):
+        cells = [str(sid), str(int(table["num_groups"][i]))]
+        cells += ["" if np.isnan(v) else repr(float(v)) for m in metrics for v in table[m][i]]
+        f.write(",".join(cells) + "\n")
 
 
 def _breakdown(recs, of_type, c) -> dict[str, float]:

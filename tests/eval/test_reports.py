@@ -41,6 +41,7 @@ def test_hardest_split_is_top_fraction_of_reference_minade_and_uses_same_subset(
   offsets = np.arange(20, dtype=float) * 0.2  # sc19 worst, then sc18
   base, better = run(offsets), run(offsets * 0.5)
   assert hardest.hardest_scenarios(base, 0.1) == ["sc19", "sc18"]
+  np.testing.assert_allclose(base.per_scenario()["minADE"][:, 2], offsets, rtol=1e-5, atol=1e-6)
   subset, res = hardest.hardest_split_results({"base": base, "better": better}, "base", 0.1)
   assert subset == ["sc19", "sc18"]
   assert res["base"]["leaderboard"]["minADE"] == pytest.approx((3.8 + 3.6) / 2, rel=1e-5)

@@ -59,10 +59,10 @@ def test_save_load_round_trip_and_subsets(tmp_path):
   table = acc.per_scenario()
   assert list(table["scenario_id"]) == [f"s{i}" for i in range(5)]
   assert table["minADE"].shape == (5, 3)
-  # The per-scenario value of a one-scenario subset is that scenario's pooled metric.
-  one = acc.result(["s2"])
-  if one["TYPE_VEHICLE_15"]["minADE"] > 0 and table["num_groups"][2] == 1:
-    assert table["minADE"][2, 2] == pytest.approx(one["TYPE_VEHICLE_15"]["minADE"], rel=1e-6)
+  acc.write_per_scenario(tmp_path / "per_scenario.csv")
+  lines = (tmp_path / "per_scenario.csv").read_text().splitlines()
+  assert lines[0].startswith("scenario_id,num_groups,minADE_5,minADE_9,minADE_15")
+  assert len(lines) == 6 and lines[3].startswith("s2,")
 
 
 def test_empty_accumulator_reports_absent_types():
