@@ -28,6 +28,7 @@ import dataclasses
 import os
 import random
 import signal
+import sys
 import threading
 import time
 from typing import Any, Protocol, Sequence
@@ -401,7 +402,7 @@ class Annotator:
                                     self.backend.request_identity(p.request))
     return _Shard(path, arrays, planned)
 
-  async def _answer(self, st: _Shard, i: int) -> None:
+  async def _answer(self, st: _Shard, i: int) -> cache_lib.CachedAnswer:
     p = st.planned[i]
     req = p.request
     t0 = time.perf_counter()
@@ -427,7 +428,7 @@ class Annotator:
     self.report.cost += cost
     self.report.input_tokens += resp.usage.input_tokens
     self.report.output_tokens += resp.usage.output_tokens + resp.usage.thought_tokens
-    self._use(st, i, a)
+    return a
 
   async def _worker(self, queue: asyncio.Queue, stop: _Stop, pbar) -> None:
     while True:
@@ -435,25 +436,34 @@ class Annotator:
       if item is None:
         return
       st, i = item
+      key = st.planned[i].key
       if stop.reason:
-        st.incomplete = True
+        for w_st, _ in self._waiters.pop(key, []):
+          w_st.incomplete = True
         continue
+      answer = None
       try:
-        await self._answer(st, i)
+        answer = await self._answer(st, i)
       except (retry.QuotaExhausted, retry.JobFatal) as e:
         stop.set(f"{type(e).__name__}: {e}")
-        st.incomplete = True
+        for w_st, _ in self._waiters.pop(key, []):
+          w_st.incomplete = True
         continue
       except retry.RequestFailed as e:
         p = st.planned[i]
         self.cache.record_failure(p.key, self.backend.name, self.backend.model,
                                   p.request.scenario_id, e.status, str(e))
-        st.failed += 1
         self.report.failed += 1
-      st.remaining -= 1
-      self._tick(pbar)
-      if st.remaining == 0 and not st.incomplete:
-        await asyncio.to_thread(self._finalize, st)
+      # Every planned request with this key (identical content) shares the one answer.
+      for w_st, w_i in self._waiters.pop(key, []):
+        if answer is None:
+          w_st.failed += 1
+        else:
+          self._use(w_st, w_i, answer)
+        w_st.remaining -= 1
+        self._tick(pbar)
+        if w_st.remaining == 0 and not w_st.incomplete:
+          await asyncio.to_thread(self._finalize, w_st)
 
   def _tick(self, pbar, n: int = 1) -> None:
     if pbar is None:
@@ -468,7 +478,11 @@ class Annotator:
     c = self.c
     self.limiter = retry.RateLimiter(c.requests_per_minute, c.tokens_per_minute)
     self._rng = random.Random()
+    self._waiters: dict[str, list[tuple[_Shard, int]]] = {}
     stop = _Stop()
+    if not self.backend.simulated and isinstance(self.images, NoImages):
+      print("warning: no image source: a real model sees text only, and identical prompts "
+            "(e.g. every scene's SC prompt) share one cached answer", file=sys.stderr)
     queue: asyncio.Queue = asyncio.Queue(maxsize=max(4 * c.concurrency, 64))
     pbar = None
     if c.progress and not dry_run:
@@ -523,6 +537,11 @@ class Annotator:
           if not est_cost_each:
             ti, to = estimate_tokens(st.planned[i].request, c)
             est_cost_each = self.backend.cost(base.Usage(ti, to))
+          key = st.planned[i].key
+          if key in self._waiters:  # same content already queued: wait for its answer
+            self._waiters[key].append((st, i))
+            continue
+          self._waiters[key] = [(st, i)]
           await queue.put((st, i))
     finally:
       for _ in workers:
@@ -550,9 +569,10 @@ class Annotator:
     r.errors = dict(self._stats.errors)
     r.defects = dict(self._defects)
     r.shards_incomplete = 0 if dry_run else r.shards - r.shards_written
-    if dry_run:
-      r.estimated_cost = self.backend.cost(base.Usage(r.estimated_input_tokens,
-                                                      r.estimated_output_tokens))
+    if dry_run:  # config prices: a simulated dry run estimates what a real model would cost
+      pricing = base.Pricing(self.c.pricing.input_per_mtok, self.c.pricing.output_per_mtok)
+      r.estimated_cost = pricing.cost(base.Usage(r.estimated_input_tokens,
+                                                 r.estimated_output_tokens))
 
   def run(self, shards: Sequence[str], dry_run: bool = False) -> Report:
     t0 = time.perf_counter()
