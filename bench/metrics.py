@@ -90,6 +90,22 @@ def run(batch: int, batches: int) -> None:
   for name, sps, tr, full in rows:
     print(f"| {name} | {sps:,.0f} | {tr:.3f} | {full:.1f} |")
   print(f"ratio jit/numpy per-batch throughput: {rows[1][1] / rows[0][1]:.2f}x")
+  # Pooling at full scale: replicate the records to ~44k scenarios and time result().
+  base = acc.records()
+  copies = -(-VAL_SCENARIOS // (batch * batches))
+  big = MotionMetricsAccumulator()
+  ids_all = [s for i in ids for s in i]
+  for c in range(copies):
+    part = MotionMetricsAccumulator()
+    for s in ids_all:
+      part._index_of(f"{c}/{s}")  # pylint: disable=protected-access
+    part._chunks.append(dict(base))  # pylint: disable=protected-access
+    big.merge(part)
+  t0 = time.perf_counter()
+  big.result()
+  t_big = time.perf_counter() - t0
+  print(f"result() on {len(big.scenario_ids):,} scenarios ({len(big.records()['scenario']):,} "
+        f"groups, replicated records): {t_big:.2f} s")
 
 
 if __name__ == "__main__":

@@ -80,8 +80,10 @@ def _fmt(value: float) -> str:
 def _fmt_delta(value: float, metric: str) -> str:
   if np.isnan(value):
     return "n/a"
-  better = (value < 0) == LOWER_IS_BETTER[metric] and value != 0
-  return f"{value:+.2f}%" + (" (better)" if better else "")
+  if value == 0:
+    return "+0.00%"
+  better = (value < 0) == LOWER_IS_BETTER[metric]
+  return f"{value:+.2f}%" + (" (better)" if better else " (worse)")
 
 
 def to_markdown(table: dict, groups: tuple[str, ...] = ("leaderboard",)) -> str:

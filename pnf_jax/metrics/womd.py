@@ -7,6 +7,9 @@ Entry points:
   the target frame -> the op's layout (global frame, 2 Hz), jittable.
 - `batch_group_records(batch, trajectories, scores)`: the jitted per-batch part for streaming.
 
+The leaderboard entry averages the 3 horizons, then the present object types; the 2023-2024
+challenges rank by its SoftmAP (then MissRate).
+
 The op's surprising behaviours are matched on purpose and listed where they are implemented:
 only the first 6 modes in input order count; the overlap mode is the arg-max of scores divided
 by their sum (so the most negative log-prob wins); a slot whose agent has no valid state is
