@@ -123,7 +123,7 @@ def make_train_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation,
     ema = state.ema_params
     if ema is not None:
       ema = jax.tree.map(lambda e, p: ema_decay * e + (1.0 - ema_decay) * p, ema, params)
-    metrics = {"loss": loss, "grad_norm": optax.global_norm(grads),
+    metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads),
                "learning_rate": schedule(state.step), **aux}
     new_state = TrainState(step=state.step + 1, params=params, model_state=model_state,
                            opt_state=opt_state, ema_params=ema)
