@@ -22,6 +22,8 @@ from tests.metrics.womd_cases import case_suite  # noqa: E402
 
 CASES = HERE / "data" / "womd_official_cases.npz"
 OUTPUTS = HERE / "data" / "womd_official_outputs.json"
+REAL_RECORD = HERE.parents[1].parent / "shared" / "fixtures" / "womd" / "motion_data_one_example.tfrecord"
+REAL_OUTPUTS = HERE / "data" / "womd_official_real_record.json"
 
 
 def rule_scenes() -> list[dict]:
@@ -55,6 +57,19 @@ def main(official_python: str) -> None:
   subprocess.run([official_python, str(HERE / "official_op_runner.py"), str(CASES),
                   str(OUTPUTS)], check=True, env=env)
   print(f"wrote {CASES} and {OUTPUTS} ({len(cases)} cases)")
+  if REAL_RECORD.exists():
+    import json  # pylint: disable=import-outside-toplevel
+    import tempfile  # pylint: disable=import-outside-toplevel
+    from tests.metrics.test_womd_real_record import real_record_inputs  # pylint: disable=import-outside-toplevel
+    with tempfile.TemporaryDirectory() as tmp:
+      real = real_record_inputs(REAL_RECORD)
+      flat = {"num_cases": np.array(1), **{f"0/{k}": v for k, v in real.items()}}
+      np.savez(f"{tmp}/real.npz", **flat)
+      subprocess.run([official_python, str(HERE / "official_op_runner.py"), f"{tmp}/real.npz",
+                      f"{tmp}/real.json"], check=True, env=env)
+      with open(f"{tmp}/real.json") as f:
+        REAL_OUTPUTS.write_text(json.dumps(json.load(f)[0], indent=1))
+    print(f"wrote {REAL_OUTPUTS}")
 
 
 if __name__ == "__main__":
