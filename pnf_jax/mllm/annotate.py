@@ -25,6 +25,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import dataclasses
+import functools
 import os
 import random
 import signal
@@ -82,20 +83,26 @@ def annotation_step(time_offset_s: int) -> int:
   return max(0, womd_spec.CURRENT_INDEX - 10 * int(time_offset_s))
 
 
-def read_shard_arrays(path: str, time_offset_s: int = 0, parse_batch_size: int = 256
-                      ) -> ScenarioArrays:
-  """Reads one shard's agent tables with tf.data (a batched parse of the needed keys only)."""
+@functools.lru_cache(maxsize=None)
+def _parse_fn():
+  """One traced batched parse of the keys the precompute needs (traced once per process)."""
   full = womd_spec.parsing_spec()
   keys = list(_READ_KEYS) + [f"state/{span}/{f}" for span in ("past", "current")
                              for f in _STEP_FIELDS]
   spec = {k: full[k] for k in keys}
-  ds = tf.data.TFRecordDataset(path).batch(parse_batch_size).map(
-      lambda x: tf.io.parse_example(x, spec), num_parallel_calls=tf.data.AUTOTUNE)
+  return tf.function(lambda x: tf.io.parse_example(x, spec),
+                     input_signature=[tf.TensorSpec([None], tf.string)])
+
+
+def read_shard_arrays(path: str, time_offset_s: int = 0, parse_batch_size: int = 256
+                      ) -> ScenarioArrays:
+  """Reads one shard's agent tables with tf.data (a batched parse of the needed keys only)."""
+  parse_fn = _parse_fn()
   parts = collections.defaultdict(list)
   try:
-    for b in ds.as_numpy_iterator():
-      for k, v in b.items():
-        parts[k].append(v)
+    for raw in tf.data.TFRecordDataset(path).batch(parse_batch_size).prefetch(2):
+      for k, v in parse_fn(raw).items():
+        parts[k].append(v.numpy())
   except tf.errors.OpError as e:
     raise IOError(f"{path}: cannot read/parse its records ({type(e).__name__}: "
                   f"{e.message.splitlines()[0] if e.message else e})") from e
@@ -128,15 +135,19 @@ def select_agents(a: ScenarioArrays, num_context_agents: int) -> np.ndarray:
   targets = a.is_target & ok
   selected = targets.copy()
   k = min(num_context_agents, womd_spec.NUM_AGENTS - 1)
-  if k <= 0 or len(a) == 0:
+  if k <= 0 or len(a) == 0 or not targets.any():
     return selected
-  d = np.linalg.norm(a.xy[:, :, None, :] - a.xy[:, None, :, :], axis=-1)  # [R,128,128]
+  # Distances from the (few) targets only: [R, T_max, 128].
+  t_max = int(targets.sum(axis=1).max())
+  t_slots = np.argsort(~targets, axis=1, kind="stable")[:, :t_max]  # targets first
+  t_ok = np.take_along_axis(targets, t_slots, axis=1)
+  t_xy = np.take_along_axis(a.xy, t_slots[..., None], axis=1)
+  d = ((t_xy[:, :, None, :] - a.xy[:, None, :, :]) ** 2).sum(-1)
   d = np.where(ok[:, None, :], d, np.inf)
-  idx = np.arange(womd_spec.NUM_AGENTS)
-  d[:, idx, idx] = np.inf  # not oneself
-  near = np.argpartition(d, k - 1, axis=-1)[..., :k]  # [R,128,k]
+  np.put_along_axis(d, t_slots[..., None], np.inf, axis=2)  # not oneself
+  near = np.argpartition(d, k - 1, axis=-1)[..., :k]  # [R,T_max,k]
   near_d = np.take_along_axis(d, near, axis=-1)
-  take = targets[:, :, None] & np.isfinite(near_d)
+  take = t_ok[:, :, None] & np.isfinite(near_d)
   rows = np.broadcast_to(np.arange(len(a))[:, None, None], near.shape)
   selected[rows[take], near[take]] = True
   return selected
@@ -500,11 +511,17 @@ class Annotator:
     workers = [asyncio.create_task(self._worker(queue, stop, pbar))
                for _ in range(0 if dry_run else c.concurrency)]
     est_cost_each = 0.0
+    nxt = None
     try:
-      for path in shards:
+      # The next shard is read and planned while the workers answer the current one.
+      nxt = (asyncio.ensure_future(asyncio.to_thread(self._load, shards[0], dry_run))
+             if shards else None)
+      for n, path in enumerate(shards):
+        st = await nxt
+        nxt = (asyncio.ensure_future(asyncio.to_thread(self._load, shards[n + 1], dry_run))
+               if n + 1 < len(shards) and not stop.reason else None)
         if stop.reason:
           break
-        st = await asyncio.to_thread(self._load, path, dry_run)
         self.report.shards += 1
         self.report.records += len(st.arrays)
         self.report.requests_planned += len(st.planned)
@@ -544,6 +561,8 @@ class Annotator:
           self._waiters[key] = [(st, i)]
           await queue.put((st, i))
     finally:
+      if nxt is not None and not nxt.done():
+        await asyncio.wait([nxt])  # a shard read that was under way when we stopped
       for _ in workers:
         await queue.put(None)
       await asyncio.gather(*workers)

@@ -23,6 +23,7 @@ jaywalking under "intention" (what the pedestrian is doing next).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -66,7 +67,7 @@ class Question:
   answer_aliases: tuple[tuple[str, str], ...] = ()
   time_varying: bool = False
 
-  @property
+  @functools.cached_property
   def choices(self) -> tuple[str, ...]:
     """The encoded answers: the prompt's list with UNSURE last (added when not listed)."""
     return tuple(a for a in self.answers if a != UNSURE) + (UNSURE,)

@@ -34,6 +34,17 @@ def test_write_read_parse_with_tf(tmp_path):
     sidecar.write_shard(path, ["a"], agent[:1, :5], scene[:1])
 
 
+def test_hand_encoded_record_is_a_valid_example():
+  rng = np.random.default_rng(1)
+  agent = rng.random((128, vocab.AGENT_MULTIHOT_DIM)).astype(np.float32)
+  scene = rng.random(vocab.SCENE_MULTIHOT_DIM).astype(np.float32)
+  ex = tf.train.Example.FromString(sidecar.serialize_record("scén-1", agent, scene))
+  f = ex.features.feature
+  assert f["scenario/id"].bytes_list.value == ["scén-1".encode()]
+  np.testing.assert_array_equal(np.array(f["mllm/agent_multihot"].float_list.value), agent.ravel())
+  np.testing.assert_array_equal(np.array(f["mllm/scene_multihot"].float_list.value), scene)
+
+
 def test_alignment_and_manifest(tmp_path):
   sidecar.check_aligned(["a", "b"], ["a", "b"], "s")
   with pytest.raises(sidecar.SidecarMismatch, match="record 1 is scenario 'c'"):
