@@ -132,7 +132,7 @@ def sample_agents(rng, m: maps.MapData, cfg, weather: str, time_of_day: str):
     if any(r is routes[0] for r in m.bike_routes):
       continue
     inbound = np.isfinite(routes[0].stop_s) or len(routes) > 1
-    count = int(rng.integers(lo, hi + 1)) if inbound else int(rng.integers(0, 3))
+    count = int(rng.integers(lo, hi + 1)) if inbound else int(rng.integers(0, 4))
     if count == 0:
       continue
     limit_s = min(r.start_limit for r in routes)
@@ -185,7 +185,10 @@ def sample_agents(rng, m: maps.MapData, cfg, weather: str, time_of_day: str):
       b.add(route.xy, **row)
       front_s, front_v = s0, v0
   # Parked cars; some pull out (turn signal first), some have hazard lights on.
+  crossings = [p.crossing for p in m.ped_paths if p.crossing is not None]
   for spot, heading, route in m.parking:
+    if any(_point_segment_distance(spot, c[0], c[1]) < 4.5 for c in crossings):
+      continue  # no parking across a crosswalk or a jaywalking line
     row = _vehicle_params(rng, _pick_type(rng, False, ("SEDAN", "SUV", "OTHER")), m.speed_limit, wf, extra_t)
     row["length"] = min(row["length"], 5.3)
     pull = rng.random() < cfg.pull_out_probability
@@ -222,9 +225,10 @@ def sample_agents(rng, m: maps.MapData, cfg, weather: str, time_of_day: str):
     kinds = np.array([p.kind for p in m.ped_paths])
     kind_w = {"walk": 0.35, "turn": 0.15, "cross": 0.35, "jaywalk": 0.15}
     w = np.array([kind_w[k] / max((kinds == k).sum(), 1) for k in kinds])
-    for _ in range(count):
-      p = m.ped_paths[int(rng.choice(len(m.ped_paths), p=w / w.sum()))]
-      _add_pedestrian(rng, b, p, cfg, wf)
+    count = min(count, len(m.ped_paths))
+    # Each path once: walkers on one path would not see each other.
+    for k in rng.choice(len(m.ped_paths), size=count, replace=False, p=w / w.sum()):
+      _add_pedestrian(rng, b, m.ped_paths[int(k)], cfg, wf)
   spec, meta = b.build()
   if has_ev:
     cars = np.flatnonzero((meta.agent_class == "vehicle") & ~spec.parked & (spec.v > 3.0))
@@ -237,6 +241,12 @@ def sample_agents(rng, m: maps.MapData, cfg, weather: str, time_of_day: str):
       spec.slow_t[e] = np.inf
       meta.priority[e] = 3.0
   return spec, meta
+
+
+def _point_segment_distance(p, a, b) -> float:
+  ab = b - a
+  t = np.clip(np.dot(p - a, ab) / max(np.dot(ab, ab), 1e-9), 0.0, 1.0)
+  return float(np.linalg.norm(p - (a + t * ab)))
 
 
 def _stub_path(spot, heading):

@@ -20,6 +20,7 @@ from pnf_jax.data.synthetic import maps
 DT = 0.1
 KIND_VEHICLE, KIND_PEDESTRIAN, KIND_CYCLIST = 0, 1, 2
 LOOKAHEAD_POINTS = 16
+ANTICIPATION_S = 1.2  # drivers react to where others will be this soon
 
 
 @dataclasses.dataclass
@@ -180,37 +181,51 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
     leader = np.full(n, -1.0)
     ii, jj = np.nonzero(cand)
     if len(ii):
+      # Anticipation: where each agent will be in ANTICIPATION_S (cut-ins, merging turns).
+      pred = _gather(table, s + v * ANTICIPATION_S)
+      pred_pos = pred[:, :2] + lat[:, None] * pred[:, 3:5]
       q = ahead_tab[ii]  # [P,J,C]
       hq = q[..., _H]
       lat_i = lat[ii, None]
       qx = q[..., _X] + lat_i * q[..., _NX]
       qy = q[..., _Y] + lat_i * q[..., _NY]
-      ex = pos[jj, 0, None] - qx
-      ey = pos[jj, 1, None] - qy
       cq, sq = np.cos(hq), np.sin(hq)
-      along = ex * cq + ey * sq
-      across = ey * cq - ex * sq
-      dh = head[jj, None] - hq
-      cdh, sdh = np.abs(np.cos(dh)), np.abs(np.sin(dh))
+      width_i = (half_wid[ii] + margin[ii] + ped_margin_all[jj])[:, None]
+      half_step = 0.5 * spacing[ii, None]
       hl, hw = half_len[jj, None], half_wid[jj, None]
-      ext_l = hl * cdh + hw * sdh
-      ext_w = hl * sdh + hw * cdh
-      pm = ped_margin_all[jj]
-      hit = (np.abs(across) < (half_wid[ii] + margin[ii] + pm)[:, None] + ext_w) & (
-          np.abs(along) < 0.5 * spacing[ii, None] + ext_l)
-      any_hit = hit.any(1)
-      if any_hit.any():
-        ii, jj, hit, along, ext_l, dh, pm = (x[any_hit] for x in (ii, jj, hit, along, ext_l, dh, pm))
+
+      def hits(p, h_other):
+        ex = p[jj, 0, None] - qx
+        ey = p[jj, 1, None] - qy
+        along = ex * cq + ey * sq
+        across = ey * cq - ex * sq
+        dh = h_other[jj, None] - hq
+        cdh, sdh = np.abs(np.cos(dh)), np.abs(np.sin(dh))
+        ext_l = hl * cdh + hw * sdh
+        hit = (np.abs(across) < width_i + hl * sdh + hw * cdh) & (np.abs(along) < half_step + ext_l)
+        return hit, along, ext_l
+
+      hit, along, ext_l = hits(pos, head)
+      hit_p, _, _ = hits(pred_pos, pred[:, _H])
+      now = hit.any(1)
+      soon = ~now & hit_p.any(1) & (along0[ii, jj] > 0)
+      keep = now | soon
+      if keep.any():
         first = np.argmax(hit, axis=1)
         r = np.arange(len(ii))
-        g = d[ii, first] + along[r, first] - ext_l[r, first] - half_len[ii] - pm
-        vj = v[jj] * np.cos(dh[r, first])
-        order = np.lexsort((g, ii))  # nearest obstacle per agent
-        ii_s = ii[order]
-        sel = order[np.concatenate([[True], ii_s[1:] != ii_s[:-1]])]
-        gap[ii[sel]] = g[sel]
-        lead_v[ii[sel]] = np.maximum(vj[sel], 0.0)
-        leader[ii[sel]] = jj[sel]
+        g_now = d[ii, first] + along[r, first] - ext_l[r, first] - half_len[ii] - ped_margin_all[jj]
+        dh0 = head[jj] - head[ii]
+        ext0 = half_len[jj] * np.abs(np.cos(dh0)) + half_wid[jj] * np.abs(np.sin(dh0))
+        g_soon = along0[ii, jj] - ext0 - half_len[ii]
+        g = np.where(now, g_now, g_soon)[keep]
+        vj = (v[jj] * np.where(now, np.cos(head[jj] - hq[r, first]), np.cos(dh0)))[keep]
+        ik, jk = ii[keep], jj[keep]
+        order = np.lexsort((g, ik))  # nearest obstacle per agent
+        ik_s = ik[order]
+        sel = order[np.concatenate([[True], ik_s[1:] != ik_s[:-1]])]
+        gap[ik[sel]] = g[sel]
+        lead_v[ik[sel]] = np.maximum(vj[sel], 0.0)
+        leader[ik[sel]] = jk[sel]
     # --- walls: stop lines, holds, emergency-vehicle yielding, path ends ---
     wall = static_wall
     if can_light.any():

@@ -28,8 +28,8 @@ def get_synthetic_config() -> ml_collections.ConfigDict:
   c.weather_extra_headway_s = ml_collections.ConfigDict({
       "SUNNY": 0.0, "RAINY": 0.7, "SNOWY": 1.1, "FOGGY": 0.6, "DARK": 0.3})
   # Agents.
-  c.vehicles_per_lane = (0, 4)  # min, max vehicles spawned on each lane
-  c.pedestrian_count = (2, 12)  # per urban scene (night/bad weather scale it down)
+  c.vehicles_per_lane = (1, 5)  # min, max vehicles spawned on each approach lane
+  c.pedestrian_count = (3, 16)  # per urban scene (night/bad weather scale it down)
   c.cyclist_probability = 0.5  # probability that a scene has cyclists
   c.emergency_vehicle_probability = 0.1  # per scene
   c.planned_slowdown_probability = 0.15  # per moving vehicle: hidden brake-then-slow plan

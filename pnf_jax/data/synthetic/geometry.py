@@ -22,6 +22,10 @@ def arc_length(xy: np.ndarray) -> np.ndarray:
 
 def resample(xy: np.ndarray, spacing: float) -> np.ndarray:
   """Points every `spacing` metres along the polyline (both ends kept)."""
+  if len(xy) == 2:  # a segment: no interpolation needed
+    length = float(np.hypot(*(xy[1] - xy[0])))
+    n = max(int(np.ceil(length / spacing)), 1)
+    return xy[0] + (xy[1] - xy[0]) * np.linspace(0.0, 1.0, n + 1)[:, None]
   s = arc_length(xy)
   if s[-1] < 1e-6:
     return xy[:1].copy()
@@ -61,7 +65,7 @@ def offset(xy: np.ndarray, distance: float) -> np.ndarray:
 
 def bezier(p0, c0, c1, p1, spacing: float = 0.5) -> np.ndarray:
   """A cubic Bezier curve from p0 to p1 with control points c0, c1, evenly resampled."""
-  t = np.linspace(0.0, 1.0, 200)[:, None]
+  t = np.linspace(0.0, 1.0, 60)[:, None]
   pts = ((1 - t) ** 3 * p0 + 3 * (1 - t) ** 2 * t * c0 + 3 * (1 - t) * t ** 2 * c1
          + t ** 3 * p1)
   return resample(pts, spacing)

@@ -123,6 +123,17 @@ class MapData:
     return np.where(rel < g, LIGHT_GO, np.where(rel < g + y, LIGHT_CAUTION, LIGHT_STOP))
 
 
+def _jaywalk_line(ped_paths, rng, u, side, r, hw, walk_off):
+  """A jaywalking path across a road along axis u, from the `side` sidewalk to the other."""
+  curb = u * r + side * (hw + 0.9)
+  far = u * r - side * (hw + 0.9)
+  approach = _line(u * (r + rng.uniform(4, 15)) + side * walk_off, curb)
+  onward = _line(far, u * (r - 20) - side * walk_off)
+  xy = geo.concat(approach, _line(curb, far), onward)
+  ped_paths.append(PedPath(xy, "jaywalk", curb_s=geo.arc_length(approach)[-1],
+                           crossing=np.stack([curb, far])))
+
+
 def _line(p0, p1, spacing=PATH_SPACING):
   return geo.resample(np.stack([np.asarray(p0, float), np.asarray(p1, float)]), spacing)
 
@@ -250,15 +261,8 @@ def _intersection(rng, kind: str, cfg) -> MapData:
       ped_paths.append(PedPath(side, "walk"))
       ped_paths.append(PedPath(side[::-1].copy(), "walk"))
       # Jaywalking somewhere along the leg, from this side to the other.
-      r = rng.uniform(box + 10.0, leg_len - 15.0)
-      curb = u[i] * r + sgn * left[i] * (hw[i] + 0.9)
-      far = u[i] * r - sgn * left[i] * (hw[i] + 0.9)
-      approach = _line(u[i] * (r + rng.uniform(4, 15)) + sgn * left[i] * walk_off[i], curb)
-      across = _line(curb, far)
-      onward = _line(far, u[i] * (r - 20) - sgn * left[i] * walk_off[i])
-      xy = geo.concat(approach, across, onward)
-      ped_paths.append(PedPath(xy, "jaywalk", curb_s=geo.arc_length(approach)[-1],
-                               crossing=np.stack([curb, far])))
+      for r in rng.uniform(box + 10.0, leg_len - 15.0, size=2):
+        _jaywalk_line(ped_paths, rng, u[i], sgn * left[i], r, hw[i], walk_off[i])
   for a, b in zip(order, order[1:] + order[:1]):
     diff = np.mod(angles[b] - angles[a], 2 * np.pi)
     if abs(diff - 0.5 * np.pi) > 1e-6:
@@ -287,7 +291,7 @@ def _intersection(rng, kind: str, cfg) -> MapData:
   if signal:
     # Split phasing: each leg in turn gets green, then yellow and an all-red clearance.
     greens = rng.uniform(7.0, 12.0, size=len(angles))
-    yellow, clear = 3.0, 1.5
+    yellow, clear = 3.0, 3.0
     cycle = float(np.sum(greens + yellow + clear))
     starts = np.concatenate([[0.0], np.cumsum(greens + yellow + clear)[:-1]]) + rng.uniform(0, cycle)
     phases = np.array([[starts[l.leg], starts[l.leg] + greens[l.leg],

@@ -34,18 +34,48 @@ def _varint(n: int) -> bytes:
       return bytes(out)
 
 
-_SHIFTS = (7 * np.arange(10)).astype(np.uint64)
+def _varints_general(u: np.ndarray) -> bytes:
+  nbytes = np.ones(u.shape, np.int64)
+  for k in range(1, 10):
+    nbytes += u >= np.uint64(1 << (7 * k))
+  ends = np.cumsum(nbytes)
+  out = np.empty(int(ends[-1]) if u.size else 0, np.uint8)
+  starts = ends - nbytes
+  for k in range(10):
+    sel = np.flatnonzero(nbytes > k)
+    if sel.size == 0:
+      break
+    byte = (u[sel] >> np.uint64(7 * k)) & np.uint64(0x7F)
+    more = nbytes[sel] > k + 1
+    out[starts[sel] + k] = byte.astype(np.uint8) | (more.astype(np.uint8) << 7)
+  return out.tobytes()
+
+
+# Encodings of -1..16383 (ids, types, flags, padding), padded to 10 bytes, and their lengths.
+_LUT_VALUES = np.arange(-1, 1 << 14, dtype=np.int64)
+_LUT_LEN = np.where(_LUT_VALUES < 0, 10, np.where(_LUT_VALUES < 128, 1, 2))
+_LUT = np.zeros((len(_LUT_VALUES), 10), np.uint8)
+_LUT[_LUT_LEN == 10] = np.frombuffer(b"\xff" * 9 + b"\x01", np.uint8)
+_small = _LUT_LEN == 1
+_LUT[_small, 0] = _LUT_VALUES[_small]
+_two = _LUT_LEN == 2
+_LUT[_two, 0] = (_LUT_VALUES[_two] & 0x7F) | 0x80
+_LUT[_two, 1] = _LUT_VALUES[_two] >> 7
+_LUT_MASK = np.arange(10)[None, :] < _LUT_LEN[:, None]
 
 
 def _varints(values: np.ndarray) -> bytes:
   """Protobuf varints of int64 values (negative numbers take 10 bytes, as in protobuf)."""
-  u = np.ascontiguousarray(values, dtype=np.int64).reshape(-1).view(np.uint64)
-  groups = ((u[:, None] >> _SHIFTS[None, :]) & np.uint64(0x7F)).astype(np.uint8)
-  nonzero = groups != 0
-  nbytes = np.where(nonzero.any(1), 10 - np.argmax(nonzero[:, ::-1], axis=1), 1)
-  col = np.arange(10)[None, :]
-  groups |= ((col < (nbytes[:, None] - 1)) * 0x80).astype(np.uint8)
-  return groups[col < nbytes[:, None]].tobytes()
+  v = np.ascontiguousarray(values, dtype=np.int64).reshape(-1)
+  if v.size == 0:
+    return b""
+  lo, hi = v.min(), v.max()
+  if lo >= 0 and hi < 128:  # one byte each
+    return v.astype(np.uint8).tobytes()
+  if lo >= -1 and hi < (1 << 14):
+    row = v + 1
+    return _LUT[row][_LUT_MASK[row]].tobytes()
+  return _varints_general(v.view(np.uint64))
 
 
 def _len_field(tag: int, payload: bytes) -> bytes:

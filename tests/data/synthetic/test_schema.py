@@ -7,6 +7,8 @@ import tensorflow as tf
 from pnf_jax.data import womd_spec
 from pnf_jax.data.synthetic import config, scene, writer
 
+from .conftest import NUM_SCENARIOS
+
 
 def _examples(path):
   return [tf.train.Example.FromString(r.numpy()) for r in tf.data.TFRecordDataset(path)]
@@ -40,7 +42,7 @@ def test_records_pass_the_spec_check_and_parse_with_tf_data(synthetic_shards):
   ds = tf.data.TFRecordDataset(synthetic_shards).batch(3).map(
       lambda r: tf.io.parse_example(r, womd_spec.parsing_spec(n)))
   batches = list(ds)
-  assert sum(int(b["scenario/id"].shape[0]) for b in batches) == 6
+  assert sum(int(b["scenario/id"].shape[0]) for b in batches) == NUM_SCENARIOS
 
 
 def test_fast_encoder_matches_protobuf():

@@ -1,0 +1,102 @@
+"""How much of the hidden 3 s intention one second of history already reveals.
+
+`measure_history_leakage(shard_paths)` reads synthetic shards as a history-only model sees them
+(the WOMD tf.Example states, steps 0..10) beside their hidden answers, and returns, per
+intention, how often a YES is already decided by the history (a turn already under way, a
+deceleration already visible, already stopped), plus conditional rates that show what the
+hidden variables add (a turn signal or brake lights on a vehicle whose history is still plain,
+a pedestrian standing at the kerb). Pure numpy over parsed records.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pnf_jax.data import womd_spec
+from pnf_jax.data.synthetic import hidden as hidden_lib
+
+HISTORY_TURN_DEG = 10.0  # heading change over the 1 s history that reveals a turn under way
+HISTORY_DECEL = 1.0  # m/s^2 mean deceleration over the history that reveals a slow-down
+
+
+def _read(paths):
+  import tensorflow as tf
+
+  spec = womd_spec.parsing_spec()
+  keep = ["scenario/id", "state/type"] + [f"state/{span}/{k}" for span in ("past", "current")
+                                          for k in ("bbox_yaw", "speed", "valid")]
+  spec = {k: spec[k] for k in keep}
+  for path in paths:
+    records = hidden_lib.read_hidden(path)
+    i = 0
+    for batch in tf.data.TFRecordDataset(path).batch(32).map(lambda r: tf.io.parse_example(r, spec)):
+      b = {k: v.numpy() for k, v in batch.items()}
+      for row in range(b["scenario/id"].shape[0]):
+        rec = records[i]
+        i += 1
+        if rec["scenario_id"].encode() != b["scenario/id"][row]:
+          raise ValueError(f"{path}: record {i - 1}: hidden file out of order")
+        yield {k: v[row] for k, v in b.items()}, rec
+
+
+def history_cues(f: dict) -> dict:
+  """[128] arrays of what 1 s of history shows: full history, heading change, deceleration."""
+  yaw = np.concatenate([f["state/past/bbox_yaw"], f["state/current/bbox_yaw"]], 1)
+  speed = np.concatenate([f["state/past/speed"], f["state/current/speed"]], 1)
+  valid = np.concatenate([f["state/past/valid"], f["state/current/valid"]], 1).astype(bool)
+  dh = np.degrees(np.abs(np.angle(np.exp(1j * (yaw[:, -1] - yaw[:, 0])))))
+  return {"full": valid.all(1), "turn_deg": dh, "decel": speed[:, 0] - speed[:, -1],
+          "speed": speed[:, -1], "speed_hist": speed}
+
+
+def measure_history_leakage(paths) -> dict:
+  """Counts over all agents with a full 1 s history. Returns a dict of results (see module)."""
+  n = {}
+
+  def add(key, yes: bool):
+    c = n.setdefault(key, [0, 0])
+    c[0] += int(yes)
+    c[1] += 1
+
+  speeds = {}
+  for f, rec in _read(paths):
+    cue = history_cues(f)
+    for slot_str, lab in rec["agents"].items():
+      a = int(slot_str)
+      if not cue["full"][a]:
+        continue
+      hist_turn = cue["turn_deg"][a] > HISTORY_TURN_DEG
+      hist_decel = cue["decel"][a] > HISTORY_DECEL
+      stopped = cue["speed"][a] < 0.3
+      plain = not hist_turn and not hist_decel and cue["speed"][a] > 2.0
+      if lab["class"] == "vehicle":
+        speeds.setdefault(rec["scene"]["weather"], []).append(cue["speed"][a])
+        for q, shown in (("turn", hist_turn), ("u_turn", hist_turn), ("slow_down", hist_decel),
+                         ("stop", stopped or hist_decel)):
+          if lab[q] == "YES":
+            add(f"{q}: decided by history", shown)
+        if plain and lab["emergency_vehicle"] == "NO":
+          add(f"turn | plain history, signal={lab['signal']}", lab["turn"] == "YES")
+          add(f"slow_down | plain history, signal={lab['signal']}", lab["slow_down"] == "YES")
+          add("turn | plain history", lab["turn"] == "YES")
+          add("slow_down | plain history", lab["slow_down"] == "YES")
+        if stopped and lab["parked"] == "YES":
+          add("parked car pulls out | signal=" + lab["signal"], lab["keep_forward"] == "YES" or lab["stop"] == "NO")
+      elif lab["class"] == "pedestrian":
+        if lab["cross"] == "YES":
+          add("cross: decided by history (already moving)", not stopped)
+        if stopped and lab["waiting"] == "YES" or (stopped and lab["cross"] == "YES"):
+          add("cross | standing still at the current step", lab["cross"] == "YES")
+  out = {k: {"rate": v[0] / max(v[1], 1), "count": v[1]} for k, v in sorted(n.items())}
+  out["mean vehicle speed by weather (m/s)"] = {w: float(np.mean(s)) for w, s in sorted(speeds.items())}
+  return out
+
+
+def format_table(result: dict) -> str:
+  lines = [f"{'quantity (synthetic data)':62s} {'rate':>6s} {'count':>6s}"]
+  for k, v in result.items():
+    if "rate" in v:
+      lines.append(f"{k:62s} {v['rate']:6.2f} {v['count']:6d}")
+  for w, s in result.get("mean vehicle speed by weather (m/s)", {}).items():
+    lines.append(f"{'mean vehicle speed at the current step, ' + w:62s} {s:6.2f}")
+  return "\n".join(lines)
