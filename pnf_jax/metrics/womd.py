@@ -31,7 +31,8 @@ from pnf_jax.metrics.womd_groups import GroupRecords, group_records
 from pnf_jax.metrics.womd_inputs import MotionInputs, prepare_inputs, resolve_inputs
 
 __all__ = ["motion_metrics", "motion_metrics_accumulator", "predictions_to_metric_inputs",
-           "batch_group_records", "accumulate_predictions", "MotionMetricsAccumulator", "leaderboard_average",
+           "batch_group_records", "accumulate_predictions", "MotionMetricsAccumulator",
+           "leaderboard_average",
            "GroupRecords", "MotionInputs", "group_records", "prepare_inputs", "resolve_inputs"]
 
 

@@ -58,7 +58,8 @@ def _check_shapes(pred, score, gt, gt_valid, idx, mask, otype, oid, sid, config)
     raise ValueError(f"ground_truth_trajectory must be [B,A,{config.num_track_steps},7], "
                      f"found {gt.shape}")
   a = gt.shape[1]
-  expect = {"prediction_score": (score, (b, m, k)), "ground_truth_is_valid": (gt_valid, gt.shape[:3]),
+  expect = {"prediction_score": (score, (b, m, k)),
+            "ground_truth_is_valid": (gt_valid, gt.shape[:3]),
             "prediction_ground_truth_indices": (idx, (b, m, n)),
             "prediction_ground_truth_indices_mask": (mask, (b, m, n)),
             "object_type": (otype, (b, a)), "object_id": (oid, (b, a)), "scenario_id": (sid, (b,))}

@@ -95,7 +95,8 @@ def _consistent_batch(b=8, t=2, seed=0):
   speed = rng.uniform(0, 15, (b, n))
   steps = (np.arange(91) - 10) * 0.1
   d = np.stack([np.cos(heading), np.sin(heading)], -1)
-  xy = rng.uniform(-3000, 3000, (b, n, 1, 2)) + (speed[..., None] * steps)[..., None] * d[:, :, None]
+  xy = (rng.uniform(-3000, 3000, (b, n, 1, 2))
+        + (speed[..., None] * steps)[..., None] * d[:, :, None])
   gt = np.zeros((b, n, 91, 7), np.float32)
   gt[..., :2], gt[..., 2], gt[..., 3] = xy, 4.5, 2.0
   gt[..., 4] = heading[..., None]
@@ -103,7 +104,8 @@ def _consistent_batch(b=8, t=2, seed=0):
   slots = np.stack([rng.permutation(20)[:t] for _ in range(b)]).astype(np.int32)
   origin = np.take_along_axis(gt[:, :, 10, :2], slots[..., None], axis=1)
   head = np.take_along_axis(heading, slots, axis=1)
-  future = np.take_along_axis(gt[:, :, 11:, :2], slots[..., None, None], axis=1) - origin[:, :, None]
+  future = (np.take_along_axis(gt[:, :, 11:, :2], slots[..., None, None], axis=1)
+            - origin[:, :, None])
   c, s = np.cos(-head)[..., None], np.sin(-head)[..., None]
   local = np.stack([c * future[..., 0] - s * future[..., 1],
                     s * future[..., 0] + c * future[..., 1]], -1)

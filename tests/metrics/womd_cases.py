@@ -21,7 +21,8 @@ def random_case(seed: int, batch: int = 3, agents: int = 6, groups: int = 3, per
   otype = rng.choice([1, 1, 2, 3, 4, 0], size=(b, a)) if seed % 3 else rng.integers(1, 4, (b, a))
   pos = rng.uniform(-12, 12, (b, a, 2))
   head = rng.uniform(-np.pi, np.pi, (b, a))
-  speed = rng.choice([0.0, 0.5, 1.4, 3.0, 8.0, 11.0, 14.0], size=(b, a)) * rng.uniform(0.8, 1.2, (b, a))
+  speed = (rng.choice([0.0, 0.5, 1.4, 3.0, 8.0, 11.0, 14.0], size=(b, a))
+           * rng.uniform(0.8, 1.2, (b, a)))
   yaw_rate = rng.choice([0.0, 0.0, 0.1, -0.1, 0.4, -0.4], size=(b, a))
   gt = np.zeros((b, a, 91, 7), np.float32)
   for t in range(91):
