@@ -17,7 +17,7 @@ VEHICLE_TYPES = (
     ("BUS", 0.05, (10.5, 12.8), (2.50, 2.60), (3.00, 3.30), (0.7, 1.2)),
     ("OTHER", 0.12, (5.2, 6.0), (1.95, 2.10), (1.80, 2.20), (1.2, 2.0)),
 )
-MANEUVER_WEIGHTS = {"straight": 0.5, "left": 0.2, "right": 0.2, "uturn": 0.06,
+MANEUVER_WEIGHTS = {"straight": 0.4, "left": 0.25, "right": 0.25, "uturn": 0.06,
                     "lane_change": 0.25, "driveway": 0.12}
 
 
@@ -127,18 +127,23 @@ def sample_agents(rng, m: maps.MapData, cfg, weather: str, time_of_day: str):
   lo, hi = cfg.vehicles_per_lane
   warm_t = -cfg.warmup_steps * behaviour.DT  # simulation starts here (seconds)
   first_light = m.light_states(np.array([warm_t]))[0] if m.lights else None
+  now_light = m.light_states(np.array([1.0]))[0] if m.lights else None
   has_ev = rng.random() < cfg.emergency_vehicle_probability
   for lane_id, routes in m.routes.items():
     if any(r is routes[0] for r in m.bike_routes):
       continue
     inbound = np.isfinite(routes[0].stop_s) or len(routes) > 1
     count = int(rng.integers(lo, hi + 1)) if inbound else int(rng.integers(0, 4))
+    count = int(round(count * {"residential": 1.5, "highway": 1.6}.get(m.kind, 1.0)))
     if count == 0:
       continue
     limit_s = min(r.start_limit for r in routes)
     limit_s = limit_s if np.isfinite(limit_s) else 0.7 * geo.arc_length(routes[0].xy)[-1] - maps.EXTENSION_M
     limit_s = max(limit_s, 10.0)
-    positions = np.sort(rng.uniform(0.0, limit_s, size=count))[::-1]
+    # Half the vehicles near the stop line (or the map centre), where manoeuvres happen soon.
+    near = np.clip(limit_s - np.abs(rng.normal(0.0, 25.0, size=count)), 0.0, limit_s)
+    positions = np.where(rng.random(count) < 0.5, near, rng.uniform(0.0, limit_s, size=count))
+    positions = np.sort(positions)[::-1]
     front_s, front_v = np.inf, None
     for s0 in positions:
       row = _vehicle_params(rng, _pick_type(rng, highway), m.speed_limit, wf, extra_t)
@@ -156,6 +161,11 @@ def sample_agents(rng, m: maps.MapData, cfg, weather: str, time_of_day: str):
       w = np.where([r.maneuver == "uturn" for r in options], cfg.uturn_probability, w)
       w = np.where([r.maneuver == "lane_change" for r in options], cfg.lane_change_probability, w)
       w = np.where([r.maneuver == "driveway" for r in options], cfg.driveway_turn_probability, w)
+      # Turns are likelier for the vehicles near the stop line (they happen within the scene).
+      near_line = np.array([np.isfinite(r.stop_s) and r.stop_s - s0 < 45.0 for r in options])
+      turning = np.array([r.maneuver in ("left", "right", "uturn") for r in options])
+      green = np.array([r.light < 0 or now_light[r.light] == maps.LIGHT_GO for r in options])
+      w = np.where(turning, w * np.where(near_line, 1.8, 0.6) * np.where(green, 2.0, 0.6), w)
       route = options[int(rng.choice(len(options), p=w / w.sum()))]
       v0 = row["v_des"] * rng.uniform(0.6, 1.0)
       room = front_s - s0 - row["length"] / 2 - row["gap_min"] if np.isfinite(front_s) else np.inf
@@ -194,7 +204,7 @@ def sample_agents(rng, m: maps.MapData, cfg, weather: str, time_of_day: str):
     pull = rng.random() < cfg.pull_out_probability
     row.update(s=0.0, v=0.0, parked=True, hold_s=0.0, maneuver="parked", priority=0.2)
     if pull:
-      t_go = rng.uniform(0.3, 6.0)
+      t_go = rng.uniform(0.3, 4.5)
       row.update(t_go=t_go, maneuver="pull_out", priority=1.0,
                  gate=np.stack([spot, route.xy[min(len(route.xy) - 1, 40)]]))
       if rng.random() > 0.1:

@@ -289,13 +289,22 @@ def _intersection(rng, kind: str, cfg) -> MapData:
                                  crossing=np.stack([curb, far]), turn_s=geo.arc_length(approach)[-1]))
   phases = None
   if signal:
-    # Split phasing: each leg in turn gets green, then yellow and an all-red clearance.
-    greens = rng.uniform(7.0, 12.0, size=len(angles))
-    yellow, clear = 3.0, 3.0
+    # Two-phase (opposite legs together, lefts yield to oncoming traffic) or split phasing
+    # (each leg in turn); each green is followed by yellow and an all-red clearance.
+    two_phase = rng.random() < 0.6
+    group = [i % 2 if two_phase else i for i in range(len(angles))]
+    num_groups = max(group) + 1
+    greens = rng.uniform(12.0, 22.0, size=num_groups) if two_phase else rng.uniform(8.0, 15.0, size=num_groups)
+    yellow, clear = 3.0, 2.5
     cycle = float(np.sum(greens + yellow + clear))
-    starts = np.concatenate([[0.0], np.cumsum(greens + yellow + clear)[:-1]]) + rng.uniform(0, cycle)
-    phases = np.array([[starts[l.leg], starts[l.leg] + greens[l.leg],
-                        starts[l.leg] + greens[l.leg] + yellow, cycle] for l in lights])
+    starts = np.concatenate([[0.0], np.cumsum(greens + yellow + clear)[:-1]])
+    # Often a green begins around the recorded start (a queue discharges during the scene).
+    if rng.random() < 0.6:
+      starts = starts - starts[int(rng.integers(num_groups))] + rng.uniform(-6.0, 3.0)
+    else:
+      starts = starts + rng.uniform(0, cycle)
+    phases = np.array([[starts[group[l.leg]], starts[group[l.leg]] + greens[group[l.leg]],
+                        starts[group[l.leg]] + greens[group[l.leg]] + yellow, cycle] for l in lights])
   return MapData(kind=kind, road_type=str(rng.choice(["RESIDENTIAL", "OTHER"], p=[0.6, 0.4])),
                  polylines=polylines, lane_centers=np.concatenate(lane_pts), lane_half_width=w / 2,
                  routes=routes, bike_routes=[], ped_paths=ped_paths, parking=[], lights=lights,

@@ -41,21 +41,16 @@ def _weighted(rng, weights) -> str:
 
 def _simulate_clean(rng, m, spec, meta, cfg):
   """Simulates; agents that overlap another or exceed physical limits are removed and the
-  scene re-simulated (twice at most), so the output has neither."""
+  scene re-simulated (twice at most, then they are just dropped), so the output has neither."""
   for attempt in range(3):
     ro = behaviour.simulate(spec, m, womd_spec.NUM_STEPS, cfg.warmup_steps)
     bad = sensor.implausible_agents(ro, spec, meta)
     if not bad.any():
-      return spec, meta, ro
-    keep = ~bad
-    spec, meta = spec.subset(keep), meta.subset(keep)
-    if attempt == 2 or spec.num_agents == 0:
       break
-  ro = behaviour.simulate(spec, m, womd_spec.NUM_STEPS, cfg.warmup_steps) if attempt < 2 else ro
-  # Last resort: drop what is still implausible without simulating again.
-  bad = sensor.implausible_agents(ro, spec, meta)
-  keep = ~bad
-  return spec.subset(keep), meta.subset(keep), _subset_rollout(ro, keep)
+    if attempt == 2:
+      return spec.subset(~bad), meta.subset(~bad), _subset_rollout(ro, ~bad)
+    spec, meta = spec.subset(~bad), meta.subset(~bad)
+  return spec, meta, ro
 
 
 def _subset_rollout(ro, keep):
@@ -63,6 +58,8 @@ def _subset_rollout(ro, keep):
   for f in dataclasses.fields(ro):
     x = getattr(ro, f.name)
     fields[f.name] = x if f.name == "light_states" else x[keep]
+  new_index = np.where(keep, np.cumsum(keep) - 1, -1)
+  fields["leader"] = np.where(fields["leader"] >= 0, new_index[np.maximum(fields["leader"], 0)], -1)
   return behaviour.Rollout(**fields)
 
 
@@ -93,7 +90,8 @@ def sample_scenario(seed: np.random.SeedSequence, cfg, scenario_id: str) -> Scen
   seen = seen[np.argsort(dist)][:womd_spec.NUM_AGENTS]
   labels = hidden.agent_labels(ro, spec, meta, m, sdc, occluded_fraction,
                                weather=weather, time_of_day=time_of_day)
-  targets = sensor.choose_targets(rng, seen, visible, labels, meta, sdc, cfg.max_targets)
+  targets = sensor.choose_targets(rng, seen, visible, labels, meta, sdc, cfg.max_targets,
+                                 ro.speed)
   interest = sensor.objects_of_interest(ro, visible, seen, sdc)
   slots = rng.permutation(len(seen))  # slot of each kept agent
   agent_at_slot = np.full(womd_spec.NUM_AGENTS, -1)

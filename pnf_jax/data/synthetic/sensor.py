@@ -144,7 +144,7 @@ def observe(rng, ro, spec, meta, sdc: int, cfg):
   return visible, occluded_fraction
 
 
-def choose_targets(rng, seen, visible, labels, meta, sdc, max_targets) -> list[int]:
+def choose_targets(rng, seen, visible, labels, meta, sdc, max_targets, speed) -> list[int]:
   """Up to `max_targets` agents with valid current and mostly valid future, favouring a mix of
   classes and the behaviours the hidden variables are about."""
   c = womd_spec.CURRENT_INDEX
@@ -160,8 +160,13 @@ def choose_targets(rng, seen, visible, labels, meta, sdc, max_targets) -> list[i
     s += 1.0 * sum(lab.get(q) == "YES" for q in ("slow_down", "jaywalking", "waiting"))
     s += 0.5 * (lab.get("signal") not in (None, "NONE"))
     s -= 1.5 * (lab.get("parked") == "YES")
+    s -= 1.0 * (speed[a, c:].max() < 0.5)  # still for the whole future
     s += 0.8 * (meta.agent_class[a] != "vehicle")
     score[a] = s
+  # Fully still agents (parked cars) only when there is little else.
+  movers = [a for a in cand if score[a] > -0.5]
+  if len(movers) >= 2:
+    cand = movers
   chosen = []
   for cls in ("pedestrian", "cyclist"):  # at least one of each when there is one
     of_cls = [a for a in cand if meta.agent_class[a] == cls]

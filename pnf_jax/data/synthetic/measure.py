@@ -1,4 +1,6 @@
-"""How much of the hidden 3 s intention one second of history already reveals.
+"""Measurements of a synthetic dataset: what the history reveals, and the trajectory mix.
+
+How much of the hidden 3 s intention one second of history already reveals:
 
 `measure_history_leakage(shard_paths)` reads synthetic shards as a history-only model sees them
 (the WOMD tf.Example states, steps 0..10) beside their hidden answers, and returns, per
@@ -100,3 +102,41 @@ def format_table(result: dict) -> str:
   for w, s in result.get("mean vehicle speed by weather (m/s)", {}).items():
     lines.append(f"{'mean vehicle speed at the current step, ' + w:62s} {s:6.2f}")
   return "\n".join(lines)
+
+
+TRAJECTORY_TYPES = ("stationary", "straight", "left_turn", "right_turn", "u_turn")
+
+
+def trajectory_type(xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, valid: np.ndarray) -> str:
+  """Coarse WOMD-style class of one agent's whole 9.1 s track ([G,2], [G], [G], [G] bool)."""
+  idx = np.flatnonzero(valid)
+  if len(idx) < 2:
+    return "stationary"
+  disp = float(np.linalg.norm(xy[idx[-1]] - xy[idx[0]]))
+  if disp < 5.0 and speed[idx].max() < 2.0:
+    return "stationary"
+  dh = np.degrees(np.angle(np.exp(1j * (heading[idx[-1]] - heading[idx[0]]))))
+  unwrapped = np.degrees(np.unwrap(heading[idx]) - heading[idx[0]])
+  if np.abs(unwrapped).max() > 150.0:
+    return "u_turn"
+  if dh > 35.0:
+    return "left_turn"
+  if dh < -35.0:
+    return "right_turn"
+  return "straight"
+
+
+def trajectory_mix(examples, targets_only: bool = True) -> dict:
+  """Fraction of each TRAJECTORY_TYPES over (features, hidden) pairs' agents (targets only by
+  default, as WOMD's statistics are quoted for tracks_to_predict)."""
+  counts = dict.fromkeys(TRAJECTORY_TYPES, 0)
+  for f, _ in examples:
+    xy = np.stack([np.concatenate([f[f"state/{s}/{k}"] for s in ("past", "current", "future")], 1)
+                   for k in ("x", "y")], -1)
+    cat = lambda k: np.concatenate([f[f"state/{s}/{k}"] for s in ("past", "current", "future")], 1)
+    heading, speed, valid = cat("bbox_yaw"), cat("speed"), cat("valid").astype(bool)
+    rows = np.flatnonzero(f["state/tracks_to_predict"] == 1 if targets_only else f["state/type"] > 0)
+    for a in rows:
+      counts[trajectory_type(xy[a], heading[a], speed[a], valid[a])] += 1
+  total = max(sum(counts.values()), 1)
+  return {k: v / total for k, v in counts.items()} | {"count": total}
