@@ -108,9 +108,9 @@ def test_deterministic_and_missing_truth():
 
 def test_read_hidden_contract(tmp_path):
   shard = tmp_path / "training.tfrecord-00000-of-00001"
-  with pytest.raises(FileNotFoundError, match="hidden variables"):
+  with pytest.raises(FileNotFoundError, match="hidden-variable file"):
     simulated.read_hidden(str(shard))
-  (tmp_path / (shard.name + ".hidden.jsonl")).write_text('{"scenario_id": "a", "agents": {}}\n')
+  (tmp_path / (shard.name + ".hidden.jsonl")).write_text('{"scenario_id": "a", "scene": {}, "agents": {}}\n')
   b = simulated.SimulatedBackend()
   b.prepare_shard(str(shard), ["a"])
   with pytest.raises(ValueError, match="do not match"):

@@ -24,7 +24,6 @@ from __future__ import annotations
 import asyncio
 import hashlib
 import json
-import os
 import random
 from typing import Any
 
@@ -44,19 +43,8 @@ _CASINGS = ("{a}", "{l}", "<{a}>", "{t}.", "{u}")
 
 def read_hidden(shard_path: str) -> list[dict[str, Any]]:
   """The hidden variables of a synthetic shard, one dict per record, in record order."""
-  try:  # the synthetic generator's reader is the one definition of the format
-    from pnf_jax.data.synthetic import hidden  # pylint: disable=g-import-not-at-top
-  except ImportError:
-    hidden = None
-  if hidden is not None and hasattr(hidden, "read_hidden"):
-    return hidden.read_hidden(shard_path)
-  path = shard_path + ".hidden.jsonl"
-  if not os.path.exists(path):
-    raise FileNotFoundError(f"{path}: the simulated backend needs the synthetic hidden "
-                            "variables beside each shard (generate the data with the "
-                            "synthetic generator, or use a real backend)")
-  with open(path) as f:
-    return [json.loads(line) for line in f if line.strip()]
+  from pnf_jax.data.synthetic import hidden  # pylint: disable=g-import-not-at-top
+  return hidden.read_hidden(shard_path)
 
 
 class SimulatedBackend(base.Backend):
