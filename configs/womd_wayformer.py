@@ -112,6 +112,7 @@ def _demo_config() -> config_dict.ConfigDict:
   c.data_dir = ""  # synthetic dataset cache; "" = $PNF_JAX_CACHE or ~/.cache/pnf_jax
   c.num_train_scenarios = 2000
   c.num_eval_scenarios = 400
+  c.num_shards = 4
   c.seed = 0  # of the generated scenes
   c.model_preset = "tiny"
   c.d_model = 64
@@ -194,5 +195,6 @@ def _make_tiny(config: config_dict.ConfigDict) -> None:
   config.checkpoint.max_to_keep = 2
   config.logging.progress_bar = False
   dm = config.demo
+  dm.num_train_scenarios, dm.num_eval_scenarios, dm.num_shards = 16, 8, 2
   dm.num_steps, dm.warmup_steps, dm.eval_every_steps = 4, 1, 2
   dm.batch_size = dm.eval_batch_size = 8

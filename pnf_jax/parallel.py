@@ -15,7 +15,7 @@ from typing import Any, Iterable, Iterator
 
 import jax
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec
 
 DATA_AXIS = "data"
 
@@ -27,9 +27,10 @@ def make_mesh(num_devices: int = -1) -> Mesh:
     if num_devices > len(devices):
       raise ValueError(f"num_devices={num_devices} but only {len(devices)} devices exist")
     devices = devices[:num_devices]
-  # Explicit axis types are the default; parameters are placed on the mesh (replicated) before
-  # any gradient is taken, which that mode requires.
-  return jax.make_mesh((len(devices),), (DATA_AXIS,), devices=devices)
+  # Auto axis: the compiler propagates the batch sharding through every op (gathers by slot
+  # index in the model and metrics included); under Explicit such ops need per-op shardings.
+  return jax.make_mesh((len(devices),), (DATA_AXIS,), axis_types=(AxisType.Auto,),
+                       devices=devices)
 
 
 def replicated(mesh: Mesh) -> NamedSharding:

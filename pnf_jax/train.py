@@ -32,6 +32,7 @@ from pnf_jax import train_logging
 from pnf_jax import train_step as step_lib
 from pnf_jax.data import pipeline
 from pnf_jax.data.batch import Batch, BatchLayout
+from pnf_jax.eval import stderr as stderr_lib
 from pnf_jax.metrics import womd
 from pnf_jax.models import aggregation, factory, loss as loss_lib
 
@@ -175,28 +176,51 @@ def infer(run: Run, eval_step, state: step_lib.TrainState
       yield host_batch, batch, trajectories, scores
 
 
-def evaluate_state(run: Run, eval_step, state: step_lib.TrainState, workdir: str
-                   ) -> dict[str, float]:
+def evaluate_state(run: Run, eval_step, state: step_lib.TrainState, workdir: str,
+                   tag: str = "eval") -> dict[str, float]:
   """The WOMD metrics of `state` on the eval split, flattened for logging.
 
-  Keys: the leaderboard averages (`minADE`, `minFDE`, `MissRate`, `OverlapRate`, `mAP`,
-  `SoftmAP`), every per-type/horizon breakdown as `TYPE_VEHICLE_5/minADE`, ...;
-  `num_scenarios`.
+  Also saves the per-group metric records as `workdir/eval/records_<tag>_<step>.npz`
+  (`MotionMetricsAccumulator.save`), the input of `python -m pnf_jax.eval.report` (comparison
+  tables, standard errors, hardest split). Returns `flatten_metrics` of them.
   """
   accumulator = womd.MotionMetricsAccumulator()
   for host_batch, batch, trajectories, scores in infer(run, eval_step, state):
-    # Per-group records are computed on the devices; only they come back to the host.
-    records = womd.batch_group_records(batch, trajectories, scores)
-    accumulator.add(jax.tree.map(parallel.to_local, records), host_batch.scenario_ids(),
-                    host_batch.scenario_valid)
+    add_records(accumulator, host_batch, batch, trajectories, scores)
   accumulator = _merge_over_processes(accumulator, workdir)
+  if jax.process_index() == 0:
+    accumulator.save(records_path(workdir, tag, int(state.step)))
   return flatten_metrics(accumulator)
 
 
+def add_records(accumulator, host_batch: Batch, batch: Batch, trajectories, scores) -> None:
+  """Adds one batch's per-group metric records; they are computed on the devices."""
+  records = womd.batch_group_records(batch, trajectories, scores)
+  accumulator.add(jax.tree.map(parallel.to_local, records), host_batch.scenario_ids(),
+                  host_batch.scenario_valid)
+
+
+def records_path(workdir: str, tag: str, step: int) -> str:
+  """Where `evaluate_state` saves the metric records of an evaluation."""
+  os.makedirs(os.path.join(workdir, "eval"), exist_ok=True)
+  return os.path.join(workdir, "eval", f"records_{tag}_{step}.npz")
+
+
 def flatten_metrics(accumulator: womd.MotionMetricsAccumulator) -> dict[str, float]:
-  """Leaderboard averages and per-breakdown values as one flat dict."""
+  """One flat dict of floats for logging, checkpoint ranking and reports.
+
+  Keys: the leaderboard averages (`minADE`, `minFDE`, `MissRate`, `OverlapRate`, `mAP`,
+  `SoftmAP`), their jackknife standard errors over scenarios (`minADE_stderr`, ...; NaN with
+  fewer than 2 scenarios), every per-type/horizon breakdown as `TYPE_VEHICLE_5/minADE`, ...,
+  and `num_scenarios`.
+  """
   result = accumulator.result()
   flat = dict(result.pop("leaderboard"))
+  if len(accumulator.scenario_ids) >= 2:
+    errors = stderr_lib.jackknife_standard_errors(accumulator)["leaderboard"]
+  else:
+    errors = {k: float("nan") for k in flat}
+  flat.update({f"{k}_stderr": v for k, v in errors.items()})
   for breakdown, values in result.items():
     flat.update({f"{breakdown}/{k}": v for k, v in values.items()})
   flat["num_scenarios"] = float(len(accumulator.scenario_ids))
@@ -335,7 +359,7 @@ def _restore_for_inference(config, workdir) -> tuple[Run, step_lib.TrainState, i
 def evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[str, float]:
   """Evaluates the checkpoint `config.eval.checkpoint` of `workdir` on the eval split."""
   run, state, step = _restore_for_inference(config, workdir)
-  metrics = evaluate_state(run, jit_eval_step(run), state, workdir)
+  metrics = evaluate_state(run, jit_eval_step(run), state, workdir, tag="evaluate")
   path = train_logging.write_metrics_json(workdir, "evaluate", step, metrics,
                                           extra={"eval_files": config.data.eval_files})
   print(f"checkpoint step {step}: {_summary(metrics)}\nmetrics: {path}")
@@ -345,15 +369,20 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[str, float
 def predict(config: ml_collections.ConfigDict, workdir: str) -> str:
   """Writes the predictions of checkpoint `config.eval.checkpoint` on the eval split.
 
-  Returns the path of the file (format: pnf_jax/predict.py), one per process.
+  Writes `workdir/predictions/predictions_step<N>_process<i>.npz` (format: pnf_jax/predict.py)
+  and, beside it, `....records.npz`, the metric records of those predictions for
+  `python -m pnf_jax.eval.report` (hardest split, comparison tables). Returns the first path.
   """
   run, state, step = _restore_for_inference(config, workdir)
   path = os.path.join(workdir, "predictions",
                       f"predictions_step{step}_process{jax.process_index()}.npz")
+  accumulator = womd.MotionMetricsAccumulator()
   with predict_lib.PredictionWriter(path, metadata={
       "checkpoint_step": step, "eval_files": config.data.eval_files,
       "model": json.loads(config.model.to_json_best_effort())}) as writer:
-    for host_batch, _, trajectories, scores in infer(run, jit_eval_step(run), state):
+    for host_batch, batch, trajectories, scores in infer(run, jit_eval_step(run), state):
       writer.add(host_batch, parallel.to_local(trajectories), parallel.to_local(scores))
+      add_records(accumulator, host_batch, batch, trajectories, scores)
+  accumulator.save(path[:-len(".npz")] + ".records.npz")
   print(f"predictions: {path}")
   return path

@@ -1,0 +1,98 @@
+r"""Benchmark: examples/s of the full training loop against the model-only train step.
+
+The full loop is `train.train_and_evaluate` itself (tf.data input, device prefetch, jitted
+step, logging, checkpoints), measured from its own `train/examples_per_sec` TensorBoard
+scalars after the first (compiling) interval. The model-only figure times the same jitted step
+on one batch already on the devices. Goal: the loop loses < 10% to input and logging.
+
+  python bench/train.py                      # demo sizes on the cached synthetic dataset
+  python bench/train.py --config=configs/womd_wayformer.py:baseline --steps=60
+  python bench/train.py --config.demo.batch_size=32
+
+Numbers on a shared machine are noisy; the table names the machine.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import platform
+import tempfile
+import time
+
+from absl import app, flags
+from ml_collections import config_flags
+
+_REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_CONFIG = config_flags.DEFINE_config_file(
+    "config", os.path.join(_REPO, "configs", "womd_wayformer.py"), "Config (demo sizes used).")
+flags.DEFINE_integer("steps", 60, "Measured steps of the full loop (after warm-up).")
+flags.DEFINE_integer("log_every", 10, "Logging interval of the loop (its rate samples).")
+FLAGS = flags.FLAGS
+
+
+def _loop_rates(logdir: str) -> list[float]:
+  import tensorflow as tf  # pylint: disable=g-import-not-at-top
+  rates = []
+  for path in sorted(glob.glob(os.path.join(logdir, "events.out.tfevents.*"))):
+    for event in tf.compat.v1.train.summary_iterator(path):
+      for value in event.summary.value:
+        if value.tag == "train/examples_per_sec":
+          rates.append((event.step, float(tf.make_ndarray(value.tensor))))
+  return [r for _, r in sorted(rates)]
+
+
+def main(argv):
+  del argv
+  import jax  # pylint: disable=g-import-not-at-top
+  import numpy as np  # pylint: disable=g-import-not-at-top
+  from pnf_jax import demo, parallel, train  # pylint: disable=g-import-not-at-top
+
+  base = _CONFIG.value
+  train_glob, eval_glob = demo.ensure_dataset(base)
+  sidecars = demo.ensure_sidecars(base, train_glob, eval_glob) if base.model.pnf.enabled else ""
+  config = demo.run_config(base, train_glob, eval_glob, sidecars, base.model.pnf.enabled)
+  warmup = FLAGS.log_every
+  config.train.num_steps = warmup + FLAGS.steps
+  config.train.log_every_steps = FLAGS.log_every
+  config.train.eval_every_steps = config.train.num_steps
+  config.eval.max_batches = 1
+  config.checkpoint.every_steps = config.train.num_steps
+  config.logging.progress_bar = False
+
+  # Full loop.
+  with tempfile.TemporaryDirectory() as workdir:
+    train.train_and_evaluate(config, workdir)
+    rates = _loop_rates(os.path.join(workdir, "tensorboard"))[1:]  # drop the compile interval
+  loop_rate = float(np.median(rates))
+
+  # Model-only: the same jitted step on one batch resident on the devices.
+  run = train.setup_run(config)
+  step = train.jit_train_step(run)
+  host_batch = next(train.train_batches(run, 0))
+  batch = parallel.to_global(host_batch, parallel.batch_sharded(run.mesh))
+  state = run.create_state()
+  state, metrics = step(state, batch)
+  jax.block_until_ready(metrics)
+  times = []
+  for _ in range(max(FLAGS.steps // 2, 5)):
+    t = time.perf_counter()
+    state, metrics = step(state, batch)
+    jax.block_until_ready(metrics)
+    times.append(time.perf_counter() - t)
+  step_rate = config.data.batch_size / float(np.median(times))
+
+  print(f"\nmachine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
+        f"{jax.device_count()} {jax.devices()[0].platform} device(s); "
+        f"model {'+PnF' if config.model.pnf.enabled else 'baseline'}, "
+        f"batch {config.data.batch_size}, {config.train.num_steps} steps")
+  print(f"{'measure':<34}{'examples/s':>12}{'ms/step':>10}")
+  for name, rate in (("model-only train step", step_rate),
+                     ("full loop (input+prefetch+logging)", loop_rate)):
+    print(f"{name:<34}{rate:>12.1f}{1000 * config.data.batch_size / rate:>10.1f}")
+  print(f"loop / step: {loop_rate / step_rate:.3f} (goal >= 0.90); "
+        f"loop rate samples: {len(rates)}")
+
+
+if __name__ == "__main__":
+  app.run(main)

@@ -1,0 +1,182 @@
+"""The one-command demo: synthetic WOMD data -> simulated MLLM answers -> baseline vs +PnF.
+
+`python -m pnf_jax.main --config=configs/womd_wayformer.py --workdir=DIR` with no
+`config.data.train_files` runs `run_demo`:
+  1. generates a synthetic WOMD-format dataset once (cached under `config.demo.data_dir`, by
+     default $PNF_JAX_CACHE or ~/.cache/pnf_jax, keyed by the generator settings);
+  2. annotates it with the simulated MLLM backend through the real prompt/parse/sidecar path
+     (`pnf_jax.mllm.annotate`; cached answers make a re-run free);
+  3. trains a baseline and a +PnF model of the demo size (`config.demo`) with the same data,
+     seed and steps (`train.train_and_evaluate` into DIR/baseline and DIR/pnf, resumable);
+  4. evaluates both on the held-out synthetic split, prints the comparison table (labelled
+     SYNTHETIC) and writes DIR/demo_report.json:
+       {"baseline": {"minADE": .., "minADE_stderr": .., "minFDE": .., ..., "SoftmAP_stderr": ..},
+        "pnf": {...}, "synthetic": true, "comparison": {...}, "meta": {...}}
+Every model/PnF option of the config (gain, groups, MLLM time offset) carries over, so
+`--config=configs/womd_wayformer.py:gain=constant` demos that ablation.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import resource
+import time
+from typing import Any
+
+import ml_collections
+
+from pnf_jax import train
+from pnf_jax.data.synthetic import config as synthetic_config_lib
+from pnf_jax.data.synthetic import writer as synthetic_writer
+from pnf_jax.mllm import annotate as annotate_lib
+from pnf_jax.models import presets
+
+SYNTHETIC_LABEL = ("SYNTHETIC DATA: generated WOMD-format scenes with SIMULATED MLLM answers; "
+                   "these numbers are not WOMD results")
+REPORT_METRICS = ("minADE", "minFDE", "MissRate", "mAP", "SoftmAP")
+LOWER_IS_BETTER = {"minADE": True, "minFDE": True, "MissRate": True, "mAP": False,
+                   "SoftmAP": False}
+RUNS = (("baseline", False), ("pnf", True))
+
+
+def _cache_root() -> str:
+  return os.path.expanduser(os.environ.get("PNF_JAX_CACHE", "~/.cache/pnf_jax"))
+
+
+def dataset_dir(config: ml_collections.ConfigDict) -> str:
+  """Where the demo's synthetic dataset lives: demo.data_dir, else a folder keyed by settings."""
+  if config.demo.data_dir:
+    return config.demo.data_dir
+  key = json.dumps({"generator": synthetic_config_lib.GENERATOR_VERSION,
+                    "synthetic": config.synthetic.to_dict(),
+                    "train": config.demo.num_train_scenarios,
+                    "eval": config.demo.num_eval_scenarios,
+                    "seed": config.demo.seed}, sort_keys=True, default=str)
+  digest = hashlib.sha256(key.encode()).hexdigest()[:12]
+  return os.path.join(_cache_root(), "synthetic_womd", digest)
+
+
+def ensure_dataset(config: ml_collections.ConfigDict) -> tuple[str, str]:
+  """Generates the synthetic train/validation shards unless cached; returns their globs.
+
+  The writer keeps finished shards, so a killed generation continues; `COMPLETE` marks a
+  finished dataset (then nothing is read or generated).
+  """
+  directory = dataset_dir(config)
+  d = config.demo
+  if not os.path.exists(os.path.join(directory, "COMPLETE")):
+    t0 = time.perf_counter()
+    workers = max(1, min(os.cpu_count() or 1, 8))
+    for split, count in (("train", d.num_train_scenarios), ("validation", d.num_eval_scenarios)):
+      print(f"[demo] generating {count} synthetic {split} scenarios into {directory}", flush=True)
+      synthetic_writer.write_dataset(directory, split, count, max(1, min(d.num_shards, count)),
+                                     d.seed, config.synthetic, num_workers=workers)
+    with open(os.path.join(directory, "COMPLETE"), "w") as f:
+      f.write(f"generated in {time.perf_counter() - t0:.1f} s\n")
+  return (os.path.join(directory, "train.tfrecord-*"),
+          os.path.join(directory, "validation.tfrecord-*"))
+
+
+def ensure_sidecars(config: ml_collections.ConfigDict, train_glob: str, eval_glob: str) -> str:
+  """Annotates every shard with `config.mllm` (simulated by default); returns the sidecar dir."""
+  c = config.mllm
+  sidecar_dir = os.path.join(os.path.dirname(train_glob),
+                             f"mllm_{c.backend}_k{int(c.time_offset_s)}")
+  shards = annotate_lib.expand_inputs(f"{train_glob},{eval_glob}")
+  report = annotate_lib.annotate(shards, sidecar_dir, c)
+  if not report.finished:
+    raise RuntimeError(f"MLLM annotation stopped early ({report.stopped or 'incomplete'}); "
+                       f"re-run to continue:\n{report.table()}")
+  return sidecar_dir
+
+
+def run_config(config: ml_collections.ConfigDict, train_glob: str, eval_glob: str,
+               sidecar_dir: str, pnf: bool) -> ml_collections.ConfigDict:
+  """The config of one demo run: the user's config at the demo's sizes, PnF on or off."""
+  c = ml_collections.ConfigDict(config.to_dict())
+  d = config.demo
+  c.data.train_files, c.data.eval_files = train_glob, eval_glob
+  c.data.sidecar_dir = sidecar_dir if pnf else ""
+  c.data.num_targets, c.data.num_agents = d.num_targets, d.num_agents
+  c.data.num_polylines, c.data.points_per_polyline = d.num_polylines, d.points_per_polyline
+  c.data.batch_size, c.data.eval_batch_size = d.batch_size, d.eval_batch_size
+  c.data.num_roadgraph_samples = config.synthetic.num_roadgraph_samples
+  pnf_options = config.model.pnf.to_dict()
+  c.model = presets.get_model_config(d.model_preset)
+  c.model.pnf.update(pnf_options)
+  c.model.pnf.enabled = pnf
+  c.model.d_model, c.model.ffn_dim = d.d_model, 2 * d.d_model
+  c.model.encoder.num_latents, c.model.decoder.num_modes = d.num_latents, d.num_modes
+  c.train.num_steps, c.train.learning_rate = d.num_steps, d.learning_rate
+  c.train.warmup_steps, c.train.eval_every_steps = d.warmup_steps, d.eval_every_steps
+  c.train.log_every_steps = min(c.train.log_every_steps, d.eval_every_steps)
+  c.checkpoint.every_steps = d.eval_every_steps
+  return c
+
+
+def run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
+  """Runs the whole demo (see the module docstring) and returns the report dict."""
+  t0 = time.perf_counter()
+  os.makedirs(workdir, exist_ok=True)
+  print(SYNTHETIC_LABEL, flush=True)
+  train_glob, eval_glob = ensure_dataset(config)
+  t_data = time.perf_counter()
+  sidecar_dir = ensure_sidecars(config, train_glob, eval_glob)
+  t_mllm = time.perf_counter()
+  metrics = {}
+  for name, pnf in RUNS:
+    print(f"[demo] training {name} ({'+PnF' if pnf else 'no MLLM features'})", flush=True)
+    metrics[name] = train.train_and_evaluate(
+        run_config(config, train_glob, eval_glob, sidecar_dir, pnf), os.path.join(workdir, name))
+  report = build_report(metrics)
+  report["meta"] = {
+      "label": SYNTHETIC_LABEL, "data": os.path.dirname(train_glob), "sidecars": sidecar_dir,
+      "mllm_backend": config.mllm.backend, "num_eval_scenarios": metrics["pnf"].get(
+          "num_scenarios"),
+      "seconds": {"data": t_data - t0, "mllm": t_mllm - t_data,
+                  "train_and_eval": time.perf_counter() - t_mllm,
+                  "total": time.perf_counter() - t0},
+      "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+  path = os.path.join(workdir, "demo_report.json")
+  with open(path, "w") as f:
+    json.dump(report, f, indent=1, sort_keys=True)
+  print(format_table(report), flush=True)
+  print(f"[demo] report: {path} ({report['meta']['seconds']['total']:.0f} s)", flush=True)
+  return report
+
+
+def build_report(metrics: dict[str, dict[str, float]]) -> dict[str, Any]:
+  """The report's runs (leaderboard averages + standard errors) and their comparison."""
+  report: dict[str, Any] = {"synthetic": True}
+  for name, _ in RUNS:
+    report[name] = {}
+    for k in REPORT_METRICS:
+      report[name][k] = metrics[name][k]
+      report[name][f"{k}_stderr"] = metrics[name][f"{k}_stderr"]
+  comparison = {}
+  for k in REPORT_METRICS:
+    base, pnf = report["baseline"][k], report["pnf"][k]
+    delta = pnf - base
+    gain = -delta if LOWER_IS_BETTER[k] else delta  # > 0: +PnF is better
+    stderr = max(report["baseline"][f"{k}_stderr"], report["pnf"][f"{k}_stderr"])
+    comparison[k] = {"delta": delta, "improvement": gain, "max_stderr": stderr,
+                     "pnf_ahead_by_more_than_stderr": bool(gain > stderr)}
+  report["comparison"] = comparison
+  return report
+
+
+def format_table(report: dict[str, Any]) -> str:
+  """The comparison table, labelled SYNTHETIC."""
+  lines = ["", f"=== {SYNTHETIC_LABEL} ===",
+           f"{'metric':<10}{'baseline':>20}{'+PnF':>20}{'improvement':>14}  beyond stderr"]
+  for k in REPORT_METRICS:
+    b, p, c = report["baseline"], report["pnf"], report["comparison"][k]
+    lines.append(f"{k:<10}{b[k]:>11.4f} ± {b[k + '_stderr']:<6.4f}{p[k]:>11.4f} ± "
+                 f"{p[k + '_stderr']:<6.4f}{c['improvement']:>+14.4f}  "
+                 f"{'yes' if c['pnf_ahead_by_more_than_stderr'] else 'no'}")
+  lines.append("(improvement: +PnF better when positive; lower is better for minADE, minFDE, "
+               "MissRate)")
+  return "\n".join(lines)
+
