@@ -35,6 +35,8 @@ _INPUT = flags.DEFINE_string("input", None, "Input shards: a path, glob or comma
 _SIDECAR_DIR = flags.DEFINE_string("sidecar_dir", None, "Output folder for the sidecars.",
                                    required=True)
 _DRY_RUN = flags.DEFINE_bool("dry_run", False, "Count requests, tokens and cost; send nothing.")
+_MAX_COST = flags.DEFINE_float("max_cost", None, "USD ceiling for this run's new requests "
+                               "(same as --mllm.max_cost; 0 = none).")
 
 EXIT_STOPPED = 3
 
@@ -42,6 +44,8 @@ EXIT_STOPPED = 3
 def main(argv):
   del argv
   c = _MLLM.value
+  if _MAX_COST.value is not None:
+    c.max_cost = _MAX_COST.value
   shards = annotate_lib.expand_inputs(_INPUT.value)
   report = annotate_lib.annotate(shards, _SIDECAR_DIR.value, c, dry_run=_DRY_RUN.value)
   print(report.table(), flush=True)

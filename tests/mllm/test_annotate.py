@@ -183,3 +183,26 @@ def test_real_womd_record(womd_fixture):
   kinds = [p.request.kind for p in planned]
   assert kinds.count("scene") == 1 and len(kinds) >= 2
   assert all(0 not in p.request.agent_slots or not a.is_sdc[0, 0] for p in planned)
+
+
+def test_json_mode_replay_and_reparse(dataset, tmp_path):
+  _, paths = dataset
+  out = str(tmp_path / "json")
+  c = _config(mode="json")
+  r1 = annotate.annotate(paths[:1], out, c)
+  assert r1.finished and r1.answered == r1.requests_planned
+  before = sidecar.read_shard(sidecar.sidecar_path(paths[0], out))
+  db_path = os.path.join(out, "mllm_cache.sqlite")
+  import sqlite3
+  with sqlite3.connect(db_path) as db:  # as if an older parser had parsed these answers
+    db.execute("UPDATE answers SET parser_version='old', answers_json='[]'")
+  replay = _config(mode="json", backend="replay", replay_backend="simulated")
+  r2 = annotate.annotate(paths[:1], out, replay)
+  assert r2.requests_made == 0 and r2.cache_hits == r1.requests_planned and r2.finished
+  after = sidecar.read_shard(sidecar.sidecar_path(paths[0], out))
+  assert (before[1] == after[1]).all() and (before[2] == after[2]).all()
+  with cache.ResponseCache(db_path) as db:
+    assert all(a.parser_version != "old" for a in db.get_many(db.keys()).values())
+  # Replay never calls out: what the cache lacks fails and stays zero.
+  r3 = annotate.annotate(paths[1:], str(tmp_path / "json2"), replay)
+  assert r3.requests_made == r3.failed == r3.requests_planned and r3.answered == 0

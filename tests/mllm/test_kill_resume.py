@@ -66,3 +66,23 @@ def test_kill_and_resume(tmp_path):
   c.simulated.request_log, c.simulated.delay_s, c.concurrency = log3, 0.05, 2  # as the CLI
   again = annotate.annotate(paths, out, c)
   assert again.finished and again.requests_made == 0 and _lines(log3) == []
+
+
+def test_ctrl_c_drains_in_flight_requests(tmp_path):
+  paths = shards.write_dataset(tmp_path, num_shards=2, records_per_shard=4, seed=4)
+  out = str(tmp_path / "side")
+  log = str(tmp_path / "requests.jsonl")
+  env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3", JAX_PLATFORMS="cpu")
+  proc = subprocess.Popen(_cmd(paths, out, log), env=env, stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE)
+  deadline = time.time() + 120
+  while len(_lines(log)) < 6 and time.time() < deadline and proc.poll() is None:
+    time.sleep(0.02)
+  os.kill(proc.pid, signal.SIGINT)
+  stdout, stderr = proc.communicate(timeout=120)
+  assert proc.returncode == 3, stderr.decode()[-2000:]
+  assert b"interrupted by signal SIGINT" in stdout
+  with cache.ResponseCache(os.path.join(out, "mllm_cache.sqlite")) as db:
+    assert db.count() == len(_lines(log))  # every request sent was answered and kept
+  written = [p for p in paths if os.path.exists(sidecar.sidecar_path(p, out))]
+  assert len(written) < len(paths)  # the unfinished shard has no (partial) sidecar
