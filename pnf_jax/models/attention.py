@@ -15,26 +15,62 @@ from flax import nnx
 _MASKED_LOGIT = -1e9
 
 
+def _fmix32(x: jax.Array) -> jax.Array:
+  """The murmur3 finaliser: a cheap bijective mixer of uint32 words."""
+  x = x ^ (x >> 16)
+  x = x * jnp.uint32(0x85EBCA6B)
+  x = x ^ (x >> 13)
+  x = x * jnp.uint32(0xC2B2AE35)
+  return x ^ (x >> 16)
+
+
+def hash_keep_mask(key: jax.Array, shape: tuple[int, ...], rate: float) -> jax.Array:
+  """Bernoulli(1 - rate) mask from a counter-based hash of the element index and one key.
+
+  jax.random.bernoulli runs threefry per element; on the attention probabilities of the
+  encoder's cross-attention (4 x 192 x 12,213 per example) that costs more than the matrix
+  products on CPU. Here one 32-bit seed is drawn from `key` and each element's bits are
+  fmix32(fmix32(index) ^ seed): a fused integer loop, statistically fine for dropout (keep rate
+  and correlations are checked in tests/models/test_attention.py).
+  """
+  seed = jax.random.bits(key, (), jnp.uint32)
+  index = jnp.zeros(shape, jnp.uint32)
+  stride = 1
+  for axis in reversed(range(len(shape))):
+    index = index + jax.lax.broadcasted_iota(jnp.uint32, shape, axis) * jnp.uint32(stride)
+    stride = (stride * shape[axis]) % (1 << 32)
+  bits = _fmix32(_fmix32(index) ^ seed)
+  return bits >= jnp.uint32(min(int(rate * 2.0**32), 2**32 - 1))
+
+
 def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array, key_mask: jax.Array | None,
                           dropout: nnx.Dropout | None = None,
                           deterministic: bool = True) -> jax.Array:
   """Softmax attention. q [B,Q,H,Dh], k/v [B,K,H,Dh], key_mask [B,K] or None -> [B,Q,H,Dh].
 
-  The softmax runs in float32 whatever the compute dtype.
+  Written for CPU speed (measured against jax.nn.dot_product_attention's XLA path, which was
+  about 2x slower forward and backward on the encoder's 192 x 12,213 cross-attention): keys and
+  values are laid out head-major, the mask is an additive [B,K] bias, and the softmax is
+  normalised after the value product (so the [B,H,Q,K] probabilities are never divided). The
+  softmax runs in float32 whatever the compute dtype. Dropout, when active, drops attention
+  probabilities with a hash mask (see `hash_keep_mask`).
   """
-  use_dropout = dropout is not None and dropout.rate > 0.0 and not deterministic
-  if not use_dropout:
-    # The fused path (no probability matrix is kept for dropout).
-    mask = None if key_mask is None else key_mask[:, None, None, :]
-    return jax.nn.dot_product_attention(q, k, v, mask=mask)
   scale = q.shape[-1] ** -0.5
-  logits = jnp.einsum("bqhd,bkhd->bhqk", q * jnp.asarray(scale, q.dtype), k,
+  kh = jnp.swapaxes(k, 1, 2)  # [B,H,K,Dh]
+  vh = jnp.swapaxes(v, 1, 2)
+  logits = jnp.einsum("bqhd,bhkd->bhqk", q * jnp.asarray(scale, q.dtype), kh,
                       preferred_element_type=jnp.float32)
   if key_mask is not None:
-    logits = jnp.where(key_mask[:, None, None, :], logits, _MASKED_LOGIT)
-  probs = jax.nn.softmax(logits, axis=-1)
-  probs = dropout(probs, deterministic=deterministic)
-  return jnp.einsum("bhqk,bkhd->bqhd", probs.astype(v.dtype), v)
+    logits = logits + jnp.where(key_mask, 0.0, _MASKED_LOGIT)[:, None, None, :]
+  peak = jax.lax.stop_gradient(jnp.max(logits, axis=-1, keepdims=True))
+  weights = jnp.exp(logits - peak)
+  total = jnp.sum(weights, axis=-1)  # [B,H,Q]
+  if dropout is not None and dropout.rate > 0.0 and not deterministic:
+    keep = hash_keep_mask(dropout.rngs(), weights.shape, dropout.rate)
+    weights = jnp.where(keep, weights * (1.0 / (1.0 - dropout.rate)), 0.0)
+  out = jnp.einsum("bhqk,bhkd->bqhd", weights.astype(v.dtype), vh,
+                   preferred_element_type=jnp.float32)
+  return (out / jnp.swapaxes(total, 1, 2)[..., None]).astype(v.dtype)
 
 
 class Mlp(nnx.Module):

@@ -1,0 +1,186 @@
+"""Train-step and inference speed of a model preset on random batches of its layout.
+
+  python bench/train_step.py --preset=unitraj_parity            # UniTraj's shapes, fp32
+  python bench/train_step.py --preset=paper --batch_sizes=4 --steps=10
+
+Prints one table: train step (forward, loss, backward, AdamW update; median of --steps after
+warm-up) at each training batch size, inference latency (forward; forward + aggregation to 6
+modes) at each inference batch size, compile times, peak RSS, the FLOPs XLA counts for each
+compiled step, the achieved FLOP/s and the fraction of a matrix-product peak measured in the
+same run (a step cannot beat FLOPs / peak). Inputs are random arrays (`random_batch`), not
+data. Runs on whatever backend JAX picks (CPU or GPU).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import resource
+import statistics
+import time
+
+from absl import app, flags
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx
+
+from pnf_jax.data.batch import random_batch
+from pnf_jax.models import presets
+from pnf_jax.models.aggregation import aggregate_modes
+from pnf_jax.models.factory import create_model
+from pnf_jax.models.loss import compute_loss
+from pnf_jax.models.summary import preset_layout
+
+_PRESET = flags.DEFINE_enum("preset", "unitraj_parity", presets.PRESETS, "Model preset.")
+_TRAIN_BATCHES = flags.DEFINE_list("batch_sizes", ["4", "16"], "Training batch sizes.")
+_INFER_BATCHES = flags.DEFINE_list("inference_batch_sizes", ["1", "16"], "Inference batch sizes.")
+_STEPS = flags.DEFINE_integer("steps", 10, "Timed repetitions per measurement (median).")
+_DTYPE = flags.DEFINE_enum("compute_dtype", "float32", ["float32", "bfloat16"],
+                           "Precision of params and inputs inside the step.")
+_REMAT = flags.DEFINE_bool("remat", None, "Override the preset's model.remat.")
+
+
+def _cast(tree, dtype):
+  return jax.tree.map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x,
+                      tree)
+
+
+def _compile(fn, *args):
+  """(compiled, seconds to lower + compile, flops XLA counts or nan)."""
+  start = time.perf_counter()
+  compiled = jax.jit(fn).lower(*args).compile()
+  seconds = time.perf_counter() - start
+  try:
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    flops = float(cost.get("flops", float("nan")))
+  except Exception:  # pylint: disable=broad-except
+    flops = float("nan")
+  return compiled, seconds, flops
+
+
+def _median_seconds(fn, steps):
+  """(median wall seconds, median process CPU seconds) per call, after one warm-up call.
+
+  CPU time (all threads) is reported too because the wall time of a shared machine moves with
+  other users' load; on an idle machine wall ~= CPU / cores used.
+  """
+  jax.block_until_ready(fn())  # warm-up
+  walls, cpus = [], []
+  for _ in range(steps):
+    start, cpu = time.perf_counter(), time.process_time()
+    jax.block_until_ready(fn())
+    walls.append(time.perf_counter() - start)
+    cpus.append(time.process_time() - cpu)
+  return statistics.median(walls), statistics.median(cpus)
+
+
+def _matmul_peak(m, k, n, dtype, reps):
+  """GFLOP/s of an (m,k)x(k,n) product, best of `reps`."""
+  a = jnp.asarray(np.random.default_rng(0).normal(size=(m, k)), dtype)
+  b = jnp.asarray(np.random.default_rng(1).normal(size=(k, n)), dtype)
+  f = jax.jit(jnp.dot)
+  jax.block_until_ready(f(a, b))
+  best = float("inf")
+  for _ in range(reps):
+    start = time.perf_counter()
+    jax.block_until_ready(f(a, b))
+    best = min(best, time.perf_counter() - start)
+  return 2.0 * m * k * n / best / 1e9
+
+
+def _peak_memory() -> str:
+  rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB -> MiB on Linux
+  text = f"{rss:,.0f} MiB host RSS"
+  stats = jax.devices()[0].memory_stats() or {}
+  if "peak_bytes_in_use" in stats and jax.default_backend() != "cpu":
+    text += f", {stats['peak_bytes_in_use'] / 2**20:,.0f} MiB device peak"
+  return text
+
+
+def main(argv):
+  del argv
+  preset = _PRESET.value
+  config = presets.get_model_config(preset)
+  if _REMAT.value is not None:
+    config.remat = _REMAT.value
+  layout = preset_layout(preset, config)
+  dtype = jnp.bfloat16 if _DTYPE.value == "bfloat16" else jnp.float32
+  model = create_model(config, layout, rngs=nnx.Rngs(0))
+  graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+  num_params = sum(x.size for x in jax.tree.leaves(params))
+  tx = optax.adamw(1e-4)
+  opt_state = tx.init(params)
+
+  def train_step(params, rest, opt_state, batch):
+    def objective(p):
+      # copy=True: fresh Variables in this trace, so dropout may advance its RNG counter.
+      m = nnx.merge(graphdef, _cast(p, dtype), rest, copy=True)
+      pred = _cast(m(_cast(batch, dtype), deterministic=False), jnp.float32)
+      loss, _ = compute_loss(pred, batch, config.loss)
+      return loss, nnx.state(m, nnx.Not(nnx.Param))
+    (loss, rest), grads = jax.value_and_grad(objective, has_aux=True)(params)
+    updates, opt_state = tx.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), rest, opt_state, loss
+
+  def forward(params, rest, batch):
+    m = nnx.merge(graphdef, _cast(params, dtype), rest)
+    return _cast(m(_cast(batch, dtype), deterministic=True), jnp.float32)
+
+  def infer(params, rest, batch):
+    return aggregate_modes(forward(params, rest, batch), config.aggregation)
+
+  big = 4096 if jax.default_backend() == "cpu" else 8192
+  peak = _matmul_peak(big, big, big, dtype, 3)
+  tokens = (layout.num_agents * layout.num_history + layout.num_polylines * layout.points_per_polyline
+            + (layout.num_history * layout.num_traffic_lights if config.encoder.use_traffic_lights
+               else 0))
+  skinny = _matmul_peak(4 * tokens, config.d_model, 2 * config.d_model, dtype, 5)
+
+  rows = []
+  for bs in (int(b) for b in _TRAIN_BATCHES.value):
+    batch = jax.device_put(random_batch(layout, bs, seed=bs))
+    compiled, compile_s, flops = _compile(train_step, params, rest, opt_state, batch)
+    state = [params, rest, opt_state]
+
+    def run():
+      state[0], state[1], state[2], loss = compiled(*state, batch)
+      return loss
+
+    loss = float(run())
+    if not np.isfinite(loss):
+      raise FloatingPointError(f"non-finite loss {loss} at batch {bs}")
+    rows.append((f"train step, batch {bs}", _median_seconds(run, _STEPS.value), compile_s, flops))
+  for bs in (int(b) for b in _INFER_BATCHES.value):
+    batch = jax.device_put(random_batch(layout, bs, seed=100 + bs))
+    for name, fn in (("forward", forward), ("forward + aggregation", infer)):
+      compiled, compile_s, flops = _compile(fn, params, rest, batch)
+      rows.append((f"{name}, batch {bs}", _median_seconds(lambda: compiled(params, rest, batch),
+                                                         _STEPS.value), compile_s, flops))
+
+  device = jax.devices()[0]
+  print(f"\nbench/train_step.py --preset={preset}  ({num_params:,} params, {_DTYPE.value}, "
+        f"remat={config.remat}, random inputs: {tokens:,} encoder tokens/example, "
+        f"{layout.num_targets} target(s)/scenario, {layout.num_future} future steps)")
+  print(f"machine: {platform.processor() or platform.machine()}, os.cpu_count()={os.cpu_count()}, "
+        f"jax {jax.__version__} on {device.platform}: {device.device_kind}")
+  peak = max(peak, _matmul_peak(big, big, big, dtype, 3))  # again after the timings: best of both
+  print(f"matmul peak measured now ({_DTYPE.value}): {peak:,.0f} GFLOP/s at {big}^3; "
+        f"{skinny:,.0f} GFLOP/s on the skinny {4 * tokens}x{config.d_model}x{2 * config.d_model}"
+        " K/V-projection shape")
+  header = (f"{'measurement':<30} {'median s':>10} {'cpu s':>8} {'compile s':>10} {'GFLOP':>9} "
+            f"{'GFLOP/s':>9} {'% peak':>7}")
+  print(header)
+  print("-" * len(header))
+  for name, (seconds, cpu_s), compile_s, flops in rows:
+    rate = flops / seconds / 1e9
+    print(f"{name:<30} {seconds:>10.4f} {cpu_s:>8.3f} {compile_s:>10.1f} {flops / 1e9:>9.1f} "
+          f"{rate:>9.1f} {100 * rate / peak:>6.1f}%")
+  print(f"peak memory: {_peak_memory()}; steps timed per row: {_STEPS.value} (median)")
+
+
+if __name__ == "__main__":
+  app.run(main)
