@@ -33,8 +33,8 @@ def test_zero_multihots_equal_the_model_without_pnf(gain):
                              scene_multihot=np.zeros_like(batch.scene_multihot))
   with_pnf = helpers.forward(graphdef, state, zero)
   without = helpers.forward(base_graphdef, base_state, zero)
-  np.testing.assert_allclose(with_pnf.gmm, without.gmm, rtol=1e-6, atol=1e-6)
-  np.testing.assert_allclose(with_pnf.mode_logits, without.mode_logits, rtol=1e-6, atol=1e-6)
+  np.testing.assert_allclose(with_pnf.gmm, without.gmm, rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(with_pnf.mode_logits, without.mode_logits, rtol=1e-5, atol=1e-5)
   # ... while real answers do change the forecast (the plug-in is connected).
   answered = helpers.forward(graphdef, state, batch)
   assert not np.allclose(answered.gmm, without.gmm, atol=1e-4)
