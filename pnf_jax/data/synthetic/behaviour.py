@@ -19,7 +19,8 @@ from pnf_jax.data.synthetic import maps
 
 DT = 0.1
 KIND_VEHICLE, KIND_PEDESTRIAN, KIND_CYCLIST = 0, 1, 2
-LOOKAHEAD_POINTS = 16
+LOOKAHEAD_POINTS = 12
+MAX_CANDIDATES = 8  # obstacles examined per agent and step (nearest first)
 ANTICIPATION_S = 1.2  # drivers react to where others will be this soon
 
 
@@ -87,6 +88,7 @@ class Rollout:
     leader: [N,T] index of the agent constraining each one (-1 none).
     yielding: [N,T] bool, stopping for an emergency vehicle.
     light_states: [T,L] traffic-light states.
+    blocked_by: [N,N] bool, agent j delayed agent i's road crossing (kerb or pull-out).
   """
   xy: np.ndarray
   heading: np.ndarray
@@ -98,6 +100,7 @@ class Rollout:
   leader: np.ndarray
   yielding: np.ndarray
   light_states: np.ndarray
+  blocked_by: np.ndarray
 
 
 def _gather(table: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -139,8 +142,11 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
   arrival = np.full(n, np.inf)
   yield_wall = np.full(n, np.inf)
   yielding = np.zeros(n, bool)
+  blocked_by = np.zeros((n, n), bool)  # [i,j]: j kept i waiting at its kerb
   path_end = (spec.path.shape[1] - 1) * maps.PATH_SPACING - 1.0
   ev_idx = np.flatnonzero(spec.is_ev)
+  # How far yielding vehicles pull right: little where parked cars line the curb.
+  pull_over = 0.4 if map_data.parking else 1.3
   steps_j = np.arange(1, LOOKAHEAD_POINTS + 1, dtype=np.float64)
   rec = {k: np.zeros((total, n)) for k in ("s", "lat", "accel_cmd", "leader", "brake", "yield")}
   margin = np.where(spec.is_ev, 0.1, 0.4)
@@ -157,14 +163,16 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
     t = times[step]
     parked_now = spec.parked & ~released
     drives = ~is_ped & ~parked_now
-    cur = _gather(table, s)
+    # One gather: the current point, the anticipated point and the lookahead points (whose
+    # spacing grows with speed).
+    spacing = np.clip(0.33 * v + 1.0, 1.2, 5.0)
+    d = spacing[:, None] * steps_j[None, :]  # [N,J]
+    tab = _gather(table, np.concatenate([s[:, None], (s + v * ANTICIPATION_S)[:, None],
+                                         s[:, None] + d], axis=1))  # [N,J+2,C]
+    cur, pred, ahead_tab = tab[:, 0], tab[:, 1], tab[:, 2:]
     pos = cur[:, :2] + lat[:, None] * cur[:, 3:5]
     head = cur[:, _H]
     ch, sh = np.cos(head), np.sin(head)
-    # Lookahead along each path: spacing grows with speed.
-    spacing = np.clip(0.25 * v + 0.8, 1.0, 4.0)
-    d = spacing[:, None] * steps_j[None, :]  # [N,J]
-    ahead_tab = _gather(table, s[:, None] + d)  # [N,J,C]
     v_allow = np.sqrt(ahead_tab[..., _VLIM] ** 2 + (1.4 * spec.b_comf)[:, None] * d).min(1)
     v_goal = np.minimum(np.minimum(spec.v_des, v_allow), cur[:, _VLIM])
     v_goal = np.where(t >= spec.slow_t, np.minimum(v_goal, spec.slow_v), v_goal)
@@ -172,18 +180,30 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
     dx = pos[None, :, 0] - pos[:, None, 0]
     dy = pos[None, :, 1] - pos[:, None, 1]
     along0 = dx * ch[:, None] + dy * sh[:, None]
-    reach = (4.0 * v + 20.0)[:, None]
-    cand = (along0 > -3.0) & (along0 < reach) & (np.abs(dx) < reach + 5) & (np.abs(dy) < reach + 5)
+    across0 = dy * ch[:, None] - dx * sh[:, None]
+    reach = (d[:, -1] + 8.0)[:, None]
+    # Candidates: ahead, within a cone that widens with how much the path ahead bends.
+    bend = np.abs(ahead_tab[:, -1, _H] - head)
+    cone = np.tan(np.minimum(bend + 0.25, 1.4))[:, None]
+    cand = (along0 > -3.0) & (along0 < reach) & (np.abs(across0) < cone * np.maximum(along0, 0.0) + 6.0)
     cand &= drives[:, None]
     np.fill_diagonal(cand, False)
+    if cand.sum(1).max() > MAX_CANDIDATES:  # keep the nearest few per agent
+      dist2 = np.where(cand, dx * dx + dy * dy, np.inf)
+      nearest = np.argpartition(dist2, MAX_CANDIDATES - 1, axis=1)[:, :MAX_CANDIDATES]
+      keep_c = np.zeros_like(cand)
+      np.put_along_axis(keep_c, nearest, True, axis=1)
+      cand &= keep_c
     gap = np.full(n, np.inf)
     lead_v = np.zeros(n)
     leader = np.full(n, -1.0)
     ii, jj = np.nonzero(cand)
     if len(ii):
-      # Anticipation: where each agent will be in ANTICIPATION_S (cut-ins, merging turns).
-      pred = _gather(table, s + v * ANTICIPATION_S)
+      # Anticipation: where each agent will be in ANTICIPATION_S (cut-ins, merging turns);
+      # axis 0 of the hit test is (now, anticipated).
       pred_pos = pred[:, :2] + lat[:, None] * pred[:, 3:5]
+      both_pos = np.stack([pos, pred_pos])[:, jj]  # [2,P,2]
+      both_head = np.stack([head, pred[:, _H]])[:, jj]  # [2,P]
       q = ahead_tab[ii]  # [P,J,C]
       hq = q[..., _H]
       lat_i = lat[ii, None]
@@ -193,20 +213,15 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
       width_i = (half_wid[ii] + margin[ii] + ped_margin_all[jj])[:, None]
       half_step = 0.5 * spacing[ii, None]
       hl, hw = half_len[jj, None], half_wid[jj, None]
-
-      def hits(p, h_other):
-        ex = p[jj, 0, None] - qx
-        ey = p[jj, 1, None] - qy
-        along = ex * cq + ey * sq
-        across = ey * cq - ex * sq
-        dh = h_other[jj, None] - hq
-        cdh, sdh = np.abs(np.cos(dh)), np.abs(np.sin(dh))
-        ext_l = hl * cdh + hw * sdh
-        hit = (np.abs(across) < width_i + hl * sdh + hw * cdh) & (np.abs(along) < half_step + ext_l)
-        return hit, along, ext_l
-
-      hit, along, ext_l = hits(pos, head)
-      hit_p, _, _ = hits(pred_pos, pred[:, _H])
+      ex = both_pos[..., 0, None] - qx
+      ey = both_pos[..., 1, None] - qy
+      along_b = ex * cq + ey * sq
+      across_b = ey * cq - ex * sq
+      dh = both_head[..., None] - hq
+      cdh, sdh = np.abs(np.cos(dh)), np.abs(np.sin(dh))
+      ext_b = hl * cdh + hw * sdh
+      hit_b = (np.abs(across_b) < width_i + hl * sdh + hw * cdh) & (np.abs(along_b) < half_step + ext_b)
+      hit, hit_p, along, ext_l = hit_b[0], hit_b[1], along_b[0], ext_b[0]
       now = hit.any(1)
       soon = ~now & hit_p.any(1) & (along0[ii, jj] > 0)
       keep = now | soon
@@ -252,8 +267,13 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
     hold = has_hold & ~released
     if hold.any():
       due = hold & (t >= spec.t_go)
-      if (due & gated).any():
-        due &= ~(gated & _crossing_blocked(spec.gate, pos, v, spec.length, drives))
+      if (due & gated).any() and step % 2 == 0:  # kerb checks every other step
+        danger = _crossing_blocked(spec.gate, pos, v, spec.length, drives)  # [N,N]
+        danger &= (due & gated)[:, None]
+        blocked_by |= danger
+        due &= ~danger.any(1)
+      elif (due & gated).any():
+        due &= ~gated  # decided at the next check
       released |= due
       hold &= ~due
       wall = np.where(hold, np.minimum(wall, spec.hold_s + half_len), wall)
@@ -264,7 +284,7 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
       stop_at = s + np.maximum(v * v / (2 * spec.b_comf), 3.0) + half_len
       same_dir = ch * ch[e] + sh * sh[e] > 0.3
       yield_wall = np.where(trigger, stop_at, yield_wall)
-      lat_target = np.where(trigger, np.where(same_dir, -1.3, -0.8), lat_target)
+      lat_target = np.where(trigger, np.where(same_dir, -pull_over, -0.6 * pull_over), lat_target)
       yielding |= trigger
       passed = yielding & (ahead < -12.0)
       yielding &= ~passed
@@ -319,11 +339,12 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
   return Rollout(xy=xy, heading=heading, speed=speed, velocity=velocity,
                  accel_cmd=held(rec["accel_cmd"]), brake_light=held(rec["brake"]).astype(bool),
                  s=s_f, leader=held(rec["leader"]).astype(np.int64),
-                 yielding=held(rec["yield"]).astype(bool), light_states=light_f)
+                 yielding=held(rec["yield"]).astype(bool), light_states=light_f,
+                 blocked_by=blocked_by)
 
 
 def _crossing_blocked(gate, pos, v, length, drives) -> np.ndarray:
-  """[N] whether a moving vehicle is close to each agent's road crossing segment."""
+  """[N,N]: whether moving vehicle j is close to agent i's road crossing segment."""
   a, b = gate[:, 0], gate[:, 1]  # [N,2]
   ab = b - a
   denom = np.maximum(np.sum(ab * ab, -1), 1e-6)
@@ -332,4 +353,4 @@ def _crossing_blocked(gate, pos, v, length, drives) -> np.ndarray:
   closest = a[:, None, :] + t[..., None] * ab[:, None, :]
   dist = np.linalg.norm(pos[None] - closest, axis=-1)
   danger = drives[None, :] & (v[None, :] > 0.5) & (dist < np.maximum(8.0, 3.0 * v)[None, :] + length[None, :])
-  return np.where(np.isfinite(a[:, 0]), danger.any(1), False)
+  return danger & np.isfinite(a[:, 0])[:, None]

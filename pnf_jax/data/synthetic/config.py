@@ -44,6 +44,6 @@ def get_synthetic_config() -> ml_collections.ConfigDict:
   c.sensor_range_m = 75.0
   c.occlusion_min_distance_m = 12.0
   c.dropout_probability = 0.02  # per agent: one random short invalid span
-  c.warmup_steps = 20  # simulated before the first recorded step, discarded
+  c.warmup_steps = 10  # simulated before the first recorded step, discarded
   c.max_targets = 8
   return c

@@ -40,17 +40,23 @@ def _weighted(rng, weights) -> str:
 
 
 def _simulate_clean(rng, m, spec, meta, cfg):
-  """Simulates; agents that overlap another or exceed physical limits are removed and the
-  scene re-simulated (twice at most, then they are just dropped), so the output has neither."""
+  """Simulates; agents that overlap another or exceed physical limits are removed. The scene
+  is simulated again (twice at most) only when a kept agent reacted to a removed one (braked
+  for it, waited for it at a kerb, or yielded to it as an emergency vehicle); otherwise the
+  removal changes no one else's motion. The output has neither overlaps nor violations."""
   for attempt in range(3):
     ro = behaviour.simulate(spec, m, womd_spec.NUM_STEPS, cfg.warmup_steps)
     bad = sensor.implausible_agents(ro, spec, meta)
     if not bad.any():
-      break
-    if attempt == 2:
-      return spec.subset(~bad), meta.subset(~bad), _subset_rollout(ro, ~bad)
-    spec, meta = spec.subset(~bad), meta.subset(~bad)
-  return spec, meta, ro
+      return spec, meta, ro
+    keep = ~bad
+    led = np.isin(ro.leader[keep], np.flatnonzero(bad)).any()
+    waited = ro.blocked_by[np.ix_(keep, bad)].any()
+    reacted = led or waited or (spec.is_ev & bad).any()
+    if not reacted or attempt == 2:
+      return spec.subset(keep), meta.subset(keep), _subset_rollout(ro, keep)
+    spec, meta = spec.subset(keep), meta.subset(keep)
+  raise AssertionError("unreachable")
 
 
 def _subset_rollout(ro, keep):
@@ -58,6 +64,7 @@ def _subset_rollout(ro, keep):
   for f in dataclasses.fields(ro):
     x = getattr(ro, f.name)
     fields[f.name] = x if f.name == "light_states" else x[keep]
+  fields["blocked_by"] = ro.blocked_by[np.ix_(keep, keep)]
   new_index = np.where(keep, np.cumsum(keep) - 1, -1)
   fields["leader"] = np.where(fields["leader"] >= 0, new_index[np.maximum(fields["leader"], 0)], -1)
   return behaviour.Rollout(**fields)

@@ -121,8 +121,9 @@ def observe(rng, ro, spec, meta, sdc: int, cfg):
   blockers = blockers[blockers != sdc]
   occluded_fraction = np.zeros(n)
   if len(blockers):
-    # Every other step (occlusion changes slowly), then held for the step after.
-    steps = np.arange(0, g, 2)
+    # Every third step (occlusion changes slowly), held for the steps after.
+    stride = 3
+    steps = np.arange(0, g, stride)
     corners = box_corners(ro.xy[blockers][:, steps].transpose(1, 0, 2), ro.heading[blockers][:, steps].T,
                           spec.length[blockers][None], spec.width[blockers][None])  # [T,B,4,2]
     # Three sight points per agent: centre and the two sides as seen from the SDC.
@@ -131,8 +132,8 @@ def observe(rng, ro, spec, meta, sdc: int, cfg):
     pts = np.stack([ro.xy, ro.xy + perp * half, ro.xy - perp * half], 2)[:, steps]  # [N,T,3,2]
     blocked = _ray_blocked(ro.xy[sdc, steps], pts.transpose(1, 0, 2, 3), corners)  # [T,N,3,B]
     self_block = blockers[None, None, None, :] == np.arange(n)[None, :, None, None]
-    blocked = (blocked & ~self_block).any(-1).transpose(1, 0, 2)  # [N,T/2,3]
-    blocked = np.repeat(blocked, 2, axis=1)[:, :g]
+    blocked = (blocked & ~self_block).any(-1).transpose(1, 0, 2)  # [N,T/stride,3]
+    blocked = np.repeat(blocked, stride, axis=1)[:, :g]
     hidden = blocked.all(-1) & (dist > cfg.occlusion_min_distance_m)
     visible &= ~hidden
     occluded_fraction = blocked[:, womd_spec.CURRENT_INDEX].mean(-1)

@@ -1,0 +1,87 @@
+"""Synthetic WOMD generation speed: scenarios per second on this machine (synthetic data).
+
+  python bench/synthetic.py [--scenarios 200] [--workers 2]
+
+Rows: the in-process generator by stage (CPU time per scenario, one process), and the full tool
+path (`writer.write_dataset`: worker start-up, generation, serialisation, TFRecord writing) with
+1 and `--workers` processes, wall clock. The goal is 10,000 scenarios in under 5 minutes on 2
+cores (33 scenarios/s). The machine is shared: numbers are noisy; rerun to compare.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import os
+import platform
+import tempfile
+import time
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+
+from pnf_jax.data.synthetic import behaviour, config, maps, roadgraph, scene, sensor, writer  # noqa: E402
+
+
+def stage_times(n: int) -> tuple[float, dict]:
+  """CPU seconds per scenario, total and by stage, generating n scenarios in this process."""
+  cfg = config.get_synthetic_config()
+  spent = collections.Counter()
+  originals = []
+  for mod, name in ((behaviour, "simulate"), (maps, "sample_map"), (sensor, "observe"),
+                    (sensor, "implausible_agents"), (roadgraph, "roadgraph_features")):
+    f = getattr(mod, name)
+    originals.append((mod, name, f))
+
+    def timed(*a, _f=f, _name=name, **k):
+      t = time.process_time()
+      try:
+        return _f(*a, **k)
+      finally:
+        spent[_name] += time.process_time() - t
+    setattr(mod, name, timed)
+  try:
+    t0 = time.process_time()
+    for i in range(n):
+      sc = scene.sample_scenario(writer.scenario_seed("train", 0, i), cfg, writer.scenario_id("train", 0, i))
+      t = time.process_time()
+      writer.serialize_example(sc.features, cfg.num_roadgraph_samples)
+      spent["serialize_example"] += time.process_time() - t
+    total = (time.process_time() - t0) / n
+  finally:
+    for mod, name, f in originals:
+      setattr(mod, name, f)
+  return total, {k: v / n for k, v in spent.items()}
+
+
+def tool_rate(n: int, workers: int) -> float:
+  """Scenarios per second of write_dataset (wall clock, start-up included)."""
+  cfg = config.get_synthetic_config()
+  with tempfile.TemporaryDirectory() as out:
+    t = time.perf_counter()
+    writer.write_dataset(out, "train", n, max(1, min(4, n // 10)), seed=0, cfg=cfg, num_workers=workers)
+    return n / (time.perf_counter() - t)
+
+
+def main():
+  p = argparse.ArgumentParser()
+  p.add_argument("--scenarios", type=int, default=200)
+  p.add_argument("--workers", type=int, default=2)
+  args = p.parse_args()
+  print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
+        f"load average {os.getloadavg()[0]:.1f} (shared machine: noisy)")
+  n_stage = max(args.scenarios // 4, 10)
+  total, stages = stage_times(n_stage)
+  print(f"\nin-process generator, {n_stage} synthetic scenarios, CPU ms per scenario")
+  print(f"{'stage':24s} {'ms':>8s}")
+  for k, v in sorted(stages.items(), key=lambda kv: -kv[1]):
+    print(f"{k:24s} {1000 * v:8.1f}")
+  print(f"{'total':24s} {1000 * total:8.1f}   (= {1 / total:.1f} scenarios/s per core)")
+  print(f"\nwrite_dataset, {args.scenarios} synthetic scenarios (wall clock, start-up included)")
+  print(f"{'workers':>8s} {'scenarios/s':>12s} {'10k scenarios (min)':>20s}")
+  for w in sorted({1, args.workers}):
+    rate = tool_rate(args.scenarios, w)
+    print(f"{w:8d} {rate:12.1f} {10_000 / rate / 60:20.1f}")
+
+
+if __name__ == "__main__":
+  main()
