@@ -270,6 +270,7 @@ class Report:
   responses: int = 0  # answers used for the sidecars (hits + new)
   responses_with_defects: int = 0
   defects: dict[str, int] = dataclasses.field(default_factory=dict)
+  batch: dict[str, Any] = dataclasses.field(default_factory=dict)  # batch-API pass, if any
   stopped: str = ""  # why the run stopped early ("" = it finished)
   seconds: float = 0.0
 
@@ -281,7 +282,9 @@ class Report:
     rows = [("backend", f"{self.backend} ({self.model})" + (" [SIMULATED]" if self.simulated
                                                              else ""))]
     rows += [(f.name, getattr(self, f.name)) for f in dataclasses.fields(self)
-             if f.name not in ("backend", "model", "simulated", "defects", "errors")]
+             if f.name not in ("backend", "model", "simulated", "defects", "errors", "batch")]
+    if self.batch:
+      rows.append(("batch", self.batch))
     rows += [("errors", dict(self.errors) or "-"),
              ("defects", ", ".join(f"{k}={v}" for k, v in sorted(self.defects.items())) or "-")]
     width = max(len(str(k)) for k, _ in rows)
@@ -612,11 +615,52 @@ def expand_inputs(spec: str) -> list[str]:
   return list(dict.fromkeys(out))
 
 
+async def _batch_pass(annotator: Annotator, shards: Sequence[str]):
+  """Submits every cache miss to batch jobs (resuming open ones) and waits for them."""
+  from pnf_jax.mllm import batch_api  # pylint: disable=g-import-not-at-top
+  backend, cache, c = annotator.backend, annotator.cache, annotator.c
+  runner = batch_api.BatchRunner(backend, cache, c)
+  try:
+    await runner.resume()
+    skip = runner.covered()
+    pending: list[tuple[str, base.MLLMRequest]] = []
+    for path in shards:
+      st = await asyncio.to_thread(annotator._load, path, True)
+      hits = cache.get_many([p.key for p in st.planned])
+      for p in st.planned:
+        if p.key not in hits and p.key not in skip:
+          skip.add(p.key)
+          pending.append((p.key, p.request))
+      if len(pending) >= c.batch.max_requests_per_job:
+        await runner.submit(pending)
+        pending = []
+    if pending:
+      await runner.submit(pending)
+    done = await runner.wait()
+  finally:
+    await backend.aclose()
+  return dataclasses.asdict(runner.report), done
+
+
 def annotate(shards: Sequence[str], sidecar_dir: str, c, *, dry_run: bool = False,
              images: ImageSource | None = None, backend: base.Backend | None = None) -> Report:
   """Library entry point (tools/annotate.py is a thin wrapper)."""
-  from pnf_jax.mllm.backends import factory  # pylint: disable=g-import-not-at-top
+  from pnf_jax.mllm.backends import factory, replay  # pylint: disable=g-import-not-at-top
   backend = backend or factory.create_backend(c)
   path = c.cache_path or os.path.join(sidecar_dir, "mllm_cache.sqlite")
   with cache_lib.ResponseCache(path) as cache:
-    return Annotator(backend, cache, c, sidecar_dir, images).run(shards, dry_run)
+    batch = {}
+    if c.batch.enabled and not dry_run:
+      first = Annotator(backend, cache, c, sidecar_dir, images)
+      first._check_manifest()
+      batch, done = asyncio.run(_batch_pass(first, shards))
+      if not done:
+        report = first.report
+        report.batch, report.stopped = batch, "batch jobs still running: re-run to collect them"
+        report.shards, report.shards_incomplete = len(shards), len(shards)
+        return report
+      if not c.batch.online_fallback:
+        backend = replay.ReplayBackend(backend)  # what the jobs left unanswered stays zero
+    report = Annotator(backend, cache, c, sidecar_dir, images).run(shards, dry_run)
+    report.batch = batch
+    return report

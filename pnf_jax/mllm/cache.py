@@ -38,8 +38,8 @@ CREATE TABLE IF NOT EXISTS failures (
   key TEXT, backend TEXT, model TEXT, scenario_id TEXT, status INTEGER, message TEXT,
   created REAL);
 CREATE TABLE IF NOT EXISTS batch_jobs (
-  name TEXT PRIMARY KEY, backend TEXT, model TEXT, keys_json TEXT, state TEXT, created REAL,
-  updated REAL);
+  display TEXT PRIMARY KEY, name TEXT, backend TEXT, model TEXT, keys_json TEXT, state TEXT,
+  created REAL, updated REAL);
 CREATE TABLE IF NOT EXISTS meta (k TEXT PRIMARY KEY, v TEXT);
 """
 
@@ -173,17 +173,26 @@ class ResponseCache:
     return {"answers": r[0], "cost": r[1] or 0.0, "input_tokens": r[2] or 0,
             "output_tokens": r[3] or 0}
 
-  # Batch-API jobs: the name is stored before any polling.
-  def add_batch_job(self, name: str, backend: str, model: str, keys: Iterable[str]) -> None:
+  # Batch-API jobs: the intent (display name, keys) is stored before the job is created, the
+  # job name before any polling, so a crash never leads to a second job for the same keys.
+  def add_batch_job(self, display: str, backend: str, model: str, keys: Iterable[str]) -> None:
     now = time.time()
-    self._db.execute("INSERT OR REPLACE INTO batch_jobs VALUES (?,?,?,?,?,?,?)",
-                     (name, backend, model, json.dumps(list(keys)), "SUBMITTED", now, now))
+    self._db.execute("INSERT OR IGNORE INTO batch_jobs VALUES (?,?,?,?,?,?,?,?)",
+                     (display, None, backend, model, json.dumps(list(keys)), "CREATING", now,
+                      now))
 
-  def set_batch_job_state(self, name: str, state: str) -> None:
-    self._db.execute("UPDATE batch_jobs SET state=?, updated=? WHERE name=?",
-                     (state, time.time(), name))
+  def set_batch_job_name(self, display: str, name: str) -> None:
+    self._db.execute("UPDATE batch_jobs SET name=?, state='SUBMITTED', updated=? WHERE display=?",
+                     (name, time.time(), display))
 
-  def open_batch_jobs(self, backend: str, model: str) -> list[tuple[str, list[str], str]]:
-    rows = self._db.execute("SELECT name, keys_json, state FROM batch_jobs WHERE backend=? AND "
-                            "model=? AND state NOT IN ('DONE','FAILED')", (backend, model))
-    return [(n, json.loads(k), s) for n, k, s in rows]
+  def set_batch_job_state(self, display: str, state: str) -> None:
+    self._db.execute("UPDATE batch_jobs SET state=?, updated=? WHERE display=?",
+                     (state, time.time(), display))
+
+  def open_batch_jobs(self, backend: str, model: str
+                      ) -> list[tuple[str, str | None, list[str], str]]:
+    """(display name, job name or None, keys, state) of the jobs not finished yet."""
+    rows = self._db.execute("SELECT display, name, keys_json, state FROM batch_jobs WHERE "
+                            "backend=? AND model=? AND state NOT IN ('DONE','FAILED') "
+                            "ORDER BY created", (backend, model))
+    return [(d, n, json.loads(k), s) for d, n, k, s in rows]

@@ -40,6 +40,12 @@ def get_mllm_config() -> ml_collections.ConfigDict:
   c.estimate = ml_collections.ConfigDict(dict(
       tokens_per_image=258, output_tokens_vsa_per_agent=120, output_tokens_vsa_base=150,
       output_tokens_sc=180))
+  # Batch-API mode (gemini, openai): about half the price, hours of latency. Cache misses go
+  # into jobs first; the online pass then writes the sidecars (and, with online_fallback,
+  # asks online for whatever a failed job left unanswered).
+  c.batch = ml_collections.ConfigDict(dict(
+      enabled=False, max_requests_per_job=1000, poll_s=30.0, max_wait_s=0.0, price_factor=0.5,
+      look_up_before_create=True, online_fallback=True))
   c.simulated = ml_collections.ConfigDict(dict(
       accuracy=0.85, unsure_rate=0.1, hallucination_rate=0.02, format_defect_rate=0.1,
       stale_per_second=1.0 / 3.0, seed=0, delay_s=0.0, transient_error_rate=0.0,

@@ -66,6 +66,9 @@ class FakeLLMServer:
       def log_message(self, *args):
         pass
 
+      def do_GET(self):  # noqa: N802
+        self._handle("GET", None)
+
       def do_POST(self):  # noqa: N802
         n = int(self.headers.get("content-length") or 0)
         raw = self.rfile.read(n)
@@ -73,9 +76,12 @@ class FakeLLMServer:
           body = json.loads(raw)
         except ValueError:
           body = raw
+        self._handle("POST", body)
+
+      def _handle(self, method, body):
         with server._lock:
-          server.requests.append({"path": self.path, "headers": dict(self.headers),
-                                  "body": body})
+          server.requests.append({"method": method, "path": self.path,
+                                  "headers": dict(self.headers), "body": body})
           action = server._script.popleft() if server._script else None
         if action is None:
           action = (server.responder(self.path, body) if server.responder
@@ -83,6 +89,8 @@ class FakeLLMServer:
         if action.get("delay"):
           time.sleep(action["delay"])
         payload = action.get("raw")
+        if isinstance(payload, str):
+          payload = payload.encode()
         if payload is None:
           payload = json.dumps(action.get("body", {})).encode()
         try:

@@ -54,8 +54,12 @@ def test_store_first_wins_and_persists(tmp_path):
     assert db.get("k2") is None and db.failures()[0][1] == 400
     assert db.totals()["cost"] == pytest.approx(0.01)
     assert set(db.get_many(["k1", "k1", "nope"])) == {"k1"}
-    db.add_batch_job("batches/1", "gemini", "m", ["k1"])
-    assert db.open_batch_jobs("gemini", "m") == [("batches/1", ["k1"], "SUBMITTED")]
+    db.add_batch_job("pnf-1", "gemini", "m", ["k1"])
+    assert db.open_batch_jobs("gemini", "m") == [("pnf-1", None, ["k1"], "CREATING")]
+    db.set_batch_job_name("pnf-1", "batches/1")
+    assert db.open_batch_jobs("gemini", "m") == [("pnf-1", "batches/1", ["k1"], "SUBMITTED")]
+    db.set_batch_job_state("pnf-1", "DONE")
+    assert db.open_batch_jobs("gemini", "m") == []
   mode = sqlite3.connect(path).execute("PRAGMA journal_mode").fetchone()[0]
   assert mode == "wal"
 
