@@ -1,4 +1,4 @@
-"""MLLM precompute: annotate WOMD (or synthetic) shards and write aligned sidecar shards.
+r"""MLLM precompute: annotate WOMD (or synthetic) shards and write aligned sidecar shards.
 
   # synthetic data, simulated backend (no model is called; labelled SIMULATED):
   python tools/annotate.py --input='DIR/training.tfrecord-*' --sidecar_dir=DIR/mllm_simulated_k0

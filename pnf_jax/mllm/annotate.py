@@ -257,7 +257,7 @@ class Report:
   answered: int = 0  # new answers stored by this run
   failed: int = 0  # requests that failed for good (sidecar rows stay zero)
   duplicates: int = 0  # answers that were already stored (must stay 0)
-  requests_made: int = 0
+  requests_made: int = 0  # attempts sent to the backend (0 for a replay)
   retries: int = 0
   rate_limited: int = 0
   errors: dict[str, int] = dataclasses.field(default_factory=dict)
@@ -585,7 +585,8 @@ class Annotator:
     r = self.report
     r.dry_run = dry_run
     r.stopped = stop.reason
-    r.requests_made = self._stats.attempts
+    # A replay sends nothing: its cache misses are failures, not requests.
+    r.requests_made = 0 if self.backend.name == "replay" else self._stats.attempts
     r.retries = self._stats.retries
     r.rate_limited = self._stats.rate_limited
     r.errors = dict(self._stats.errors)

@@ -205,4 +205,4 @@ def test_json_mode_replay_and_reparse(dataset, tmp_path):
     assert all(a.parser_version != "old" for a in db.get_many(db.keys()).values())
   # Replay never calls out: what the cache lacks fails and stays zero.
   r3 = annotate.annotate(paths[1:], str(tmp_path / "json2"), replay)
-  assert r3.requests_made == r3.failed == r3.requests_planned and r3.answered == 0
+  assert r3.failed == r3.requests_planned and r3.requests_made == r3.answered == 0
