@@ -468,6 +468,12 @@ class Annotator:
         self.cache.record_failure(p.key, self.backend.name, self.backend.model,
                                   p.request.scenario_id, e.status, str(e))
         self.report.failed += 1
+      except Exception as e:  # a bug or bad set-up (e.g. no API key): drain, then re-raise
+        self._error = self._error or e
+        stop.set(f"error: {type(e).__name__}: {e}")
+        for w_st, _ in self._waiters.pop(key, []):
+          w_st.incomplete = True
+        continue
       # Every planned request with this key (identical content) shares the one answer.
       for w_st, w_i in self._waiters.pop(key, []):
         if answer is None:
@@ -493,6 +499,7 @@ class Annotator:
     self.limiter = retry.RateLimiter(c.requests_per_minute, c.tokens_per_minute)
     self._rng = random.Random()
     self._waiters: dict[str, list[tuple[_Shard, int]]] = {}
+    self._error: Exception | None = None
     stop = _Stop()
     if not self.backend.simulated and isinstance(self.images, NoImages):
       print("warning: no image source: a real model sees text only, and identical prompts "
@@ -574,6 +581,8 @@ class Annotator:
       if pbar is not None:
         pbar.close()
       await self.backend.aclose()
+    if self._error is not None:
+      raise self._error
     self._finish(dry_run, stop)
     return self.report
 

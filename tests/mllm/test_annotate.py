@@ -206,3 +206,12 @@ def test_json_mode_replay_and_reparse(dataset, tmp_path):
   # Replay never calls out: what the cache lacks fails and stays zero.
   r3 = annotate.annotate(paths[1:], str(tmp_path / "json2"), replay)
   assert r3.failed == r3.requests_planned and r3.requests_made == r3.answered == 0
+
+
+def test_missing_api_key_is_a_clear_error_not_a_hang(dataset, tmp_path, monkeypatch):
+  _, paths = dataset
+  for k in ("GOOGLE_API_KEY", "GEMINI_API_KEY"):
+    monkeypatch.delenv(k, raising=False)
+  c = _config(backend="gemini", model="gemini-fake", base_url="http://127.0.0.1:9", concurrency=1)
+  with pytest.raises(ValueError, match="GOOGLE_API_KEY"):
+    annotate.annotate(paths, str(tmp_path / "nokey"), c)
