@@ -109,6 +109,7 @@ class MapData:
   box_radius: float
   speed_limit: float
   driveways: list = dataclasses.field(default_factory=list)
+  extent: float = np.inf  # radius around the origin inside which the map is drawn
 
   def light_states(self, times: np.ndarray) -> np.ndarray:
     """[T, num_lights] int states at `times` (seconds) from the cyclic plan."""
@@ -166,7 +167,7 @@ def _intersection(rng, kind: str, cfg) -> MapData:
   box = max(hw) + rng.uniform(3.0, 6.0)
   has_crosswalk = rng.random() < (0.85 if signal else 0.6)
   stop_r = box + (4.5 if has_crosswalk else 1.0)
-  leg_len = rng.uniform(80.0, 120.0)
+  leg_len = rng.uniform(100.0, 140.0)
   limit = rng.uniform(11.0, 15.5)
   ids = _Ids(rng)
   polylines, lane_pts, routes, ped_paths, lights = [], [], {}, [], []
@@ -238,8 +239,7 @@ def _intersection(rng, kind: str, cfg) -> MapData:
         conn = _line(xy_in[-1], xy_out[0])
       else:
         conn = geo.connect(xy_in[-1], -u[i], xy_out[0], u[j], PATH_SPACING)
-      if maneuver != "straight":
-        polylines.append((LANE_SURFACE, geo.resample(conn, 1.0), ids()))
+      polylines.append((LANE_SURFACE, geo.resample(conn, 1.0), ids()))  # lanes through the box
       path = geo.extend(geo.concat(xy_in, conn, xy_out), EXTENSION_M, PATH_SPACING)
       s_in = geo.arc_length(xy_in)[-1]
       s_conn = s_in + geo.arc_length(conn)[-1]
@@ -308,7 +308,8 @@ def _intersection(rng, kind: str, cfg) -> MapData:
   return MapData(kind=kind, road_type=str(rng.choice(["RESIDENTIAL", "OTHER"], p=[0.6, 0.4])),
                  polylines=polylines, lane_centers=np.concatenate(lane_pts), lane_half_width=w / 2,
                  routes=routes, bike_routes=[], ped_paths=ped_paths, parking=[], lights=lights,
-                 phases=phases, box_center=np.zeros(2), box_radius=stop_r, speed_limit=limit)
+                 phases=phases, box_center=np.zeros(2), box_radius=stop_r, speed_limit=limit,
+                 extent=leg_len - 1.0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -344,7 +345,7 @@ def _lane_change_path(a: np.ndarray, b: np.ndarray, s0: float, length: float) ->
 def _road(rng, kind: str, cfg) -> MapData:
   highway = kind == "highway"
   ids = _Ids(rng)
-  length = rng.uniform(320, 420) if highway else rng.uniform(180, 240)
+  length = rng.uniform(520, 680) if highway else rng.uniform(200, 260)
   center = _centerline(rng, length, 700.0 if highway else 120.0)
   w = rng.uniform(3.5, 3.9) if highway else rng.uniform(3.2, 3.7)
   n = int(rng.integers(2, 5)) if highway else 1
@@ -475,7 +476,8 @@ def _road(rng, kind: str, cfg) -> MapData:
                  lane_centers=np.concatenate(lane_pts), lane_half_width=w / 2, routes=routes,
                  bike_routes=bike_routes, ped_paths=ped_paths, parking=parking, lights=[],
                  phases=None, box_center=np.zeros(2), box_radius=0.0, speed_limit=limit,
-                 driveways=driveways)
+                 driveways=driveways,
+                 extent=float(min(np.linalg.norm(center[0]), np.linalg.norm(center[-1]))) - 1.0)
 
 
 def sample_map(rng: np.random.Generator, kind: str, cfg) -> MapData:

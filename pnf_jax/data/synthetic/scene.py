@@ -75,7 +75,8 @@ def sample_scenario(seed: np.random.SeedSequence, cfg, scenario_id: str) -> Scen
   if len(scenario_id.encode("utf-8")) > 32:
     raise ValueError(f"scenario id {scenario_id!r} is longer than 32 bytes")
   rng = np.random.default_rng(seed)
-  for _ in range(20):
+  c = womd_spec.CURRENT_INDEX
+  for _ in range(50):  # resample the rare scene without an SDC or a predictable agent
     kind = _weighted(rng, cfg.map_weights)
     m = maps.sample_map(rng, kind, cfg)
     weather = _weighted(rng, cfg.weather_weights)
@@ -85,20 +86,21 @@ def sample_scenario(seed: np.random.SeedSequence, cfg, scenario_id: str) -> Scen
     spec, meta = agents_lib.sample_agents(rng, m, cfg, weather, time_of_day)
     spec, meta, ro = _simulate_clean(rng, m, spec, meta, cfg)
     sdc = sensor.choose_sdc(rng, ro, spec, meta, m)
-    if sdc >= 0:
+    if sdc < 0:
+      continue
+    visible, occluded_fraction = sensor.observe(rng, ro, spec, meta, sdc, cfg, m.extent)
+    # Keep agents seen at least once, nearest the SDC first if there are too many.
+    seen = np.flatnonzero(visible.any(1))
+    dist = np.linalg.norm(ro.xy[seen, c] - ro.xy[sdc, c], axis=1)
+    seen = seen[np.argsort(dist)][:womd_spec.NUM_AGENTS]
+    labels = hidden.agent_labels(ro, spec, meta, m, sdc, occluded_fraction,
+                                 weather=weather, time_of_day=time_of_day)
+    targets = sensor.choose_targets(rng, seen, visible, labels, meta, sdc, cfg.max_targets,
+                                   ro.speed)
+    if targets:
       break
   else:
-    raise RuntimeError("could not sample a scenario with a self-driving car")
-  c = womd_spec.CURRENT_INDEX
-  visible, occluded_fraction = sensor.observe(rng, ro, spec, meta, sdc, cfg)
-  # Keep agents seen at least once, nearest the SDC first if there are too many.
-  seen = np.flatnonzero(visible.any(1))
-  dist = np.linalg.norm(ro.xy[seen, c] - ro.xy[sdc, c], axis=1)
-  seen = seen[np.argsort(dist)][:womd_spec.NUM_AGENTS]
-  labels = hidden.agent_labels(ro, spec, meta, m, sdc, occluded_fraction,
-                               weather=weather, time_of_day=time_of_day)
-  targets = sensor.choose_targets(rng, seen, visible, labels, meta, sdc, cfg.max_targets,
-                                 ro.speed)
+    raise RuntimeError(f"{scenario_id}: no scene with an SDC and a target in 50 tries")
   interest = sensor.objects_of_interest(ro, visible, seen, sdc)
   slots = rng.permutation(len(seen))  # slot of each kept agent
   agent_at_slot = np.full(womd_spec.NUM_AGENTS, -1)

@@ -66,11 +66,12 @@ def implausible_agents(ro, spec, meta) -> np.ndarray:
 
 
 def choose_sdc(rng, ro, spec, meta, m) -> int:
-  """A moving or queued vehicle near the map centre (-1 if none)."""
+  """A moving or queued vehicle near the map centre that stays on the map (-1 if none)."""
   c = womd_spec.CURRENT_INDEX
   near = np.linalg.norm(ro.xy[:, c] - m.box_center, axis=1) < 45.0
+  on_map = (np.linalg.norm(ro.xy - m.box_center, axis=-1) < m.extent).all(1)
   cand = np.flatnonzero((meta.agent_class == "vehicle") & ~spec.parked & ~spec.is_ev & near
-                        & (meta.vehicle_type != "BUS"))
+                        & on_map & (meta.vehicle_type != "BUS"))
   if len(cand) == 0:
     return -1
   return int(rng.choice(cand))
@@ -111,12 +112,13 @@ def _ray_blocked(origin, target, corners) -> np.ndarray:
   return t_lo < t_hi
 
 
-def observe(rng, ro, spec, meta, sdc: int, cfg):
+def observe(rng, ro, spec, meta, sdc: int, cfg, m_extent: float = np.inf):
   """Returns (visible [N,91] bool, occluded_fraction [N] at the current step)."""
   n, g = ro.xy.shape[:2]
   rel = ro.xy - ro.xy[sdc][None]
   dist = np.linalg.norm(rel, axis=-1)
   visible = dist < cfg.sensor_range_m
+  visible &= np.linalg.norm(ro.xy, axis=-1) < m_extent  # off the drawn map: not in the record
   blockers = np.flatnonzero((meta.agent_class == "vehicle") & (spec.width > 1.5))
   blockers = blockers[blockers != sdc]
   occluded_fraction = np.zeros(n)
