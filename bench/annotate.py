@@ -69,6 +69,7 @@ def main():
   c.progress = False
   c.concurrency = args.concurrency
   out = str(root / "side")
+  annotate.annotate(paths[:1], str(root / "warmup"), c)  # TF tracing, imports: not overhead
   cold = annotate.annotate(paths, out, c)
   warm = annotate.annotate(paths, out, c)
   dry = annotate.annotate(paths, str(root / "dry"), c, dry_run=True)

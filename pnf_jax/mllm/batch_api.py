@@ -21,7 +21,7 @@ import hashlib
 import io
 import json
 import time
-from typing import Any, Callable, Sequence
+from typing import Callable, Sequence
 
 from pnf_jax.mllm import cache as cache_lib
 from pnf_jax.mllm import parse

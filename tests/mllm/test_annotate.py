@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from pnf_jax.mllm import annotate, cache, config, encode, sidecar, vocab
-from pnf_jax.mllm.backends import base, gemini
+from pnf_jax.mllm.backends import base
 from tests.mllm import fake_llm_server as fake
 from tests.mllm import shards
 

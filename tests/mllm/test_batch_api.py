@@ -1,7 +1,6 @@
 """Batch-API mode with the real SDKs against fake Gemini / OpenAI batch endpoints."""
 
 import json
-import os
 
 import pytest
 
