@@ -42,6 +42,7 @@ class BatchReport:
 
 class BatchClient(abc.ABC):
   """One provider's batch endpoints, in the normalised states RUNNING/SUCCEEDED/FAILED."""
+  max_job_bytes = 190_000_000  # request payload per job (base64 images included)
 
   @abc.abstractmethod
   async def find(self, display_name: str) -> str | None:
@@ -61,7 +62,8 @@ class BatchClient(abc.ABC):
 
 
 class GeminiBatchClient(BatchClient):
-  """client.batches on the google-genai SDK (inlined requests: keep jobs under ~20 MB)."""
+  """client.batches on the google-genai SDK (inlined requests: jobs stay under 20 MB)."""
+  max_job_bytes = 19_000_000
 
   def __init__(self, backend):
     self.backend = backend
@@ -191,6 +193,24 @@ def _store(cache: cache_lib.ResponseCache, backend: base.Backend, key: str,
   return cost
 
 
+def request_bytes(req: base.MLLMRequest) -> int:
+  """Approximate payload of one request in a job (images are sent base64-encoded)."""
+  return len(req.prompt.encode()) + sum(len(b) for b in req.images) * 4 // 3 + 512
+
+
+def _chunks(items, max_requests: int, max_bytes: int):
+  chunk, size = [], 0
+  for key, req in items:
+    n = request_bytes(req)
+    if chunk and (len(chunk) >= max_requests or size + n > max_bytes):
+      yield chunk
+      chunk, size = [], 0
+    chunk.append((key, req))
+    size += n
+  if chunk:
+    yield chunk
+
+
 class BatchRunner:
   """resume() open jobs, submit() cache misses in jobs of `max_requests_per_job`, wait()."""
 
@@ -222,9 +242,7 @@ class BatchRunner:
   async def submit(self, items: Sequence[tuple[str, base.MLLMRequest]]) -> None:
     for key, req in items:
       self._meta[key] = (req.kind, req.mode, req.num_agents, req.scenario_id)
-    n = max(1, self.b.max_requests_per_job)
-    for i in range(0, len(items), n):
-      chunk = list(items[i:i + n])
+    for chunk in _chunks(items, max(1, self.b.max_requests_per_job), self.client.max_job_bytes):
       display = display_name([k for k, _ in chunk])
       self.cache.add_batch_job(display, self.backend.name, self.backend.model,
                                [k for k, _ in chunk])

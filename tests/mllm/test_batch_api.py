@@ -207,3 +207,14 @@ def test_failed_job_falls_back_online(dataset, tmp_path, monkeypatch):
     r = annotate.annotate(dataset, str(tmp_path / "side"), _config("gemini", s.url))
     assert r.finished and r.batch["jobs_failed"] == 1
     assert svc.online == len(svc.jobs["batches/job0"]["items"]) == r.answered
+
+
+def test_jobs_split_by_count_and_size():
+  from pnf_jax.mllm import batch_api
+  from pnf_jax.mllm.backends import base
+  img = base.MLLMRequest(kind="scene", mode="table", prompt="p", images=(b"x" * 3000,))
+  small = base.MLLMRequest(kind="scene", mode="table", prompt="p")
+  chunks = list(batch_api._chunks([(str(i), img) for i in range(10)], 100, 9100))
+  assert [len(c) for c in chunks] == [2, 2, 2, 2, 2]  # ~4.5 kB each, 9.1 kB a job
+  assert [len(c) for c in batch_api._chunks([(str(i), small) for i in range(7)], 3, 10**9)] == [
+      3, 3, 1]
