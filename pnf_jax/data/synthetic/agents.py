@@ -144,6 +144,20 @@ def sample_agents(rng, m: maps.MapData, cfg, weather: str, time_of_day: str):
     near = np.clip(limit_s - np.abs(rng.normal(0.0, 25.0, size=count)), 0.0, limit_s)
     positions = np.where(rng.random(count) < 0.5, near, rng.uniform(0.0, limit_s, size=count))
     positions = np.sort(positions)[::-1]
+    # A turner that reaches a green (or stop-sign) stop line 1-5 s after the current step: its
+    # turn starts after the history ends, so only the signal tells it apart from straight.
+    turn_routes = [r for r in routes if r.maneuver in ("left", "right", "uturn")]
+    forced = None
+    if turn_routes and rng.random() < cfg.turner_probability:
+      light = turn_routes[0].light
+      green_soon = light < 0 or (m.light_states(np.array([2.0, 4.0]))[:, light] == maps.LIGHT_GO).all()
+      if green_soon:
+        # Stop signs: just released, pulling away; lights: a few seconds before the line.
+        lead = -rng.uniform(0.5, 3.0) if turn_routes[0].stop_sign else rng.uniform(3.0, 30.0)
+        front = turn_routes[0].stop_s - lead
+        if front > 0:
+          positions = np.concatenate([[front], positions[positions < front - 10.0]])
+          forced = front
     front_s, front_v = np.inf, None
     for s0 in positions:
       row = _vehicle_params(rng, _pick_type(rng, highway), m.speed_limit, wf, extra_t)
@@ -166,8 +180,13 @@ def sample_agents(rng, m: maps.MapData, cfg, weather: str, time_of_day: str):
       turning = np.array([r.maneuver in ("left", "right", "uturn") for r in options])
       green = np.array([r.light < 0 or now_light[r.light] == maps.LIGHT_GO for r in options])
       w = np.where(turning, w * np.where(near_line, 1.8, 0.6) * np.where(green, 2.0, 0.6), w)
+      is_forced = forced is not None and s0 == forced
+      if is_forced:
+        w = np.where(turning, w, 0.0) if turning.any() else w
       route = options[int(rng.choice(len(options), p=w / w.sum()))]
       v0 = row["v_des"] * rng.uniform(0.6, 1.0)
+      if is_forced:
+        v0 = rng.uniform(1.5, 4.0) if route.stop_sign else min(v0, rng.uniform(6.0, 9.0))
       room = front_s - s0 - row["length"] / 2 - row["gap_min"] if np.isfinite(front_s) else np.inf
       red = route.light >= 0 and first_light[route.light] != maps.LIGHT_GO
       if red or route.stop_sign:
@@ -179,7 +198,7 @@ def sample_agents(rng, m: maps.MapData, cfg, weather: str, time_of_day: str):
         v0 = min(v0, front_v + 2.0)
       row.update(s=s0, v=v0, stop_s=route.stop_s, light=route.light, stop_sign=route.stop_sign,
                  end_s=route.end_s, maneuver=route.maneuver,
-                 priority=1.0 if route.maneuver != "straight" else 0.5)
+                 priority=1.0 if route.maneuver != "straight" else 0.5, forced_turn=is_forced)
       if route.maneuver != "straight" and np.isfinite(route.maneuver_s[0]):
         if rng.random() > 0.08:  # a few drivers never signal
           lead = rng.uniform(20.0, 55.0) if route.maneuver != "lane_change" else rng.uniform(8, 30)

@@ -136,7 +136,8 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
   lat_target = np.zeros(n)
   is_ped = spec.kind == KIND_PEDESTRIAN
   released = np.zeros(n, bool)  # hold points passed
-  sign_done = ~spec.stop_sign.astype(bool)
+  # Stop signs bind until released; a vehicle that starts past its line is already released.
+  sign_done = ~spec.stop_sign.astype(bool) | (spec.s + 0.5 * spec.length > spec.stop_s)
   any_sign = not sign_done.all()
   dwell = np.zeros(n)
   arrival = np.full(n, np.inf)
@@ -258,7 +259,7 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
       ready = ~sign_done & (dwell >= 1.0)
       if ready.any():
         inbox = drives & (np.hypot(pos[:, 0] - map_data.box_center[0],
-                                   pos[:, 1] - map_data.box_center[1]) < map_data.box_radius)
+                                   pos[:, 1] - map_data.box_center[1]) < 0.75 * map_data.box_radius)
         if not inbox.any():
           sign_done[np.flatnonzero(ready)[np.argmin(arrival[ready])]] = True
       sign_done |= spec.is_ev & (to_line < 0.5)

@@ -34,6 +34,7 @@ def get_synthetic_config() -> ml_collections.ConfigDict:
   c.emergency_vehicle_probability = 0.1  # per scene
   c.planned_slowdown_probability = 0.15  # per moving vehicle: hidden brake-then-slow plan
   c.lane_change_probability = 0.25  # per highway vehicle
+  c.turner_probability = 0.6  # per approach lane: a vehicle that turns soon after the current step
   c.uturn_probability = 0.15  # per vehicle on an inner approach lane
   c.driveway_turn_probability = 0.12  # per residential vehicle on the curb lane
   c.pull_out_probability = 0.25  # per parked vehicle

@@ -25,7 +25,7 @@ def _read(paths):
   import tensorflow as tf
 
   spec = womd_spec.parsing_spec()
-  keep = ["scenario/id", "state/type"] + [f"state/{span}/{k}" for span in ("past", "current")
+  keep = ["scenario/id", "state/type"] + [f"state/{span}/{k}" for span in ("past", "current", "future")
                                           for k in ("bbox_yaw", "speed", "valid")]
   spec = {k: spec[k] for k in keep}
   for path in paths:
@@ -47,8 +47,14 @@ def history_cues(f: dict) -> dict:
   speed = np.concatenate([f["state/past/speed"], f["state/current/speed"]], 1)
   valid = np.concatenate([f["state/past/valid"], f["state/current/valid"]], 1).astype(bool)
   dh = np.degrees(np.abs(np.angle(np.exp(1j * (yaw[:, -1] - yaw[:, 0])))))
+  fut_yaw, fut_speed = f["state/future/bbox_yaw"], f["state/future/speed"]
+  fut_valid = f["state/future/valid"].astype(bool)
+  fut_turn = np.degrees(np.abs(np.angle(np.exp(1j * (fut_yaw - yaw[:, -1:])))))
   return {"full": valid.all(1), "turn_deg": dh, "decel": speed[:, 0] - speed[:, -1],
-          "speed": speed[:, -1], "speed_hist": speed}
+          "speed": speed[:, -1], "speed_hist": speed,
+          "future_ok": fut_valid.all(1),
+          "turn_8s": np.where(fut_valid, fut_turn, 0.0).max(1) > 35.0,
+          "moves_3s": np.where(fut_valid[:, :30], fut_speed[:, :30], 0.0).max(1) > 1.0}
 
 
 def measure_history_leakage(paths) -> dict:
@@ -77,13 +83,17 @@ def measure_history_leakage(paths) -> dict:
                          ("stop", stopped or hist_decel)):
           if lab[q] == "YES":
             add(f"{q}: decided by history", shown)
+        straight = cue["turn_deg"][a] < 5.0 and cue["speed"][a] > 1.0
+        if straight and lab["emergency_vehicle"] == "NO":
+          add(f"turn in 3 s | straight history, signal={lab['signal']}", lab["turn"] == "YES")
+          add("turn in 3 s | straight history", lab["turn"] == "YES")
+          if cue["future_ok"][a]:
+            add(f"turn in 8 s | straight history, signal={lab['signal']}", cue["turn_8s"][a])
         if plain and lab["emergency_vehicle"] == "NO":
-          add(f"turn | plain history, signal={lab['signal']}", lab["turn"] == "YES")
           add(f"slow_down | plain history, signal={lab['signal']}", lab["slow_down"] == "YES")
-          add("turn | plain history", lab["turn"] == "YES")
           add("slow_down | plain history", lab["slow_down"] == "YES")
-        if stopped and lab["parked"] == "YES":
-          add("parked car pulls out | signal=" + lab["signal"], lab["keep_forward"] == "YES" or lab["stop"] == "NO")
+        if stopped and cue["speed_hist"][a].max() < 0.3 and cue["future_ok"][a]:
+          add(f"moves within 3 s | still for 1 s, signal={lab['signal']}", cue["moves_3s"][a])
       elif lab["class"] == "pedestrian":
         if lab["cross"] == "YES":
           add("cross: decided by history (already moving)", not stopped)
