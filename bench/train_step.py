@@ -13,6 +13,7 @@ data. Runs on whatever backend JAX picks (CPU or GPU).
 
 from __future__ import annotations
 
+import ctypes
 import os
 import platform
 import resource
@@ -41,6 +42,24 @@ _STEPS = flags.DEFINE_integer("steps", 10, "Timed repetitions per measurement (m
 _DTYPE = flags.DEFINE_enum("compute_dtype", "float32", ["float32", "bfloat16"],
                            "Precision of params and inputs inside the step.")
 _REMAT = flags.DEFINE_bool("remat", None, "Override the preset's model.remat.")
+_RETAIN_HEAP = flags.DEFINE_bool(
+    "retain_heap", True,
+    "CPU: keep freed memory in the process heap (glibc mallopt) instead of returning it to the "
+    "OS, so XLA's per-call buffers are not page-faulted and zeroed again on every step.")
+
+
+def _retain_heap() -> bool:
+  """glibc: serve large blocks from the heap (M_MMAP_MAX=0) and never trim it (M_TRIM_THRESHOLD).
+
+  Measured here on the unitraj_parity batch-1 forward: minor page faults per call fell from
+  about 25,000 to 4,700 and CPU time by about 15%. Memory then stays at its high-water mark.
+  """
+  try:
+    libc = ctypes.CDLL("libc.so.6")
+  except OSError:
+    return False
+  m_trim_threshold, m_mmap_max = -1, -4
+  return bool(libc.mallopt(m_mmap_max, 0)) and bool(libc.mallopt(m_trim_threshold, 2**31 - 1))
 
 
 def _cast(tree, dtype):
@@ -103,6 +122,7 @@ def _peak_memory() -> str:
 
 def main(argv):
   del argv
+  retained = _retain_heap() if _RETAIN_HEAP.value and jax.default_backend() == "cpu" else False
   preset = _PRESET.value
   config = presets.get_model_config(preset)
   if _REMAT.value is not None:
@@ -163,7 +183,7 @@ def main(argv):
 
   device = jax.devices()[0]
   print(f"\nbench/train_step.py --preset={preset}  ({num_params:,} params, {_DTYPE.value}, "
-        f"remat={config.remat}, random inputs: {tokens:,} encoder tokens/example, "
+        f"remat={config.remat}, retain_heap={retained}, random inputs: {tokens:,} encoder tokens/example, "
         f"{layout.num_targets} target(s)/scenario, {layout.num_future} future steps)")
   print(f"machine: {platform.processor() or platform.machine()}, os.cpu_count()={os.cpu_count()}, "
         f"jax {jax.__version__} on {device.platform}: {device.device_kind}")
