@@ -99,3 +99,26 @@ def test_gradients_are_finite_and_reach_every_parameter(tiny):
   assert all(np.all(np.isfinite(g)) for g in leaves)
   # Zero-initialised embeddings and all weights receive a signal (the mask does not cut paths).
   assert sum(bool(np.any(g != 0)) for g in leaves) == len(leaves)
+
+
+def test_training_mode_dropout_and_remat_under_a_functional_step():
+  """Dropout inside jax.value_and_grad needs nnx.merge(..., copy=True); remat keeps the grads."""
+  results = []
+  for remat in (False, True):
+    config = presets.get_model_config("tiny")
+    config.update(remat=remat, dropout=0.1, attention_dropout=0.1)
+    graphdef, params, rest = nnx.split(nnx.merge(*helpers.build(config)), nnx.Param, ...)
+    batch = helpers.batch(seed=6)
+
+    def objective(p, r):
+      model = nnx.merge(graphdef, p, r, copy=True)
+      loss = compute_loss(model(batch, deterministic=False), batch, config.loss)[0]
+      return loss, nnx.state(model, nnx.Not(nnx.Param))
+
+    step = jax.jit(jax.value_and_grad(objective, has_aux=True))
+    (loss, rest2), grads = step(params, rest)
+    (loss2, _), _ = step(params, rest2)
+    assert np.isfinite(loss) and loss != loss2  # the RNG counters advanced: new masks
+    results.append([np.asarray(g) for g in jax.tree.leaves(grads)])
+  for a, b in zip(*results):
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
