@@ -150,3 +150,39 @@ def trajectory_mix(examples, targets_only: bool = True) -> dict:
       counts[trajectory_type(xy[a], heading[a], speed[a], valid[a])] += 1
   total = max(sum(counts.values()), 1)
   return {k: v / total for k, v in counts.items()} | {"count": total}
+
+
+def _examples(paths):
+  """(features, hidden) pairs with every WOMD key, for trajectory_mix."""
+  import tensorflow as tf
+
+  for path in paths:
+    records = iter(hidden_lib.read_hidden(path))
+    ds = tf.data.TFRecordDataset(path).batch(32).map(
+        lambda r: tf.io.parse_example(r, womd_spec.parsing_spec()))
+    for batch in ds:
+      b = {k: v.numpy() for k, v in batch.items()}
+      for i in range(b["scenario/id"].shape[0]):
+        yield {k: v[i] for k, v in b.items()}, next(records)
+
+
+def main(argv=None) -> None:
+  """python -m pnf_jax.data.synthetic.measure 'DIR/validation.tfrecord-?????-of-?????'"""
+  import argparse
+  import glob
+
+  p = argparse.ArgumentParser(description="History leakage and trajectory mix of synthetic shards.")
+  p.add_argument("pattern", help="shard glob (quote it)")
+  args = p.parse_args(argv)
+  paths = sorted(x for x in glob.glob(args.pattern) if not x.endswith(hidden_lib.HIDDEN_SUFFIX))
+  if not paths:
+    raise SystemExit(f"no shards match {args.pattern!r}")
+  print(format_table(measure_history_leakage(paths)))
+  mix = trajectory_mix(_examples(paths))
+  print(f"\ntrajectory mix of tracks_to_predict over the 9.1 s (synthetic, {mix.pop('count')} tracks)")
+  for k, v in mix.items():
+    print(f"  {k:12s} {v:6.3f}")
+
+
+if __name__ == "__main__":
+  main()
