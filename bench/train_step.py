@@ -98,17 +98,19 @@ def _median_seconds(fn, steps):
 
 
 def _matmul_peak(m, k, n, dtype, reps):
-  """GFLOP/s of an (m,k)x(k,n) product, best of `reps`."""
+  """(GFLOP/s per wall second, GFLOP/s per CPU second) of an (m,k)x(k,n) product, best of reps."""
   a = jnp.asarray(np.random.default_rng(0).normal(size=(m, k)), dtype)
   b = jnp.asarray(np.random.default_rng(1).normal(size=(k, n)), dtype)
   f = jax.jit(jnp.dot)
   jax.block_until_ready(f(a, b))
-  best = float("inf")
+  best_wall = best_cpu = float("inf")
   for _ in range(reps):
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     jax.block_until_ready(f(a, b))
-    best = min(best, time.perf_counter() - start)
-  return 2.0 * m * k * n / best / 1e9
+    best_wall = min(best_wall, time.perf_counter() - start)
+    best_cpu = min(best_cpu, time.process_time() - cpu)
+  flop = 2.0 * m * k * n / 1e9
+  return flop / best_wall, flop / max(best_cpu, 1e-9)
 
 
 def _peak_memory() -> str:
@@ -154,11 +156,11 @@ def main(argv):
     return aggregate_modes(forward(params, rest, batch), config.aggregation)
 
   big = 4096 if jax.default_backend() == "cpu" else 8192
-  peak = _matmul_peak(big, big, big, dtype, 3)
+  peak, peak_cpu = _matmul_peak(big, big, big, dtype, 3)
   tokens = (layout.num_agents * layout.num_history + layout.num_polylines * layout.points_per_polyline
             + (layout.num_history * layout.num_traffic_lights if config.encoder.use_traffic_lights
                else 0))
-  skinny = _matmul_peak(4 * tokens, config.d_model, 2 * config.d_model, dtype, 5)
+  skinny, _ = _matmul_peak(4 * tokens, config.d_model, 2 * config.d_model, dtype, 5)
 
   rows = []
   for bs in (int(b) for b in _TRAIN_BATCHES.value):
@@ -187,19 +189,30 @@ def main(argv):
         f"{layout.num_targets} target(s)/scenario, {layout.num_future} future steps)")
   print(f"machine: {platform.processor() or platform.machine()}, os.cpu_count()={os.cpu_count()}, "
         f"jax {jax.__version__} on {device.platform}: {device.device_kind}")
-  peak = max(peak, _matmul_peak(big, big, big, dtype, 3))  # again after the timings: best of both
-  print(f"matmul peak measured now ({_DTYPE.value}): {peak:,.0f} GFLOP/s at {big}^3; "
-        f"{skinny:,.0f} GFLOP/s on the skinny {4 * tokens}x{config.d_model}x{2 * config.d_model}"
-        " K/V-projection shape")
+  again = _matmul_peak(big, big, big, dtype, 3)  # again after the timings: best of both
+  peak, peak_cpu = max(peak, again[0]), max(peak_cpu, again[1])
+  on_cpu = jax.default_backend() == "cpu"
+  print(f"matmul peak measured now ({_DTYPE.value}): {peak:,.0f} GFLOP/s at {big}^3"
+        + (f" ({peak_cpu:,.0f} per CPU-second)" if on_cpu else "")
+        + f"; {skinny:,.0f} GFLOP/s on the skinny {4 * tokens}x{config.d_model}x"
+        f"{2 * config.d_model} K/V-projection shape")
+  if on_cpu:
+    print("% peak = (FLOPs / CPU seconds) / (matmul FLOPs / CPU seconds): utilisation of the CPU "
+          "time the step got, robust to other users' load; GFLOP/s is per wall second.")
   header = (f"{'measurement':<30} {'median s':>10} {'cpu s':>8} {'compile s':>10} {'GFLOP':>9} "
             f"{'GFLOP/s':>9} {'% peak':>7}")
   print(header)
   print("-" * len(header))
   for name, (seconds, cpu_s), compile_s, flops in rows:
     rate = flops / seconds / 1e9
+    use = (flops / cpu_s / 1e9 / peak_cpu) if on_cpu else rate / peak
     print(f"{name:<30} {seconds:>10.4f} {cpu_s:>8.3f} {compile_s:>10.1f} {flops / 1e9:>9.1f} "
-          f"{rate:>9.1f} {100 * rate / peak:>6.1f}%")
+          f"{rate:>9.1f} {100 * use:>6.1f}%")
   print(f"peak memory: {_peak_memory()}; steps timed per row: {_STEPS.value} (median)")
+  if preset == "unitraj_parity":
+    print("UniTraj's PyTorch Wayformer on these shapes, as quoted in issue 6 for this machine class "
+          "(not measured in this run): ~2.7 s/train step at batch 4, ~9.6 s at batch 16, "
+          "~165 ms batch-1 forward.")
 
 
 if __name__ == "__main__":
