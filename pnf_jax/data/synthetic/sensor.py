@@ -26,22 +26,29 @@ def overlapping_pairs(xy, heading, length, width) -> np.ndarray:
 
   xy [N,T,2], heading [N,T], length/width [N].
   """
-  n = xy.shape[0]
+  n, g = xy.shape[:2]
   radius = 0.5 * np.hypot(length, width)
-  dist = np.linalg.norm(xy[:, None] - xy[None, :], axis=-1)  # [N,N,T]
-  close = dist < (radius[:, None] + radius[None, :])[..., None]
-  close &= np.triu(np.ones((n, n), bool), 1)[..., None]
-  i, j, t = np.nonzero(close)
-  if len(i) == 0:
+  # Coarse pass every 4th step; the margin covers how far two agents can close in 3 steps.
+  step_len = np.linalg.norm(np.diff(xy, axis=1), axis=-1).max(1, initial=0.0)
+  coarse = xy[:, ::4]
+  dist = np.linalg.norm(coarse[:, None] - coarse[None, :], axis=-1).min(-1)  # [N,N]
+  reach = radius[:, None] + radius[None, :] + 3.0 * (step_len[:, None] + step_len[None, :])
+  pi, pj = np.nonzero(np.triu(dist < reach, 1))
+  if len(pi) == 0:
     return np.zeros((0, 2), np.int64)
+  close = np.linalg.norm(xy[pi] - xy[pj], axis=-1) < (radius[pi] + radius[pj])[:, None]  # [P,T]
+  p, t = np.nonzero(close)
+  if len(p) == 0:
+    return np.zeros((0, 2), np.int64)
+  i, j = pi[p], pj[p]
   ci = box_corners(xy[i, t], heading[i, t], length[i], width[i])
   cj = box_corners(xy[j, t], heading[j, t], length[j], width[j])
   separated = np.zeros(len(i), bool)
   for h in (heading[i, t], heading[j, t]):
     for axis in (np.stack([np.cos(h), np.sin(h)], -1), np.stack([-np.sin(h), np.cos(h)], -1)):
-      pi = np.einsum("pkc,pc->pk", ci, axis)
-      pj = np.einsum("pkc,pc->pk", cj, axis)
-      separated |= (pi.max(1) < pj.min(1)) | (pj.max(1) < pi.min(1))
+      proj_i = np.einsum("pkc,pc->pk", ci, axis)
+      proj_j = np.einsum("pkc,pc->pk", cj, axis)
+      separated |= (proj_i.max(1) < proj_j.min(1)) | (proj_j.max(1) < proj_i.min(1))
   pairs = np.stack([i[~separated], j[~separated]], -1)
   return np.unique(pairs, axis=0) if len(pairs) else pairs
 
