@@ -198,7 +198,7 @@ def sample_agents(rng, m: maps.MapData, cfg, weather: str, time_of_day: str):
         v0 = min(v0, front_v + 2.0)
       row.update(s=s0, v=v0, stop_s=route.stop_s, light=route.light, stop_sign=route.stop_sign,
                  end_s=route.end_s, maneuver=route.maneuver,
-                 priority=1.0 if route.maneuver != "straight" else 0.5, forced_turn=is_forced)
+                 priority=1.0 if route.maneuver != "straight" else 0.5)
       if route.maneuver != "straight" and np.isfinite(route.maneuver_s[0]):
         if rng.random() > 0.08:  # a few drivers never signal
           lead = rng.uniform(20.0, 55.0) if route.maneuver != "lane_change" else rng.uniform(8, 30)

@@ -13,7 +13,7 @@ import numpy as np
 
 from pnf_jax.data import womd_spec
 from pnf_jax.data.synthetic import agents as agents_lib
-from pnf_jax.data.synthetic import behaviour, geometry as geo, hidden, maps, roadgraph, sensor
+from pnf_jax.data.synthetic import behaviour, hidden, maps, roadgraph, sensor
 
 CLASS_TO_TYPE = {"vehicle": womd_spec.TYPE_VEHICLE, "pedestrian": womd_spec.TYPE_PEDESTRIAN,
                  "cyclist": womd_spec.TYPE_CYCLIST}

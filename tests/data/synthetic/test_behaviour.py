@@ -4,7 +4,7 @@ import dataclasses
 
 import numpy as np
 
-from pnf_jax.data.synthetic import agents, behaviour, config, maps, scene, writer
+from pnf_jax.data.synthetic import agents, behaviour, config, maps
 
 CFG = config.get_synthetic_config()
 

@@ -1,7 +1,5 @@
 """Same seed, same bytes; train and validation never share a scenario."""
 
-import numpy as np
-
 from pnf_jax.data.synthetic import config, scene, writer
 
 
