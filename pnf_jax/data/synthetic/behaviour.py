@@ -115,7 +115,7 @@ def _gather(table: np.ndarray, s: np.ndarray) -> np.ndarray:
 
 
 # Columns of the path table.
-_X, _Y, _H, _NX, _NY, _VLIM = range(6)
+_X, _Y, _H, _C, _S, _VLIM = range(6)  # position, heading, its cosine and sine, speed limit
 
 
 def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: int,
@@ -129,7 +129,7 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
   lights = map_data.light_states(times)
   heading_unwrapped = np.unwrap(spec.path_heading, axis=1)
   table = np.stack([spec.path[..., 0], spec.path[..., 1], heading_unwrapped,
-                    -np.sin(spec.path_heading), np.cos(spec.path_heading), spec.path_vlim], -1)
+                    np.cos(spec.path_heading), np.sin(spec.path_heading), spec.path_vlim], -1)
   s, v = spec.s.astype(np.float64).copy(), spec.v.astype(np.float64).copy()
   a_prev = np.zeros(n)
   lat = np.zeros(n)
@@ -171,9 +171,9 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
     tab = _gather(table, np.concatenate([s[:, None], (s + v * ANTICIPATION_S)[:, None],
                                          s[:, None] + d], axis=1))  # [N,J+2,C]
     cur, pred, ahead_tab = tab[:, 0], tab[:, 1], tab[:, 2:]
-    pos = cur[:, :2] + lat[:, None] * cur[:, 3:5]
+    ch, sh = cur[:, _C], cur[:, _S]
+    pos = np.stack([cur[:, _X] - lat * sh, cur[:, _Y] + lat * ch], -1)  # lateral offset to the left
     head = cur[:, _H]
-    ch, sh = np.cos(head), np.sin(head)
     v_allow = np.sqrt(ahead_tab[..., _VLIM] ** 2 + (1.4 * spec.b_comf)[:, None] * d).min(1)
     v_goal = np.minimum(np.minimum(spec.v_des, v_allow), cur[:, _VLIM])
     v_goal = np.where(t >= spec.slow_t, np.minimum(v_goal, spec.slow_v), v_goal)
@@ -202,24 +202,26 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
     if len(ii):
       # Anticipation: where each agent will be in ANTICIPATION_S (cut-ins, merging turns);
       # axis 0 of the hit test is (now, anticipated).
-      pred_pos = pred[:, :2] + lat[:, None] * pred[:, 3:5]
-      both_pos = np.stack([pos, pred_pos])[:, jj]  # [2,P,2]
-      both_head = np.stack([head, pred[:, _H]])[:, jj]  # [2,P]
+      pc, ps = pred[:, _C], pred[:, _S]
+      both_x = np.stack([pos[:, 0], pred[:, _X] - lat * ps])[:, jj, None]  # [2,P,1]
+      both_y = np.stack([pos[:, 1], pred[:, _Y] + lat * pc])[:, jj, None]
+      both_c = np.stack([ch, pc])[:, jj, None]
+      both_s = np.stack([sh, ps])[:, jj, None]
       q = ahead_tab[ii]  # [P,J,C]
-      hq = q[..., _H]
+      cq, sq = q[..., _C], q[..., _S]
       lat_i = lat[ii, None]
-      qx = q[..., _X] + lat_i * q[..., _NX]
-      qy = q[..., _Y] + lat_i * q[..., _NY]
-      cq, sq = np.cos(hq), np.sin(hq)
+      qx = q[..., _X] - lat_i * sq
+      qy = q[..., _Y] + lat_i * cq
       width_i = (half_wid[ii] + margin[ii] + ped_margin_all[jj])[:, None]
       half_step = 0.5 * spacing[ii, None]
       hl, hw = half_len[jj, None], half_wid[jj, None]
-      ex = both_pos[..., 0, None] - qx
-      ey = both_pos[..., 1, None] - qy
+      ex = both_x - qx
+      ey = both_y - qy
       along_b = ex * cq + ey * sq
       across_b = ey * cq - ex * sq
-      dh = both_head[..., None] - hq
-      cdh, sdh = np.abs(np.cos(dh)), np.abs(np.sin(dh))
+      # |cos| and |sin| of the heading difference, from the angle-sum identities.
+      cdh = np.abs(both_c * cq + both_s * sq)
+      sdh = np.abs(both_s * cq - both_c * sq)
       ext_b = hl * cdh + hw * sdh
       hit_b = (np.abs(across_b) < width_i + hl * sdh + hw * cdh) & (np.abs(along_b) < half_step + ext_b)
       hit, hit_p, along, ext_l = hit_b[0], hit_b[1], along_b[0], ext_b[0]
@@ -230,11 +232,13 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
         first = np.argmax(hit, axis=1)
         r = np.arange(len(ii))
         g_now = d[ii, first] + along[r, first] - ext_l[r, first] - half_len[ii] - ped_margin_all[jj]
-        dh0 = head[jj] - head[ii]
-        ext0 = half_len[jj] * np.abs(np.cos(dh0)) + half_wid[jj] * np.abs(np.sin(dh0))
+        c0 = ch[jj] * ch[ii] + sh[jj] * sh[ii]  # cos(heading_j - heading_i)
+        s0 = sh[jj] * ch[ii] - ch[jj] * sh[ii]
+        ext0 = half_len[jj] * np.abs(c0) + half_wid[jj] * np.abs(s0)
         g_soon = along0[ii, jj] - ext0 - half_len[ii]
         g = np.where(now, g_now, g_soon)[keep]
-        vj = (v[jj] * np.where(now, np.cos(head[jj] - hq[r, first]), np.cos(dh0)))[keep]
+        c_first = ch[jj] * cq[r, first] + sh[jj] * sq[r, first]
+        vj = (v[jj] * np.where(now, c_first, c0))[keep]
         ik, jk = ii[keep], jj[keep]
         order = np.lexsort((g, ik))  # nearest obstacle per agent
         ik_s = ik[order]
@@ -329,7 +333,7 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
   s_f, lat_f = lerp(rec["s"]), lerp(rec["lat"])
   held = lambda x: x[w_idx].T
   tab = _gather(table, s_f)
-  xy = tab[..., :2] + lat_f[..., None] * tab[..., 3:5]
+  xy = np.stack([tab[..., _X] - lat_f * tab[..., _S], tab[..., _Y] + lat_f * tab[..., _C]], -1)
   heading = tab[..., _H]
   speed = np.gradient(s_f, DT, axis=1)
   speed = np.maximum(speed, 0.0)
