@@ -195,7 +195,9 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
       keep_c = np.zeros_like(cand)
       np.put_along_axis(keep_c, nearest, True, axis=1)
       cand &= keep_c
-    gap = np.full(n, np.inf)
+    gap = np.full(n, np.inf)  # nearest obstacle, present or anticipated
+    gap_now = np.full(n, np.inf)  # nearest obstacle on the path now (bounds the next move)
+    anticipated = np.zeros(n, bool)
     lead_v = np.zeros(n)
     leader = np.full(n, -1.0)
     ii, jj = np.nonzero(cand)
@@ -246,6 +248,8 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
         gap[ik[sel]] = g[sel]
         lead_v[ik[sel]] = np.maximum(vj[sel], 0.0)
         leader[ik[sel]] = jk[sel]
+        anticipated[ik[sel]] = ~now[keep][sel]
+        np.minimum.at(gap_now, ii[now], g_now[now])
     # --- walls: stop lines, holds, emergency-vehicle yielding, path ends ---
     wall = static_wall
     if can_light.any():
@@ -304,6 +308,8 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
     a_free = np.maximum(spec.a_max * (1.0 - ratio ** 4), -spec.b_comf)
     s_lead = spec.gap_min + np.maximum(0.0, v * spec.headway + v * (v - lead_v) / sqrt_ab)
     a_lead = spec.a_max * (1.0 - (s_lead / np.maximum(gap, 0.05)) ** 2)
+    # Someone about to cut in is met with firm but comfortable braking, not an emergency stop.
+    a_lead = np.where(anticipated, np.maximum(a_lead, -1.5 * spec.b_comf), a_lead)
     s_wall = spec.gap_min + np.maximum(0.0, v * spec.headway + v * v / sqrt_ab)
     a_wall = spec.a_max * (1.0 - (s_wall / np.maximum(wall_gap + 0.3 * spec.gap_min, 0.05)) ** 2)
     a_cmd = np.minimum(np.minimum(a_free, a_lead), a_wall)
@@ -312,7 +318,7 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
     lo = np.where(a_cmd < -spec.b_comf - 0.5, -np.inf, -spec.jerk * dt)
     a = a_prev + np.clip(a_cmd - a_prev, lo, 3.0 * dt)
     v_new = np.maximum(v + a * dt, 0.0)
-    room = np.maximum(np.minimum(gap, wall_gap) - 0.05, 0.0)
+    room = np.maximum(np.minimum(gap_now, wall_gap) - 0.05, 0.0)
     ds = np.minimum(0.5 * (v + v_new) * dt, room)
     a_prev = np.where(v_new <= 0.0, 0.0, a)
     rec["s"][step] = s
