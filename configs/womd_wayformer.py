@@ -110,20 +110,22 @@ def _demo_config() -> config_dict.ConfigDict:
   """Sizes of the synthetic demo: two small runs that fit in minutes on a laptop CPU."""
   c = config_dict.ConfigDict()
   c.data_dir = ""  # synthetic dataset cache; "" = $PNF_JAX_CACHE or ~/.cache/pnf_jax
-  c.num_train_scenarios = 2000
-  c.num_eval_scenarios = 400
+  c.num_train_scenarios = 800
+  c.num_eval_scenarios = 200
   c.num_shards = 4
+  c.num_workers = 0  # generator processes; 0 = auto (1 for small sets, else the CPU count)
   c.seed = 0  # of the generated scenes
   c.model_preset = "tiny"
   c.d_model = 64
   c.num_latents = 16
   c.num_modes = 16
-  c.num_steps = 600
+  c.num_steps = 400
   c.learning_rate = 2e-3
-  c.warmup_steps = 50
+  c.warmup_steps = 40
   c.batch_size = 16
-  c.eval_batch_size = 32
-  c.eval_every_steps = 300
+  c.eval_batch_size = 40
+  c.eval_every_steps = 400  # evaluation is the slow part on 2 cores: only at the end
+  c.checkpoint_every_steps = 100
   c.num_targets = 4
   c.num_agents = 16
   c.num_polylines = 64
@@ -195,6 +197,12 @@ def _make_tiny(config: config_dict.ConfigDict) -> None:
   config.checkpoint.max_to_keep = 2
   config.logging.progress_bar = False
   dm = config.demo
+  # The demo at the same tiny sizes (one set of compiled programs serves tests of both).
   dm.num_train_scenarios, dm.num_eval_scenarios, dm.num_shards = 16, 8, 2
-  dm.num_steps, dm.warmup_steps, dm.eval_every_steps = 4, 1, 2
-  dm.batch_size = dm.eval_batch_size = 8
+  dm.d_model, dm.num_latents = config.model.d_model, config.model.encoder.num_latents
+  dm.num_modes = config.model.decoder.num_modes
+  dm.num_targets, dm.num_agents = d.num_targets, d.num_agents
+  dm.num_polylines, dm.points_per_polyline = d.num_polylines, d.points_per_polyline
+  dm.batch_size, dm.eval_batch_size = d.batch_size, d.eval_batch_size
+  dm.num_steps, dm.warmup_steps, dm.learning_rate = 24, t.warmup_steps, t.learning_rate
+  dm.eval_every_steps, dm.checkpoint_every_steps = 24, 12

@@ -28,6 +28,20 @@ import orbax.checkpoint as ocp
 _STATE, _DATA = "state", "data"
 
 
+class _QuietOrbax(logging.Filter):
+  """Keeps orbax's per-save INFO lines out of the terminal (they break the progress bar), and
+  its warning for saves without metrics: between evaluations that is by design (those
+  checkpoints are kept by recency, not by metric)."""
+
+  def filter(self, record: logging.LogRecord) -> bool:
+    if "orbax" in record.pathname and record.levelno < logging.WARNING:
+      return False
+    return "did not provide metrics" not in record.getMessage()
+
+
+logging.getLogger("absl").addFilter(_QuietOrbax())
+
+
 @dataclasses.dataclass(frozen=True)
 class DataPosition:
   """Where the input stream stands after a checkpointed step.

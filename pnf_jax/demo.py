@@ -12,6 +12,7 @@
      SYNTHETIC) and writes DIR/demo_report.json:
        {"baseline": {"minADE": .., "minADE_stderr": .., "minFDE": .., ..., "SoftmAP_stderr": ..},
         "pnf": {...}, "synthetic": true, "comparison": {...}, "meta": {...}}
+     and DIR/demo_report.md (per type and horizon, `pnf_jax.eval.tables` format).
 Every model/PnF option of the config (gain, groups, MLLM time offset) carries over, so
 `--config=configs/womd_wayformer.py:gain=constant` demos that ablation.
 """
@@ -26,10 +27,13 @@ import time
 from typing import Any
 
 import ml_collections
+import numpy as np
 
 from pnf_jax import train
 from pnf_jax.data.synthetic import config as synthetic_config_lib
 from pnf_jax.data.synthetic import writer as synthetic_writer
+from pnf_jax.eval import tables
+from pnf_jax.metrics import womd
 from pnf_jax.mllm import annotate as annotate_lib
 from pnf_jax.models import presets
 
@@ -68,7 +72,7 @@ def ensure_dataset(config: ml_collections.ConfigDict) -> tuple[str, str]:
   d = config.demo
   if not os.path.exists(os.path.join(directory, "COMPLETE")):
     t0 = time.perf_counter()
-    workers = max(1, min(os.cpu_count() or 1, 8))
+    workers = d.num_workers or (1 if d.num_train_scenarios < 200 else min(os.cpu_count() or 1, 8))
     for split, count in (("train", d.num_train_scenarios), ("validation", d.num_eval_scenarios)):
       print(f"[demo] generating {count} synthetic {split} scenarios into {directory}", flush=True)
       synthetic_writer.write_dataset(directory, split, count, max(1, min(d.num_shards, count)),
@@ -112,7 +116,7 @@ def run_config(config: ml_collections.ConfigDict, train_glob: str, eval_glob: st
   c.train.num_steps, c.train.learning_rate = d.num_steps, d.learning_rate
   c.train.warmup_steps, c.train.eval_every_steps = d.warmup_steps, d.eval_every_steps
   c.train.log_every_steps = min(c.train.log_every_steps, d.eval_every_steps)
-  c.checkpoint.every_steps = d.eval_every_steps
+  c.checkpoint.every_steps = d.checkpoint_every_steps
   return c
 
 
@@ -125,16 +129,21 @@ def run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   t_data = time.perf_counter()
   sidecar_dir = ensure_sidecars(config, train_glob, eval_glob)
   t_mllm = time.perf_counter()
-  metrics = {}
+  metrics, accumulators = {}, {}
   for name, pnf in RUNS:
     print(f"[demo] training {name} ({'+PnF' if pnf else 'no MLLM features'})", flush=True)
+    run_workdir = os.path.join(workdir, name)
     metrics[name] = train.train_and_evaluate(
-        run_config(config, train_glob, eval_glob, sidecar_dir, pnf), os.path.join(workdir, name))
-  report = build_report(metrics)
+        run_config(config, train_glob, eval_glob, sidecar_dir, pnf), run_workdir)
+    accumulators[name] = womd.MotionMetricsAccumulator.load(
+        train.records_path(run_workdir, "eval", config.demo.num_steps))
+  report = build_report(metrics, accumulators)
   report["meta"] = {
       "label": SYNTHETIC_LABEL, "data": os.path.dirname(train_glob), "sidecars": sidecar_dir,
-      "mllm_backend": config.mllm.backend, "num_eval_scenarios": metrics["pnf"].get(
-          "num_scenarios"),
+      "mllm_backend": config.mllm.backend,
+      "num_eval_scenarios": len(accumulators["pnf"].scenario_ids),
+      "num_train_scenarios": config.demo.num_train_scenarios,
+      "train_steps": config.demo.num_steps,
       "seconds": {"data": t_data - t0, "mllm": t_mllm - t_data,
                   "train_and_eval": time.perf_counter() - t_mllm,
                   "total": time.perf_counter() - t0},
@@ -142,12 +151,48 @@ def run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   path = os.path.join(workdir, "demo_report.json")
   with open(path, "w") as f:
     json.dump(report, f, indent=1, sort_keys=True)
+  # The full breakdown (per type and horizon) in the project's comparison-table format.
+  table = tables.comparison({n: a.result() for n, a in accumulators.items()}, "baseline",
+                            SYNTHETIC_LABEL, stderrs={n: {k: report[n][f"{k}_stderr"]
+                                                          for k in REPORT_METRICS}
+                                                      for n, _ in RUNS},
+                            title="Demo: baseline vs +PnF")
+  with open(os.path.join(workdir, "demo_report.md"), "w") as f:
+    f.write(tables.to_markdown(table, ("leaderboard", "VEHICLE", "PEDESTRIAN", "CYCLIST",
+                                       "3s", "5s", "8s")))
   print(format_table(report), flush=True)
-  print(f"[demo] report: {path} ({report['meta']['seconds']['total']:.0f} s)", flush=True)
+  print(f"[demo] report: {path} (+ demo_report.md), "
+        f"{report['meta']['seconds']['total']:.0f} s", flush=True)
   return report
 
 
-def build_report(metrics: dict[str, dict[str, float]]) -> dict[str, Any]:
+def paired_difference_stderr(base: womd.MotionMetricsAccumulator,
+                             other: womd.MotionMetricsAccumulator, num_blocks: int = 20,
+                             seed: int = 0) -> dict[str, float]:
+  """Jackknife standard error of (other - base) of each leaderboard metric, over scenarios.
+
+  Both runs are evaluated on the same scenarios, so the per-block differences cancel most of
+  the scenario-to-scenario variance that dominates each run's own standard error.
+  """
+  ids = np.array(sorted(set(base.scenario_ids) & set(other.scenario_ids)), dtype=object)
+  j = min(num_blocks, len(ids))
+  if j < 2:
+    return {k: float("nan") for k in REPORT_METRICS}
+  block = np.random.default_rng(seed).permutation(len(ids)) % j
+  diffs = []
+  for b in range(j):
+    keep = ids[block != b].tolist()
+    lb_base, lb_other = base.result(keep)["leaderboard"], other.result(keep)["leaderboard"]
+    diffs.append({k: lb_other[k] - lb_base[k] for k in REPORT_METRICS})
+  out = {}
+  for k in REPORT_METRICS:
+    v = np.array([d[k] for d in diffs], np.float64)
+    out[k] = float(np.sqrt((j - 1) / j * np.sum((v - v.mean()) ** 2)))
+  return out
+
+
+def build_report(metrics: dict[str, dict[str, float]],
+                 accumulators: dict[str, womd.MotionMetricsAccumulator]) -> dict[str, Any]:
   """The report's runs (leaderboard averages + standard errors) and their comparison."""
   report: dict[str, Any] = {"synthetic": True}
   for name, _ in RUNS:
@@ -155,14 +200,16 @@ def build_report(metrics: dict[str, dict[str, float]]) -> dict[str, Any]:
     for k in REPORT_METRICS:
       report[name][k] = metrics[name][k]
       report[name][f"{k}_stderr"] = metrics[name][f"{k}_stderr"]
+  paired = paired_difference_stderr(accumulators["baseline"], accumulators["pnf"])
   comparison = {}
   for k in REPORT_METRICS:
-    base, pnf = report["baseline"][k], report["pnf"][k]
-    delta = pnf - base
+    delta = report["pnf"][k] - report["baseline"][k]
     gain = -delta if LOWER_IS_BETTER[k] else delta  # > 0: +PnF is better
     stderr = max(report["baseline"][f"{k}_stderr"], report["pnf"][f"{k}_stderr"])
-    comparison[k] = {"delta": delta, "improvement": gain, "max_stderr": stderr,
-                     "pnf_ahead_by_more_than_stderr": bool(gain > stderr)}
+    comparison[k] = {"delta": delta, "improvement": gain, "max_run_stderr": stderr,
+                     "paired_stderr": paired[k],
+                     "pnf_ahead_by_more_than_stderr": bool(gain > stderr),
+                     "pnf_ahead_by_more_than_paired_stderr": bool(gain > paired[k])}
   report["comparison"] = comparison
   return report
 
@@ -170,13 +217,14 @@ def build_report(metrics: dict[str, dict[str, float]]) -> dict[str, Any]:
 def format_table(report: dict[str, Any]) -> str:
   """The comparison table, labelled SYNTHETIC."""
   lines = ["", f"=== {SYNTHETIC_LABEL} ===",
-           f"{'metric':<10}{'baseline':>20}{'+PnF':>20}{'improvement':>14}  beyond stderr"]
+           f"{'metric':<9}{'baseline':>18}{'+PnF':>18}{'improvement':>13}{'paired se':>11}"
+           "  ahead by > run se / paired se"]
   for k in REPORT_METRICS:
     b, p, c = report["baseline"], report["pnf"], report["comparison"][k]
-    lines.append(f"{k:<10}{b[k]:>11.4f} ± {b[k + '_stderr']:<6.4f}{p[k]:>11.4f} ± "
-                 f"{p[k + '_stderr']:<6.4f}{c['improvement']:>+14.4f}  "
-                 f"{'yes' if c['pnf_ahead_by_more_than_stderr'] else 'no'}")
-  lines.append("(improvement: +PnF better when positive; lower is better for minADE, minFDE, "
-               "MissRate)")
+    lines.append(f"{k:<9}{b[k]:>9.4f} ± {b[k + '_stderr']:<6.4f}{p[k]:>9.4f} ± "
+                 f"{p[k + '_stderr']:<6.4f}{c['improvement']:>+13.4f}{c['paired_stderr']:>11.4f}"
+                 f"  {'yes' if c['pnf_ahead_by_more_than_stderr'] else 'no'} / "
+                 f"{'yes' if c['pnf_ahead_by_more_than_paired_stderr'] else 'no'}")
+  lines.append("(improvement > 0: +PnF better; ± is each run's jackknife standard error over "
+               "scenarios; paired se: of the difference on the same scenarios)")
   return "\n".join(lines)
-

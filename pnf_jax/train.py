@@ -268,6 +268,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
                start.step, run.mesh.devices.size)
   progress = train_logging.Progress(c.num_steps, start.step, config.data.batch_size,
                                     enabled=config.logging.progress_bar)
+  if start.step:
+    progress.write(f"{workdir}: resumed at step {start.step} of {c.num_steps}")
 
   eval_metrics: dict[str, float] = {}
   step = start.step
@@ -329,7 +331,6 @@ def _restore_or_init(run: Run, checkpointer: ckpt_lib.Checkpointer
     logging.warning("Resuming with data seed %d / %d processes, saved with %d / %d: the data "
                     "order will differ from an uninterrupted run.", run.config.data.seed,
                     jax.process_count(), position.data_seed, position.process_count)
-  logging.info("Resumed from %s at step %d.", checkpointer.directory, position.step)
   return state, position
 
 

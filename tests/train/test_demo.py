@@ -1,0 +1,59 @@
+"""The one-command demo at tiny sizes: cached data and answers, two runs, the labelled report."""
+
+import json
+import os
+
+import pytest
+
+from configs import womd_wayformer
+from pnf_jax import demo
+
+METRICS = ("minADE", "minFDE", "MissRate", "mAP", "SoftmAP")
+
+
+def test_demo_writes_the_labelled_comparison(tiny_demo_dir, tmp_path, capsys,
+                                             compilation_cache_env):
+  del compilation_cache_env
+  config = womd_wayformer.get_config("tiny")
+  config.demo.data_dir = tiny_demo_dir  # generated and annotated already: both are cached
+  report = demo.run_demo(config, str(tmp_path))
+  out = capsys.readouterr().out
+  assert "SYNTHETIC DATA" in out and "generating" not in out  # cached dataset reused
+  saved = json.load(open(tmp_path / "demo_report.json"))
+  assert saved["synthetic"] is True and "SYNTHETIC" in saved["meta"]["label"]
+  for run in ("baseline", "pnf"):
+    for k in METRICS:
+      assert saved[run][k] == pytest.approx(report[run][k])
+      assert saved[run][f"{k}_stderr"] >= 0
+  assert saved["meta"]["num_eval_scenarios"] == config.demo.num_eval_scenarios
+  for k in METRICS:
+    c = saved["comparison"][k]
+    assert c["delta"] == pytest.approx(saved["pnf"][k] - saved["baseline"][k])
+    assert c["paired_stderr"] >= 0
+  assert not json.load(open(tmp_path / "baseline" / "config.json"))["model"]["pnf"]["enabled"]
+  pnf_config = json.load(open(tmp_path / "pnf" / "config.json"))
+  assert pnf_config["model"]["pnf"]["enabled"] and pnf_config["data"]["sidecar_dir"]
+  assert "SYNTHETIC" in open(tmp_path / "demo_report.md").read()
+
+
+def test_run_config_keeps_the_pnf_options_and_switches_only_pnf():
+  config = womd_wayformer.get_config("gain=constant,no_scene")
+  base = demo.run_config(config, "tr*", "va*", "side", pnf=False)
+  pnf = demo.run_config(config, "tr*", "va*", "side", pnf=True)
+  assert (base.model.pnf.enabled, pnf.model.pnf.enabled) == (False, True)
+  assert pnf.model.pnf.gain == "constant" and "scene" not in pnf.model.pnf.groups
+  assert (base.data.sidecar_dir, pnf.data.sidecar_dir) == ("", "side")
+  base.model.pnf.enabled = True
+  base.data.sidecar_dir = "side"
+  assert base.to_dict() == pnf.to_dict()  # same data, seed, steps and model otherwise
+  assert pnf.train.num_steps == config.demo.num_steps
+
+
+def test_dataset_cache_key_follows_the_generator_settings():
+  a = womd_wayformer.get_config()
+  b = womd_wayformer.get_config()
+  b.synthetic.cyclist_probability = 0.9
+  assert demo.dataset_dir(a) != demo.dataset_dir(b)
+  assert demo.dataset_dir(a) == demo.dataset_dir(womd_wayformer.get_config())
+  a.demo.data_dir = "/x"
+  assert demo.dataset_dir(a) == "/x"

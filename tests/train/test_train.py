@@ -1,0 +1,194 @@
+"""End to end on the tiny config: train, checkpoint, SIGTERM, SIGKILL, resume, evaluate, predict.
+
+One uninterrupted reference run (8 fake CPU devices) is shared by the tests. The interrupted
+run gets SIGTERM (final save, clean return), is restarted through `python -m pnf_jax.main` in
+a subprocess and SIGKILLed right after its next checkpoint, then resumed in process: it must
+land on exactly the reference parameters. A 1-device run must match the 8-device one.
+"""
+
+import glob
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import jax
+import numpy as np
+import pytest
+
+from configs import womd_wayformer
+from pnf_jax import checkpoint, predict, train
+
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+NUM_STEPS = 24  # long enough that a kill lands before the end
+
+
+def _config(dataset, **train_overrides):
+  train_glob, eval_glob, sidecar_dir = dataset
+  config = womd_wayformer.get_config("tiny")
+  config.data.train_files, config.data.eval_files = train_glob, eval_glob
+  config.data.sidecar_dir = sidecar_dir
+  config.train.num_steps = NUM_STEPS
+  config.train.eval_every_steps = NUM_STEPS // 2
+  config.train.log_every_steps = 4
+  config.checkpoint.every_steps = 3
+  config.checkpoint.max_to_keep = 2
+  config.train.update(train_overrides)
+  return config
+
+
+def _overrides(config) -> list[str]:
+  """The command-line flags that turn the tiny config into `config`."""
+  flat = {"data.train_files": config.data.train_files, "data.eval_files": config.data.eval_files,
+          "data.sidecar_dir": config.data.sidecar_dir,
+          "train.num_steps": config.train.num_steps,
+          "train.eval_every_steps": config.train.eval_every_steps,
+          "train.log_every_steps": config.train.log_every_steps,
+          "checkpoint.every_steps": config.checkpoint.every_steps,
+          "checkpoint.max_to_keep": config.checkpoint.max_to_keep}
+  return [f"--config.{k}={v}" for k, v in flat.items()]
+
+
+def _final_params(config, workdir):
+  run = train.setup_run(config)
+  with train.make_checkpointer(config, workdir) as ckpt:
+    state, position = ckpt.restore(ckpt.latest_step(), run.abstract_state)
+  return jax.device_get(state.params), position
+
+
+@pytest.fixture(scope="module")
+def reference(dataset, tmp_path_factory, compilation_cache_env):
+  del compilation_cache_env  # only its side effect: identical programs compile once
+  workdir = str(tmp_path_factory.mktemp("reference"))
+  config = _config(dataset)
+  metrics = train.train_and_evaluate(config, workdir)
+  params, position = _final_params(config, workdir)
+  return {"config": config, "workdir": workdir, "metrics": metrics, "params": params,
+          "position": position}
+
+
+def test_run_writes_metrics_logs_and_checkpoints(reference):
+  workdir, metrics = reference["workdir"], reference["metrics"]
+  for key in ("minADE", "minFDE", "MissRate", "mAP", "SoftmAP", "minADE_stderr",
+              "TYPE_VEHICLE_5/minADE"):
+    assert np.isfinite(metrics[key]), key
+  assert metrics["num_scenarios"] > 0
+  records = [json.loads(l) for l in open(os.path.join(workdir, "eval", "metrics.jsonl"))]
+  assert [r["step"] for r in records] == [NUM_STEPS // 2, NUM_STEPS]
+  assert records[-1]["metrics"]["minADE"] == pytest.approx(metrics["minADE"])
+  assert glob.glob(os.path.join(workdir, "tensorboard", "events.out.tfevents.*"))
+  assert reference["position"].step == reference["position"].batches_consumed == NUM_STEPS
+  with train.make_checkpointer(reference["config"], workdir) as ckpt:
+    # max_to_keep=2 latest, plus the best evaluated step
+    assert ckpt.latest_step() == NUM_STEPS
+    assert set(ckpt.all_steps()) >= {NUM_STEPS - 3, NUM_STEPS}
+    assert ckpt.best_step() in (NUM_STEPS // 2, NUM_STEPS)
+  assert json.load(open(os.path.join(workdir, "config.json")))["train"]["num_steps"] == NUM_STEPS
+
+
+def test_evaluate_and_predict_a_checkpoint(reference):
+  config = reference["config"]
+  config.eval.checkpoint = "latest"
+  metrics = train.evaluate(config, reference["workdir"])
+  assert metrics["minADE"] == pytest.approx(reference["metrics"]["minADE"], rel=1e-6)
+  path = train.predict(config, reference["workdir"])
+  got = predict.read_predictions(path)
+  assert len(got) > 0 and got.trajectory.shape[1:] == (6, 80, 2)
+  assert got.metadata["checkpoint_step"] == NUM_STEPS
+  # The GT in the file lets minADE be recomputed without the dataset (up to 2 Hz sampling).
+  assert np.isfinite(got.trajectory).all()
+
+
+def _latest_finished_step(workdir) -> int:
+  steps = [int(os.path.basename(p)) for p in glob.glob(os.path.join(workdir, "checkpoints", "*"))
+           if os.path.basename(p).isdigit()]
+  return max(steps, default=0)
+
+
+def test_sigterm_then_sigkill_then_resume_matches_uninterrupted(reference, tmp_path,
+                                                                compilation_cache_env):
+  config, workdir = reference["config"], str(tmp_path / "interrupted")
+
+  # 1. SIGTERM (in process, from a watcher thread once a checkpoint exists): the loop saves
+  #    the step it reached and returns.
+  def send_sigterm():
+    deadline = time.monotonic() + 300
+    while _latest_finished_step(workdir) == 0 and time.monotonic() < deadline:
+      time.sleep(0.01)
+    os.kill(os.getpid(), signal.SIGTERM)
+
+  watcher = threading.Thread(target=send_sigterm, daemon=True)
+  watcher.start()
+  train.train_and_evaluate(config, workdir)
+  watcher.join()
+  with train.make_checkpointer(config, workdir) as ckpt:
+    stopped_at = ckpt.latest_step()
+  assert 0 < stopped_at < NUM_STEPS, "the run ended before SIGTERM: lengthen it"
+
+  # 2. `python -m pnf_jax.main` resumes; SIGKILL as soon as it has saved past that step.
+  cmd = [sys.executable, "-m", "pnf_jax.main", "--config=configs/womd_wayformer.py:tiny",
+         f"--workdir={workdir}", *_overrides(config)]
+  proc = subprocess.Popen(cmd, cwd=REPO, env=compilation_cache_env, stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT, text=True)
+  deadline = time.monotonic() + 240
+  while _latest_finished_step(workdir) <= stopped_at:
+    if proc.poll() is not None:
+      pytest.fail(f"training exited early ({proc.returncode}):\n{proc.stdout.read()[-3000:]}")
+    if time.monotonic() > deadline:
+      proc.kill()
+      pytest.fail("no checkpoint appeared in time")
+    time.sleep(0.01)
+  proc.send_signal(signal.SIGKILL)
+  out, _ = proc.communicate(timeout=60)
+  assert f"resumed at step {stopped_at}" in out, out[-3000:]
+  assert _latest_finished_step(workdir) < NUM_STEPS, "the run ended before SIGKILL: lengthen it"
+
+  # 3. Resume in process to the end: exactly the uninterrupted parameters and metrics.
+  metrics = train.train_and_evaluate(config, workdir)
+  params, position = _final_params(config, workdir)
+  assert position == reference["position"]
+  jax.tree.map(np.testing.assert_array_equal, params, reference["params"])
+  assert metrics["minADE"] == reference["metrics"]["minADE"]
+
+
+def _train_losses(workdir):
+  import tensorflow as tf  # pylint: disable=g-import-not-at-top
+  losses = {}
+  for path in glob.glob(os.path.join(workdir, "tensorboard", "events.out.tfevents.*")):
+    for event in tf.compat.v1.train.summary_iterator(path):
+      for value in event.summary.value:
+        if value.tag == "train/loss":
+          losses[event.step] = float(tf.make_ndarray(value.tensor))
+  return losses
+
+
+def _is_attention_key_bias(path) -> bool:
+  keys = jax.tree_util.keystr(path)
+  return "bias" in keys and ("kv_proj" in keys or "qkv_proj" in keys)
+
+
+def test_one_device_matches_eight_devices(reference, dataset, tmp_path):
+  assert reference["config"].train.num_devices == -1 and jax.device_count() == 8
+  config = _config(dataset, num_devices=1)
+  workdir = str(tmp_path / "one_device")
+  metrics = train.train_and_evaluate(config, workdir)
+  one, _ = _final_params(config, workdir)
+  # Same data and steps; only the order of the cross-device sums differs.
+  one_losses, eight_losses = _train_losses(workdir), _train_losses(reference["workdir"])
+  assert sorted(one_losses) == sorted(eight_losses) == list(range(4, NUM_STEPS + 1, 4))
+  for step, loss in one_losses.items():
+    assert loss == pytest.approx(eight_losses[step], rel=1e-5), step
+  assert metrics["minADE"] == pytest.approx(reference["metrics"]["minADE"], rel=1e-4)
+  assert metrics["mAP"] == pytest.approx(reference["metrics"]["mAP"], rel=1e-3, abs=1e-6)
+  # Parameters agree except the attention key biases: softmax ignores a shift shared by all
+  # keys, so their true gradient is 0 and Adam scales float round-off into lr-sized steps.
+  compared = 0
+  for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(one),
+                          jax.tree.leaves(reference["params"])):
+    if not _is_attention_key_bias(path):
+      np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5, err_msg=jax.tree_util.keystr(path))
+      compared += 1
+  assert compared > 0.8 * len(jax.tree.leaves(one))
