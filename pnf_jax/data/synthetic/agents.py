@@ -153,7 +153,7 @@ def sample_agents(rng, m: maps.MapData, cfg, weather: str, time_of_day: str):
       green_soon = light < 0 or (m.light_states(np.array([2.0, 4.0]))[:, light] == maps.LIGHT_GO).all()
       if green_soon:
         # Stop signs: just released, pulling away; lights: a few seconds before the line.
-        lead = -rng.uniform(0.5, 3.0) if turn_routes[0].stop_sign else rng.uniform(3.0, 30.0)
+        lead = rng.uniform(-1.0, 1.5) if turn_routes[0].stop_sign else rng.uniform(3.0, 30.0)
         front = turn_routes[0].stop_s - lead
         if front > 0:
           positions = np.concatenate([[front], positions[positions < front - 10.0]])
@@ -186,7 +186,7 @@ def sample_agents(rng, m: maps.MapData, cfg, weather: str, time_of_day: str):
       route = options[int(rng.choice(len(options), p=w / w.sum()))]
       v0 = row["v_des"] * rng.uniform(0.6, 1.0)
       if is_forced:
-        v0 = rng.uniform(1.5, 4.0) if route.stop_sign else min(v0, rng.uniform(6.0, 9.0))
+        v0 = rng.uniform(0.5, 2.0) if route.stop_sign else min(v0, rng.uniform(6.0, 9.0))
       room = front_s - s0 - row["length"] / 2 - row["gap_min"] if np.isfinite(front_s) else np.inf
       red = route.light >= 0 and first_light[route.light] != maps.LIGHT_GO
       if red or route.stop_sign:
