@@ -203,15 +203,13 @@ def _intersection(rng, kind: str, cfg) -> MapData:
   order = list(range(len(angles)))
   for a, b in zip(order, order[1:] + order[:1]):
     diff = np.mod(angles[b] - angles[a], 2 * np.pi)
-    for extra, target in ((0.0, "edge"), (2.0, "walk")):
-      p0 = u[a] * box + left[a] * (hw[a] + extra)
-      p1 = u[b] * box - left[b] * (hw[b] + extra)
-      if abs(diff - 0.5 * np.pi) < 1e-6:
-        xy = geo.connect(p0, -u[a], p1, u[b], spacing=PATH_SPACING, stretch=0.55)
-      else:
-        xy = _line(p0, p1)
-      if target == "edge":
-        polylines.append((EDGE_BOUNDARY, geo.resample(xy, 1.0), ids()))
+    p0 = u[a] * box + left[a] * hw[a]
+    p1 = u[b] * box - left[b] * hw[b]
+    if abs(diff - 0.5 * np.pi) < 1e-6:
+      xy = geo.connect(p0, -u[a], p1, u[b], spacing=PATH_SPACING, stretch=0.55)
+    else:
+      xy = _line(p0, p1)
+    polylines.append((EDGE_BOUNDARY, geo.resample(xy, 1.0), ids()))
   # Vehicle routes.
   for (i, k), (lane_id, xy_in) in inbound.items():
     n = lanes_of[i]
