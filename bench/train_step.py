@@ -157,7 +157,8 @@ def main(argv):
 
   big = 4096 if jax.default_backend() == "cpu" else 8192
   peak, peak_cpu = _matmul_peak(big, big, big, dtype, 3)
-  tokens = (layout.num_agents * layout.num_history + layout.num_polylines * layout.points_per_polyline
+  tokens = (layout.num_agents * layout.num_history
+            + layout.num_polylines * layout.points_per_polyline
             + (layout.num_history * layout.num_traffic_lights if config.encoder.use_traffic_lights
                else 0))
   skinny, _ = _matmul_peak(4 * tokens, config.d_model, 2 * config.d_model, dtype, 5)
@@ -185,7 +186,8 @@ def main(argv):
 
   device = jax.devices()[0]
   print(f"\nbench/train_step.py --preset={preset}  ({num_params:,} params, {_DTYPE.value}, "
-        f"remat={config.remat}, retain_heap={retained}, random inputs: {tokens:,} encoder tokens/example, "
+        f"remat={config.remat}, retain_heap={retained}, random inputs: {tokens:,} encoder "
+        f"tokens/example, "
         f"{layout.num_targets} target(s)/scenario, {layout.num_future} future steps)")
   print(f"machine: {platform.processor() or platform.machine()}, os.cpu_count()={os.cpu_count()}, "
         f"jax {jax.__version__} on {device.platform}: {device.device_kind}")
@@ -210,7 +212,8 @@ def main(argv):
           f"{rate:>9.1f} {100 * use:>6.1f}%")
   print(f"peak memory: {_peak_memory()}; steps timed per row: {_STEPS.value} (median)")
   if preset == "unitraj_parity":
-    print("UniTraj's PyTorch Wayformer on these shapes, as quoted in issue 6 for this machine class "
+    print("UniTraj's PyTorch Wayformer on these shapes, as quoted in issue 6 for this machine "
+          "class "
           "(not measured in this run): ~2.7 s/train step at batch 4, ~9.6 s at batch 16, "
           "~165 ms batch-1 forward.")
 

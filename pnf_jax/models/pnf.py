@@ -80,7 +80,8 @@ class PnfFusion(nnx.Module):
   """The agent-level and scene-level PnF paths for a model of width `dim`."""
 
   def __init__(self, dim: int, agent_multihot_dim: int, scene_multihot_dim: int, *,
-               gain: str = "learned", gain_hidden_dim: int = 8, groups: Sequence[str] = vocab.GROUPS,
+               gain: str = "learned", gain_hidden_dim: int = 8,
+               groups: Sequence[str] = vocab.GROUPS,
                use_agent: bool = True, use_scene: bool = True, rngs: nnx.Rngs):
     groups = tuple(groups)
     for g in groups:
