@@ -1,0 +1,47 @@
+"""Sharded writing: the tool's command line, file names, resuming, and refusing bad arguments."""
+
+import os
+import pathlib
+import runpy
+
+import pytest
+import tensorflow as tf
+
+from pnf_jax.data.synthetic import config, hidden, writer
+
+TOOL = pathlib.Path(__file__).resolve().parents[3] / "tools" / "make_synthetic_womd.py"
+
+
+def test_tool_writes_named_shards_with_hidden_files(tmp_path, capsys):
+  main = runpy.run_path(str(TOOL))["main"]
+  assert main(["--out", str(tmp_path), "--num_scenarios", "3", "--num_shards", "2", "--seed", "1",
+               "--split", "validation", "--workers", "1"]) == 0
+  names = sorted(os.listdir(tmp_path))
+  assert names == ["validation.tfrecord-00000-of-00002", "validation.tfrecord-00000-of-00002.hidden.jsonl",
+                   "validation.tfrecord-00001-of-00002", "validation.tfrecord-00001-of-00002.hidden.jsonl"]
+  counts = [sum(1 for _ in tf.data.TFRecordDataset(str(tmp_path / n))) for n in names[::2]]
+  assert counts == [1, 2]
+  ids = [r["scenario_id"] for n in names[::2] for r in hidden.read_hidden(str(tmp_path / n))]
+  assert ids == ["syn-va-1-0000000", "syn-va-1-0000001", "syn-va-1-0000002"]
+  assert "synthetic" in capsys.readouterr().out
+
+
+def test_finished_shards_are_kept_and_missing_ones_regenerated(tmp_path):
+  cfg = config.get_synthetic_config()
+  paths = writer.write_dataset(str(tmp_path), "train", 2, 2, seed=2, cfg=cfg)
+  first = [pathlib.Path(p).read_bytes() for p in paths]
+  stamp = os.stat(paths[0]).st_mtime_ns
+  os.remove(hidden.hidden_path(paths[1]))  # as if killed before the shard was complete
+  os.remove(paths[1])
+  writer.write_dataset(str(tmp_path), "train", 2, 2, seed=2, cfg=cfg)
+  assert os.stat(paths[0]).st_mtime_ns == stamp
+  assert [pathlib.Path(p).read_bytes() for p in paths] == first
+  assert not [n for n in os.listdir(tmp_path) if n.endswith(".tmp")]
+
+
+def test_bad_arguments_are_refused():
+  cfg = config.get_synthetic_config()
+  with pytest.raises(ValueError, match="num_shards"):
+    writer.write_dataset("/tmp/unused", "train", 2, 3, seed=0, cfg=cfg)
+  with pytest.raises(ValueError, match="split"):
+    writer.scenario_seed("dev", 0, 0)
