@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import collections
 
-import jax
 import numpy as np
 from flax import nnx
 from ml_collections import config_dict
@@ -55,5 +54,3 @@ def format_table(model: nnx.Module, depth: int = 2) -> str:
   lines.append(f"total_params={total} pnf_params={pnf}")
   return "\n".join(lines)
 
-
-del jax  # only ShapeDtypeStructs are handled here
