@@ -300,8 +300,8 @@ def _add_pedestrian(rng, b: _Builder, p: maps.PedPath, cfg, wf):
     u = rng.random()
     # The hidden decision: cross soon after the current step (1 s), later, or not at all.
     if u < cfg.pedestrian_cross_probability:
-      t_go = rng.uniform(0.6, 4.0)
-    elif u < cfg.pedestrian_cross_probability + 0.2:
+      t_go = rng.uniform(1.0, 2.8)  # steps off within 2 s after the current step
+    elif u < cfg.pedestrian_cross_probability + 0.15:
       t_go = rng.uniform(4.5, 8.0)
     else:
       t_go = np.inf

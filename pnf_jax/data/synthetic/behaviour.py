@@ -363,5 +363,7 @@ def _crossing_blocked(gate, pos, v, length, drives) -> np.ndarray:
   t = np.clip(np.einsum("ijk,ik->ij", ap, ab) / denom[:, None], 0.0, 1.0)
   closest = a[:, None, :] + t[..., None] * ab[:, None, :]
   dist = np.linalg.norm(pos[None] - closest, axis=-1)
-  danger = drives[None, :] & (v[None, :] > 0.5) & (dist < np.maximum(8.0, 3.0 * v)[None, :] + length[None, :])
+  # A gap of 1.5 s (at least 5 m) to every moving vehicle; stopped ones are waiting anyway.
+  danger = drives[None, :] & (v[None, :] > 0.5) & (
+      dist < np.maximum(5.0, 1.5 * v)[None, :] + 0.5 * length[None, :])
   return danger & np.isfinite(a[:, 0])[:, None]

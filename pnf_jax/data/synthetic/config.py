@@ -39,7 +39,7 @@ def get_synthetic_config() -> ml_collections.ConfigDict:
   c.driveway_turn_probability = 0.12  # per residential vehicle on the curb lane
   c.pull_out_probability = 0.25  # per parked vehicle
   c.hazard_probability = 0.12  # per parked vehicle
-  c.pedestrian_cross_probability = 0.55  # a waiting pedestrian crosses within the window
+  c.pedestrian_cross_probability = 0.6  # a waiting pedestrian crosses soon after the current step
   c.micromobility_probability = 0.12
   # Sensor model (the SDC's view): range, occlusion dropout and random track dropouts.
   c.sensor_range_m = 75.0

@@ -74,7 +74,8 @@ def agent_labels(ro, spec, meta, m, sdc, occluded_fraction, *, weather, time_of_
   dist = np.linalg.norm(ro.xy[:, c] - ro.xy[sdc, c], axis=1)
   # A pedestrian crosses when its path position enters the road crossing during the window.
   s_win = ro.s[:, c:c + WINDOW + 1]
-  on_crossing = (s_win >= meta.crossing_s[:, :1]) & (s_win <= meta.crossing_s[:, 1:])
+  # The kerb point is 0.9 m before the road edge: a walker held there has not crossed.
+  on_crossing = (s_win > meta.crossing_s[:, :1] + 0.9) & (s_win < meta.crossing_s[:, 1:] - 0.9)
   crossing_in_window = on_crossing.any(1)
   out = []
   for a in range(n):

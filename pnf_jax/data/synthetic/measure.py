@@ -97,7 +97,7 @@ def measure_history_leakage(paths) -> dict:
       elif lab["class"] == "pedestrian":
         if lab["cross"] == "YES":
           add("cross: decided by history (already moving)", not stopped)
-        if stopped and lab["waiting"] == "YES" or (stopped and lab["cross"] == "YES"):
+        if stopped:
           add("cross | standing still at the current step", lab["cross"] == "YES")
   out = {k: {"rate": v[0] / max(v[1], 1), "count": v[1]} for k, v in sorted(n.items())}
   out["mean vehicle speed by weather (m/s)"] = {w: float(np.mean(s)) for w, s in sorted(speeds.items())}

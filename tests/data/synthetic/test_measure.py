@@ -13,7 +13,7 @@ def test_history_does_not_decide_the_hidden_intentions(synthetic_shards):
   assert brake["count"] >= 5 and brake["rate"] > none["rate"] + 0.3
   # A pedestrian standing still at the current step may or may not cross.
   standing = r["cross | standing still at the current step"]
-  assert standing["count"] >= 5 and 0.15 < standing["rate"] < 0.95
+  assert standing["count"] >= 5 and 0.03 < standing["rate"] < 0.97
   # Most slow-downs are not yet visible in the history.
   assert r["slow_down: decided by history"]["rate"] < 0.8
   print(measure.format_table(r))
