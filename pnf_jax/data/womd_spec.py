@@ -9,8 +9,12 @@ from __future__ import annotations
 
 import dataclasses
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import tensorflow as tf
+
+if TYPE_CHECKING:  # TF is imported lazily: the models import this module's constants.
+  import tensorflow as tf
 
 NUM_AGENTS = 128
 NUM_PAST = 10
@@ -55,9 +59,9 @@ TIME_SPANS = {"past": NUM_PAST, "current": NUM_CURRENT, "future": NUM_FUTURE}
 
 @dataclasses.dataclass(frozen=True)
 class FeatureShape:
-  """Expected shape and dtype of one feature key."""
+  """Expected shape and dtype ("float32", "int64" or "string") of one feature key."""
   shape: tuple[int, ...]
-  dtype: tf.dtypes.DType
+  dtype: str
 
   @property
   def size(self) -> int:
@@ -66,36 +70,37 @@ class FeatureShape:
 
 def feature_shapes(num_roadgraph_samples: int = ROADGRAPH_SAMPLES_V1_0) -> dict[str, FeatureShape]:
   """Every key of the WOMD tf.Example release with its shape and dtype."""
-  shapes: dict[str, FeatureShape] = {"scenario/id": FeatureShape((), tf.string)}
+  shapes: dict[str, FeatureShape] = {"scenario/id": FeatureShape((), "string")}
   # The release stores state/id and state/type as floats.
-  shapes["state/id"] = FeatureShape((NUM_AGENTS,), tf.float32)
-  shapes["state/type"] = FeatureShape((NUM_AGENTS,), tf.float32)
+  shapes["state/id"] = FeatureShape((NUM_AGENTS,), "float32")
+  shapes["state/type"] = FeatureShape((NUM_AGENTS,), "float32")
   for key in ("is_sdc", "tracks_to_predict", "objects_of_interest", "difficulty_level"):
-    shapes[f"state/{key}"] = FeatureShape((NUM_AGENTS,), tf.int64)
+    shapes[f"state/{key}"] = FeatureShape((NUM_AGENTS,), "int64")
   for span, steps in TIME_SPANS.items():
     for field in STATE_FLOAT_FIELDS:
-      shapes[f"state/{span}/{field}"] = FeatureShape((NUM_AGENTS, steps), tf.float32)
+      shapes[f"state/{span}/{field}"] = FeatureShape((NUM_AGENTS, steps), "float32")
     for field in STATE_INT_FIELDS:
-      shapes[f"state/{span}/{field}"] = FeatureShape((NUM_AGENTS, steps), tf.int64)
+      shapes[f"state/{span}/{field}"] = FeatureShape((NUM_AGENTS, steps), "int64")
   n = num_roadgraph_samples
-  shapes["roadgraph_samples/xyz"] = FeatureShape((n, 3), tf.float32)
-  shapes["roadgraph_samples/dir"] = FeatureShape((n, 3), tf.float32)
+  shapes["roadgraph_samples/xyz"] = FeatureShape((n, 3), "float32")
+  shapes["roadgraph_samples/dir"] = FeatureShape((n, 3), "float32")
   for key in ("type", "id", "valid"):
-    shapes[f"roadgraph_samples/{key}"] = FeatureShape((n, 1), tf.int64)
+    shapes[f"roadgraph_samples/{key}"] = FeatureShape((n, 1), "int64")
   for span, steps in TIME_SPANS.items():
     for key in ("state", "valid", "id"):
       shapes[f"traffic_light_state/{span}/{key}"] = FeatureShape(
-          (steps, NUM_TRAFFIC_LIGHTS), tf.int64)
+          (steps, NUM_TRAFFIC_LIGHTS), "int64")
     for key in ("x", "y", "z"):
       shapes[f"traffic_light_state/{span}/{key}"] = FeatureShape(
-          (steps, NUM_TRAFFIC_LIGHTS), tf.float32)
-    shapes[f"traffic_light_state/{span}/timestamp_micros"] = FeatureShape((steps,), tf.int64)
+          (steps, NUM_TRAFFIC_LIGHTS), "float32")
+    shapes[f"traffic_light_state/{span}/timestamp_micros"] = FeatureShape((steps,), "int64")
   return shapes
 
 
 def parsing_spec(num_roadgraph_samples: int = ROADGRAPH_SAMPLES_V1_0) -> dict[str, tf.io.FixedLenFeature]:
   """The `tf.io.parse_example` spec of the full release."""
-  return {key: tf.io.FixedLenFeature(fs.shape, fs.dtype)
+  import tensorflow as tf  # pylint: disable=g-import-not-at-top
+  return {key: tf.io.FixedLenFeature(fs.shape, tf.dtypes.as_dtype(fs.dtype))
           for key, fs in feature_shapes(num_roadgraph_samples).items()}
 
 
@@ -111,11 +116,11 @@ def check_example_schema(example: tf.train.Example, num_roadgraph_samples: int,
   `tf.io.parse_example` name neither the file nor the record).
   """
   features = example.features.feature
-  kinds = {tf.float32: "float_list", tf.int64: "int64_list", tf.string: "bytes_list"}
+  kinds = {"float32": "float_list", "int64": "int64_list", "string": "bytes_list"}
   for key, fs in feature_shapes(num_roadgraph_samples).items():
     if key not in features:
       raise SchemaError(f"{path}: record {index}: missing key {key!r} "
-                        f"(expected shape {list(fs.shape)}, {fs.dtype.name})")
+                        f"(expected shape {list(fs.shape)}, {fs.dtype})")
     kind = features[key].WhichOneof("kind")
     found = len(getattr(features[key], kind).value) if kind else 0
     if kind != kinds[fs.dtype] or found != max(fs.size, 1):

@@ -103,7 +103,7 @@ def serialize_example(features: dict, num_roadgraph_samples: int) -> bytes:
     want = max(fs.size, 1)
     if arr.size != want:
       raise ValueError(f"feature {key!r}: expected {want} values, found {arr.size}")
-    feat = _feature(arr.reshape(-1), fs.dtype.name)
+    feat = _feature(arr.reshape(-1), fs.dtype)
     k = key.encode()
     entries.append(_len_field(0x0A, _len_field(0x0A, k) + _len_field(0x12, feat)))
   return _len_field(0x0A, b"".join(entries))

@@ -53,7 +53,7 @@ def test_fast_encoder_matches_protobuf():
     feat = ours.features.feature[key]
     got = np.array(getattr(feat, feat.WhichOneof("kind")).value)
     want = np.asarray(sc.features[key]).reshape(-1)
-    if fs.dtype == tf.string:
+    if fs.dtype == "string":
       assert list(got) == list(want)
     else:
       np.testing.assert_array_equal(got, want.astype(got.dtype), err_msg=key)
