@@ -1,7 +1,6 @@
 """The one-command demo at tiny sizes: cached data and answers, two runs, the labelled report."""
 
 import json
-import os
 
 import pytest
 

@@ -20,10 +20,12 @@ import numpy as np
 import pytest
 
 from configs import womd_wayformer
-from pnf_jax import checkpoint, predict, train
+from pnf_jax import predict, train
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-NUM_STEPS = 24  # long enough that a kill lands before the end
+# Long enough that a kill lands before the end; equal to the tiny demo's steps so that the demo
+# test reuses these compiled programs.
+NUM_STEPS = 24
 
 
 def _config(dataset, **train_overrides):
