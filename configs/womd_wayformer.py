@@ -119,13 +119,15 @@ def _demo_config() -> config_dict.ConfigDict:
   c.d_model = 64
   c.num_latents = 16
   c.num_modes = 16
-  c.num_steps = 400
+  # 600 steps: about 5 CPU-minutes per run here; both runs are still far from converged
+  # (1200 steps halve minADE), which is the price of the 10-minute budget.
+  c.num_steps = 600
   c.learning_rate = 2e-3
   c.warmup_steps = 40
   c.batch_size = 16
   c.eval_batch_size = 40
-  c.eval_every_steps = 400  # evaluation is the slow part on 2 cores: only at the end
-  c.checkpoint_every_steps = 100
+  c.eval_every_steps = 600  # evaluation only at the end
+  c.checkpoint_every_steps = 200
   c.num_targets = 4
   c.num_agents = 16
   c.num_polylines = 64

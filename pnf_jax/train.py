@@ -350,6 +350,10 @@ def _summary(metrics: dict[str, float]) -> str:
 # ----------------------------------------------------------------------------------------------
 
 def _restore_for_inference(config, workdir) -> tuple[Run, step_lib.TrainState, int]:
+  if not config.data.eval_files:
+    raise ValueError(
+        "config.data.eval_files is empty: pass --config.data.eval_files=... (and the run's "
+        "sizes; a demo run's full config is in DIR/baseline/config.json and DIR/pnf/config.json)")
   run = setup_run(config)
   with make_checkpointer(config, workdir) as checkpointer:
     step = checkpointer.resolve_step(str(config.eval.checkpoint))
