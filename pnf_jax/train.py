@@ -136,7 +136,11 @@ def train_batches(run: Run, start_batch: int) -> Iterator[Batch]:
 
 
 def eval_batches(run: Run) -> Iterator[Batch]:
-  """One pass over this process's share of the eval split (last batch padded)."""
+  """One pass over this process's share of the eval split (last batch padded).
+
+  Every eval step is one computation over all devices, so on several hosts each process must
+  yield the same number of batches: give the eval split a shard count that divides evenly.
+  """
   c = run.config.data
   batches = pipeline.iterate_batches(
       c.eval_files, _process_data_config(c, run.mesh), run.layout, training=False, seed=c.seed,
