@@ -110,7 +110,8 @@ def make_train_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation,
 
   def train_step(state: TrainState, batch: Batch):
     def objective(params):
-      model = nnx.merge(graphdef, _cast_floats(params, dtype), state.model_state)
+      # copy=True: dropout RNG state is updated inside value_and_grad (a fresh trace context).
+      model = nnx.merge(graphdef, _cast_floats(params, dtype), state.model_state, copy=True)
       prediction = model(_cast_floats(batch, dtype), deterministic=False)
       loss, aux = loss_fn(_cast_floats(prediction, jnp.float32), batch)
       _, _, model_state = nnx.split(model, nnx.Param, ...)

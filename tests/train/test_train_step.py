@@ -70,3 +70,21 @@ def test_step_updates_params_and_ema(compute_dtype):
                                                     jax.tree.leaves(new.params))]
   assert sum(moved) > len(moved) // 2
   assert new.eval_params() is new.ema_params
+
+
+def test_step_runs_with_dropout():
+  """Dropout draws from RNG state that the step must be allowed to update (nnx.merge copy)."""
+  model_config = presets.get_model_config("tiny")
+  model_config.dropout = 0.1
+  model = factory.create_model(model_config, LAYOUT, rngs=nnx.Rngs(0))
+  tx, schedule = train_step.make_optimizer(_train_config(warmup_steps=0))
+  graphdef, state = train_step.init_train_state(model, tx, use_ema=False)
+  step = jax.jit(train_step.make_train_step(
+      graphdef, tx, schedule, functools.partial(loss.compute_loss, loss_config=model_config.loss)))
+  batch = random_batch(LAYOUT, 2, seed=0)
+  state1, metrics1 = step(state, batch)
+  state2, metrics2 = step(state1, batch)
+  assert np.isfinite(float(metrics1["loss"])) and np.isfinite(float(metrics2["loss"]))
+  # The RNG lives in the state: stepping from the same state is reproducible.
+  _, again = step(state1, batch)
+  assert float(again["loss"]) == float(metrics2["loss"])
