@@ -21,7 +21,7 @@ from typing import Any, Sequence
 import numpy as np
 import tensorflow as tf
 
-from pnf_jax.data import womd_spec
+from pnf_jax.data import example_wire, womd_spec
 from pnf_jax.mllm import vocab
 
 SIDECAR_PREFIX = "mllm-"
@@ -48,35 +48,12 @@ def sidecar_parsing_spec() -> dict[str, tf.io.FixedLenFeature]:
   }
 
 
-def _varint(n: int) -> bytes:
-  out = bytearray()
-  while True:
-    b = n & 0x7F
-    n >>= 7
-    if n:
-      out.append(b | 0x80)
-    else:
-      out.append(b)
-      return bytes(out)
-
-
-def _field(number: int, payload: bytes) -> bytes:
-  """A length-delimited protobuf field."""
-  return _varint(number << 3 | 2) + _varint(len(payload)) + payload
-
-
-def _feature_entry(key: str, feature: bytes) -> bytes:
-  # Features.feature is map<string, Feature> (field 1): entries {1: key, 2: Feature}.
-  return _field(1, _field(1, key.encode()) + _field(2, feature))
-
-
 def serialize_record(scenario_id: str, agent_multihot: np.ndarray,
                      scene_multihot: np.ndarray) -> bytes:
   """One sidecar record (a tf.train.Example); agent_multihot [128, D_a], scene [D_s].
 
-  Encoded directly in the protobuf wire format (Feature: bytes_list = 1, float_list = 2; a
-  FloatList packs its floats little-endian): ~50x faster than building tf.train.Example
-  messages for 7,808 floats a record. tests/mllm/test_sidecar.py checks it against protobuf.
+  Encoded by `pnf_jax.data.example_wire` (~50x faster than building tf.train.Example messages
+  for 7,808 floats a record); tests/mllm/test_sidecar.py checks it against protobuf.
   """
   agent = np.asarray(agent_multihot, np.float32)
   scene = np.asarray(scene_multihot, np.float32)
@@ -85,11 +62,10 @@ def serialize_record(scenario_id: str, agent_multihot: np.ndarray,
                      f", found {agent.shape}")
   if scene.shape != (vocab.SCENE_MULTIHOT_DIM,):
     raise ValueError(f"scene_multihot: expected {(vocab.SCENE_MULTIHOT_DIM,)}, found {scene.shape}")
-  floats = lambda a: _field(2, _field(1, a.astype("<f4").tobytes()))
-  features = (_feature_entry(KEY_ID, _field(1, _field(1, scenario_id.encode())))
-              + _feature_entry(KEY_AGENT, floats(agent.reshape(-1)))
-              + _feature_entry(KEY_SCENE, floats(scene)))
-  return _field(1, features)
+  return example_wire.encode_example([
+      (KEY_ID, example_wire.encode_feature([scenario_id.encode()], "string")),
+      (KEY_AGENT, example_wire.encode_feature(agent.reshape(-1), "float32")),
+      (KEY_SCENE, example_wire.encode_feature(scene, "float32"))])
 
 
 def write_shard(path: str, scenario_ids: Sequence[str], agent_multihot: np.ndarray,

@@ -1,8 +1,6 @@
 """Serialising scenarios as WOMD tf.Example records and writing sharded datasets.
 
-The tf.Example wire format is written directly from numpy (packed float/int64 lists), which is
-an order of magnitude faster than building `tf.train.Example` protos for 300k values; a test
-checks that `tf.io.parse_example` reads it back exactly. Shards are named
+Records are encoded by `pnf_jax.data.example_wire` (packed numpy arrays, not protos). Shards are named
 `{split}.tfrecord-XXXXX-of-YYYYY`, each with `<shard>.hidden.jsonl` beside it.
 """
 
@@ -15,79 +13,11 @@ from typing import Callable, Iterator, Optional
 import ml_collections
 import numpy as np
 
-from pnf_jax.data import womd_spec
+from pnf_jax.data import example_wire, womd_spec
 from pnf_jax.data.synthetic import hidden as hidden_lib
 
 SPLIT_CODES = {"train": 0, "validation": 1, "testing": 2}
 _SHORT = {"train": "tr", "validation": "va", "testing": "te"}
-
-
-def _varint(n: int) -> bytes:
-  out = bytearray()
-  while True:
-    b = n & 0x7F
-    n >>= 7
-    if n:
-      out.append(b | 0x80)
-    else:
-      out.append(b)
-      return bytes(out)
-
-
-def _varints_general(u: np.ndarray) -> bytes:
-  nbytes = np.ones(u.shape, np.int64)
-  for k in range(1, 10):
-    nbytes += u >= np.uint64(1 << (7 * k))
-  ends = np.cumsum(nbytes)
-  out = np.empty(int(ends[-1]) if u.size else 0, np.uint8)
-  starts = ends - nbytes
-  for k in range(10):
-    sel = np.flatnonzero(nbytes > k)
-    if sel.size == 0:
-      break
-    byte = (u[sel] >> np.uint64(7 * k)) & np.uint64(0x7F)
-    more = nbytes[sel] > k + 1
-    out[starts[sel] + k] = byte.astype(np.uint8) | (more.astype(np.uint8) << 7)
-  return out.tobytes()
-
-
-# Encodings of -1..16383 (ids, types, flags, padding), padded to 10 bytes, and their lengths.
-_LUT_VALUES = np.arange(-1, 1 << 14, dtype=np.int64)
-_LUT_LEN = np.where(_LUT_VALUES < 0, 10, np.where(_LUT_VALUES < 128, 1, 2))
-_LUT = np.zeros((len(_LUT_VALUES), 10), np.uint8)
-_LUT[_LUT_LEN == 10] = np.frombuffer(b"\xff" * 9 + b"\x01", np.uint8)
-_small = _LUT_LEN == 1
-_LUT[_small, 0] = _LUT_VALUES[_small]
-_two = _LUT_LEN == 2
-_LUT[_two, 0] = (_LUT_VALUES[_two] & 0x7F) | 0x80
-_LUT[_two, 1] = _LUT_VALUES[_two] >> 7
-_LUT_MASK = np.arange(10)[None, :] < _LUT_LEN[:, None]
-
-
-def _varints(values: np.ndarray) -> bytes:
-  """Protobuf varints of int64 values (negative numbers take 10 bytes, as in protobuf)."""
-  v = np.ascontiguousarray(values, dtype=np.int64).reshape(-1)
-  if v.size == 0:
-    return b""
-  lo, hi = v.min(), v.max()
-  if lo >= 0 and hi < 128:  # one byte each
-    return v.astype(np.uint8).tobytes()
-  if lo >= -1 and hi < (1 << 14):
-    row = v + 1
-    return _LUT[row][_LUT_MASK[row]].tobytes()
-  return _varints_general(v.view(np.uint64))
-
-
-def _len_field(tag: int, payload: bytes) -> bytes:
-  return bytes([tag]) + _varint(len(payload)) + payload
-
-
-def _feature(values: np.ndarray, dtype) -> bytes:
-  if dtype == "float32":
-    return _len_field(0x12, _len_field(0x0A, np.asarray(values, "<f4").tobytes()))
-  if dtype == "int64":
-    return _len_field(0x1A, _len_field(0x0A, _varints(values)))
-  return _len_field(0x0A, b"".join(_len_field(0x0A, bytes(v)) for v in values))
 
 
 def serialize_example(features: dict, num_roadgraph_samples: int) -> bytes:
@@ -103,10 +33,8 @@ def serialize_example(features: dict, num_roadgraph_samples: int) -> bytes:
     want = max(fs.size, 1)
     if arr.size != want:
       raise ValueError(f"feature {key!r}: expected {want} values, found {arr.size}")
-    feat = _feature(arr.reshape(-1), fs.dtype)
-    k = key.encode()
-    entries.append(_len_field(0x0A, _len_field(0x0A, k) + _len_field(0x12, feat)))
-  return _len_field(0x0A, b"".join(entries))
+    entries.append((key, example_wire.encode_feature(arr.reshape(-1), fs.dtype)))
+  return example_wire.encode_example(entries)
 
 
 def scenario_id(split: str, seed: int, index: int) -> str:
