@@ -86,8 +86,13 @@ def ensure_dataset(config: ml_collections.ConfigDict) -> tuple[str, str]:
 def ensure_sidecars(config: ml_collections.ConfigDict, train_glob: str, eval_glob: str) -> str:
   """Annotates every shard with `config.mllm` (simulated by default); returns the sidecar dir."""
   c = config.mllm
+  # One folder per MLLM setting (the annotate job refuses to mix settings in one folder), so
+  # demo ablations over the simulated backend's accuracy or rates each get their own answers.
+  setting = json.dumps({"model": c.model, "mode": c.mode, "simulated": c.simulated.to_dict()},
+                       sort_keys=True, default=str)
+  digest = hashlib.sha256(setting.encode()).hexdigest()[:8]
   sidecar_dir = os.path.join(os.path.dirname(train_glob),
-                             f"mllm_{c.backend}_k{int(c.time_offset_s)}")
+                             f"mllm_{c.backend}_k{int(c.time_offset_s)}_{digest}")
   shards = annotate_lib.expand_inputs(f"{train_glob},{eval_glob}")
   report = annotate_lib.annotate(shards, sidecar_dir, c)
   if not report.finished:

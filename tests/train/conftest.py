@@ -25,20 +25,26 @@ def compilation_cache_env(tmp_path_factory) -> dict[str, str]:
 
 
 @pytest.fixture(scope="session")
-def tiny_demo_dir(tmp_path_factory) -> str:
-  """A small synthetic WOMD dataset with simulated MLLM sidecars, made by the demo's helpers."""
+def tiny_demo(tmp_path_factory) -> tuple[str, str]:
+  """(data dir, sidecar dir): a small synthetic WOMD dataset with simulated MLLM sidecars,
+  made by the demo's helpers."""
   from configs import womd_wayformer  # pylint: disable=g-import-not-at-top
   from pnf_jax import demo  # pylint: disable=g-import-not-at-top
   config = womd_wayformer.get_config("tiny")
   config.demo.data_dir = str(tmp_path_factory.mktemp("synthetic"))
   train_glob, eval_glob = demo.ensure_dataset(config)
-  demo.ensure_sidecars(config, train_glob, eval_glob)
-  return config.demo.data_dir
+  sidecar_dir = demo.ensure_sidecars(config, train_glob, eval_glob)
+  return config.demo.data_dir, sidecar_dir
 
 
 @pytest.fixture(scope="session")
-def dataset(tiny_demo_dir) -> tuple[str, str, str]:
-  """(train glob, eval glob, sidecar dir) of `tiny_demo_dir`."""
-  return (os.path.join(tiny_demo_dir, "train.tfrecord-*"),
-          os.path.join(tiny_demo_dir, "validation.tfrecord-*"),
-          os.path.join(tiny_demo_dir, "mllm_simulated_k0"))
+def tiny_demo_dir(tiny_demo) -> str:
+  return tiny_demo[0]
+
+
+@pytest.fixture(scope="session")
+def dataset(tiny_demo) -> tuple[str, str, str]:
+  """(train glob, eval glob, sidecar dir) of the tiny demo dataset."""
+  data_dir, sidecar_dir = tiny_demo
+  return (os.path.join(data_dir, "train.tfrecord-*"),
+          os.path.join(data_dir, "validation.tfrecord-*"), sidecar_dir)
