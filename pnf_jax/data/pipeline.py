@@ -20,7 +20,6 @@ import re
 import threading
 from typing import Any, Iterator, Sequence
 
-import numpy as np
 import tensorflow as tf
 
 from pnf_jax.data import batch as batch_lib
@@ -28,8 +27,9 @@ from pnf_jax.data import transform as transform_lib
 from pnf_jax.data import womd_spec
 
 # TF is only the input pipeline here: it must neither grab accelerators nor every CPU thread.
-tf.config.set_visible_devices([], "GPU")
-tf.config.set_visible_devices([], "TPU") if tf.config.list_physical_devices("TPU") else None
+for _kind in ("GPU", "TPU"):
+  if tf.config.list_physical_devices(_kind):
+    tf.config.set_visible_devices([], _kind)
 
 
 class CorruptRecordError(IOError):
