@@ -27,12 +27,11 @@ import time
 from typing import Any
 
 import ml_collections
-import numpy as np
 
 from pnf_jax import train
 from pnf_jax.data.synthetic import config as synthetic_config_lib
 from pnf_jax.data.synthetic import writer as synthetic_writer
-from pnf_jax.eval import tables
+from pnf_jax.eval import stderr, tables
 from pnf_jax.metrics import womd
 from pnf_jax.mllm import annotate as annotate_lib
 from pnf_jax.models import presets
@@ -171,31 +170,6 @@ def run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   return report
 
 
-def paired_difference_stderr(base: womd.MotionMetricsAccumulator,
-                             other: womd.MotionMetricsAccumulator, num_blocks: int = 20,
-                             seed: int = 0) -> dict[str, float]:
-  """Jackknife standard error of (other - base) of each leaderboard metric, over scenarios.
-
-  Both runs are evaluated on the same scenarios, so the per-block differences cancel most of
-  the scenario-to-scenario variance that dominates each run's own standard error.
-  """
-  ids = np.array(sorted(set(base.scenario_ids) & set(other.scenario_ids)), dtype=object)
-  j = min(num_blocks, len(ids))
-  if j < 2:
-    return {k: float("nan") for k in REPORT_METRICS}
-  block = np.random.default_rng(seed).permutation(len(ids)) % j
-  diffs = []
-  for b in range(j):
-    keep = ids[block != b].tolist()
-    lb_base, lb_other = base.result(keep)["leaderboard"], other.result(keep)["leaderboard"]
-    diffs.append({k: lb_other[k] - lb_base[k] for k in REPORT_METRICS})
-  out = {}
-  for k in REPORT_METRICS:
-    v = np.array([d[k] for d in diffs], np.float64)
-    out[k] = float(np.sqrt((j - 1) / j * np.sum((v - v.mean()) ** 2)))
-  return out
-
-
 def build_report(metrics: dict[str, dict[str, float]],
                  accumulators: dict[str, womd.MotionMetricsAccumulator]) -> dict[str, Any]:
   """The report's runs (leaderboard averages + standard errors) and their comparison."""
@@ -205,15 +179,16 @@ def build_report(metrics: dict[str, dict[str, float]],
     for k in REPORT_METRICS:
       report[name][k] = metrics[name][k]
       report[name][f"{k}_stderr"] = metrics[name][f"{k}_stderr"]
-  paired = paired_difference_stderr(accumulators["baseline"], accumulators["pnf"])
+  paired = stderr.paired_difference_stderr(accumulators["baseline"], accumulators["pnf"],
+                                           REPORT_METRICS)
   comparison = {}
   for k in REPORT_METRICS:
     delta = report["pnf"][k] - report["baseline"][k]
     gain = -delta if LOWER_IS_BETTER[k] else delta  # > 0: +PnF is better
-    stderr = max(report["baseline"][f"{k}_stderr"], report["pnf"][f"{k}_stderr"])
-    comparison[k] = {"delta": delta, "improvement": gain, "max_run_stderr": stderr,
+    run_se = max(report["baseline"][f"{k}_stderr"], report["pnf"][f"{k}_stderr"])
+    comparison[k] = {"delta": delta, "improvement": gain, "max_run_stderr": run_se,
                      "paired_stderr": paired[k],
-                     "pnf_ahead_by_more_than_stderr": bool(gain > stderr),
+                     "pnf_ahead_by_more_than_stderr": bool(gain > run_se),
                      "pnf_ahead_by_more_than_paired_stderr": bool(gain > paired[k])}
   report["comparison"] = comparison
   return report

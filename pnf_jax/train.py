@@ -199,7 +199,8 @@ def evaluate_state(run: Run, eval_step, state: step_lib.TrainState, workdir: str
 
 def add_records(accumulator, host_batch: Batch, batch: Batch, trajectories, scores) -> None:
   """Adds one batch's per-group metric records; they are computed on the devices."""
-  records = womd.batch_group_records(batch, trajectories, scores)
+  # Records are computed on the devices; each process keeps the rows of its own scenarios.
+  records = womd.batch_group_records(batch, trajectories, scores, config=accumulator.config)
   accumulator.add(jax.tree.map(parallel.to_local, records), host_batch.scenario_ids(),
                   host_batch.scenario_valid)
 

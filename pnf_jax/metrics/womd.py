@@ -31,7 +31,7 @@ from pnf_jax.metrics.womd_groups import GroupRecords, group_records
 from pnf_jax.metrics.womd_inputs import MotionInputs, prepare_inputs, resolve_inputs
 
 __all__ = ["motion_metrics", "motion_metrics_accumulator", "predictions_to_metric_inputs",
-           "batch_group_records", "accumulate_predictions", "MotionMetricsAccumulator",
+           "batch_group_records", "MotionMetricsAccumulator",
            "leaderboard_average",
            "GroupRecords", "MotionInputs", "group_records", "prepare_inputs", "resolve_inputs"]
 
@@ -137,15 +137,3 @@ def batch_group_records(batch, trajectories, scores,
   op = predictions_to_metric_inputs(batch, trajectories, scores, xp=jnp)
   inputs = resolve_inputs(jnp, **op)
   return group_records(inputs, config, xp=jnp)
-
-
-def accumulate_predictions(acc: MotionMetricsAccumulator, batch, trajectories, scores) -> None:
-  """One eval step's bookkeeping: jitted per-batch records of `batch`, pooled into `acc`.
-
-  Args:
-    acc: the run's accumulator (its config is used).
-    batch: the `Batch` the predictions are for (numpy, or sharded jax arrays).
-    trajectories: [B,T,K,80,2] target-frame positions; scores: [B,T,K].
-  """
-  records = batch_group_records(batch, trajectories, scores, config=acc.config)
-  acc.add(records, batch.scenario_ids(), np.asarray(batch.scenario_valid))
