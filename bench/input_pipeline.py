@@ -29,7 +29,8 @@ FIXTURE = (pathlib.Path(__file__).resolve().parents[2] / "shared" / "fixtures" /
 def default_data_config(**overrides) -> ml_collections.ConfigDict:
   cfg = dict(num_roadgraph_samples=20000, num_targets=8, num_agents=32, num_polylines=256,
              points_per_polyline=20, batch_size=8, eval_batch_size=8, shuffle_buffer=256, seed=0,
-             skip_corrupt=False, parse_batch_size=8, num_parallel_calls=-1)
+             skip_corrupt=False, parse_batch_size=8, num_parallel_calls=-1,
+             cache_examples=False)
   cfg.update(overrides)
   return ml_collections.ConfigDict(cfg)
 

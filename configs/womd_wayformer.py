@@ -53,6 +53,10 @@ def _data_config() -> config_dict.ConfigDict:
   c.skip_corrupt = False
   c.parse_batch_size = 8
   c.num_parallel_calls = -1  # -1: tf.data autotune
+  # Keep the transformed training scenarios in memory after their first pass (later epochs
+  # skip read, parse and transform). For small datasets only: about 0.6 MB per scenario at
+  # the demo's sizes, several MB at the default sizes.
+  c.cache_examples = False
   return c
 
 
@@ -128,6 +132,9 @@ def _demo_config() -> config_dict.ConfigDict:
   c.eval_batch_size = 40
   c.eval_every_steps = 600  # evaluation only at the end
   c.checkpoint_every_steps = 200
+  # The training split is transformed once and kept in memory (data.cache_examples): the
+  # demo's runs take many epochs over it.
+  c.cache_examples = True
   c.num_targets = 4
   c.num_agents = 16
   c.num_polylines = 64

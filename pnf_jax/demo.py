@@ -111,6 +111,7 @@ def run_config(config: ml_collections.ConfigDict, train_glob: str, eval_glob: st
   c.data.num_polylines, c.data.points_per_polyline = d.num_polylines, d.points_per_polyline
   c.data.batch_size, c.data.eval_batch_size = d.batch_size, d.eval_batch_size
   c.data.num_roadgraph_samples = config.synthetic.num_roadgraph_samples
+  c.data.cache_examples = d.cache_examples
   pnf_options = config.model.pnf.to_dict()
   c.model = presets.get_model_config(d.model_preset)
   c.model.pnf.update(pnf_options)

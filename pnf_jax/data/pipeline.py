@@ -7,6 +7,10 @@ serialized records -> one `tf.io.parse_example` per batch -> vectorised agent-ce
 Order is a pure function of (files, seed, process shard): epoch e shuffles the file list and
 the records with seeds derived from (seed, e), so a resumed run skips to batch k by skipping
 raw (unparsed) records of the current epoch only.
+
+`data.cache_examples` (small datasets such as the synthetic demo): the training split is read,
+parsed and transformed once, in file order, kept in memory as transformed scenarios, and every
+epoch is a seeded shuffle of those; later epochs cost no reading, parsing or transform.
 """
 
 from __future__ import annotations
@@ -190,27 +194,7 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
   interleave = dict(cycle_length=cycle, block_length=1, deterministic=True,
                     num_parallel_calls=cycle)
 
-  if training:
-    def epoch(e):
-      order = tf.random.experimental.stateless_shuffle(
-          tf.range(len(files)), seed=tf.stack([tf.constant(_seed(seed, 0), tf.int64), e]))
-      records = tf.data.Dataset.from_tensor_slices(order).interleave(read_file, **interleave)
-      shuffle_seed = tf.constant(_seed(seed, 1), tf.int64) * 1000003 + e
-      return records.shuffle(data_config.shuffle_buffer, seed=shuffle_seed,
-                             reshuffle_each_iteration=False)
-
-    first_epoch, skip = 0, start_batch * batch_size
-    if skip:
-      per_epoch = records_per_epoch or count_records(files)
-      first_epoch, skip = divmod(skip, per_epoch)
-    ds = tf.data.Dataset.range(first_epoch, 2**62).flat_map(epoch).skip(skip)
-  else:
-    ds = tf.data.Dataset.range(len(files)).interleave(read_file, **interleave)
-  # Parse in chunks of parse_batch_size so that several map calls run in parallel on a large
-  # batch, then re-assemble the batch.
   chunk = min(data_config.parse_batch_size, batch_size)
-  ds = ds.batch(chunk, drop_remainder=False)
-
   spec = womd_spec.parsing_spec(data_config.num_roadgraph_samples)
   num_calls = data_config.num_parallel_calls
   num_calls = tf.data.AUTOTUNE if num_calls < 0 else num_calls
@@ -233,17 +217,53 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
       out["scene_multihot"] = tf.zeros([n[0], layout.scene_multihot_dim])
     return out
 
+  if training and data_config.cache_examples:
+    # Transform once in file order, keep the scenarios in memory, shuffle them per epoch. The
+    # seeded reshuffle makes epoch e's order a function of (seed, e), so a resumed run skips
+    # `start_batch` batches of cached scenarios and continues the same sequence.
+    scenarios = (tf.data.Dataset.range(len(files)).interleave(read_file, **interleave)
+                 .batch(chunk).map(parse_and_transform, num_parallel_calls=num_calls,
+                                   deterministic=True)
+                 .unbatch().cache())
+    count = records_per_epoch or count_records(files)
+    ds = (scenarios.shuffle(count, seed=_seed(seed, 2), reshuffle_each_iteration=True)
+          .repeat().skip(start_batch * batch_size).batch(batch_size, drop_remainder=True))
+    return ds.with_options(_options(threadpool_size)).prefetch(2)
+
+  if training:
+    def epoch(e):
+      order = tf.random.experimental.stateless_shuffle(
+          tf.range(len(files)), seed=tf.stack([tf.constant(_seed(seed, 0), tf.int64), e]))
+      records = tf.data.Dataset.from_tensor_slices(order).interleave(read_file, **interleave)
+      shuffle_seed = tf.constant(_seed(seed, 1), tf.int64) * 1000003 + e
+      return records.shuffle(data_config.shuffle_buffer, seed=shuffle_seed,
+                             reshuffle_each_iteration=False)
+
+    first_epoch, skip = 0, start_batch * batch_size
+    if skip:
+      per_epoch = records_per_epoch or count_records(files)
+      first_epoch, skip = divmod(skip, per_epoch)
+    ds = tf.data.Dataset.range(first_epoch, 2**62).flat_map(epoch).skip(skip)
+  else:
+    ds = tf.data.Dataset.range(len(files)).interleave(read_file, **interleave)
+  # Parse in chunks of parse_batch_size so that several map calls run in parallel on a large
+  # batch, then re-assemble the batch.
+  ds = ds.batch(chunk, drop_remainder=False)
   ds = ds.map(parse_and_transform, num_parallel_calls=num_calls, deterministic=True)
   if chunk != batch_size:
     ds = ds.rebatch(batch_size, drop_remainder=training)
   if not training:  # pad the final batch to a fixed size: one compiled eval step
     ds = ds.map(lambda out: _pad_batch(out, batch_size))
+  return ds.with_options(_options(threadpool_size)).prefetch(2)
+
+
+def _options(threadpool_size: int | None) -> tf.data.Options:
   options = tf.data.Options()
   options.deterministic = True
   options.threading.private_threadpool_size = threadpool_size or max(2, min(8, os.cpu_count() or 2))
   options.threading.max_intra_op_parallelism = 1
   options.autotune.ram_budget = 2 * 1024**3
-  return ds.with_options(options).prefetch(2)
+  return options
 
 
 def _pad_batch(fields: dict[str, tf.Tensor], size: int) -> dict[str, tf.Tensor]:

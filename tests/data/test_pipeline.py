@@ -13,7 +13,7 @@ from tests.data import womd_records
 def data_config(**overrides):
   cfg = dict(num_roadgraph_samples=20000, num_targets=8, num_agents=8, num_polylines=16,
              points_per_polyline=10, batch_size=2, eval_batch_size=3, shuffle_buffer=4, seed=0,
-             skip_corrupt=False, parse_batch_size=2, num_parallel_calls=2)
+             skip_corrupt=False, parse_batch_size=2, num_parallel_calls=2, cache_examples=False)
   cfg.update(overrides)
   return ml_collections.ConfigDict(cfg)
 
@@ -75,6 +75,37 @@ def test_training_order_is_deterministic_per_seed_and_resumes_exactly(shards):
   assert first[:9] != first[9:]  # and epochs are shuffled differently
   # Resuming at batch 5 (in the second epoch) continues exactly where an unbroken run is.
   assert _ids(_take(run(0, start=5), 4)) == first[10:18]
+
+
+def test_cached_training_transforms_once_and_keeps_the_order_contract(shards, monkeypatch):
+  cfg = data_config(cache_examples=True)
+  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  transformed = []
+  real_transform = pipeline.transform_lib.transform
+  # Counts the scenarios the traced transform sees (a py_function runs once per call).
+  def counting_transform(parsed, lay):
+    out = real_transform(parsed, lay)
+    tf = pipeline.tf
+    tf.py_function(lambda ids: transformed.extend(ids.numpy().tolist()),
+                   [parsed["scenario/id"]], [])
+    return out
+  monkeypatch.setattr(pipeline.transform_lib, "transform", counting_transform)
+  run = lambda seed, start=0: pipeline.iterate_batches(
+      shards, cfg, layout, training=True, seed=seed, start_batch=start)
+  first = _ids(_take(run(0), 13))  # 26 of 27 scenarios: three epochs of 9
+  assert len(transformed) == 9  # one pass over the files, however many epochs follow
+  assert first == _ids(_take(run(0), 13))
+  assert first != _ids(_take(run(1), 13))
+  epochs = [first[:9], first[9:18]]
+  assert sorted(epochs[0]) == sorted(epochs[1]) == sorted(f"s{s}r{r}" for s in range(3)
+                                                          for r in range(3))
+  assert epochs[0] != epochs[1]
+  assert _ids(_take(run(0, start=5), 4)) == first[10:18]
+  batch = next(run(0))
+  batch.validate(layout)
+  uncached = next(pipeline.iterate_batches(shards, data_config(), layout, training=False, seed=0))
+  row = {i: k for k, i in enumerate(uncached.scenario_ids())}[batch.scenario_ids()[0]]
+  np.testing.assert_array_equal(batch.agent_features[0], uncached.agent_features[row])
 
 
 def test_process_shards_are_disjoint_and_cover_all_files(shards):
