@@ -39,12 +39,15 @@ class Gain(nnx.Module):
     if kind not in GAINS:
       raise ValueError(f"unknown PnF gain {kind!r}; expected one of {GAINS}")
     self.kind = kind
+    # The gate starts closed (alpha = 0, as Flamingo's tanh gates): a +PnF model starts as its
+    # baseline and opens the gate as far as the answers help; the gradient reaching the gate
+    # at alpha = 0 is <z, dL/df'>, so it opens from the first step.
     if kind == "learned":
       self.fc1 = nnx.Linear(dim, hidden_dim, rngs=rngs)
-      self.fc2 = nnx.Linear(hidden_dim, 1, rngs=rngs)
+      self.fc2 = nnx.Linear(hidden_dim, 1, kernel_init=nnx.initializers.zeros_init(),
+                            rngs=rngs)
     elif kind == "constant":
-      # tanh(0.5) ~ 0.46: starts open, learns how much to let through.
-      self.logit = nnx.Param(jnp.full((), 0.5, jnp.float32))
+      self.logit = nnx.Param(jnp.zeros((), jnp.float32))
 
   def __call__(self, z: jax.Array) -> jax.Array:
     if self.kind == "learned":

@@ -5,6 +5,8 @@ import pathlib
 import subprocess
 import sys
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
@@ -24,9 +26,43 @@ def _baseline_with_same_weights(pnf_graphdef, pnf_state):
   return graphdef, nnx.from_flat_state(copied)
 
 
+def _opened_gates(state):
+  """The state with every PnF gate parameter moved off its closed initial value (as training
+  would), so that answers reach the forecast."""
+  def open_gate(path, x):
+    names = [str(p) for p in path]
+    if "pnf" in names and "gain" in names:
+      return x + 0.5
+    return x
+  return jax.tree_util.tree_map_with_path(
+      lambda path, x: open_gate([getattr(p, "key", getattr(p, "name", p)) for p in path], x),
+      state)
+
+
+@pytest.mark.parametrize("gain", ["learned", "constant"])
+def test_the_gate_starts_closed_and_opens_under_the_gradient(gain):
+  """At initialisation a +PnF model equals its baseline even with answers, and the loss
+  gradient reaches the gate parameters, so training can open them."""
+  graphdef, state = helpers.build(helpers.tiny_config(enabled=True, gain=gain))
+  base_graphdef, base_state = _baseline_with_same_weights(graphdef, state)
+  batch = helpers.batch(seed=5)
+  np.testing.assert_allclose(helpers.forward(graphdef, state, batch).gmm,
+                             helpers.forward(base_graphdef, base_state, batch).gmm,
+                             rtol=1e-5, atol=1e-5)
+  split_graphdef, params, rest = nnx.split(nnx.merge(graphdef, state), nnx.Param, ...)
+  def loss(p):
+    out = nnx.merge(split_graphdef, p, rest)(batch, deterministic=True)
+    return jnp.mean(out.gmm[..., :2] ** 2) + jnp.mean(out.mode_logits ** 2)
+  grads = nnx.to_flat_state(jax.grad(loss)(params))
+  gate = [np.abs(np.asarray(v[...])).sum() for path, v in grads
+          if "pnf" in map(str, path) and "gain" in map(str, path)]
+  assert gate and sum(gate) > 0, grads
+
+
 @pytest.mark.parametrize("gain", ["learned", "constant", "none"])
 def test_zero_multihots_equal_the_model_without_pnf(gain):
   graphdef, state = helpers.build(helpers.tiny_config(enabled=True, gain=gain))
+  state = _opened_gates(state)
   base_graphdef, base_state = _baseline_with_same_weights(graphdef, state)
   batch = helpers.batch(seed=3)
   zero = dataclasses.replace(batch, agent_multihot=np.zeros_like(batch.agent_multihot),
@@ -43,6 +79,7 @@ def test_zero_multihots_equal_the_model_without_pnf(gain):
 def test_disabled_groups_are_masked_out():
   groups = [g for g in vocab.GROUPS if g != "signal"]
   graphdef, state = helpers.build(helpers.tiny_config(enabled=True, groups=groups))
+  state = _opened_gates(state)
   batch = helpers.batch(seed=4)
   base = helpers.forward(graphdef, state, batch)
   signal = dataclasses.replace(batch, agent_multihot=np.array(batch.agent_multihot))
