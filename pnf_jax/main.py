@@ -22,6 +22,10 @@ _MODE = flags.DEFINE_enum("mode", "train_and_evaluate",
                           ["train_and_evaluate", "evaluate", "predict"], "What to run.")
 _DISTRIBUTED = flags.DEFINE_bool("distributed", False,
                                  "Call jax.distributed.initialize() (multi-host runs).")
+_RETAIN_HEAP = flags.DEFINE_bool(
+    "retain_heap", True,
+    "CPU runs: keep freed memory in the process heap instead of returning it to the OS "
+    "(pnf_jax/host_memory.py); saves the per-step page faults, holds the peak memory.")
 flags.mark_flags_as_required(["config", "workdir"])
 
 
@@ -31,7 +35,9 @@ def main(argv):
   import jax  # after flag parsing, so --help stays fast
   if _DISTRIBUTED.value:
     jax.distributed.initialize()
-  from pnf_jax import demo, train
+  from pnf_jax import demo, host_memory, train
+  if _RETAIN_HEAP.value and jax.default_backend() == "cpu":
+    host_memory.retain_freed_memory()
   logging.info("JAX %s: process %d of %d, devices %s", jax.__version__, jax.process_index(),
                jax.process_count(), jax.devices())
   config, workdir = _CONFIG.value, _WORKDIR.value
