@@ -4,9 +4,11 @@ Longitudinal control is the intelligent driver model (IDM+ form: the minimum of 
 and the interaction terms) against the nearest obstacle on the path ahead (another agent, a red
 light's stop line, a stop sign until released, a hold point such as a kerb or a parking spot
 until its release time, the end of a driveway). Hidden plans enter here: a planned slow-down
-switches the desired speed at `slow_t` with a low jerk (the brake light comes on with the
-command, before the deceleration shows), holds release at `t_go` (a waiting pedestrian, a parked
-car pulling out), and vehicles near an emergency vehicle stop and pull to the right.
+switches the desired speed at `slow_t` with a low jerk (the brake lights come on at `brake_t`,
+at or shortly before the command, before the deceleration shows), holds release at `t_go` (a
+waiting pedestrian, a parked car pulling out), stop signs are served first come, first served
+after each driver's `sign_wait`, and vehicles near an emergency vehicle stop and pull to the
+right. (Which route an agent follows, a turn or straight on, is its other hidden plan.)
 """
 
 from __future__ import annotations
@@ -39,7 +41,15 @@ class AgentSpecs:
     end_s: [N] arc length where the agent must rest (inf none).
     hold_s, t_go: [N] hold point and release time in seconds (inf: never released).
     gate: [N,2,2] road crossing a held pedestrian checks for approaching vehicles (nan none).
+    gate_yield: [N] the crossing is a marked crosswalk: vehicles yield, so only those too close
+      to stop comfortably keep the walker waiting (elsewhere a 1.5 s gap is needed).
+    gate_light: [N] light of the traffic the crossing cuts (-1 none): the walker steps off only
+      while it is red (the walk phase).
     slow_t, slow_v: [N] planned slow-down start time (inf none) and its target speed.
+    brake_t: [N] time the brake lights of a planned slow-down come on (at or before slow_t).
+    sign_wait: [N] seconds a vehicle stands at a stop sign before it may go.
+    sign_head_start_s: [N] seconds it counts as having arrived earlier at a stop sign than it
+      did (a vehicle already waiting there when the scene starts goes first).
     is_ev: [N] emergency vehicle; parked: [N] stationary parked car (no brake lights).
   """
   path: np.ndarray
@@ -64,8 +74,13 @@ class AgentSpecs:
   hold_s: np.ndarray
   t_go: np.ndarray
   gate: np.ndarray
+  gate_yield: np.ndarray
+  gate_light: np.ndarray
   slow_t: np.ndarray
   slow_v: np.ndarray
+  brake_t: np.ndarray
+  sign_wait: np.ndarray
+  sign_head_start_s: np.ndarray
   is_ev: np.ndarray
   parked: np.ndarray
 
@@ -153,16 +168,19 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
   margin = np.where(spec.is_ev, 0.1, 0.4)
   half_len, half_wid = 0.5 * spec.length, 0.5 * spec.width
   gated = np.isfinite(spec.hold_s) & np.isfinite(spec.gate[:, 0, 0])
+  walk_gated = gated & (spec.gate_light >= 0)
+  gate_light_idx = np.maximum(spec.gate_light, 0)
   has_hold = np.isfinite(spec.hold_s)
   has_light = spec.light >= 0
   light_idx = np.maximum(spec.light, 0)
   can_light = has_light & ~spec.is_ev
-  ped_margin_all = np.where(is_ped, 0.8, 0.0)
   sqrt_ab = 2.0 * np.sqrt(spec.a_max * spec.b_comf)
   static_wall = np.minimum(spec.end_s, path_end)
   for step in range(total):
     t = times[step]
     parked_now = spec.parked & ~released
+    # Room kept around pedestrians: less around one standing still (at a kerb, off the road).
+    ped_margin_all = np.where(is_ped, np.where(v > 0.3, 0.8, 0.3), 0.0)
     drives = ~is_ped & ~parked_now
     # One gather: the current point, the anticipated point and the lookahead points (whose
     # spacing grows with speed).
@@ -262,22 +280,28 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
     if any_sign:
       to_line = spec.stop_s - s - half_len
       at_line = ~sign_done & (to_line < 3.0) & (v < 0.3)
-      arrival = np.where(at_line & ~np.isfinite(arrival), t, arrival)
+      arrival = np.where(at_line & ~np.isfinite(arrival), t - spec.sign_head_start_s, arrival)
       dwell = np.where(at_line, dwell + dt, dwell)
-      ready = ~sign_done & (dwell >= 1.0)
-      if ready.any():
-        inbox = drives & (np.hypot(pos[:, 0] - map_data.box_center[0],
-                                   pos[:, 1] - map_data.box_center[1]) < 0.75 * map_data.box_radius)
-        if not inbox.any():
-          sign_done[np.flatnonzero(ready)[np.argmin(arrival[ready])]] = True
+      # First come, first served: the earliest arrival goes once it has stood long enough
+      # and the box is clear.
+      waiting = np.flatnonzero(~sign_done & np.isfinite(arrival))
+      if waiting.size:
+        first = waiting[np.argmin(arrival[waiting])]
+        if dwell[first] >= spec.sign_wait[first]:
+          inbox = drives & (np.hypot(pos[:, 0] - map_data.box_center[0], pos[:, 1]
+                                     - map_data.box_center[1]) < 0.75 * map_data.box_radius)
+          if not inbox.any():
+            sign_done[first] = True
       sign_done |= spec.is_ev & (to_line < 0.5)
       any_sign = not sign_done.all()
       wall = np.where(~sign_done, np.minimum(wall, spec.stop_s), wall)
     hold = has_hold & ~released
     if hold.any():
       due = hold & (t >= spec.t_go)
+      if walk_gated.any():  # walkers at a signalled crosswalk wait for the walk phase
+        due &= ~walk_gated | (lights[step][gate_light_idx] == maps.LIGHT_STOP)
       if (due & gated).any() and step % 2 == 0:  # kerb checks every other step
-        danger = _crossing_blocked(spec.gate, pos, v, spec.length, drives)  # [N,N]
+        danger = _crossing_blocked(spec, pos, ch, sh, v, drives)  # [N,N]
         danger &= (due & gated)[:, None]
         blocked_by |= danger
         due &= ~danger.any(1)
@@ -325,7 +349,9 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
     rec["lat"][step] = lat
     rec["accel_cmd"][step] = a_cmd
     rec["leader"][step] = leader
-    rec["brake"][step] = ~parked_now & ~is_ped & ((a_cmd < -0.35) | (v < 0.2))
+    # A planned slow-down lights the brakes from brake_t (the foot on the pedal) on.
+    pre_brake = (t >= spec.brake_t) & (t < spec.slow_t + dt)
+    rec["brake"][step] = ~parked_now & ~is_ped & ((a_cmd < -0.35) | (v < 0.2) | pre_brake)
     rec["yield"][step] = yielding
     s = s + ds
     v = np.where(ds < room, v_new, np.minimum(v_new, ds / dt))
@@ -354,16 +380,20 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
                  blocked_by=blocked_by)
 
 
-def _crossing_blocked(gate, pos, v, length, drives) -> np.ndarray:
-  """[N,N]: whether moving vehicle j is close to agent i's road crossing segment."""
-  a, b = gate[:, 0], gate[:, 1]  # [N,2]
+def _crossing_blocked(spec: AgentSpecs, pos, ch, sh, v, drives) -> np.ndarray:
+  """[N,N]: whether moving vehicle j, not yet past it, is too close to agent i's road crossing."""
+  a, b = spec.gate[:, 0], spec.gate[:, 1]  # [N,2]
   ab = b - a
   denom = np.maximum(np.sum(ab * ab, -1), 1e-6)
   ap = pos[None, :, :] - a[:, None, :]  # [N ped, N veh, 2]
   t = np.clip(np.einsum("ijk,ik->ij", ap, ab) / denom[:, None], 0.0, 1.0)
   closest = a[:, None, :] + t[..., None] * ab[:, None, :]
-  dist = np.linalg.norm(pos[None] - closest, axis=-1)
-  # A gap of 1.5 s (at least 5 m) to every moving vehicle; stopped ones are waiting anyway.
-  danger = drives[None, :] & (v[None, :] > 0.5) & (
-      dist < np.maximum(5.0, 1.5 * v)[None, :] + 0.5 * length[None, :])
+  to = closest - pos[None]
+  dist = np.linalg.norm(to, axis=-1)
+  half = 0.5 * spec.length[None, :]
+  heading_to = to[..., 0] * ch[None, :] + to[..., 1] * sh[None, :] > -half
+  # A 1.5 s gap (at least 5 m); at a crosswalk, the distance the vehicle needs to stop.
+  stopping = np.maximum(4.0, v * v / (2.0 * spec.b_comf) + 0.5 * v)
+  reach = np.where(spec.gate_yield[:, None], stopping[None, :], np.maximum(5.0, 1.5 * v)[None, :])
+  danger = drives[None, :] & (v[None, :] > 0.5) & heading_to & (dist < reach + half)
   return danger & np.isfinite(a[:, 0])[:, None]

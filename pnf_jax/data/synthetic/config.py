@@ -6,7 +6,7 @@ import ml_collections
 
 from pnf_jax.data import womd_spec
 
-GENERATOR_VERSION = "pnf_jax-synthetic-1"
+GENERATOR_VERSION = "pnf_jax-synthetic-2"  # bump when the output for a seed changes
 
 
 def get_synthetic_config() -> ml_collections.ConfigDict:
@@ -32,14 +32,29 @@ def get_synthetic_config() -> ml_collections.ConfigDict:
   c.pedestrian_count = (3, 16)  # per urban scene (night/bad weather scale it down)
   c.cyclist_probability = 0.5  # probability that a scene has cyclists
   c.emergency_vehicle_probability = 0.1  # per scene
-  c.planned_slowdown_probability = 0.15  # per moving vehicle: hidden brake-then-slow plan
+  # Hidden plans that decide the near future; times are seconds after the current step (1 s).
+  # A decision vehicle leads a lane that offers a manoeuvre (junction turn, U-turn, driveway,
+  # lane change) and reaches its start decision_time_s after the current step, turning with
+  # decision_turn_share or going straight; only its turn signal tells which.
+  c.decision_vehicle_probability = 0.9  # per lane with a manoeuvre
+  c.decision_turn_share = 0.55
+  c.decision_time_s = (0.3, 3.0)
+  c.decision_approach_speed_mps = (4.5, 8.0)  # steady approach to a green junction or a driveway
+  c.no_signal_probability = 0.08  # drivers who turn or pull out without signalling
+  c.stop_sign_wait_s = (0.8, 2.0)  # standing time at a stop sign (other vehicles)
+  c.planned_slowdown_probability = 0.2  # per moving vehicle: hidden brake-then-slow plan
+  c.slowdown_delay_s = (0.0, 2.0)  # the deceleration is commanded this long after the current step
+  c.slowdown_stop_share = 0.3  # planned slow-downs that end in a stop
+  c.slowdown_speed_fraction = (0.2, 0.55)  # else the target speed, a fraction of the desired one
   c.lane_change_probability = 0.25  # per highway vehicle
-  c.turner_probability = 0.6  # per approach lane: a vehicle that turns soon after the current step
   c.uturn_probability = 0.15  # per vehicle on an inner approach lane
   c.driveway_turn_probability = 0.12  # per residential vehicle on the curb lane
   c.pull_out_probability = 0.25  # per parked vehicle
+  c.pull_out_delay_s = (0.3, 3.0)  # a pulling-out car is released this long after the current step
+  c.pull_out_late_share = 0.25  # ... or, for this share, 3.5-8 s after (waiting for a gap)
   c.hazard_probability = 0.12  # per parked vehicle
-  c.pedestrian_cross_probability = 0.6  # a waiting pedestrian crosses soon after the current step
+  c.pedestrian_cross_probability = 0.6  # a pedestrian at a kerb crosses soon after the current step
+  c.pedestrian_cross_delay_s = (0.3, 2.0)  # ... stepping off this long after the current step
   c.micromobility_probability = 0.12
   # Sensor model (the SDC's view): range, occlusion dropout and random track dropouts.
   c.sensor_range_m = 75.0

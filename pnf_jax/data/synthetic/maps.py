@@ -244,7 +244,7 @@ def _intersection(rng, kind: str, cfg) -> MapData:
       light = next((li for li, l in enumerate(lights) if l.lane_id == lane_id), -1)
       rs.append(Route(path, maneuver, (s_in, s_conn) if maneuver != "straight" else (np.nan, np.nan),
                       stop_s=s_in, light=light, stop_sign=not signal, start_lane=lane_id,
-                      start_limit=s_in + 0.5 * (s_conn - s_in)))
+                      start_limit=s_in))  # nobody starts inside the box (no deadlocks)
     routes[lane_id] = rs
   for (i, k), (lane_id, xy_out) in outbound.items():
     routes[lane_id] = [Route(geo.extend(xy_out, EXTENSION_M, PATH_SPACING), start_lane=lane_id)]
@@ -297,7 +297,7 @@ def _intersection(rng, kind: str, cfg) -> MapData:
     cycle = float(np.sum(greens + yellow + clear))
     starts = np.concatenate([[0.0], np.cumsum(greens + yellow + clear)[:-1]])
     # Often a green begins around the recorded start (a queue discharges during the scene).
-    if rng.random() < 0.6:
+    if rng.random() < 0.75:
       starts = starts - starts[int(rng.integers(num_groups))] + rng.uniform(-6.0, 3.0)
     else:
       starts = starts + rng.uniform(0, cycle)
@@ -332,12 +332,14 @@ def _centerline(rng, length: float, min_radius: float) -> np.ndarray:
 
 
 def _lane_change_path(a: np.ndarray, b: np.ndarray, s0: float, length: float) -> np.ndarray:
-  """Blends from polyline a to the parallel polyline b over [s0, s0 + length]."""
+  """Blends from polyline a to the parallel polyline b over [s0, s0 + length]; before s0 the
+  points are a's own (a driver who changes lanes and one who does not share that stretch)."""
   n = min(len(a), len(b))
   s = geo.arc_length(a[:n])
   t = np.clip((s - s0) / length, 0.0, 1.0)
   wgt = (t * t * (3 - 2 * t))[:, None]
-  return geo.resample((1 - wgt) * a[:n] + wgt * b[:n], PATH_SPACING)
+  i0 = max(int(np.searchsorted(s, s0)) - 1, 0)
+  return geo.concat(a[:i0 + 1], geo.resample(((1 - wgt) * a[:n] + wgt * b[:n])[i0:], PATH_SPACING))
 
 
 def _road(rng, kind: str, cfg) -> MapData:

@@ -8,6 +8,17 @@ intention, how often a YES is already decided by the history (a turn already und
 deceleration already visible, already stopped), plus conditional rates that show what the
 hidden variables add (a turn signal or brake lights on a vehicle whose history is still plain,
 a pedestrian standing at the kerb). Pure numpy over parsed records.
+
+How much the hidden variables decide the future of the targets:
+
+`measure_hidden_effect(examples)` looks at the tracks_to_predict (all of them, and the first
+`DEMO_TARGETS` in slot order, the ones the demo trains on) and returns (1) per 3 s intention
+(turn, slow_down, stop, cross) how often it happens without being visible in the 1 s history,
+and (2) how much knowing the hidden answers moves the 3/5/8 s future beyond what a coarse
+history says: the leave-one-out mean future displacement of targets with the same coarse
+history, fitted per class by a ridge regression on history features (speed, speed changes,
+heading changes over 1 s), is compared with the same regression given the hidden answers too
+(one-hot, and one-hot times speed), both by 5-fold held-out error.
 """
 
 from __future__ import annotations
@@ -25,8 +36,9 @@ def _read(paths):
   import tensorflow as tf
 
   spec = womd_spec.parsing_spec()
-  keep = ["scenario/id", "state/type"] + [f"state/{span}/{k}" for span in ("past", "current", "future")
-                                          for k in ("bbox_yaw", "speed", "valid")]
+  keep = ["scenario/id", "state/type", "state/tracks_to_predict"] + [
+      f"state/{span}/{k}" for span in ("past", "current", "future")
+      for k in ("x", "y", "bbox_yaw", "speed", "valid")]
   spec = {k: spec[k] for k in keep}
   for path in paths:
     records = hidden_lib.read_hidden(path)
@@ -104,6 +116,201 @@ def measure_history_leakage(paths) -> dict:
   return out
 
 
+DEMO_TARGETS = 4  # the demo's config.demo.num_targets: the first 4 tracks_to_predict by slot
+HORIZONS_S = (3, 5, 8)
+# Answers that make up an agent's hidden plan (signals and the 3 s intentions).
+PLAN_QUESTIONS = {"vehicle": ("signal", "keep_forward", "slow_down", "turn", "u_turn", "stop"),
+                  "cyclist": ("keep_forward", "slow_down", "turn", "u_turn", "stop"),
+                  "pedestrian": ("cross", "walk_sidewalk", "turn", "stop", "waiting")}
+
+
+def _history_features(speed_hist: np.ndarray, yaw_hist: np.ndarray) -> np.ndarray:
+  """What a history-only regression sees: speed, its changes and the heading changes (1 s)."""
+  v = speed_hist[-1]
+  dv1, dv05 = v - speed_hist[0], v - speed_hist[-6]
+  dh = lambda k: np.angle(np.exp(1j * (yaw_hist[-1] - yaw_hist[-1 - k])))
+  dh1, dh05 = dh(10), dh(5)
+  return np.array([1.0, v, v * v, dv1, dv05, dv1 * v, dh1, dh05, dh1 * v, dh05 * v,
+                   float(v < 0.3)])
+
+
+def _cv_error(x: np.ndarray, y: np.ndarray, folds: int = 5, ridge: float = 1.0) -> np.ndarray:
+  """[M] held-out Euclidean error of a ridge regression y [M,2] ~ x [M,D] (k-fold, fixed split)."""
+  m = len(x)
+  fold = np.arange(m) % folds
+  err = np.zeros(m)
+  scale = np.maximum(np.abs(x).max(0), 1e-6)
+  xs = x / scale
+  for k in range(folds):
+    tr, te = fold != k, fold == k
+    a = xs[tr].T @ xs[tr] + ridge * np.eye(x.shape[1])
+    w = np.linalg.solve(a, xs[tr].T @ y[tr])
+    err[te] = np.linalg.norm(xs[te] @ w - y[te], axis=-1)
+  return err
+
+
+def intention_shown_by_history(q: str, cls: str, speed_hist: np.ndarray, turn_deg: float) -> bool:
+  """Whether 1 s of history already shows a YES of intention q (see HISTORY_* thresholds)."""
+  v, decel = float(speed_hist[-1]), float(speed_hist[0] - speed_hist[-1])
+  if q == "turn":
+    return turn_deg > HISTORY_TURN_DEG
+  if q == "slow_down":
+    return decel > HISTORY_DECEL
+  if q == "stop":  # already stopped, or the history's deceleration reaches a stop within 3 s
+    return v < 0.3 or (decel > 0.3 and v - 3.0 * decel < 0.5)
+  if q == "cross":  # a pedestrian already walking (into the road or towards it)
+    return v > 0.3
+  raise ValueError(q)
+
+
+def measure_hidden_effect(examples) -> dict:
+  """The targets' intentions hidden from the history, and the future displacement explained by
+  the hidden answers (see the module docstring). `examples`: (features, hidden record) pairs."""
+  c = womd_spec.CURRENT_INDEX
+  rows = []  # per target: dict
+  for f, rec in examples:
+    cat = lambda k: np.concatenate([f[f"state/{s}/{k}"] for s in ("past", "current", "future")], 1)
+    x, y, yaw, speed = cat("x"), cat("y"), cat("bbox_yaw"), cat("speed")
+    valid = cat("valid").astype(bool)
+    slots = [a for a in np.flatnonzero(f["state/tracks_to_predict"] == 1) if valid[a, c]]
+    for rank, a in enumerate(slots):
+      lab = rec["agents"].get(str(int(a)))
+      if lab is None or not valid[a, :c + 1].all():
+        continue
+      dh = float(np.degrees(np.angle(np.exp(1j * (yaw[a, c] - yaw[a, 0])))))
+      ch, sh = np.cos(yaw[a, c]), np.sin(yaw[a, c])
+      fut = {}
+      for h in HORIZONS_S:
+        t = c + 10 * h
+        if valid[a, t]:
+          ex, ey = x[a, t] - x[a, c], y[a, t] - y[a, c]
+          fut[h] = np.array([ex * ch + ey * sh, ey * ch - ex * sh])  # agent frame at the current step
+      cls = lab["class"]
+      rows.append({"cls": cls, "demo": rank < DEMO_TARGETS, "lab": lab, "fut": fut,
+                   "hist": _history_features(speed[a, :c + 1], yaw[a, :c + 1]),
+                   "plan": tuple(f"{q}={lab.get(q, '')}" for q in PLAN_QUESTIONS[cls]),
+                   "speed_hist": speed[a, :c + 1], "turn_deg": abs(dh)})
+  out = {}
+  for subset, pick in (("all targets", lambda r: True), ("demo targets", lambda r: r["demo"])):
+    sel = [r for r in rows if pick(r)]
+    res = {"count": len(sel), "class mix": {k: sum(r["cls"] == k for r in sel) / max(len(sel), 1)
+                                             for k in ("vehicle", "pedestrian", "cyclist")}}
+    hidden_any = 0
+    for q in ("turn", "slow_down", "stop", "cross"):
+      yes = hid = 0
+      for r in sel:
+        lab = r["lab"]
+        happens = lab.get(q) == "YES" or (q == "turn" and lab.get("u_turn") == "YES")
+        if q == "turn" and r["cls"] == "pedestrian":
+          continue  # a pedestrian's turn is a path corner, not a manoeuvre
+        if not happens:
+          continue
+        yes += 1
+        hid += not intention_shown_by_history(q, r["cls"], r["speed_hist"], r["turn_deg"])
+      res[f"{q}: YES"] = yes / max(len(sel), 1)
+      res[f"{q}: YES and not shown by the history"] = hid / max(len(sel), 1)
+    for r in sel:
+      lab = r["lab"]
+      hidden_any += any(
+          (lab.get(q) == "YES" or (q == "turn" and lab.get("u_turn") == "YES"))
+          and not (q == "turn" and r["cls"] == "pedestrian")
+          and not intention_shown_by_history(q, r["cls"], r["speed_hist"], r["turn_deg"])
+          for q in ("turn", "slow_down", "stop", "cross"))
+    res["any intention YES and not shown by the history"] = hidden_any / max(len(sel), 1)
+    for h in HORIZONS_S:
+      e_hist, e_plan = [], []
+      for cls in ("vehicle", "pedestrian", "cyclist"):
+        have = [r for r in sel if h in r["fut"] and r["cls"] == cls]
+        if len(have) < 30:
+          continue
+        y = np.stack([r["fut"][h] for r in have])
+        xh = np.stack([r["hist"] for r in have])
+        words = sorted({w for r in have for w in r["plan"]})
+        onehot = np.array([[w in r["plan"] for w in words] for r in have], float)
+        xp = np.concatenate([xh, onehot, onehot * xh[:, 1:2]], 1)
+        e_hist.append(_cv_error(xh, y))
+        e_plan.append(_cv_error(xp, y))
+      if not e_hist:
+        continue
+      e_hist, e_plan = np.concatenate(e_hist), np.concatenate(e_plan)
+      res[f"{h}s error, history only (m)"] = float(np.mean(e_hist))
+      res[f"{h}s error, history + hidden (m)"] = float(np.mean(e_plan))
+      res[f"{h}s error reduction by the hidden answers"] = float(
+          1.0 - np.mean(e_plan) / max(np.mean(e_hist), 1e-9))
+    out[subset] = res
+  return out
+
+
+def format_effect_table(result: dict) -> str:
+  lines = []
+  for subset, res in result.items():
+    mix = ", ".join(f"{k} {v:.2f}" for k, v in res["class mix"].items())
+    lines.append(f"\n{subset} (synthetic, {res['count']} tracks; {mix})")
+    for k, v in res.items():
+      if k not in ("count", "class mix"):
+        lines.append(f"  {k:58s} {v:7.3f}")
+  return "\n".join(lines)
+
+
+def counterfactual_effect(num_scenarios: int = 100, seed: int = 0, cfg=None) -> dict:
+  """How far the hidden plans move the future, by re-simulating each scene with every decision
+  agent's other plan (the same draws: agents.sample_agents(counterfactual=True)).
+
+  Returns, per plan kind ("junction": turn or go straight, "lane_change", "driveway",
+  "slow_down", "kerb": cross or wait, "pull_out"), the count, the largest history difference
+  (90th percentile, m; 0 when the plan is hidden from the 1 s history) and the mean displacement between the two
+  futures at 3, 5 and 8 s. In-process; no sensor model (all agents)."""
+  from pnf_jax.data.synthetic import agents, behaviour, config as config_lib, maps, scene
+
+  cfg = cfg or config_lib.get_synthetic_config()
+  c = womd_spec.CURRENT_INDEX
+  gaps = {}
+  for i in range(num_scenarios):
+    ss = np.random.SeedSequence(entropy=seed, spawn_key=(7, i))
+    runs = []
+    for cf in (False, True):
+      rng = np.random.default_rng(ss)
+      kind = scene._weighted(rng, cfg.map_weights)
+      m = maps.sample_map(rng, kind, cfg)
+      weather = scene._weighted(rng, cfg.weather_weights)
+      tod = scene._weighted(rng, cfg.time_of_day_weights)
+      spec, meta = agents.sample_agents(rng, m, cfg, weather, tod, counterfactual=cf)
+      runs.append((meta, behaviour.simulate(spec, m, womd_spec.NUM_STEPS, cfg.warmup_steps)))
+    (meta, ro), (_, ro_cf) = runs
+    for a in np.flatnonzero(meta.decision):
+      g = gaps.setdefault(str(meta.plan[a]), {"history": [], **{h: [] for h in HORIZONS_S}})
+      g["history"].append(float(np.abs(ro.xy[a, :c + 1] - ro_cf.xy[a, :c + 1]).max()))
+      for h in HORIZONS_S:
+        g[h].append(float(np.linalg.norm(ro.xy[a, c + 10 * h] - ro_cf.xy[a, c + 10 * h])))
+  return {k: {"count": len(v["history"]), "history p90 (m)": float(np.percentile(v["history"], 90)),
+              **{f"{h}s mean gap (m)": float(np.mean(v[h])) for h in HORIZONS_S}}
+          for k, v in sorted(gaps.items())}
+
+
+def target_plan_mix(num_scenarios: int = 100, seed: int = 0, cfg=None) -> dict:
+  """Share of each hidden-plan kind ("" none) among all tracks_to_predict and among the first
+  DEMO_TARGETS by slot, over generated scenarios (in-process)."""
+  from pnf_jax.data.synthetic import config as config_lib, scene, writer
+
+  cfg = cfg or config_lib.get_synthetic_config()
+  counts = {"all targets": {}, "demo targets": {}}
+  for i in range(num_scenarios):
+    sc = scene.sample_scenario(writer.scenario_seed("validation", seed, i), cfg, f"syn-m-{i}")
+    for rank, plan in enumerate(sc.target_plans):
+      for subset in ("all targets", "demo targets")[:1 + (rank < DEMO_TARGETS)]:
+        counts[subset][plan or "none"] = counts[subset].get(plan or "none", 0) + 1
+  return {k: {p: n / max(sum(v.values()), 1) for p, n in sorted(v.items())} for k, v in counts.items()}
+
+
+def format_counterfactual_table(result: dict) -> str:
+  lines = [f"{'plan (synthetic, both plans simulated)':40s} {'count':>6s} {'hist p90':>9s} "
+           + " ".join(f"{f'{h}s gap':>8s}" for h in HORIZONS_S)]
+  for k, v in result.items():
+    lines.append(f"{k:40s} {v['count']:6d} {v['history p90 (m)']:9.3f} "
+                 + " ".join(f"{v[f'{h}s mean gap (m)']:8.2f}" for h in HORIZONS_S))
+  return "\n".join(lines)
+
+
 def format_table(result: dict) -> str:
   lines = [f"{'quantity (synthetic data)':62s} {'rate':>6s} {'count':>6s}"]
   for k, v in result.items():
@@ -167,17 +374,27 @@ def _examples(paths):
 
 
 def main(argv=None) -> None:
-  """python -m pnf_jax.data.synthetic.measure 'DIR/validation.tfrecord-?????-of-?????'"""
+  """python -m pnf_jax.data.synthetic.measure 'DIR/validation.tfrecord-?????-of-?????' [--counterfactual N]"""
   import argparse
   import glob
 
   p = argparse.ArgumentParser(description="History leakage and trajectory mix of synthetic shards.")
   p.add_argument("pattern", help="shard glob (quote it)")
+  p.add_argument("--counterfactual", type=int, default=0, metavar="N",
+                 help="also generate N scenes, simulate each decision agent's other plan too, "
+                      "and print how far the plans move the future")
   args = p.parse_args(argv)
   paths = sorted(x for x in glob.glob(args.pattern) if not x.endswith(hidden_lib.HIDDEN_SUFFIX))
   if not paths:
     raise SystemExit(f"no shards match {args.pattern!r}")
   print(format_table(measure_history_leakage(paths)))
+  print(format_effect_table(measure_hidden_effect(_read(paths))))
+  if args.counterfactual:
+    print(f"\nhidden plans re-simulated both ways ({args.counterfactual} generated scenes)")
+    print(format_counterfactual_table(counterfactual_effect(args.counterfactual)))
+    for subset, mix in target_plan_mix(args.counterfactual).items():
+      print(f"hidden-plan kinds of the {subset} (generated): "
+            + ", ".join(f"{k} {v:.2f}" for k, v in mix.items()))
   mix = trajectory_mix(_examples(paths))
   print(f"\ntrajectory mix of tracks_to_predict over the 9.1 s (synthetic, {mix.pop('count')} tracks)")
   for k, v in mix.items():

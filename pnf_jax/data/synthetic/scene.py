@@ -27,10 +27,13 @@ class Scenario:
     scenario_id: str, at most 32 utf-8 bytes, prefixed "syn".
     features: WOMD key -> numpy array (shapes of womd_spec.feature_shapes, flattened on write).
     hidden: the hidden-variable record (scenario_id, scene, agents by slot, generator facts).
+    target_plans: the hidden-plan kind of each tracks_to_predict in slot order ("" none; see
+      agents.AgentMeta.plan); not written to the records, for measurements.
   """
   scenario_id: str
   features: dict
   hidden: dict
+  target_plans: list = dataclasses.field(default_factory=list)
 
 
 def _weighted(rng, weights) -> str:
@@ -103,6 +106,10 @@ def sample_scenario(seed: np.random.SeedSequence, cfg, scenario_id: str) -> Scen
     raise RuntimeError(f"{scenario_id}: no scene with an SDC and a target in 50 tries")
   interest = sensor.objects_of_interest(ro, visible, seen, sdc)
   slots = rng.permutation(len(seen))  # slot of each kept agent
+  # The targets keep their random slots as a set, in rank order: readers that take the first
+  # few tracks_to_predict by slot (as the pipeline does) get the most interesting ones.
+  pos = [int(np.flatnonzero(seen == a)[0]) for a in targets]
+  slots[pos] = np.sort(slots[pos])
   agent_at_slot = np.full(womd_spec.NUM_AGENTS, -1)
   agent_at_slot[slots] = seen
   features = _state_features(rng, ro, spec, meta, visible, agent_at_slot, sdc, targets, interest,
@@ -121,7 +128,8 @@ def sample_scenario(seed: np.random.SeedSequence, cfg, scenario_id: str) -> Scen
       "generator": "pnf_jax.data.synthetic (synthetic, not real WOMD)",
       "map_kind": kind,
   }
-  return Scenario(scenario_id=scenario_id, features=features, hidden=record)
+  plans = [str(meta.plan[a]) for a in agent_at_slot if a >= 0 and a in targets]
+  return Scenario(scenario_id=scenario_id, features=features, hidden=record, target_plans=plans)
 
 
 def _state_features(rng, ro, spec, meta, visible, agent_at_slot, sdc, targets, interest, labels):

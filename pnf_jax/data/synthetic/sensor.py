@@ -155,8 +155,14 @@ def observe(rng, ro, spec, meta, sdc: int, cfg, m_extent: float = np.inf):
 
 
 def choose_targets(rng, seen, visible, labels, meta, sdc, max_targets, speed) -> list[int]:
-  """Up to `max_targets` agents with valid current and mostly valid future, favouring a mix of
-  classes and the behaviours the hidden variables are about."""
+  """Up to `max_targets` agents with valid current and mostly valid future, best first.
+
+  Like WOMD's selection of interesting agents, the ones whose near future a hidden plan decides
+  (meta.decision: turn-or-straight vehicles at a manoeuvre, planned slow-downs, walkers at a
+  kerb, parked cars that may pull out) come first, whichever way their plan goes; then agents
+  doing something (signals, turns, crossings), pedestrians and cyclists; fully still agents
+  only when there is little else. At least one pedestrian and one cyclist when there is one.
+  """
   c = womd_spec.CURRENT_INDEX
   future_ok = visible[:, womd_spec.NUM_HISTORY:].mean(1) >= 0.75
   cand = [int(a) for a in seen if a != sdc and visible[a, c] and future_ok[a] and visible[a, :c].sum() >= 3]
@@ -166,28 +172,26 @@ def choose_targets(rng, seen, visible, labels, meta, sdc, max_targets, speed) ->
   for a in cand:
     lab = labels[a]
     s = rng.random()
-    s += 1.5 * sum(lab.get(q) == "YES" for q in ("turn", "u_turn", "cross", "emergency_vehicle"))
-    s += 1.0 * sum(lab.get(q) == "YES" for q in ("slow_down", "jaywalking", "waiting"))
+    s += 2.0 * bool(meta.decision[a])
+    s += 0.5 * sum(lab.get(q) == "YES" for q in ("turn", "u_turn", "cross", "emergency_vehicle"))
+    s += 0.3 * sum(lab.get(q) == "YES" for q in ("slow_down", "jaywalking", "waiting"))
     s += 0.5 * (lab.get("signal") not in (None, "NONE"))
     s -= 1.5 * (lab.get("parked") == "YES")
     s -= 1.0 * (speed[a, c:].max() < 0.5)  # still for the whole future
     s += 0.8 * (meta.agent_class[a] != "vehicle")
     score[a] = s
-  # Fully still agents (parked cars) only when there is little else.
   movers = [a for a in cand if score[a] > -0.5]
   if len(movers) >= 2:
     cand = movers
-  chosen = []
+  ranked = sorted(cand, key=score.get, reverse=True)
+  chosen = ranked[:max_targets]
   for cls in ("pedestrian", "cyclist"):  # at least one of each when there is one
-    of_cls = [a for a in cand if meta.agent_class[a] == cls]
-    if of_cls:
-      chosen.append(max(of_cls, key=score.get))
-  for a in sorted(cand, key=score.get, reverse=True):
-    if len(chosen) >= max_targets:
-      break
-    if a not in chosen:
-      chosen.append(a)
-  return chosen[:max_targets]
+    of_cls = [a for a in ranked if meta.agent_class[a] == cls]
+    vehicles = [a for a in chosen if meta.agent_class[a] == "vehicle"]
+    if of_cls and of_cls[0] not in chosen and len(vehicles) > 1:  # replaces the last vehicle
+      chosen.remove(vehicles[-1])
+      chosen.append(of_cls[0])
+  return sorted(chosen, key=score.get, reverse=True)
 
 
 def objects_of_interest(ro, visible, seen, sdc) -> list[int]:

@@ -50,21 +50,28 @@ def test_vehicles_ahead_of_an_emergency_vehicle_slow_down_and_pull_right():
 
 
 def test_brake_lights_come_on_before_the_deceleration_shows():
+  """Planned slow-downs: commanded after the current step (1 s), the brake lights at or just
+  before the command, the deceleration after it."""
   found = 0
   for seed in range(40):
-    m, spec, meta = _scene("residential", seed)
+    m, spec, meta = _scene(("residential", "highway")[seed % 2], seed)
+    planned = np.isfinite(spec.slow_t)
+    assert (spec.slow_t[planned] >= 1.0).all() and (spec.brake_t[planned] <= spec.slow_t[planned]).all()
     ro = behaviour.simulate(spec, m, 91, 10)
     t_idx = np.arange(91) * behaviour.DT
-    for i in np.flatnonzero(np.isfinite(spec.slow_t) & (spec.v > 4.0)):
+    for i in np.flatnonzero(planned & (spec.v > 4.0)):
       k = int(np.searchsorted(t_idx, spec.slow_t[i]))
+      kb = int(np.searchsorted(t_idx, spec.brake_t[i]))
       if k < 2 or k > 60 or (ro.leader[i, k - 2:k + 10] >= 0).any() or ro.yielding[i, k - 5:k + 10].any():
         continue
+      if ro.speed[i, k] < spec.slow_v[i] + 2.0:  # already slower than the plan's target speed
+        continue
       accel = np.diff(ro.speed[i]) / behaviour.DT
-      assert ro.brake_light[i, k + 1]
+      assert ro.brake_light[i, kb + 1:k + 2].all()
       assert accel[k - 1] > -1.0  # the light is on, the car has barely slowed
       assert accel[k + 8:k + 12].min() < accel[k - 1] - 0.5  # the deceleration follows
       found += 1
-  assert found >= 2
+  assert found >= 3
 
 
 def test_rain_lowers_speeds_and_lengthens_gaps():
