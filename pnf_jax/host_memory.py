@@ -1,18 +1,28 @@
 """Process heap policy for CPU runs: keep freed memory instead of returning it to the OS.
 
-XLA on CPU allocates and frees its large per-call buffers on every step. glibc serves blocks of
-128 KB and more with mmap and unmaps them on free, so every step page-faults and zeroes them
-again (tens of millions of minor faults, a quarter of a demo run's CPU time in the kernel).
-Serving them from the heap (M_MMAP_MAX = 0) and never trimming it (M_TRIM_THRESHOLD) makes a
-step reuse the pages of the previous one; the process then stays at its memory high-water mark.
+XLA on CPU allocates and frees its large per-call buffers on every step, from its worker
+threads. glibc gives each thread its own arena, grown and shrunk with mprotect/munmap, and
+serves blocks of 128 KB and more with mmap, unmapped on free: every step page-faults and zeroes
+them again. Measured on the demo's train step (2-core x86_64): about 51,000 minor faults and
+0.07 s of kernel time per step (a quarter of its CPU time); with one arena (M_ARENA_MAX = 1),
+no mmap'd blocks (M_MMAP_MAX = 0) and no trimming (M_TRIM_THRESHOLD) 5,100 faults and 0.008 s.
+The process then stays at its memory high-water mark. glibc assigns arenas when a thread first
+allocates, so this must run before JAX (or TensorFlow) starts its threads: before importing them.
 """
 
 from __future__ import annotations
 
 import ctypes
+import pkgutil
 import sys
 
-_M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4  # glibc's mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -4, -8  # glibc's mallopt parameters (malloc.h)
+
+
+def accelerator_plugin_installed() -> bool:
+  """Whether a JAX GPU or TPU plugin is installed (checked without importing JAX)."""
+  return any(m.name.startswith(("jax_cuda", "jax_rocm", "libtpu"))
+             for m in pkgutil.iter_modules())
 
 
 def retain_freed_memory() -> bool:
@@ -23,4 +33,5 @@ def retain_freed_memory() -> bool:
     libc = ctypes.CDLL("libc.so.6")
   except OSError:  # musl or another libc: leave the allocator alone
     return False
-  return bool(libc.mallopt(_M_MMAP_MAX, 0)) and bool(libc.mallopt(_M_TRIM_THRESHOLD, 2**31 - 1))
+  settings = ((_M_ARENA_MAX, 1), (_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, 2**31 - 1))
+  return all([bool(libc.mallopt(parameter, value)) for parameter, value in settings])

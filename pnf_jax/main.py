@@ -24,20 +24,22 @@ _DISTRIBUTED = flags.DEFINE_bool("distributed", False,
                                  "Call jax.distributed.initialize() (multi-host runs).")
 _RETAIN_HEAP = flags.DEFINE_bool(
     "retain_heap", True,
-    "CPU runs: keep freed memory in the process heap instead of returning it to the OS "
-    "(pnf_jax/host_memory.py); saves the per-step page faults, holds the peak memory.")
+    "Where no JAX GPU/TPU plugin is installed: keep freed memory in the process heap instead "
+    "of returning it to the OS (pnf_jax/host_memory.py); saves the per-step page faults of "
+    "CPU training, holds the peak memory.")
 flags.mark_flags_as_required(["config", "workdir"])
 
 
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  from pnf_jax import host_memory
+  if _RETAIN_HEAP.value and not host_memory.accelerator_plugin_installed():
+    host_memory.retain_freed_memory()  # before JAX and TF start their threads
   import jax  # after flag parsing, so --help stays fast
   if _DISTRIBUTED.value:
     jax.distributed.initialize()
-  from pnf_jax import demo, host_memory, train
-  if _RETAIN_HEAP.value and jax.default_backend() == "cpu":
-    host_memory.retain_freed_memory()
+  from pnf_jax import demo, train
   logging.info("JAX %s: process %d of %d, devices %s", jax.__version__, jax.process_index(),
                jax.process_count(), jax.devices())
   config, workdir = _CONFIG.value, _WORKDIR.value

@@ -1,0 +1,48 @@
+"""The CPU heap policy (pnf_jax/host_memory.py), read back from glibc's malloc_info."""
+
+import re
+import subprocess
+import sys
+
+import pytest
+
+# Four threads (like XLA's workers), one after the other, each keep a 64 MB block; glibc then reports its arenas and
+# the blocks it served with mmap (each such block is faulted in again after every free).
+_CHILD = """
+import ctypes, sys, tempfile, threading
+from pnf_jax import host_memory
+if sys.argv[1] == "retain":
+  assert host_memory.retain_freed_memory()
+libc = ctypes.CDLL("libc.so.6")
+libc.malloc.restype = ctypes.c_void_p
+libc.fopen.restype = ctypes.c_void_p
+libc.malloc_info.argtypes = [ctypes.c_int, ctypes.c_void_p]
+libc.fclose.argtypes = [ctypes.c_void_p]
+kept = []
+def work():
+  kept.append(libc.malloc(64 << 20))
+for _ in range(4):  # one after the other: each new thread picks its arena on its first malloc
+  t = threading.Thread(target=work); t.start(); t.join()
+path = tempfile.mktemp()
+f = libc.fopen(path.encode(), b"w")
+libc.malloc_info(0, f)
+libc.fclose(f)
+print(open(path).read())
+"""
+
+
+def _malloc_info(mode: str) -> tuple[int, int]:
+  """(arenas, bytes served by mmap) in a child process."""
+  xml = subprocess.run([sys.executable, "-c", _CHILD, mode], check=True, capture_output=True,
+                       text=True).stdout
+  arenas = len(re.findall(r"<heap nr=", xml))
+  mmapped = int(re.search(r'<total type="mmap" count="\d+" size="(\d+)"', xml).group(1))
+  return arenas, mmapped
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="a glibc policy")
+def test_retained_heap_uses_one_arena_and_no_mmapped_blocks():
+  arenas, mmapped = _malloc_info("plain")
+  assert arenas > 1 and mmapped >= 4 * (64 << 20)  # default: thread arenas, big blocks mmapped
+  arenas, mmapped = _malloc_info("retain")
+  assert arenas == 1 and mmapped < (64 << 20)  # only what the interpreter mapped before
