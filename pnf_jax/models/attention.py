@@ -43,34 +43,95 @@ def hash_keep_mask(key: jax.Array, shape: tuple[int, ...], rate: float) -> jax.A
   return bits >= jnp.uint32(min(int(rate * 2.0**32), 2**32 - 1))
 
 
+# Key sequences at least this long are attended one head at a time (see dot_product_attention).
+PER_HEAD_MIN_KEYS = 1024
+
+
+def _dropped(weights: jax.Array, key: jax.Array, rate: float) -> jax.Array:
+  keep = hash_keep_mask(key, weights.shape, rate)
+  return jnp.where(keep, weights * (1.0 / (1.0 - rate)), 0.0)
+
+
+def _unnormalised_softmax(logits: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """(exp(logits - max), their sum over the last axis): the softmax before its division."""
+  peak = jax.lax.stop_gradient(jnp.max(logits, axis=-1, keepdims=True))
+  weights = jnp.exp(logits - peak)
+  return weights, jnp.sum(weights, axis=-1)
+
+
 def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array, key_mask: jax.Array | None,
-                          dropout: nnx.Dropout | None = None,
-                          deterministic: bool = True) -> jax.Array:
+                          dropout: nnx.Dropout | None = None, deterministic: bool = True, *,
+                          per_head: bool | None = None) -> jax.Array:
   """Softmax attention. q [B,Q,H,Dh], k/v [B,K,H,Dh], key_mask [B,K] or None -> [B,Q,H,Dh].
 
   Written for CPU speed (measured against jax.nn.dot_product_attention's XLA path, which was
-  about 2x slower forward and backward on the encoder's 192 x 12,213 cross-attention): keys and
-  values are laid out head-major, the mask is an additive [B,K] bias, and the softmax is
-  normalised after the value product (so the [B,H,Q,K] probabilities are never divided). The
-  softmax runs in float32 whatever the compute dtype. Dropout, when active, drops attention
-  probabilities with a hash mask (see `hash_keep_mask`).
+  about 2x slower forward and backward on the encoder's 192 x 12,213 cross-attention): the
+  mask is an additive [B,K] bias and the softmax is normalised after the value product (so the
+  probabilities are never divided). The softmax runs in float32 whatever the compute dtype.
+  Dropout, when active, drops attention probabilities with a hash mask (see `hash_keep_mask`).
+
+  Two layouts, one result. `per_head` (default: K >= PER_HEAD_MIN_KEYS) slices each head's
+  [B,K,Dh] keys and values straight out of the projection and runs plain batched matrix products
+  per head: on long key sequences this avoids transposing K and V to head-major (a copy as
+  large as the projection; on the 12,213 encoder tokens it cost more than a matrix product) and
+  lets XLA run heads concurrently. Short sequences (latents, decoder queries) use one head-major
+  product for all heads: fewer, larger ops, and their transposes are small.
   """
-  scale = q.shape[-1] ** -0.5
-  kh = jnp.swapaxes(k, 1, 2)  # [B,H,K,Dh]
-  vh = jnp.swapaxes(v, 1, 2)
-  logits = jnp.einsum("bqhd,bhkd->bhqk", q * jnp.asarray(scale, q.dtype), kh,
-                      preferred_element_type=jnp.float32)
-  if key_mask is not None:
-    logits = logits + jnp.where(key_mask, 0.0, _MASKED_LOGIT)[:, None, None, :]
-  peak = jax.lax.stop_gradient(jnp.max(logits, axis=-1, keepdims=True))
-  weights = jnp.exp(logits - peak)
-  total = jnp.sum(weights, axis=-1)  # [B,H,Q]
+  if per_head is None:
+    per_head = k.shape[1] >= PER_HEAD_MIN_KEYS
+  scale = jnp.asarray(q.shape[-1] ** -0.5, q.dtype)
+  bias = None if key_mask is None else jnp.where(key_mask, 0.0, _MASKED_LOGIT)
+  drop_key = None
   if dropout is not None and dropout.rate > 0.0 and not deterministic:
-    keep = hash_keep_mask(dropout.rngs(), weights.shape, dropout.rate)
-    weights = jnp.where(keep, weights * (1.0 / (1.0 - dropout.rate)), 0.0)
-  out = jnp.einsum("bhqk,bhkd->bqhd", weights.astype(v.dtype), vh,
-                   preferred_element_type=jnp.float32)
-  return (out / jnp.swapaxes(total, 1, 2)[..., None]).astype(v.dtype)
+    drop_key = dropout.rngs()
+  if not per_head:
+    logits = jnp.einsum("bqhd,bhkd->bhqk", q * scale, jnp.swapaxes(k, 1, 2),
+                        preferred_element_type=jnp.float32)
+    if bias is not None:
+      logits = logits + bias[:, None, None, :]
+    weights, total = _unnormalised_softmax(logits)  # total [B,H,Q]
+    if drop_key is not None:
+      weights = _dropped(weights, drop_key, dropout.rate)
+    out = jnp.einsum("bhqk,bhkd->bqhd", weights.astype(v.dtype), jnp.swapaxes(v, 1, 2),
+                     preferred_element_type=jnp.float32)
+    return (out / jnp.swapaxes(total, 1, 2)[..., None]).astype(v.dtype)
+  heads = []
+  for h in range(q.shape[2]):
+    logits = jnp.einsum("bqd,bkd->bqk", q[:, :, h] * scale, k[:, :, h],
+                        preferred_element_type=jnp.float32)
+    if bias is not None:
+      logits = logits + bias[:, None, :]
+    weights, total = _unnormalised_softmax(logits)  # total [B,Q]
+    if drop_key is not None:
+      weights = _dropped(weights, jax.random.fold_in(drop_key, h), dropout.rate)
+    out = jnp.einsum("bqk,bkd->bqd", weights.astype(v.dtype), v[:, :, h],
+                     preferred_element_type=jnp.float32)
+    heads.append((out / total[..., None]).astype(v.dtype))
+  return jnp.stack(heads, axis=2)
+
+
+def normalized_projection(norm: nnx.LayerNorm, proj: nnx.Linear, x: jax.Array) -> jax.Array:
+  """proj(norm(x)) with the norm's scale and bias folded into the projection: [.., D] -> [.., N].
+
+  LN(x) W + c = z (diag(g) W) + (b W + c) with z the standardised x, so the large input (the
+  12,213 encoder tokens) is standardised once and never scaled and shifted elementwise; only the
+  small [D, N] kernel is. Same parameters and the same function as calling the two modules.
+  """
+  dtype = x.dtype
+  x32 = x.astype(jnp.float32)  # statistics in float32, as nnx.LayerNorm computes them
+  mean = jnp.mean(x32, axis=-1, keepdims=True)
+  var = jnp.maximum(jnp.mean(x32 * x32, axis=-1, keepdims=True) - mean * mean, 0.0)
+  z = ((x32 - mean) * jax.lax.rsqrt(var + norm.epsilon)).astype(dtype)
+  kernel = proj.kernel[...]
+  if norm.scale is not None:
+    kernel = norm.scale[...].astype(kernel.dtype)[:, None] * kernel
+  out = z @ kernel.astype(dtype)
+  shift = None
+  if norm.bias is not None:
+    shift = norm.bias[...].astype(kernel.dtype) @ proj.kernel[...]
+  if proj.bias is not None:
+    shift = proj.bias[...] if shift is None else shift + proj.bias[...]
+  return out if shift is None else out + shift.astype(dtype)
 
 
 class Mlp(nnx.Module):
@@ -89,7 +150,8 @@ class AttentionLayer(nnx.Module):
   """Pre-LN multi-head attention with residual, then a pre-LN MLP with residual.
 
   Self-attention when `cross=False` (one fused QKV projection), otherwise cross-attention from
-  queries to a separate key/value sequence (fused KV projection of the normalised keys).
+  queries to a separate key/value sequence (one fused KV projection of the normalised keys, the
+  norm's affine folded into it: see `normalized_projection`).
   """
 
   def __init__(self, d_model: int, num_heads: int, ffn_dim: int, *, cross: bool, dropout: float,
@@ -119,7 +181,7 @@ class AttentionLayer(nnx.Module):
     h = self.q_norm(x)
     if self.cross:
       q = self.q_proj(h)
-      k, v = jnp.split(self.kv_proj(self.kv_norm(context)), 2, axis=-1)
+      k, v = jnp.split(normalized_projection(self.kv_norm, self.kv_proj, context), 2, axis=-1)
       mask = context_mask
     else:
       q, k, v = jnp.split(self.qkv_proj(h), 3, axis=-1)

@@ -1,20 +1,70 @@
-"""The attention kernel against jax.nn.dot_product_attention, and the dropout hash mask."""
+"""The attention kernel against jax.nn.dot_product_attention, the folded LayerNorm projection,
+and the dropout hash mask."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from flax import nnx
 
-from pnf_jax.models.attention import dot_product_attention, hash_keep_mask
+from pnf_jax.models.attention import dot_product_attention, hash_keep_mask, normalized_projection
 
 
-def test_matches_the_reference_attention_with_padding():
+@pytest.mark.parametrize("per_head", [False, True])
+def test_matches_the_reference_attention_with_padding(per_head):
   rng = np.random.default_rng(0)
   q, k, v = (jnp.asarray(rng.normal(size=s), jnp.float32)
-             for s in ((2, 3, 2, 4), (2, 7, 2, 4), (2, 7, 2, 4)))
-  mask = jnp.asarray(rng.random((2, 7)) < 0.6).at[:, 0].set(True)
+             for s in ((3, 3, 2, 4), (3, 7, 2, 4), (3, 7, 2, 4)))
+  mask = jnp.asarray(rng.random((3, 7)) < 0.6).at[:, 0].set(True)
   want = jax.nn.dot_product_attention(q, k, v, mask=mask[:, None, None, :])
-  np.testing.assert_allclose(dot_product_attention(q, k, v, mask), want, rtol=1e-5, atol=1e-6)
+  got = dot_product_attention(q, k, v, mask, per_head=per_head)
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+  # A row whose keys are all padding attends uniformly and stays finite.
+  empty = mask.at[2].set(False)
+  out = dot_product_attention(q, k, v, empty, per_head=per_head)
+  np.testing.assert_allclose(out[2], jnp.broadcast_to(v[2].mean(0), out[2].shape), rtol=1e-5,
+                             atol=1e-6)
+
+
+def test_long_key_sequences_take_the_per_head_layout_with_the_same_result():
+  rng = np.random.default_rng(1)
+  q = jnp.asarray(rng.normal(size=(2, 3, 2, 4)), jnp.float32)
+  k, v = (jnp.asarray(rng.normal(size=(2, 1100, 2, 4)), jnp.float32) for _ in range(2))
+  mask = jnp.asarray(rng.random((2, 1100)) < 0.5)
+  f = lambda per_head: (lambda q, k, v: dot_product_attention(q, k, v, mask,  # noqa: E731
+                                                              per_head=per_head).sum())
+  auto = jax.jit(f(None)).lower(q, k, v).as_text()
+  assert auto == jax.jit(f(True)).lower(q, k, v).as_text() != jax.jit(f(False)).lower(
+      q, k, v).as_text()
+  np.testing.assert_allclose(dot_product_attention(q, k, v, mask),
+                             dot_product_attention(q, k, v, mask, per_head=False),
+                             rtol=1e-5, atol=1e-6)
+  grads = [jax.grad(f(p), argnums=(0, 1, 2))(q, k, v) for p in (True, False)]
+  for a, b in zip(*grads):
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_normalized_projection_is_the_layer_norm_then_the_linear_layer():
+  rngs = nnx.Rngs(0)
+  norm, proj = nnx.LayerNorm(8, rngs=rngs), nnx.Linear(8, 6, rngs=rngs)
+  rng = np.random.default_rng(2)
+  norm.scale[...] = jnp.asarray(rng.normal(size=8), jnp.float32)
+  norm.bias[...] = jnp.asarray(rng.normal(size=8), jnp.float32)
+  proj.bias[...] = jnp.asarray(rng.normal(size=6), jnp.float32)
+  x = jnp.asarray(rng.normal(size=(3, 5, 8)) * 3 + 1, jnp.float32)
+  np.testing.assert_allclose(normalized_projection(norm, proj, x), proj(norm(x)), rtol=1e-5,
+                             atol=1e-5)
+  # The gradients reach the norm's parameters as they would through the two modules.
+  def loss(fn):
+    def f(state):
+      n, p = nnx.merge(graphdef, state)
+      return jnp.sum(jnp.sin(fn(n, p, x)))
+    return jax.grad(f)(state)
+  graphdef, state = nnx.split((norm, proj))
+  fused = loss(normalized_projection)
+  plain = loss(lambda n, p, x: p(n(x)))
+  for a, b in zip(jax.tree.leaves(fused), jax.tree.leaves(plain)):
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
 
 def test_dropout_mask_rate_independence_and_fresh_draws():
@@ -25,11 +75,19 @@ def test_dropout_mask_rate_independence_and_fresh_draws():
   assert abs(np.corrcoef(a, b)[0, 1]) < 5e-3  # across keys
   assert abs(np.corrcoef(a[:-1], a[1:])[0, 1]) < 5e-3  # between neighbours
   assert abs(np.corrcoef(a[:-1000], a[1000:])[0, 1]) < 5e-3  # between rows
-  # Through the layer: dropout is on only in training, and each call draws a new mask.
+
+
+@pytest.mark.parametrize("per_head", [False, True])
+def test_dropout_is_on_only_in_training_and_draws_a_new_mask_per_call_and_head(per_head):
   dropout = nnx.Dropout(0.5, rngs=nnx.Rngs(dropout=0))
-  q = k = v = jnp.ones((1, 2, 1, 4))
-  one = dot_product_attention(q, k, v, None, dropout, deterministic=False)
-  two = dot_product_attention(q, k, v, None, dropout, deterministic=False)
+  q = k = v = jnp.ones((1, 2, 2, 4))
+  one = dot_product_attention(q, k, v, None, dropout, deterministic=False, per_head=per_head)
+  two = dot_product_attention(q, k, v, None, dropout, deterministic=False, per_head=per_head)
   assert not np.allclose(one, two)
-  np.testing.assert_allclose(dot_product_attention(q, k, v, None, dropout, deterministic=True),
-                             jnp.ones((1, 2, 1, 4)), rtol=1e-6)
+  np.testing.assert_allclose(
+      dot_product_attention(q, k, v, None, dropout, deterministic=True, per_head=per_head),
+      jnp.ones((1, 2, 2, 4)), rtol=1e-6)
+  # Each head gets its own mask (a shared one would give identical heads here).
+  many = [dot_product_attention(q, k, v, None, dropout, deterministic=False, per_head=per_head)
+          for _ in range(8)]
+  assert any(not np.allclose(m[:, :, 0], m[:, :, 1]) for m in many)

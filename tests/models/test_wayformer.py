@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from pnf_jax.models import presets
+from pnf_jax.models import attention, presets
 from pnf_jax.models.loss import compute_loss
 from pnf_jax.models.summary import abstract_model, parameter_counts, preset_layout
 from tests.models import helpers
@@ -60,6 +60,21 @@ def test_padded_values_do_not_move_the_output(tiny):
   assert not np.allclose(helpers.forward(graphdef, state, changed).gmm[0, 0], base.gmm[0, 0])
 
 
+def test_the_per_head_attention_layout_gives_the_same_model_and_hides_padding(tiny, monkeypatch):
+  """Long key sequences (the real encoder's 12,213 tokens) take the per-head layout; force it."""
+  graphdef, state = tiny
+  batch = helpers.batch(seed=3)
+  batch.roadgraph_valid[0, 1] = False
+  base = helpers.forward(graphdef, state, batch)
+  monkeypatch.setattr(attention, "PER_HEAD_MIN_KEYS", 1)
+  forward = jax.jit(lambda s, b: nnx.merge(graphdef, s)(b, deterministic=True))
+  per_head = forward(state, batch)
+  np.testing.assert_allclose(per_head.gmm, base.gmm, rtol=1e-5, atol=1e-5)
+  moved = forward(state, _scramble_padding(batch, np.random.default_rng(1)))
+  np.testing.assert_allclose(moved.gmm, base.gmm, rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(moved.mode_logits, base.mode_logits, rtol=1e-5, atol=1e-5)
+
+
 def test_every_configured_depth_is_built():
   config = presets.get_model_config("tiny")
   config.encoder.num_self_attention_layers = 3
@@ -84,6 +99,11 @@ def test_preset_sizes():
 def test_gradients_are_finite_and_reach_every_parameter(tiny):
   graphdef, state = tiny
   graphdef, params, rest = nnx.split(nnx.merge(graphdef, state), nnx.Param, ...)
+  # The PnF gates start closed (alpha = 0), which by design stops the gradient to the answer
+  # embeddings at initialisation; open them as training does, then every path must carry one.
+  params = jax.tree_util.tree_map_with_path(
+      lambda path, x: x + 0.5 if {"pnf", "gain"} <= {str(getattr(p, "key", p)) for p in path}
+      else x, params)
   config = presets.get_model_config("tiny")
   batch = helpers.batch(seed=2)
 
