@@ -4,7 +4,8 @@
 
 Rows: the in-process generator by stage (CPU time per scenario, one process), and the full tool
 path (`writer.write_dataset`: worker start-up, generation, serialisation, TFRecord writing) with
-1 and `--workers` processes, wall clock. The goal is 10,000 scenarios in under 5 minutes on 2
+1 and `--workers` processes, wall clock, with start-up and steady (after the first 10 records);
+the 10k projection is the steady rate plus the start-up once. The goal is 10,000 scenarios in under 5 minutes on 2
 cores (33 scenarios/s). The machine is shared: numbers are noisy; rerun to compare.
 """
 
@@ -53,13 +54,18 @@ def stage_times(n: int) -> tuple[float, dict]:
   return total, {k: v / n for k, v in spent.items()}
 
 
-def tool_rate(n: int, workers: int) -> float:
-  """Scenarios per second of write_dataset (wall clock, start-up included)."""
+def tool_rate(n: int, workers: int) -> tuple[float, float]:
+  """Scenarios per second of write_dataset, wall clock: start-up included (TensorFlow import,
+  worker processes), and steady (from the 10th record written to the last)."""
   cfg = config.get_synthetic_config()
+  stamps = []
   with tempfile.TemporaryDirectory() as out:
     t = time.perf_counter()
-    writer.write_dataset(out, "train", n, max(1, min(4, n // 10)), seed=0, cfg=cfg, num_workers=workers)
-    return n / (time.perf_counter() - t)
+    writer.write_dataset(out, "train", n, max(1, min(4, n // 10)), seed=0, cfg=cfg,
+                         num_workers=workers, progress=lambda k: stamps.append(time.perf_counter()))
+    total = n / (time.perf_counter() - t)
+  steady = (len(stamps) - 10) / max(stamps[-1] - stamps[9], 1e-9) if len(stamps) > 20 else total
+  return total, steady
 
 
 def main():
@@ -76,11 +82,12 @@ def main():
   for k, v in sorted(stages.items(), key=lambda kv: -kv[1]):
     print(f"{k:24s} {1000 * v:8.1f}")
   print(f"{'total':24s} {1000 * total:8.1f}   (= {1 / total:.1f} scenarios/s per core)")
-  print(f"\nwrite_dataset, {args.scenarios} synthetic scenarios (wall clock, start-up included)")
-  print(f"{'workers':>8s} {'scenarios/s':>12s} {'10k scenarios (min)':>20s}")
+  print(f"\nwrite_dataset, {args.scenarios} synthetic scenarios (wall clock)")
+  print(f"{'workers':>8s} {'scenarios/s':>12s} {'steady/s':>9s} {'10k scenarios (min)':>20s}")
   for w in sorted({1, args.workers}):
-    rate = tool_rate(args.scenarios, w)
-    print(f"{w:8d} {rate:12.1f} {10_000 / rate / 60:20.1f}")
+    rate, steady = tool_rate(args.scenarios, w)
+    print(f"{w:8d} {rate:12.1f} {steady:9.1f} {10_000 / steady / 60 + (args.scenarios / rate - args.scenarios / steady) / 60:20.1f}")
+  print(f"load average after: {os.getloadavg()[0]:.1f}")
 
 
 if __name__ == "__main__":

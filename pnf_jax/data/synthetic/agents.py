@@ -85,9 +85,10 @@ class _Builder:
       paths.append(p)
     path = np.stack(paths)
     d = np.diff(path, axis=1)
-    heading = np.arctan2(d[..., 1], d[..., 0])
-    heading = np.concatenate([heading, heading[:, -1:]], axis=1)
-    curv = np.abs(np.gradient(np.unwrap(heading, axis=1), axis=1)) / maps.PATH_SPACING
+    d = np.concatenate([d, d[:, -1:]], axis=1)
+    direction = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
+    heading = np.unwrap(np.arctan2(d[..., 1], d[..., 0]), axis=1)
+    curv = np.abs(np.gradient(heading, axis=1)) / maps.PATH_SPACING
     curv = np.maximum.reduce([curv, np.roll(curv, 1, 1), np.roll(curv, -1, 1)])  # smooth
     col = lambda key, default=np.nan: np.array([r.get(key, default) for r in self.rows])
     a_lat = col("a_lat")
@@ -98,7 +99,7 @@ class _Builder:
     vlim = np.where(along[None, :] <= cap_s[:, None], np.minimum(vlim, cap_v[:, None]), vlim)
     gate = np.stack([r.get("gate", np.full((2, 2), np.nan)) for r in self.rows])
     spec = behaviour.AgentSpecs(
-        path=path, path_heading=heading, path_vlim=vlim, s=col("s"), v=col("v"),
+        path=path, path_heading=heading, path_dir=direction, path_vlim=vlim, s=col("s"), v=col("v"),
         kind=col("kind").astype(np.int64), length=col("length"), width=col("width"),
         v_des=col("v_des"), headway=col("headway"), gap_min=col("gap_min"), a_max=col("a_max"),
         b_comf=col("b_comf"), b_max=col("b_max"), jerk=col("jerk"), stop_s=col("stop_s", np.inf),
@@ -428,7 +429,8 @@ def _crosswalk_light(m: maps.MapData, crossing: np.ndarray) -> int:
 def _add_pedestrian(rng, b: _Builder, m: maps.MapData, p: maps.PedPath, cfg, wf, t_now):
   micro = rng.random() < cfg.micromobility_probability
   v_des = (rng.uniform(2.5, 5.0) if micro else rng.uniform(0.9, 1.7)) * (0.5 + 0.5 * wf)
-  xy = geo.offset(p.xy, rng.uniform(-0.5, 0.5)) if p.kind in ("walk", "turn") else p.xy
+  # Sidewalk walkers keep to the right, so that walkers meeting head-on pass each other.
+  xy = geo.offset(p.xy, -rng.uniform(0.35, 0.75)) if p.kind in ("walk", "turn") else p.xy
   total = geo.arc_length(xy)[-1]
   row = dict(agent_class="pedestrian", kind=behaviour.KIND_PEDESTRIAN, micromobility=micro,
              length=rng.uniform(0.9, 1.3) if micro else rng.uniform(0.45, 0.9),

@@ -32,7 +32,8 @@ class AgentSpecs:
 
   Attributes:
     path: [N,K,2] path points every maps.PATH_SPACING metres.
-    path_heading: [N,K] heading (rad) along the path.
+    path_heading: [N,K] heading (rad) along the path, unwrapped (continuous).
+    path_dir: [N,K,2] unit direction along the path (its cosine and sine).
     path_vlim: [N,K] speed limit along the path (lane limit and curvature), m/s.
     s: [N] initial arc length; v: [N] initial speed.
     kind: [N] KIND_*; length, width: [N] box size.
@@ -54,6 +55,7 @@ class AgentSpecs:
   """
   path: np.ndarray
   path_heading: np.ndarray
+  path_dir: np.ndarray
   path_vlim: np.ndarray
   s: np.ndarray
   v: np.ndarray
@@ -100,7 +102,8 @@ class Rollout:
     xy: [N,T,2]; heading: [N,T]; speed: [N,T]; velocity: [N,T,2].
     accel_cmd: [N,T] commanded acceleration; brake_light: [N,T] bool.
     s: [N,T] arc length on the path; released_at: [N] time the hold was released (inf never).
-    leader: [N,T] index of the agent constraining each one (-1 none).
+    leader: [N,T] index of the agent holding each one back (its lead term lowers the
+      acceleration; -1 none).
     yielding: [N,T] bool, stopping for an emergency vehicle.
     light_states: [T,L] traffic-light states.
     blocked_by: [N,N] bool, agent j delayed agent i's road crossing (kerb or pull-out).
@@ -120,13 +123,14 @@ class Rollout:
 
 def _gather(table: np.ndarray, s: np.ndarray) -> np.ndarray:
   """Linear interpolation of the per-agent path table [N,K,C] at arc lengths s [N] or [N,J]."""
-  k = table.shape[1]
+  n, k, c = table.shape
   idx = np.clip(s * (1.0 / maps.PATH_SPACING), 0.0, k - 1.001)
   i0 = idx.astype(np.int64)
   f = (idx - i0)[..., None]
-  rows = np.arange(table.shape[0]).reshape((-1,) + (1,) * (s.ndim - 1))
-  a = table[rows, i0]
-  return a + (table[rows, i0 + 1] - a) * f
+  flat = table.reshape(n * k, c)
+  i0 += (np.arange(n) * k).reshape((-1,) + (1,) * (s.ndim - 1))  # row offsets
+  a = flat[i0]
+  return a + (flat[i0 + 1] - a) * f
 
 
 # Columns of the path table.
@@ -134,17 +138,20 @@ _X, _Y, _H, _C, _S, _VLIM = range(6)  # position, heading, its cosine and sine, 
 
 
 def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: int,
-             substeps: int = 2) -> Rollout:
-  """Simulates warmup + num_steps steps of DT (each integrated as `1/substeps` fewer, longer
-  steps for speed, positions re-interpolated at DT); returns the last num_steps."""
+             substeps: int = 3) -> Rollout:
+  """Simulates warmup + num_steps steps of DT (integrated as `1/substeps` fewer, longer steps
+  for speed; the arc length re-interpolated at DT along each step's constant acceleration, so
+  that speeds stay continuous); returns the last num_steps."""
   n = spec.num_agents
   dt = DT * substeps
   total = (warmup + num_steps + substeps - 1) // substeps + 1
   times = (np.arange(total) * substeps - warmup) * DT
   lights = map_data.light_states(times)
-  heading_unwrapped = np.unwrap(spec.path_heading, axis=1)
-  table = np.stack([spec.path[..., 0], spec.path[..., 1], heading_unwrapped,
-                    np.cos(spec.path_heading), np.sin(spec.path_heading), spec.path_vlim], -1)
+  table = np.empty(spec.path.shape[:2] + (6,))
+  table[..., _X:_Y + 1] = spec.path
+  table[..., _H] = spec.path_heading
+  table[..., _C:_S + 1] = spec.path_dir
+  table[..., _VLIM] = spec.path_vlim
   s, v = spec.s.astype(np.float64).copy(), spec.v.astype(np.float64).copy()
   a_prev = np.zeros(n)
   lat = np.zeros(n)
@@ -164,7 +171,8 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
   # How far yielding vehicles pull right: little where parked cars line the curb.
   pull_over = 0.4 if map_data.parking else 1.3
   steps_j = np.arange(1, LOOKAHEAD_POINTS + 1, dtype=np.float64)
-  rec = {k: np.zeros((total, n)) for k in ("s", "lat", "accel_cmd", "leader", "brake", "yield")}
+  rec = {k: np.zeros((total, n)) for k in ("s", "v", "lat", "accel_cmd", "leader", "brake",
+                                           "yield")}
   margin = np.where(spec.is_ev, 0.1, 0.4)
   half_len, half_wid = 0.5 * spec.length, 0.5 * spec.width
   gated = np.isfinite(spec.hold_s) & np.isfinite(spec.gate[:, 0, 0])
@@ -190,72 +198,67 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
                                          s[:, None] + d], axis=1))  # [N,J+2,C]
     cur, pred, ahead_tab = tab[:, 0], tab[:, 1], tab[:, 2:]
     ch, sh = cur[:, _C], cur[:, _S]
-    pos = np.stack([cur[:, _X] - lat * sh, cur[:, _Y] + lat * ch], -1)  # lateral offset to the left
-    head = cur[:, _H]
+    px, py = cur[:, _X] - lat * sh, cur[:, _Y] + lat * ch  # lateral offset to the left
     v_allow = np.sqrt(ahead_tab[..., _VLIM] ** 2 + (1.4 * spec.b_comf)[:, None] * d).min(1)
     v_goal = np.minimum(np.minimum(spec.v_des, v_allow), cur[:, _VLIM])
     v_goal = np.where(t >= spec.slow_t, np.minimum(v_goal, spec.slow_v), v_goal)
-    # --- obstacles: other agents on the path ahead (sparse candidate pairs) ---
-    dx = pos[None, :, 0] - pos[:, None, 0]
-    dy = pos[None, :, 1] - pos[:, None, 1]
-    along0 = dx * ch[:, None] + dy * sh[:, None]
-    across0 = dy * ch[:, None] - dx * sh[:, None]
-    reach = (d[:, -1] + 8.0)[:, None]
-    # Candidates: ahead, within a cone that widens with how much the path ahead bends.
-    bend = np.abs(ahead_tab[:, -1, _H] - head)
-    cone = np.tan(np.minimum(bend + 0.25, 1.4))[:, None]
-    cand = (along0 > -3.0) & (along0 < reach) & (np.abs(across0) < cone * np.maximum(along0, 0.0) + 6.0)
-    cand &= drives[:, None]
-    np.fill_diagonal(cand, False)
-    if cand.sum(1).max() > MAX_CANDIDATES:  # keep the nearest few per agent
-      dist2 = np.where(cand, dx * dx + dy * dy, np.inf)
-      nearest = np.argpartition(dist2, MAX_CANDIDATES - 1, axis=1)[:, :MAX_CANDIDATES]
-      keep_c = np.zeros_like(cand)
-      np.put_along_axis(keep_c, nearest, True, axis=1)
-      cand &= keep_c
+    # --- obstacles: other agents on the path ahead of each driver (sparse candidate pairs) ---
     gap = np.full(n, np.inf)  # nearest obstacle, present or anticipated
     gap_now = np.full(n, np.inf)  # nearest obstacle on the path now (bounds the next move)
     anticipated = np.zeros(n, bool)
     lead_v = np.zeros(n)
     leader = np.full(n, -1.0)
-    ii, jj = np.nonzero(cand)
-    if len(ii):
+    drv = np.flatnonzero(drives)
+    dx = px[None, :] - px[drv, None]  # [D,N]
+    dy = py[None, :] - py[drv, None]
+    chd, shd = ch[drv, None], sh[drv, None]
+    along0 = dx * chd + dy * shd
+    across0 = dy * chd - dx * shd
+    reach = d[drv, -1:] + 8.0
+    # Candidates: ahead, within a cone that widens with how much the path ahead bends.
+    bend = np.abs(ahead_tab[drv, -1, _H] - cur[drv, _H])
+    cone = np.tan(np.minimum(bend + 0.25, 1.4))[:, None]
+    cand = (along0 > -3.0) & (along0 < reach) & (np.abs(across0) < cone * np.maximum(along0, 0.0) + 6.0)
+    cand[np.arange(len(drv)), drv] = False
+    if len(drv) and cand.sum(1).max() > MAX_CANDIDATES:  # keep the nearest few per agent
+      dist2 = np.where(cand, dx * dx + dy * dy, np.inf)
+      nearest = np.argpartition(dist2, MAX_CANDIDATES - 1, axis=1)[:, :MAX_CANDIDATES]
+      cand &= np.take_along_axis(dist2, nearest, 1).max(1, keepdims=True) >= dist2
+    rows, jj = np.nonzero(cand)
+    if len(rows):
+      ii = drv[rows]
       # Anticipation: where each agent will be in ANTICIPATION_S (cut-ins, merging turns);
       # axis 0 of the hit test is (now, anticipated).
       pc, ps = pred[:, _C], pred[:, _S]
-      both_x = np.stack([pos[:, 0], pred[:, _X] - lat * ps])[:, jj, None]  # [2,P,1]
-      both_y = np.stack([pos[:, 1], pred[:, _Y] + lat * pc])[:, jj, None]
-      both_c = np.stack([ch, pc])[:, jj, None]
-      both_s = np.stack([sh, ps])[:, jj, None]
+      agent = np.array([[px, pred[:, _X] - lat * ps], [py, pred[:, _Y] + lat * pc], [ch, pc],
+                        [sh, ps]])[:, :, jj, None]  # [4 (x, y, cos, sin), 2, P, 1]
+      both_x, both_y, both_c, both_s = agent
       q = ahead_tab[ii]  # [P,J,C]
       cq, sq = q[..., _C], q[..., _S]
       lat_i = lat[ii, None]
-      qx = q[..., _X] - lat_i * sq
-      qy = q[..., _Y] + lat_i * cq
-      width_i = (half_wid[ii] + margin[ii] + ped_margin_all[jj])[:, None]
-      half_step = 0.5 * spacing[ii, None]
-      hl, hw = half_len[jj, None], half_wid[jj, None]
-      ex = both_x - qx
-      ey = both_y - qy
+      ex = both_x - (q[..., _X] - lat_i * sq)
+      ey = both_y - (q[..., _Y] + lat_i * cq)
       along_b = ex * cq + ey * sq
       across_b = ey * cq - ex * sq
       # |cos| and |sin| of the heading difference, from the angle-sum identities.
       cdh = np.abs(both_c * cq + both_s * sq)
       sdh = np.abs(both_s * cq - both_c * sq)
+      hl, hw = half_len[jj, None], half_wid[jj, None]
       ext_b = hl * cdh + hw * sdh
-      hit_b = (np.abs(across_b) < width_i + hl * sdh + hw * cdh) & (np.abs(along_b) < half_step + ext_b)
-      hit, hit_p, along, ext_l = hit_b[0], hit_b[1], along_b[0], ext_b[0]
+      width_i = (half_wid[ii] + margin[ii] + ped_margin_all[jj])[:, None]
+      hit_b = ((np.abs(across_b) < width_i + hl * sdh + hw * cdh)
+               & (np.abs(along_b) < 0.5 * spacing[ii, None] + ext_b))
+      hit, along, ext_l = hit_b[0], along_b[0], ext_b[0]
       now = hit.any(1)
-      soon = ~now & hit_p.any(1) & (along0[ii, jj] > 0)
-      keep = now | soon
+      a0 = along0[rows, jj]
+      keep = now | (hit_b[1].any(1) & (a0 > 0))
       if keep.any():
         first = np.argmax(hit, axis=1)
         r = np.arange(len(ii))
         g_now = d[ii, first] + along[r, first] - ext_l[r, first] - half_len[ii] - ped_margin_all[jj]
         c0 = ch[jj] * ch[ii] + sh[jj] * sh[ii]  # cos(heading_j - heading_i)
         s0 = sh[jj] * ch[ii] - ch[jj] * sh[ii]
-        ext0 = half_len[jj] * np.abs(c0) + half_wid[jj] * np.abs(s0)
-        g_soon = along0[ii, jj] - ext0 - half_len[ii]
+        g_soon = a0 - half_len[jj] * np.abs(c0) - half_wid[jj] * np.abs(s0) - half_len[ii]
         g = np.where(now, g_now, g_soon)[keep]
         c_first = ch[jj] * cq[r, first] + sh[jj] * sq[r, first]
         vj = (v[jj] * np.where(now, c_first, c0))[keep]
@@ -288,8 +291,8 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
       if waiting.size:
         first = waiting[np.argmin(arrival[waiting])]
         if dwell[first] >= spec.sign_wait[first]:
-          inbox = drives & (np.hypot(pos[:, 0] - map_data.box_center[0], pos[:, 1]
-                                     - map_data.box_center[1]) < 0.75 * map_data.box_radius)
+          inbox = drives & (np.hypot(px - map_data.box_center[0], py - map_data.box_center[1])
+                            < 0.75 * map_data.box_radius)
           if not inbox.any():
             sign_done[first] = True
       sign_done |= spec.is_ev & (to_line < 0.5)
@@ -301,7 +304,7 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
       if walk_gated.any():  # walkers at a signalled crosswalk wait for the walk phase
         due &= ~walk_gated | (lights[step][gate_light_idx] == maps.LIGHT_STOP)
       if (due & gated).any() and step % 2 == 0:  # kerb checks every other step
-        danger = _crossing_blocked(spec, pos, ch, sh, v, drives)  # [N,N]
+        danger = _crossing_blocked(spec, np.stack([px, py], -1), ch, sh, v, drives)  # [N,N]
         danger &= (due & gated)[:, None]
         blocked_by |= danger
         due &= ~danger.any(1)
@@ -311,7 +314,7 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
       hold &= ~due
       wall = np.where(hold, np.minimum(wall, spec.hold_s + half_len), wall)
     for e in ev_idx:
-      ex_, ey_ = pos[:, 0] - pos[e, 0], pos[:, 1] - pos[e, 1]
+      ex_, ey_ = px - px[e], py - py[e]
       ahead = ex_ * ch[e] + ey_ * sh[e]
       trigger = drives & ~spec.is_ev & (np.hypot(ex_, ey_) < 70.0) & (ahead > -4.0) & ~yielding
       stop_at = s + np.maximum(v * v / (2 * spec.b_comf), 3.0) + half_len
@@ -346,12 +349,12 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
     ds = np.minimum(0.5 * (v + v_new) * dt, room)
     a_prev = np.where(v_new <= 0.0, 0.0, a)
     rec["s"][step] = s
+    rec["v"][step] = v
     rec["lat"][step] = lat
     rec["accel_cmd"][step] = a_cmd
-    rec["leader"][step] = leader
-    # A planned slow-down lights the brakes from brake_t (the foot on the pedal) on.
-    pre_brake = (t >= spec.brake_t) & (t < spec.slow_t + dt)
-    rec["brake"][step] = ~parked_now & ~is_ped & ((a_cmd < -0.35) | (v < 0.2) | pre_brake)
+    # The leader counts only while it holds the agent back (for who-reacted-to-whom).
+    rec["leader"][step] = np.where(a_lead < a_free - 0.05, leader, -1.0)
+    rec["brake"][step] = ~parked_now & ~is_ped & ((a_cmd < -0.35) | (v < 0.2))
     rec["yield"][step] = yielding
     s = s + ds
     v = np.where(ds < room, v_new, np.minimum(v_new, ds / dt))
@@ -362,7 +365,14 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
   w_idx = np.clip(np.floor(fine_t / dt + 1e-9).astype(np.int64), 0, total - 2)
   frac = (fine_t - coarse_t[w_idx]) / dt
   lerp = lambda x: (x[w_idx] + (x[w_idx + 1] - x[w_idx]) * frac[:, None]).T  # [N,T]
-  s_f, lat_f = lerp(rec["s"]), lerp(rec["lat"])
+  lat_f = lerp(rec["lat"])
+  # s(tau) = s_k + v_k tau + c tau^2 through both ends (the trapezoid step's own motion); a
+  # step cut short by an obstacle (that would need to reverse) is linear.
+  s0, v0 = rec["s"][w_idx], rec["v"][w_idx]
+  ds = rec["s"][w_idx + 1] - s0
+  tau = (frac * dt)[:, None]
+  quad = s0 + v0 * tau + (ds - v0 * dt) * (tau / dt) ** 2
+  s_f = np.where(ds >= 0.5 * v0 * dt, quad, s0 + ds * frac[:, None]).T
   held = lambda x: x[w_idx].T
   tab = _gather(table, s_f)
   xy = np.stack([tab[..., _X] - lat_f * tab[..., _S], tab[..., _Y] + lat_f * tab[..., _C]], -1)
@@ -373,8 +383,12 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
   velocity = np.where((speed < 0.05)[..., None], 0.0, velocity)
   heading = np.arctan2(np.sin(heading), np.cos(heading))
   light_f = map_data.light_states((np.arange(num_steps)) * DT)
+  # A planned slow-down lights the brakes from brake_t (the foot on the pedal) on, at DT.
+  t_f = (np.arange(num_steps) * DT)[None, :]
+  pre_brake = (t_f >= spec.brake_t[:, None]) & (t_f < spec.slow_t[:, None] + dt)
+  brake = held(rec["brake"]).astype(bool) | (pre_brake & ~spec.parked[:, None] & ~is_ped[:, None])
   return Rollout(xy=xy, heading=heading, speed=speed, velocity=velocity,
-                 accel_cmd=held(rec["accel_cmd"]), brake_light=held(rec["brake"]).astype(bool),
+                 accel_cmd=held(rec["accel_cmd"]), brake_light=brake,
                  s=s_f, leader=held(rec["leader"]).astype(np.int64),
                  yielding=held(rec["yield"]).astype(bool), light_states=light_f,
                  blocked_by=blocked_by)

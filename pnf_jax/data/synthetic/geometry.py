@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -16,24 +18,32 @@ def unit(angle: float) -> np.ndarray:
 
 def arc_length(xy: np.ndarray) -> np.ndarray:
   """[K] cumulative length along a [K,2] polyline, starting at 0."""
-  seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
-  return np.concatenate([[0.0], np.cumsum(seg)])
+  d = np.diff(xy, axis=0)
+  out = np.zeros(len(xy))
+  np.cumsum(np.hypot(d[:, 0], d[:, 1]), out=out[1:])
+  return out
 
 
 def resample(xy: np.ndarray, spacing: float) -> np.ndarray:
   """Points every `spacing` metres along the polyline (both ends kept)."""
   if len(xy) == 2:  # a segment: no interpolation needed
-    length = float(np.hypot(*(xy[1] - xy[0])))
-    n = max(int(np.ceil(length / spacing)), 1)
-    return xy[0] + (xy[1] - xy[0]) * np.linspace(0.0, 1.0, n + 1)[:, None]
+    d = xy[1] - xy[0]
+    n = max(math.ceil(math.hypot(d[0], d[1]) / spacing), 1)
+    return xy[0] + d * (np.arange(n + 1) * (1.0 / n))[:, None]
   s = arc_length(xy)
   if s[-1] < 1e-6:
     return xy[:1].copy()
-  n = max(int(np.ceil(s[-1] / spacing)), 1)
-  t = np.linspace(0.0, s[-1], n + 1)
+  n = max(math.ceil(s[-1] / spacing), 1)
+  t = np.arange(n + 1) * (s[-1] / n)
+  t[-1] = s[-1]
   # Drop duplicated vertices so that np.interp sees increasing abscissae.
-  keep = np.concatenate([[True], np.diff(s) > 1e-9])
-  return np.stack([np.interp(t, s[keep], xy[keep, 0]), np.interp(t, s[keep], xy[keep, 1])], -1)
+  keep = np.empty(len(s), bool)
+  keep[0] = True
+  np.greater(s[1:] - s[:-1], 1e-9, out=keep[1:])
+  out = np.empty((n + 1, 2))
+  out[:, 0] = np.interp(t, s[keep], xy[keep, 0])
+  out[:, 1] = np.interp(t, s[keep], xy[keep, 1])
+  return out
 
 
 def directions(xy: np.ndarray) -> np.ndarray:
@@ -41,7 +51,7 @@ def directions(xy: np.ndarray) -> np.ndarray:
   if len(xy) < 2:
     return np.zeros_like(xy)
   d = np.diff(xy, axis=0)
-  d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+  d /= np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)[:, None]
   return np.concatenate([d, d[-1:]], axis=0)
 
 
@@ -73,7 +83,7 @@ def bezier(p0, c0, c1, p1, spacing: float = 0.5) -> np.ndarray:
 
 def connect(p0, h0, p1, h1, spacing: float = 0.5, stretch: float | None = None) -> np.ndarray:
   """A smooth curve leaving p0 along unit heading h0 and arriving at p1 along h1."""
-  dist = float(np.linalg.norm(np.asarray(p1) - np.asarray(p0)))
+  dist = math.hypot(*(np.asarray(p1, float) - np.asarray(p0, float)))
   k = dist * (stretch if stretch is not None else 0.39)
   return bezier(np.asarray(p0), p0 + h0 * k, p1 - h1 * k, np.asarray(p1), spacing)
 
@@ -84,7 +94,7 @@ def concat(*parts: np.ndarray) -> np.ndarray:
   for p in parts[1:]:
     if len(p) == 0:
       continue
-    if np.linalg.norm(out[-1][-1] - p[0]) < 1e-3:
+    if math.hypot(*(out[-1][-1] - p[0])) < 1e-3:
       p = p[1:]
     out.append(p)
   return np.concatenate(out, axis=0)
@@ -92,7 +102,8 @@ def concat(*parts: np.ndarray) -> np.ndarray:
 
 def extend(xy: np.ndarray, length: float, spacing: float = 0.5) -> np.ndarray:
   """The polyline continued straight beyond its last point by `length` metres."""
-  d = directions(xy)[-1]
+  d = xy[-1] - xy[-2] if len(xy) > 1 else np.zeros(2)
+  d = d / max(math.hypot(*d), 1e-9)
   n = max(int(length / spacing), 1)
   tail = xy[-1] + d * spacing * np.arange(1, n + 1)[:, None]
   return np.concatenate([xy, tail], axis=0)

@@ -17,30 +17,33 @@ def roadgraph_features(m, pose, sdc_xy: np.ndarray, cfg) -> dict:
   for rg_type, xy, pid in m.polylines:
     pts = geo.resample(xy, cfg.roadgraph_spacing_m) if len(xy) > 1 else xy
     d = geo.directions(pts) if len(pts) > 1 else np.array([[1.0, 0.0]])
-    dist = float(np.min(np.linalg.norm(pts - sdc_xy, axis=1)))
-    pieces.append((dist, int(rg_type), int(pid), pts, d))
-  pieces.sort(key=lambda p: p[0])
+    pieces.append((int(rg_type), int(pid), pts, d))
+  # Nearest polylines first (the distance of each one's closest sample to the SDC).
+  sizes = np.array([len(p[2]) for p in pieces])
+  pts_all = np.concatenate([p[2] for p in pieces])
+  owner = np.repeat(np.arange(len(pieces)), sizes)
+  dist = np.full(len(pieces), np.inf)
+  np.minimum.at(dist, owner, np.hypot(pts_all[:, 0] - sdc_xy[0], pts_all[:, 1] - sdc_xy[1]))
+  order = np.argsort(dist, kind="stable")
+  starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+  take = np.concatenate([np.arange(starts[i], starts[i] + sizes[i]) for i in order])[:n_max]
+  k = len(take)
+  p = pts_all[take]
+  dd = np.concatenate([pieces[i][3] for i in order])[:k]
   xyz = np.full((n_max, 3), -1.0, np.float32)
   dirs = np.full((n_max, 3), -1.0, np.float32)
   types = np.full((n_max, 1), -1, np.int64)
   ids = np.full((n_max, 1), -1, np.int64)
   valid = np.zeros((n_max, 1), np.int64)
-  i = 0
   c, s = np.cos(pose.theta), np.sin(pose.theta)
-  for _, rg_type, pid, pts, d in pieces:
-    k = min(len(pts), n_max - i)
-    if k <= 0:
-      break
-    p, dd = pts[:k], d[:k]
-    xyz[i:i + k, :2] = pose.xy(p)
-    xyz[i:i + k, 2] = pose.ground(p)
-    dg = np.stack([c * dd[:, 0] - s * dd[:, 1], s * dd[:, 0] + c * dd[:, 1],
-                   dd[:, 0] * pose.slope[0] + dd[:, 1] * pose.slope[1]], -1)
-    dirs[i:i + k] = dg / np.linalg.norm(dg, axis=1, keepdims=True)
-    types[i:i + k] = rg_type
-    ids[i:i + k] = pid
-    valid[i:i + k] = 1
-    i += k
+  xyz[:k, :2] = pose.xy(p)
+  xyz[:k, 2] = pose.ground(p)
+  dg = np.stack([c * dd[:, 0] - s * dd[:, 1], s * dd[:, 0] + c * dd[:, 1],
+                 dd[:, 0] * pose.slope[0] + dd[:, 1] * pose.slope[1]], -1)
+  dirs[:k] = dg / np.sqrt((dg * dg).sum(1, keepdims=True))
+  types[:k, 0] = np.array([pc[0] for pc in pieces])[owner[take]]
+  ids[:k, 0] = np.array([pc[1] for pc in pieces])[owner[take]]
+  valid[:k] = 1
   return {"roadgraph_samples/xyz": xyz, "roadgraph_samples/dir": dirs,
           "roadgraph_samples/type": types, "roadgraph_samples/id": ids,
           "roadgraph_samples/valid": valid}

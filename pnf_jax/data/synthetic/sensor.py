@@ -98,24 +98,23 @@ def _ray_blocked(origin, target, corners) -> np.ndarray:
   half_w = 0.5 * np.linalg.norm(ax_w, axis=-1)
   ax_l = ax_l / np.maximum(2 * half_l[..., None], 1e-6)
   ax_w = ax_w / np.maximum(2 * half_w[..., None], 1e-6)
-  p0 = origin[:, None, None, None, :] - center[:, None, None, :, :]  # [T,1,1,B,2]
-  dvec = target[:, :, :, None, :] - origin[:, None, None, None, :]  # [T,A,R,1,2]
-  t_lo = np.zeros(np.broadcast_shapes(p0.shape[:-1], dvec.shape[:-1]))
-  t_hi = np.ones_like(t_lo)
+  p0 = origin[:, None, :] - center  # [T,B,2]
+  dvec = target - origin[:, None, None, :]  # [T,A,R,2]
+  dx, dy = dvec[..., 0, None], dvec[..., 1, None]  # [T,A,R,1]
+  t_lo = t_hi = None
   for ax, half in ((ax_l, half_l), (ax_w, half_w)):
-    a = ax[:, None, None]
-    h = half[:, None, None]
-    pos = np.sum(p0 * a, -1)
-    vel = np.sum(dvec * a, -1)
+    h = half[:, None, None, :]  # [T,1,1,B]
+    pos = np.sum(p0 * ax, -1)[:, None, None, :]
+    vel = dx * ax[:, None, None, :, 0] + dy * ax[:, None, None, :, 1]  # [T,A,R,B]
+    # A ray along the slab (vel 0) gets infinite bounds of the right signs from IEEE
+    # arithmetic: (-inf, inf) inside the slab, an empty interval outside.
     with np.errstate(divide="ignore", invalid="ignore"):
-      ta = (-h - pos) / vel
-      tb = (h - pos) / vel
-    inside = np.abs(pos) <= h
-    parallel = np.abs(vel) < 1e-9
-    lo = np.where(parallel, np.where(inside, -np.inf, np.inf), np.minimum(ta, tb))
-    hi = np.where(parallel, np.where(inside, np.inf, -np.inf), np.maximum(ta, tb))
-    t_lo = np.maximum(t_lo, lo)
-    t_hi = np.minimum(t_hi, hi)
+      inv = 1.0 / vel
+      ta = (-h - pos) * inv
+      tb = (h - pos) * inv
+    lo, hi = np.minimum(ta, tb), np.maximum(ta, tb)
+    t_lo = np.maximum(lo, 0.0) if t_lo is None else np.maximum(t_lo, lo)
+    t_hi = np.minimum(hi, 1.0) if t_hi is None else np.minimum(t_hi, hi)
   return t_lo < t_hi
 
 
@@ -139,7 +138,10 @@ def observe(rng, ro, spec, meta, sdc: int, cfg, m_extent: float = np.inf):
     perp = np.stack([-rel[..., 1], rel[..., 0]], -1) / np.maximum(dist[..., None], 1e-6)
     half = 0.45 * spec.width[:, None, None]
     pts = np.stack([ro.xy, ro.xy + perp * half, ro.xy - perp * half], 2)[:, steps]  # [N,T,3,2]
-    blocked = _ray_blocked(ro.xy[sdc, steps], pts.transpose(1, 0, 2, 3), corners)  # [T,N,3,B]
+    # In float32 (centimetre accuracy is plenty for a line of sight; half the memory traffic).
+    f32 = lambda x: x.astype(np.float32)
+    blocked = _ray_blocked(f32(ro.xy[sdc, steps]), f32(pts.transpose(1, 0, 2, 3)),
+                           f32(corners))  # [T,N,3,B]
     self_block = blockers[None, None, None, :] == np.arange(n)[None, :, None, None]
     blocked = (blocked & ~self_block).any(-1).transpose(1, 0, 2)  # [N,T/stride,3]
     blocked = np.repeat(blocked, stride, axis=1)[:, :g]

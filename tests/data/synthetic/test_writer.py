@@ -45,3 +45,12 @@ def test_bad_arguments_are_refused():
     writer.write_dataset("/tmp/unused", "train", 2, 3, seed=0, cfg=cfg)
   with pytest.raises(ValueError, match="split"):
     writer.scenario_seed("dev", 0, 0)
+
+
+def test_same_bytes_with_one_or_two_workers(tmp_path):
+  cfg = config.get_synthetic_config()
+  one = writer.write_dataset(str(tmp_path / "one"), "train", 4, 2, seed=4, cfg=cfg, num_workers=1)
+  two = writer.write_dataset(str(tmp_path / "two"), "train", 4, 2, seed=4, cfg=cfg, num_workers=2)
+  for a, b in zip(one, two):
+    assert pathlib.Path(a).read_bytes() == pathlib.Path(b).read_bytes()
+    assert pathlib.Path(hidden.hidden_path(a)).read_bytes() == pathlib.Path(hidden.hidden_path(b)).read_bytes()
