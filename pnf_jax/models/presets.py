@@ -47,6 +47,10 @@ def _base_config() -> config_dict.ConfigDict:
   # Each decoder layer: cross-attention from the queries to the encoding, then self-attention
   # among the queries (both with an MLP), as in UniTraj's Perceiver decoder.
   c.decoder.num_layers = 8
+  # Mode means = prior + offset_scale_m * head output (pnf_jax/models/trajectory_prior.py):
+  # "constant_velocity" (the target's current velocity held) or "none" (raw positions).
+  c.decoder.trajectory_prior = "constant_velocity"
+  c.decoder.offset_scale_m = 1.0
 
   c.pnf = config_dict.ConfigDict()
   c.pnf.enabled = False
@@ -81,6 +85,8 @@ def get_model_config(preset: str = "paper") -> config_dict.ConfigDict:
     c.pnf.enabled = True
   elif preset == "unitraj_parity":
     c.encoder.use_traffic_lights = False
+    c.decoder.trajectory_prior = "none"  # UniTraj regresses raw positions
+    c.decoder.offset_scale_m = 1.0
     c.attention_dropout = 0.1  # UniTraj drops attention probabilities (p=0.1)
     c.dropout = 0.0
   elif preset == "tiny":

@@ -19,6 +19,7 @@ from pnf_jax.models.decoder import GmmDecoder
 from pnf_jax.models.encoder import LatentEncoder, SceneTokenizer
 from pnf_jax.models.outputs import Prediction
 from pnf_jax.models.pnf import PnfFusion
+from pnf_jax.models.trajectory_prior import apply_prior, check_prior
 
 class Wayformer(nnx.Module):
   """`model(batch, deterministic=...) -> Prediction` in each target's frame."""
@@ -36,6 +37,9 @@ class Wayformer(nnx.Module):
                                  config.encoder.num_self_attention_layers, **common)
     self.decoder = GmmDecoder(d, config.num_heads, config.ffn_dim, config.decoder.num_modes,
                               config.decoder.num_layers, layout.num_future, **common)
+    check_prior(config.decoder.trajectory_prior)
+    self.trajectory_prior = config.decoder.trajectory_prior
+    self.offset_scale_m = float(config.decoder.offset_scale_m)
     pnf = None
     if config.pnf.enabled:
       pnf = PnfFusion(d, layout.agent_multihot_dim, layout.scene_multihot_dim,
@@ -66,5 +70,7 @@ class Wayformer(nnx.Module):
     b, t = batch.target_valid.shape
     gmm, logits = self.decoder(self.encode(batch, deterministic=deterministic),
                                deterministic=deterministic)
+    gmm = apply_prior(gmm, batch.agent_features.reshape((b * t,) + batch.agent_features.shape[2:]),
+                      self.trajectory_prior, self.offset_scale_m)
     return Prediction(gmm=gmm.reshape((b, t) + gmm.shape[1:]),
                       mode_logits=logits.reshape(b, t, -1))

@@ -1,0 +1,41 @@
+"""The kinematic prior that the decoder's mode means are offsets from.
+
+  "constant_velocity": the target keeps its current velocity. In the target's frame (the
+    target at the origin at the current step) the prior at future step f is v * (f + 1) * dt.
+    Mode means are prior + offset_scale_m * raw, so a fresh model forecasts the constant-velocity
+    extrapolation and training spends its steps on the deviations that intentions cause
+    (slowing, stopping, turning) rather than on reaching the 100 m scale of an 8 s future with
+    a linear head.
+  "none": the means are offset_scale_m * raw (UniTraj's Wayformer: raw positions, scale 1).
+
+Only the means move; log-scales and correlations pass through.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from pnf_jax.data import batch as batch_lib
+from pnf_jax.data import womd_spec
+
+PRIORS = ("none", "constant_velocity")
+_VX = batch_lib.AGENT_FEATURES.index("velocity_x")
+
+
+def check_prior(kind: str) -> None:
+  if kind not in PRIORS:
+    raise ValueError(f"unknown decoder.trajectory_prior {kind!r}; expected one of {PRIORS}")
+
+
+def apply_prior(gmm: jax.Array, agent_features: jax.Array, kind: str,
+                offset_scale_m: float) -> jax.Array:
+  """gmm [E,K,F,5] (raw decoder output), agent_features [E,A,H,C] (slot 0 = the target, last
+  step = the current one) -> gmm [E,K,F,5] with means in metres in the target frame."""
+  check_prior(kind)
+  mean = gmm[..., :2] * offset_scale_m
+  if kind == "constant_velocity":
+    velocity = agent_features[:, 0, -1, _VX:_VX + 2].astype(gmm.dtype)  # [E,2]
+    seconds = womd_spec.STEP_SECONDS * jnp.arange(1, gmm.shape[2] + 1, dtype=gmm.dtype)
+    mean = mean + velocity[:, None, None, :] * seconds[None, None, :, None]
+  return jnp.concatenate([mean, gmm[..., 2:]], axis=-1)
