@@ -8,6 +8,9 @@ padded inputs first, so even then the result does not depend on padded values.
 
 from __future__ import annotations
 
+import functools
+from typing import Sequence
+
 import jax
 import jax.numpy as jnp
 from flax import nnx
@@ -70,52 +73,102 @@ def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array, key_mask: ja
   probabilities are never divided). The softmax runs in float32 whatever the compute dtype.
   Dropout, when active, drops attention probabilities with a hash mask (see `hash_keep_mask`).
 
-  Two layouts, one result. `per_head` (default: K >= PER_HEAD_MIN_KEYS) slices each head's
-  [B,K,Dh] keys and values straight out of the projection and runs plain batched matrix products
-  per head: on long key sequences this avoids transposing K and V to head-major (a copy as
-  large as the projection; on the 12,213 encoder tokens it cost more than a matrix product) and
-  lets XLA run heads concurrently. Short sequences (latents, decoder queries) use one head-major
-  product for all heads: fewer, larger ops, and their transposes are small.
+  Two layouts, one result. Short key sequences (latents, decoder queries) use one head-major
+  product for all heads: few, large ops, and their transposes are small. `per_head` (default:
+  K >= PER_HEAD_MIN_KEYS) runs `per_head_attention` on each head's [B,K,Dh] slice instead: on
+  long key sequences this avoids transposing K and V to head-major (a copy as large as the
+  projection; on the 12,213 encoder tokens it cost more than a matrix product).
   """
   if per_head is None:
     per_head = k.shape[1] >= PER_HEAD_MIN_KEYS
+  if per_head:
+    heads = range(q.shape[2])
+    return jnp.stack(per_head_attention([q[:, :, h] for h in heads], [k[:, :, h] for h in heads],
+                                        [v[:, :, h] for h in heads], key_mask, dropout,
+                                        deterministic), axis=2)
   scale = jnp.asarray(q.shape[-1] ** -0.5, q.dtype)
-  bias = None if key_mask is None else jnp.where(key_mask, 0.0, _MASKED_LOGIT)
+  logits = jnp.einsum("bqhd,bhkd->bhqk", q * scale, jnp.swapaxes(k, 1, 2),
+                      preferred_element_type=jnp.float32)
+  if key_mask is not None:
+    logits = logits + jnp.where(key_mask, 0.0, _MASKED_LOGIT)[:, None, None, :]
+  weights, total = _unnormalised_softmax(logits)  # total [B,H,Q]
+  if dropout is not None and dropout.rate > 0.0 and not deterministic:
+    weights = _dropped(weights, dropout.rngs(), dropout.rate)
+  out = jnp.einsum("bhqk,bhkd->bqhd", weights.astype(v.dtype), jnp.swapaxes(v, 1, 2),
+                   preferred_element_type=jnp.float32)
+  return (out / jnp.swapaxes(total, 1, 2)[..., None]).astype(v.dtype)
+
+
+def per_head_attention(qs: Sequence[jax.Array], ks: Sequence[jax.Array], vs: Sequence[jax.Array],
+                       key_mask: jax.Array | None, dropout: nnx.Dropout | None = None,
+                       deterministic: bool = True) -> list[jax.Array]:
+  """The same attention given per head: qs[h] [B,Q,Dh], ks[h]/vs[h] [B,K,Dh] -> [B,Q,Dh] each.
+
+  Plain batched matrix products per head, which XLA can also run concurrently; each head's
+  dropout mask is drawn from its own fold of one key.
+  """
+  scale = jnp.asarray(qs[0].shape[-1] ** -0.5, qs[0].dtype)
+  bias = None if key_mask is None else jnp.where(key_mask, 0.0, _MASKED_LOGIT)[:, None, :]
   drop_key = None
   if dropout is not None and dropout.rate > 0.0 and not deterministic:
     drop_key = dropout.rngs()
-  if not per_head:
-    logits = jnp.einsum("bqhd,bhkd->bhqk", q * scale, jnp.swapaxes(k, 1, 2),
-                        preferred_element_type=jnp.float32)
-    if bias is not None:
-      logits = logits + bias[:, None, None, :]
-    weights, total = _unnormalised_softmax(logits)  # total [B,H,Q]
-    if drop_key is not None:
-      weights = _dropped(weights, drop_key, dropout.rate)
-    out = jnp.einsum("bhqk,bhkd->bqhd", weights.astype(v.dtype), jnp.swapaxes(v, 1, 2),
-                     preferred_element_type=jnp.float32)
-    return (out / jnp.swapaxes(total, 1, 2)[..., None]).astype(v.dtype)
   heads = []
-  for h in range(q.shape[2]):
-    logits = jnp.einsum("bqd,bkd->bqk", q[:, :, h] * scale, k[:, :, h],
-                        preferred_element_type=jnp.float32)
+  for h, (q, k, v) in enumerate(zip(qs, ks, vs)):
+    logits = jnp.einsum("bqd,bkd->bqk", q * scale, k, preferred_element_type=jnp.float32)
     if bias is not None:
-      logits = logits + bias[:, None, :]
+      logits = logits + bias
     weights, total = _unnormalised_softmax(logits)  # total [B,Q]
     if drop_key is not None:
       weights = _dropped(weights, jax.random.fold_in(drop_key, h), dropout.rate)
-    out = jnp.einsum("bqk,bkd->bqd", weights.astype(v.dtype), v[:, :, h],
+    out = jnp.einsum("bqk,bkd->bqd", weights.astype(v.dtype), v,
                      preferred_element_type=jnp.float32)
     heads.append((out / total[..., None]).astype(v.dtype))
-  return jnp.stack(heads, axis=2)
+  return heads
 
 
-def normalized_projection(norm: nnx.LayerNorm, proj: nnx.Linear, x: jax.Array) -> jax.Array:
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def _column_blocks(x: jax.Array, kernel: jax.Array, bias: jax.Array | None,
+                   num_blocks: int) -> tuple[jax.Array, ...]:
+  """x @ kernel + bias split into num_blocks column blocks, each its own product.
+
+  Separate products write each block contiguously, so per-head keys and values need no slice
+  copies of a fused [.., 2D] output; the backward concatenates the cotangents once and runs the
+  two fused products (dx, dkernel), not one per block.
+  """
+  width = kernel.shape[1] // num_blocks
+  blocks = []
+  for i in range(num_blocks):
+    cols = slice(i * width, (i + 1) * width)
+    y = x @ kernel[:, cols]
+    blocks.append(y if bias is None else y + bias[cols])
+  return tuple(blocks)
+
+
+def _column_blocks_fwd(x, kernel, bias, num_blocks):
+  return _column_blocks(x, kernel, bias, num_blocks), (x, kernel, bias is None)
+
+
+def _column_blocks_bwd(num_blocks, residuals, cotangents):
+  del num_blocks
+  x, kernel, no_bias = residuals
+  g = jnp.concatenate(cotangents, axis=-1)
+  dx = (g @ kernel.T).astype(x.dtype)
+  dkernel = jnp.einsum("...c,...n->cn", x, g).astype(kernel.dtype)
+  dbias = None if no_bias else jnp.sum(g.reshape(-1, g.shape[-1]), axis=0)
+  return dx, dkernel, dbias
+
+
+_column_blocks.defvjp(_column_blocks_fwd, _column_blocks_bwd)
+
+
+def normalized_projection(norm: nnx.LayerNorm, proj: nnx.Linear, x: jax.Array, *,
+                          num_blocks: int = 1) -> jax.Array | tuple[jax.Array, ...]:
   """proj(norm(x)) with the norm's scale and bias folded into the projection: [.., D] -> [.., N].
 
   LN(x) W + c = z (diag(g) W) + (b W + c) with z the standardised x, so the large input (the
   12,213 encoder tokens) is standardised once and never scaled and shifted elementwise; only the
   small [D, N] kernel is. Same parameters and the same function as calling the two modules.
+  With num_blocks > 1 the result is returned as that many column blocks (see `_column_blocks`).
   """
   dtype = x.dtype
   x32 = x.astype(jnp.float32)  # statistics in float32, as nnx.LayerNorm computes them
@@ -125,13 +178,16 @@ def normalized_projection(norm: nnx.LayerNorm, proj: nnx.Linear, x: jax.Array) -
   kernel = proj.kernel[...]
   if norm.scale is not None:
     kernel = norm.scale[...].astype(kernel.dtype)[:, None] * kernel
-  out = z @ kernel.astype(dtype)
   shift = None
   if norm.bias is not None:
     shift = norm.bias[...].astype(kernel.dtype) @ proj.kernel[...]
   if proj.bias is not None:
     shift = proj.bias[...] if shift is None else shift + proj.bias[...]
-  return out if shift is None else out + shift.astype(dtype)
+  shift = None if shift is None else shift.astype(dtype)
+  if num_blocks == 1:
+    out = z @ kernel.astype(dtype)
+    return out if shift is None else out + shift
+  return _column_blocks(z, kernel.astype(dtype), shift, num_blocks)
 
 
 class Mlp(nnx.Module):
@@ -179,17 +235,28 @@ class AttentionLayer(nnx.Module):
                context_mask: jax.Array | None = None, *, deterministic: bool) -> jax.Array:
     """x [B,Q,D]; context [B,K,D] and context_mask [B,K] for cross-attention -> [B,Q,D]."""
     h = self.q_norm(x)
-    if self.cross:
+    if self.cross and context.shape[1] >= PER_HEAD_MIN_KEYS:
+      # Long key sequence: each head's keys and values come out of the projection as their own
+      # contiguous block (no slice copies), and are attended per head.
       q = self.q_proj(h)
-      k, v = jnp.split(normalized_projection(self.kv_norm, self.kv_proj, context), 2, axis=-1)
-      mask = context_mask
+      blocks = normalized_projection(self.kv_norm, self.kv_proj, context,
+                                     num_blocks=2 * self.num_heads)
+      dh = q.shape[-1] // self.num_heads
+      qs = [q[..., i * dh:(i + 1) * dh] for i in range(self.num_heads)]
+      o = jnp.concatenate(per_head_attention(qs, blocks[:self.num_heads], blocks[self.num_heads:],
+                                             context_mask, self.attention_dropout, deterministic),
+                          axis=-1)
     else:
-      q, k, v = jnp.split(self.qkv_proj(h), 3, axis=-1)
-      mask = None
-    o = dot_product_attention(self._heads(q), self._heads(k), self._heads(v), mask,
-                              self.attention_dropout, deterministic)
-    x = x + self.dropout(self.out_proj(o.reshape(x.shape[:-1] + (-1,))),
-                         deterministic=deterministic)
+      if self.cross:
+        q = self.q_proj(h)
+        k, v = jnp.split(normalized_projection(self.kv_norm, self.kv_proj, context), 2, axis=-1)
+      else:
+        q, k, v = jnp.split(self.qkv_proj(h), 3, axis=-1)
+      o = dot_product_attention(self._heads(q), self._heads(k), self._heads(v),
+                                context_mask if self.cross else None, self.attention_dropout,
+                                deterministic)
+      o = o.reshape(x.shape[:-1] + (-1,))
+    x = x + self.dropout(self.out_proj(o), deterministic=deterministic)
     return x + self.dropout(self.mlp(x), deterministic=deterministic)
 
 

@@ -67,6 +67,31 @@ def test_normalized_projection_is_the_layer_norm_then_the_linear_layer():
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
 
+def test_normalized_projection_in_column_blocks_has_the_same_values_and_gradients():
+  rngs = nnx.Rngs(1)
+  norm, proj = nnx.LayerNorm(8, rngs=rngs), nnx.Linear(8, 12, rngs=rngs)
+  rng = np.random.default_rng(3)
+  norm.bias[...] = jnp.asarray(rng.normal(size=8), jnp.float32)
+  x = jnp.asarray(rng.normal(size=(2, 5, 8)), jnp.float32)
+  weights = jnp.asarray(rng.normal(size=(2, 5, 12)), jnp.float32)
+  graphdef, state = nnx.split((norm, proj))
+
+  def loss(blocks):
+    def f(state, x):
+      n, p = nnx.merge(graphdef, state)
+      out = normalized_projection(n, p, x, num_blocks=blocks)
+      out = jnp.concatenate(out, axis=-1) if blocks > 1 else out
+      return jnp.sum(jnp.sin(out) * weights)
+    return f
+
+  np.testing.assert_allclose(loss(4)(state, x), loss(1)(state, x), rtol=1e-6)
+  blocks = normalized_projection(norm, proj, x, num_blocks=4)
+  assert len(blocks) == 4 and all(b.shape == (2, 5, 3) for b in blocks)
+  for a, b in zip(jax.tree.leaves(jax.grad(loss(4), argnums=(0, 1))(state, x)),
+                  jax.tree.leaves(jax.grad(loss(1), argnums=(0, 1))(state, x))):
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
 def test_dropout_mask_rate_independence_and_fresh_draws():
   shape = (4, 4, 64, 1000)
   a = np.asarray(hash_keep_mask(jax.random.key(0), shape, 0.1)).ravel()

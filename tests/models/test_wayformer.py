@@ -73,6 +73,21 @@ def test_the_per_head_attention_layout_gives_the_same_model_and_hides_padding(ti
   moved = forward(state, _scramble_padding(batch, np.random.default_rng(1)))
   np.testing.assert_allclose(moved.gmm, base.gmm, rtol=1e-5, atol=1e-5)
   np.testing.assert_allclose(moved.mode_logits, base.mode_logits, rtol=1e-5, atol=1e-5)
+  # ... and the same gradients (its K/V projection has its own backward).
+  config = presets.get_model_config("tiny")
+  def grads():
+    graph, params, rest = nnx.split(nnx.merge(graphdef, state), nnx.Param, ...)
+    def loss(p):
+      pred = nnx.merge(graph, p, rest)(batch, deterministic=True)
+      return compute_loss(pred, batch, config.loss)[0]
+    return jax.tree.leaves(jax.jit(jax.grad(loss))(params))
+  per_head_grads = grads()
+  monkeypatch.setattr(attention, "PER_HEAD_MIN_KEYS", 10**9)
+  head_major_grads = grads()
+  # Absolute tolerance on the gradients' scale: some (the key bias) are zero up to rounding.
+  scale = max(float(np.abs(g).max()) for g in head_major_grads)
+  for a, b in zip(per_head_grads, head_major_grads):
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * scale)
 
 
 def test_every_configured_depth_is_built():
