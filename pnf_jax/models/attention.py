@@ -233,7 +233,11 @@ class AttentionLayer(nnx.Module):
 
   def __call__(self, x: jax.Array, context: jax.Array | None = None,
                context_mask: jax.Array | None = None, *, deterministic: bool) -> jax.Array:
-    """x [B,Q,D]; context [B,K,D] and context_mask [B,K] for cross-attention -> [B,Q,D]."""
+    """x [B,Q,D]; context [B,K,D] for cross-attention -> [B,Q,D].
+
+    context_mask [B,K] masks the keys: the context's in cross-attention, x's own (then K = Q) in
+    self-attention; None attends to every key.
+    """
     h = self.q_norm(x)
     if self.cross and context.shape[1] >= PER_HEAD_MIN_KEYS:
       # Long key sequence: each head's keys and values come out of the projection as their own
@@ -252,9 +256,8 @@ class AttentionLayer(nnx.Module):
         k, v = jnp.split(normalized_projection(self.kv_norm, self.kv_proj, context), 2, axis=-1)
       else:
         q, k, v = jnp.split(self.qkv_proj(h), 3, axis=-1)
-      o = dot_product_attention(self._heads(q), self._heads(k), self._heads(v),
-                                context_mask if self.cross else None, self.attention_dropout,
-                                deterministic)
+      o = dot_product_attention(self._heads(q), self._heads(k), self._heads(v), context_mask,
+                                self.attention_dropout, deterministic)
       o = o.reshape(x.shape[:-1] + (-1,))
     x = x + self.dropout(self.out_proj(o), deterministic=deterministic)
     return x + self.dropout(self.mlp(x), deterministic=deterministic)

@@ -1,10 +1,22 @@
-"""Wayformer scene encoder: per-modality tokens, then a latent-query (Perceiver) encoder.
+"""Wayformer scene encoder: per-modality tokens, then latent-query (Perceiver) encoding.
 
 Shapes: E = B*T examples (one per target), A agents, H history steps, P polylines, L points per
 polyline, S traffic lights, N = A*H + P*L (+ H*S) input tokens, M latents, D model width.
+
+Fusion (`encoder.fusion`, after the Wayformer paper's ablation):
+  early:      every modality's tokens are concatenated and one latent encoder reads them all.
+  late:       each modality has its own latent encoder (the latents split evenly between them);
+              the decoder reads the concatenated latents.
+  factorized: early fusion, but the agent tokens first pass one temporal self-attention layer
+              (each agent over its H steps) then one spatial one (the A agents at each step);
+              the roadgraph has no time axis and enters unchanged.
+`pnf_jax.models.wayformer.Wayformer` wires them: LatentEncoder (early, factorized, with
+FactorizedAgentAttention before it) or LateFusionEncoder.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -13,10 +25,35 @@ from flax import nnx
 from pnf_jax.data.batch import BatchLayout
 from pnf_jax.models.attention import AttentionLayer, layer_call
 
+FUSIONS = ("early", "late", "factorized")
+
 
 def _masked(x: jax.Array, valid: jax.Array) -> jax.Array:
   """Zeroes padded rows, so nothing downstream can depend on (or be NaN from) padded values."""
   return jnp.where(valid[..., None], x, 0.0)
+
+
+class TokenGroup(NamedTuple):
+  """One modality's tokens on its own grid: tokens [E,U,V,D], valid [E,U,V].
+
+  agents: U = A agents, V = H steps; roadgraph: U = P polylines, V = L points;
+  traffic lights: U = H steps, V = S lights.
+  """
+  name: str
+  tokens: jax.Array
+  valid: jax.Array
+
+  def flat(self) -> tuple[jax.Array, jax.Array]:
+    """(tokens [E,U*V,D], valid [E,U*V])."""
+    e = self.tokens.shape[0]
+    return self.tokens.reshape(e, -1, self.tokens.shape[-1]), self.valid.reshape(e, -1)
+
+
+def concatenated(groups: Sequence[TokenGroup]) -> tuple[jax.Array, jax.Array]:
+  """All groups' tokens in one sequence: (tokens [E,N,D], valid [E,N])."""
+  flat = [g.flat() for g in groups]
+  return (jnp.concatenate([t for t, _ in flat], axis=1),
+          jnp.concatenate([v for _, v in flat], axis=1))
 
 
 class SceneTokenizer(nnx.Module):
@@ -42,8 +79,8 @@ class SceneTokenizer(nnx.Module):
       self.light_time_embedding = zeros(layout.num_history, d_model)
 
   def __call__(self, agent_features, agent_valid, roadgraph_features, roadgraph_valid,
-               light_features, light_valid, agent_offset=None):
-    """Returns tokens [E,N,D] and their validity [E,N].
+               light_features, light_valid, agent_offset=None) -> list[TokenGroup]:
+    """Returns the token groups: agents, roadgraph (and traffic lights), each on its grid.
 
     Args:
       agent_features: [E,A,H,Fa]; agent_valid [E,A,H].
@@ -51,7 +88,6 @@ class SceneTokenizer(nnx.Module):
       light_features: [E,H,S,Fl]; light_valid [E,H,S] (ignored without traffic lights).
       agent_offset: optional [E,A,D] added to every token of each agent (the PnF agent path).
     """
-    e = agent_features.shape[0]
     dt = agent_features.dtype  # the compute dtype is the inputs' (see pnf_jax.train_step)
     agents = _masked(agent_features, agent_valid).astype(dt)
     agent_tokens = jnp.concatenate([
@@ -64,16 +100,14 @@ class SceneTokenizer(nnx.Module):
       agent_tokens = agent_tokens + agent_offset.astype(dt)[:, :, None, :]
     roads = _masked(roadgraph_features, roadgraph_valid).astype(dt)
     road_tokens = jax.nn.selu(self.roadgraph_proj(roads)) + self.point_embedding[...].astype(dt)
-    tokens = [agent_tokens.reshape(e, -1, agent_tokens.shape[-1]),
-              road_tokens.reshape(e, -1, road_tokens.shape[-1])]
-    valid = [agent_valid.reshape(e, -1), roadgraph_valid.reshape(e, -1)]
+    groups = [TokenGroup("agents", agent_tokens, agent_valid),
+              TokenGroup("roadgraph", road_tokens, roadgraph_valid)]
     if self.use_traffic_lights:
       lights = _masked(light_features, light_valid).astype(dt)
       light_tokens = (jax.nn.selu(self.light_proj(lights))
                       + self.light_time_embedding[...].astype(dt)[:, None])
-      tokens.append(light_tokens.reshape(e, -1, light_tokens.shape[-1]))
-      valid.append(light_valid.reshape(e, -1))
-    return jnp.concatenate(tokens, axis=1), jnp.concatenate(valid, axis=1)
+      groups.append(TokenGroup("traffic_lights", light_tokens, light_valid))
+    return groups
 
 
 class LatentEncoder(nnx.Module):
@@ -113,3 +147,49 @@ class LatentEncoder(nnx.Module):
         x = call(self.self_layers[i], x, None, None)
     return x
 
+
+class FactorizedAgentAttention(nnx.Module):
+  """Self-attention over time within each agent, then over agents within each step.
+
+  Both layers mask invalid steps as keys, so a valid token never reads a padded one; padded
+  tokens themselves carry finite values that the latent encoder's mask then hides.
+  """
+
+  def __init__(self, d_model: int, num_heads: int, ffn_dim: int, *, dropout: float,
+               attention_dropout: float, remat: bool, rngs: nnx.Rngs):
+    kw = dict(cross=False, dropout=dropout, attention_dropout=attention_dropout, rngs=rngs)
+    self.remat = remat
+    self.time_layer = AttentionLayer(d_model, num_heads, ffn_dim, **kw)
+    self.space_layer = AttentionLayer(d_model, num_heads, ffn_dim, **kw)
+
+  def __call__(self, tokens: jax.Array, valid: jax.Array, *, deterministic: bool) -> jax.Array:
+    """tokens [E,A,H,D], valid [E,A,H] -> [E,A,H,D]."""
+    call = layer_call(deterministic, self.remat)
+    e, a, h, d = tokens.shape
+    x = call(self.time_layer, tokens.reshape(e * a, h, d), None, valid.reshape(e * a, h))
+    x = jnp.swapaxes(x.reshape(e, a, h, d), 1, 2).reshape(e * h, a, d)
+    x = call(self.space_layer, x, None, jnp.swapaxes(valid, 1, 2).reshape(e * h, a))
+    return jnp.swapaxes(x.reshape(e, h, a, d), 1, 2)
+
+
+class LateFusionEncoder(nnx.Module):
+  """One latent encoder per modality, the latents split evenly; outputs concatenated."""
+
+  def __init__(self, modalities: Sequence[str], d_model: int, num_heads: int, ffn_dim: int,
+               num_latents: int, num_cross_attention_layers: int,
+               num_self_attention_layers: int, **kw):
+    if num_latents % len(modalities):
+      raise ValueError(f"late fusion splits encoder.num_latents={num_latents} evenly between "
+                       f"{len(modalities)} modalities {tuple(modalities)}")
+    self.modalities = tuple(modalities)
+    self.encoders = nnx.List([
+        LatentEncoder(d_model, num_heads, ffn_dim, num_latents // len(modalities),
+                      num_cross_attention_layers, num_self_attention_layers, **kw)
+        for _ in modalities])
+
+  def __call__(self, groups: Sequence[TokenGroup], *, deterministic: bool) -> jax.Array:
+    """groups in `modalities` order -> latents [E,M,D] (each modality's M/len block in order)."""
+    if tuple(g.name for g in groups) != self.modalities:
+      raise ValueError(f"token groups {[g.name for g in groups]} != {self.modalities}")
+    return jnp.concatenate([encoder(*group.flat(), deterministic=deterministic)
+                            for encoder, group in zip(self.encoders, groups)], axis=1)

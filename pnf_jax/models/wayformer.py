@@ -1,10 +1,11 @@
-"""Wayformer (early fusion, latent-query encoder) with a GMM decoder and the PnF plug-in.
+"""Wayformer (latent-query encoder; early, late or factorized fusion) with a GMM decoder and PnF.
 
 Precision follows the inputs and parameters: the train/eval steps cast both to the compute
 dtype (`pnf_jax.train_step`); softmax, the output heads and the loss run in float32.
 
-Flow per target: tokens (+ PnF agent offsets) -> latent encoder -> (+ PnF scene offset) ->
-GMM decoder. B scenarios of T targets are run as E = B*T independent examples.
+Flow per target: tokens (+ PnF agent offsets) -> latent encoder(s) (`encoder.fusion`, see
+`pnf_jax.models.encoder`) -> (+ PnF scene offset) -> GMM decoder. B scenarios of T targets are
+run as E = B*T independent examples.
 """
 
 from __future__ import annotations
@@ -16,7 +17,8 @@ from ml_collections import config_dict
 
 from pnf_jax.data.batch import Batch, BatchLayout
 from pnf_jax.models.decoder import GmmDecoder
-from pnf_jax.models.encoder import LatentEncoder, SceneTokenizer
+from pnf_jax.models.encoder import (FUSIONS, FactorizedAgentAttention, LatentEncoder,
+                                    LateFusionEncoder, SceneTokenizer, concatenated)
 from pnf_jax.models.outputs import Prediction
 from pnf_jax.models.pnf import PnfFusion
 from pnf_jax.models.trajectory_prior import apply_prior, check_prior
@@ -25,16 +27,27 @@ class Wayformer(nnx.Module):
   """`model(batch, deterministic=...) -> Prediction` in each target's frame."""
 
   def __init__(self, config: config_dict.ConfigDict, layout: BatchLayout, *, rngs: nnx.Rngs):
-    if config.encoder.fusion != "early":
-      raise ValueError(f"encoder.fusion={config.encoder.fusion!r}: only 'early' is implemented")
+    fusion = config.encoder.fusion
+    if fusion not in FUSIONS:
+      raise ValueError(f"encoder.fusion={fusion!r}; expected one of {FUSIONS}")
     d = config.d_model
     common = dict(dropout=config.dropout, attention_dropout=config.attention_dropout,
                   remat=config.remat, rngs=rngs)
     self.tokenizer = SceneTokenizer(layout, d, use_traffic_lights=config.encoder.use_traffic_lights,
                                     rngs=rngs)
-    self.encoder = LatentEncoder(d, config.num_heads, config.ffn_dim, config.encoder.num_latents,
-                                 config.encoder.num_cross_attention_layers,
-                                 config.encoder.num_self_attention_layers, **common)
+    sizes = (d, config.num_heads, config.ffn_dim, config.encoder.num_latents,
+             config.encoder.num_cross_attention_layers, config.encoder.num_self_attention_layers)
+    self.late_fusion = fusion == "late"
+    if self.late_fusion:
+      modalities = ["agents", "roadgraph"] + (
+          ["traffic_lights"] if config.encoder.use_traffic_lights else [])
+      self.encoder = LateFusionEncoder(modalities, *sizes, **common)
+    else:
+      self.encoder = LatentEncoder(*sizes, **common)
+    factorized = None
+    if fusion == "factorized":
+      factorized = FactorizedAgentAttention(d, config.num_heads, config.ffn_dim, **common)
+    self.factorized = nnx.data(factorized)
     self.decoder = GmmDecoder(d, config.num_heads, config.ffn_dim, config.decoder.num_modes,
                               config.decoder.num_layers, layout.num_future, **common)
     check_prior(config.decoder.trajectory_prior)
@@ -55,11 +68,18 @@ class Wayformer(nnx.Module):
     agent_offset = None
     if self.pnf is not None:
       agent_offset = self.pnf.agent_offset(flat(batch.agent_multihot), batch.agent_features.dtype)
-    tokens, valid = self.tokenizer(
+    groups = self.tokenizer(
         flat(batch.agent_features), flat(batch.agent_valid), flat(batch.roadgraph_features),
         flat(batch.roadgraph_valid), flat(batch.traffic_light_features),
         flat(batch.traffic_light_valid), agent_offset)
-    encoding = self.encoder(tokens, valid, deterministic=deterministic)
+    if self.factorized is not None:
+      agents = groups[0]
+      groups[0] = agents._replace(tokens=self.factorized(agents.tokens, agents.valid,
+                                                         deterministic=deterministic))
+    if self.late_fusion:
+      encoding = self.encoder(groups, deterministic=deterministic)
+    else:
+      encoding = self.encoder(*concatenated(groups), deterministic=deterministic)
     if self.pnf is not None:
       scene = self.pnf.scene_offset(batch.scene_multihot, encoding.dtype)  # [B, D]
       if scene is not None:

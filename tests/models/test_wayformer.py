@@ -28,7 +28,7 @@ def test_output_shapes_and_range(tiny):
   assert np.all(np.isfinite(pred.gmm)) and np.all(np.abs(pred.gmm[..., 4]) < 1)
 
 
-def _scramble_padding(batch, rng):
+def scramble_padding(batch, rng):
   """Writes garbage (huge values and NaN) into every padded agent step, point and light."""
   out = dataclasses.replace(batch)
   for feat, valid in (("agent_features", "agent_valid"), ("roadgraph_features", "roadgraph_valid"),
@@ -50,7 +50,7 @@ def test_padded_values_do_not_move_the_output(tiny):
   batch.traffic_light_valid[1, 1] = False
   batch.agent_valid[1, 1, 0, -1] = True  # (it still has its current step)
   base = helpers.forward(graphdef, state, batch)
-  moved = helpers.forward(graphdef, state, _scramble_padding(batch, np.random.default_rng(0)))
+  moved = helpers.forward(graphdef, state, scramble_padding(batch, np.random.default_rng(0)))
   np.testing.assert_allclose(moved.gmm, base.gmm, rtol=1e-5, atol=1e-5)
   np.testing.assert_allclose(moved.mode_logits, base.mode_logits, rtol=1e-5, atol=1e-5)
   # The masks are what hides them: changing a valid point does move the output.
@@ -70,7 +70,7 @@ def test_the_per_head_attention_layout_gives_the_same_model_and_hides_padding(ti
   forward = jax.jit(lambda s, b: nnx.merge(graphdef, s)(b, deterministic=True))
   per_head = forward(state, batch)
   np.testing.assert_allclose(per_head.gmm, base.gmm, rtol=1e-5, atol=1e-5)
-  moved = forward(state, _scramble_padding(batch, np.random.default_rng(1)))
+  moved = forward(state, scramble_padding(batch, np.random.default_rng(1)))
   np.testing.assert_allclose(moved.gmm, base.gmm, rtol=1e-5, atol=1e-5)
   np.testing.assert_allclose(moved.mode_logits, base.mode_logits, rtol=1e-5, atol=1e-5)
   # ... and the same gradients (its K/V projection has its own backward).
