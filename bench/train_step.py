@@ -7,8 +7,9 @@ Prints one table: train step (forward, loss, backward, AdamW update; median of -
 warm-up) at each training batch size, inference latency (forward; forward + aggregation to 6
 modes) at each inference batch size, compile times, peak RSS, the FLOPs XLA counts for each
 compiled step, the achieved FLOP/s and the fraction of a matrix-product peak measured in the
-same run (a step cannot beat FLOPs / peak). Inputs are random arrays (`random_batch`), not
-data. Runs on whatever backend JAX picks (CPU or GPU).
+same run (a step cannot beat FLOPs / peak), and the machine's load average (other users' work
+slows every row; on a shared machine compare rows of one run, or CPU seconds). Inputs are
+random arrays (`random_batch`), not data. Runs on whatever backend JAX picks (CPU or GPU).
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ import optax
 from flax import nnx
 
 from pnf_jax.data.batch import random_batch
-from pnf_jax.models import presets
+from pnf_jax.models import attention, presets
 from pnf_jax.models.aggregation import aggregate_modes
 from pnf_jax.models.factory import create_model
 from pnf_jax.models.loss import compute_loss
@@ -81,6 +82,23 @@ def _compile(fn, *args):
   return compiled, seconds, flops
 
 
+def _flops_without_query_chunks(fn, *args) -> float:
+  """FLOPs of fn with the inference query chunks off (`pnf_jax.models.attention.QUERY_CHUNK`).
+
+  XLA's cost analysis counts a while loop's body once, so the chunked inference program would
+  be credited with a third of its attention products; the unchunked program does the same
+  arithmetic in one pass and is counted in full (it is only lowered here, never timed).
+  """
+  saved = attention.QUERY_CHUNK
+  attention.QUERY_CHUNK = 1 << 30  # no query count is a multiple of this: one pass
+  try:
+    cost = jax.jit(fn).lower(*args).cost_analysis()
+  finally:
+    attention.QUERY_CHUNK = saved
+  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+  return float(cost.get("flops", float("nan")))
+
+
 def _median_seconds(fn, steps):
   """(median wall seconds, median process CPU seconds) per call, after one warm-up call.
 
@@ -125,6 +143,7 @@ def _peak_memory() -> str:
 def main(argv):
   del argv
   retained = _retain_heap() if _RETAIN_HEAP.value and jax.default_backend() == "cpu" else False
+  load_before = os.getloadavg()
   preset = _PRESET.value
   config = presets.get_model_config(preset)
   if _REMAT.value is not None:
@@ -180,17 +199,20 @@ def main(argv):
   for bs in (int(b) for b in _INFER_BATCHES.value):
     batch = jax.device_put(random_batch(layout, bs, seed=100 + bs))
     for name, fn in (("forward", forward), ("forward + aggregation", infer)):
-      compiled, compile_s, flops = _compile(fn, params, rest, batch)
+      compiled, compile_s, _ = _compile(fn, params, rest, batch)
+      flops = _flops_without_query_chunks(fn, params, rest, batch)
       rows.append((f"{name}, batch {bs}", _median_seconds(lambda: compiled(params, rest, batch),
                                                          _STEPS.value), compile_s, flops))
 
+  load_after = os.getloadavg()
   device = jax.devices()[0]
   print(f"\nbench/train_step.py --preset={preset}  ({num_params:,} params, {_DTYPE.value}, "
         f"remat={config.remat}, retain_heap={retained}, random inputs: {tokens:,} encoder "
         f"tokens/example, "
         f"{layout.num_targets} target(s)/scenario, {layout.num_future} future steps)")
   print(f"machine: {platform.processor() or platform.machine()}, os.cpu_count()={os.cpu_count()}, "
-        f"jax {jax.__version__} on {device.platform}: {device.device_kind}")
+        f"jax {jax.__version__} on {device.platform}: {device.device_kind}; load average "
+        f"{load_before[0]:.2f} before, {load_after[0]:.2f} after (1 min)")
   again = _matmul_peak(big, big, big, dtype, 3)  # again after the timings: best of both
   peak, peak_cpu = max(peak, again[0]), max(peak_cpu, again[1])
   on_cpu = jax.default_backend() == "cpu"

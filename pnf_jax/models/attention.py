@@ -105,7 +105,8 @@ def per_head_attention(qs: Sequence[jax.Array], ks: Sequence[jax.Array], vs: Seq
   """The same attention given per head: qs[h] [B,Q,Dh], ks[h]/vs[h] [B,K,Dh] -> [B,Q,Dh] each.
 
   Plain batched matrix products per head, which XLA can also run concurrently; each head's
-  dropout mask is drawn from its own fold of one key.
+  dropout mask is drawn from its own fold of one key. Without dropout the value (not its
+  gradient) is computed in query chunks (see `_chunked_head`).
   """
   scale = jnp.asarray(qs[0].shape[-1] ** -0.5, qs[0].dtype)
   bias = None if key_mask is None else jnp.where(key_mask, 0.0, _MASKED_LOGIT)[:, None, :]
@@ -114,16 +115,64 @@ def per_head_attention(qs: Sequence[jax.Array], ks: Sequence[jax.Array], vs: Seq
     drop_key = dropout.rngs()
   heads = []
   for h, (q, k, v) in enumerate(zip(qs, ks, vs)):
-    logits = jnp.einsum("bqd,bkd->bqk", q * scale, k, preferred_element_type=jnp.float32)
-    if bias is not None:
-      logits = logits + bias
-    weights, total = _unnormalised_softmax(logits)  # total [B,Q]
-    if drop_key is not None:
-      weights = _dropped(weights, jax.random.fold_in(drop_key, h), dropout.rate)
-    out = jnp.einsum("bqk,bkd->bqd", weights.astype(v.dtype), v,
-                     preferred_element_type=jnp.float32)
-    heads.append((out / total[..., None]).astype(v.dtype))
+    q = q * scale
+    if drop_key is None and q.shape[1] % QUERY_CHUNK == 0 and q.shape[1] > QUERY_CHUNK:
+      heads.append(_chunked_head(q, k, v, bias))
+    else:
+      key = None if drop_key is None else jax.random.fold_in(drop_key, h)
+      heads.append(_head(q, k, v, bias, key, 0.0 if dropout is None else dropout.rate))
   return heads
+
+
+# Queries per chunk of `_chunked_head`: 64 x 12,213 float32 logits (3 MB) stay near the cache.
+QUERY_CHUNK = 64
+
+
+def _head(q: jax.Array, k: jax.Array, v: jax.Array, bias: jax.Array | None,
+          drop_key: jax.Array | None, rate: float) -> jax.Array:
+  """One head, q [B,Q,Dh] (pre-scaled), k/v [B,K,Dh], bias [B,1,K] or None -> [B,Q,Dh]."""
+  logits = jnp.einsum("bqd,bkd->bqk", q, k, preferred_element_type=jnp.float32)
+  if bias is not None:
+    logits = logits + bias
+  weights, total = _unnormalised_softmax(logits)  # total [B,Q]
+  if drop_key is not None:
+    weights = _dropped(weights, drop_key, rate)
+  out = jnp.einsum("bqk,bkd->bqd", weights.astype(v.dtype), v, preferred_element_type=jnp.float32)
+  return (out / total[..., None]).astype(v.dtype)
+
+
+@jax.custom_vjp
+def _chunked_head(q: jax.Array, k: jax.Array, v: jax.Array, bias: jax.Array | None) -> jax.Array:
+  """`_head` without dropout, evaluated QUERY_CHUNK queries of one example at a time.
+
+  Each query's softmax row is complete within its chunk, so this is the same arithmetic in a
+  different order of loops: the [chunk, K] logits are produced, exponentiated, summed and
+  multiplied by V while still in cache, instead of streaming [B,Q,K] arrays through memory
+  four times (measured about 25% less time for this part of a batch-1 forward). Differentiated,
+  it is `_head` itself (the custom VJP's forward rule), so training runs the unchunked kernel
+  and its usual backward.
+  """
+  b, nq, dh = q.shape
+  chunks = q.reshape(b, nq // QUERY_CHUNK, QUERY_CHUNK, dh)
+
+  def example(args):
+    qe, ke, ve, be = args
+    return jax.lax.map(lambda qc: _head(qc[None], ke[None], ve[None], be, None, 0.0)[0], qe)
+
+  bias_rows = jnp.zeros((b, 1, k.shape[1]), jnp.float32) if bias is None else bias
+  return jax.lax.map(example, (chunks, k, v, bias_rows[:, None])).reshape(b, nq, v.shape[-1])
+
+
+def _chunked_head_fwd(q, k, v, bias):
+  out, vjp = jax.vjp(lambda q, k, v, bias: _head(q, k, v, bias, None, 0.0), q, k, v, bias)
+  return out, vjp
+
+
+def _chunked_head_bwd(vjp, g):
+  return vjp(g)
+
+
+_chunked_head.defvjp(_chunked_head_fwd, _chunked_head_bwd)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(3,))

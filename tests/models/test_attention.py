@@ -44,6 +44,21 @@ def test_long_key_sequences_take_the_per_head_layout_with_the_same_result():
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
 
 
+def test_inference_runs_query_chunks_with_the_same_values_and_gradients():
+  rng = np.random.default_rng(4)
+  q = jnp.asarray(rng.normal(size=(2, 128, 2, 4)), jnp.float32)  # 2 chunks of 64 queries
+  k, v = (jnp.asarray(rng.normal(size=(2, 50, 2, 4)), jnp.float32) for _ in range(2))
+  mask = jnp.asarray(rng.random((2, 50)) < 0.5).at[1].set(False)  # example 1: all padding
+  chunked = lambda q, k, v: dot_product_attention(q, k, v, mask, per_head=True)  # noqa: E731
+  plain = lambda q, k, v: dot_product_attention(q, k, v, mask, per_head=False)  # noqa: E731
+  assert "while" in jax.jit(chunked).lower(q, k, v).as_text()  # the query-chunk loop is taken
+  np.testing.assert_allclose(jax.jit(chunked)(q, k, v), plain(q, k, v), rtol=1e-5, atol=1e-6)
+  loss = lambda f: lambda q, k, v: jnp.sum(jnp.sin(f(q, k, v)))  # noqa: E731
+  for a, b in zip(jax.grad(loss(chunked), argnums=(0, 1, 2))(q, k, v),
+                  jax.grad(loss(plain), argnums=(0, 1, 2))(q, k, v)):
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
 def test_normalized_projection_is_the_layer_norm_then_the_linear_layer():
   rngs = nnx.Rngs(0)
   norm, proj = nnx.LayerNorm(8, rngs=rngs), nnx.Linear(8, 6, rngs=rngs)
