@@ -2,8 +2,10 @@ r"""Benchmark: examples/s of the full training loop against the model-only train
 
 The full loop is `train.train_and_evaluate` itself (tf.data input, device prefetch, jitted
 step, logging, checkpoints), measured from its own `train/examples_per_sec` TensorBoard
-scalars after the first (compiling) interval. The model-only figure times the same jitted step
-on one batch already on the devices. Goal: the loop loses < 10% to input and logging.
+scalars after the first (compiling) interval, twice: with the demo's in-memory cache of
+transformed scenarios (`data.cache_examples`, what the demo runs) and without it (every batch
+read, parsed and transformed, as on real WOMD). The model-only figure times the same jitted
+step on one batch already on the devices. Goal: the loop loses < 10% to input and logging.
 
   python bench/train.py                      # demo sizes on the cached synthetic dataset
   python bench/train.py --config=configs/womd_wayformer.py:baseline --steps=60
@@ -44,6 +46,9 @@ def _loop_rates(logdir: str) -> list[float]:
 
 def main(argv):
   del argv
+  from pnf_jax import host_memory  # pylint: disable=g-import-not-at-top
+  if not host_memory.accelerator_plugin_installed():
+    host_memory.retain_freed_memory()  # as `python -m pnf_jax.main` does, before JAX starts
   import jax  # pylint: disable=g-import-not-at-top
   import numpy as np  # pylint: disable=g-import-not-at-top
   from pnf_jax import demo, parallel, train  # pylint: disable=g-import-not-at-top
@@ -60,11 +65,14 @@ def main(argv):
   config.checkpoint.every_steps = config.train.num_steps
   config.logging.progress_bar = False
 
-  # Full loop.
-  with tempfile.TemporaryDirectory() as workdir:
-    train.train_and_evaluate(config, workdir)
-    rates = _loop_rates(os.path.join(workdir, "tensorboard"))[1:]  # drop the compile interval
-  loop_rate = float(np.median(rates))
+  # Full loop, with and without the cache of transformed scenarios.
+  loop = {}
+  for cached in (True, False):
+    config.data.cache_examples = cached
+    with tempfile.TemporaryDirectory() as workdir:
+      train.train_and_evaluate(config, workdir)
+      rates = _loop_rates(os.path.join(workdir, "tensorboard"))[1:]  # drop the compile interval
+    loop[cached] = float(np.median(rates))
 
   # Model-only: the same jitted step on one batch resident on the devices.
   run = train.setup_run(config)
@@ -86,12 +94,14 @@ def main(argv):
         f"{jax.device_count()} {jax.devices()[0].platform} device(s); "
         f"model {'+PnF' if config.model.pnf.enabled else 'baseline'}, "
         f"batch {config.data.batch_size}, {config.train.num_steps} steps")
-  print(f"{'measure':<34}{'examples/s':>12}{'ms/step':>10}")
-  for name, rate in (("model-only train step", step_rate),
-                     ("full loop (input+prefetch+logging)", loop_rate)):
-    print(f"{name:<34}{rate:>12.1f}{1000 * config.data.batch_size / rate:>10.1f}")
-  print(f"loop / step: {loop_rate / step_rate:.3f} (goal >= 0.90); "
-        f"loop rate samples: {len(rates)}")
+  print(f"{'measure':<44}{'examples/s':>12}{'ms/step':>10}{'/ step':>8}")
+  rows = (("model-only train step", step_rate),
+          ("full loop, cached scenarios (the demo)", loop[True]),
+          ("full loop, read+parse+transform each batch", loop[False]))
+  for name, rate in rows:
+    print(f"{name:<44}{rate:>12.1f}{1000 * config.data.batch_size / rate:>10.1f}"
+          f"{rate / step_rate:>8.3f}")
+  print("goal: full loop / step >= 0.90")
 
 
 if __name__ == "__main__":

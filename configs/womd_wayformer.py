@@ -114,8 +114,10 @@ def _demo_config() -> config_dict.ConfigDict:
   """Sizes of the synthetic demo: two small runs that fit in minutes on a laptop CPU."""
   c = config_dict.ConfigDict()
   c.data_dir = ""  # synthetic dataset cache; "" = $PNF_JAX_CACHE or ~/.cache/pnf_jax
-  c.num_train_scenarios = 800
-  c.num_eval_scenarios = 200
+  # 1600 training scenarios (with 800 the runs overfit more: 20 epochs in 1000 steps); 800
+  # held-out scenarios keep the minADE standard error near 4%.
+  c.num_train_scenarios = 1600
+  c.num_eval_scenarios = 800
   c.num_shards = 4
   c.num_workers = 0  # generator processes; 0 = auto (1 for small sets, else the CPU count)
   c.seed = 0  # of the generated scenes
@@ -123,15 +125,15 @@ def _demo_config() -> config_dict.ConfigDict:
   c.d_model = 64
   c.num_latents = 16
   c.num_modes = 16
-  # 600 steps: about 5 CPU-minutes per run here; both runs are still far from converged
-  # (1200 steps halve minADE), which is the price of the 10-minute budget.
-  c.num_steps = 600
+  # 1000 steps (16,000 scenario samples): about 5 CPU-minutes per run on a 2-core x86_64
+  # (train + evaluate); the runs are not converged, which is the price of the 10-minute budget.
+  c.num_steps = 1000
   c.learning_rate = 2e-3
   c.warmup_steps = 40
   c.batch_size = 16
   c.eval_batch_size = 40
-  c.eval_every_steps = 600  # evaluation only at the end
-  c.checkpoint_every_steps = 200
+  c.eval_every_steps = 1000  # evaluation only at the end
+  c.checkpoint_every_steps = 250
   # The training split is transformed once and kept in memory (data.cache_examples): the
   # demo's runs take many epochs over it.
   c.cache_examples = True
