@@ -83,16 +83,18 @@ def _compile(fn, *args):
 
 
 def _flops_without_query_chunks(fn, *args) -> float:
-  """FLOPs of fn with the inference query chunks off (`pnf_jax.models.attention.QUERY_CHUNK`).
+  """FLOPs of fn with the attention's query chunks off (`pnf_jax.models.attention.QUERY_CHUNK`).
 
-  XLA's cost analysis counts a while loop's body once, so the chunked inference program would
-  be credited with a third of its attention products; the unchunked program does the same
-  arithmetic in one pass and is counted in full (it is only lowered here, never timed).
+  XLA's cost analysis counts a while loop's body once, so the chunked program would be
+  credited with a fraction of its attention products; the unchunked program does the same
+  products in one pass (the chunked backward recomputes the logits once more, not counted) and
+  is counted in full. It is only lowered here, never timed.
   """
   saved = attention.QUERY_CHUNK
   attention.QUERY_CHUNK = 1 << 30  # no query count is a multiple of this: one pass
   try:
-    cost = jax.jit(fn).lower(*args).cost_analysis()
+    # A new function object: jax.jit would otherwise reuse the trace made with the chunks.
+    cost = jax.jit(lambda *a: fn(*a)).lower(*args).cost_analysis()
   finally:
     attention.QUERY_CHUNK = saved
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
@@ -185,7 +187,8 @@ def main(argv):
   rows = []
   for bs in (int(b) for b in _TRAIN_BATCHES.value):
     batch = jax.device_put(random_batch(layout, bs, seed=bs))
-    compiled, compile_s, flops = _compile(train_step, params, rest, opt_state, batch)
+    compiled, compile_s, _ = _compile(train_step, params, rest, opt_state, batch)
+    flops = _flops_without_query_chunks(train_step, params, rest, opt_state, batch)
     state = [params, rest, opt_state]
 
     def run():

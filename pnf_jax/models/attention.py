@@ -36,14 +36,24 @@ def hash_keep_mask(key: jax.Array, shape: tuple[int, ...], rate: float) -> jax.A
   fmix32(fmix32(index) ^ seed): a fused integer loop, statistically fine for dropout (keep rate
   and correlations are checked in tests/models/test_attention.py).
   """
-  seed = jax.random.bits(key, (), jnp.uint32)
   index = jnp.zeros(shape, jnp.uint32)
   stride = 1
   for axis in reversed(range(len(shape))):
     index = index + jax.lax.broadcasted_iota(jnp.uint32, shape, axis) * jnp.uint32(stride)
     stride = (stride * shape[axis]) % (1 << 32)
-  bits = _fmix32(_fmix32(index) ^ seed)
-  return bits >= jnp.uint32(min(int(rate * 2.0**32), 2**32 - 1))
+  return _keep(jax.random.bits(key, (), jnp.uint32), index, rate)
+
+
+def _keep(seed: jax.Array, index: jax.Array, rate: float) -> jax.Array:
+  return _fmix32(_fmix32(index) ^ seed) >= jnp.uint32(min(int(rate * 2.0**32), 2**32 - 1))
+
+
+def _rows_keep_mask(seed: jax.Array, first: jax.Array, shape: tuple[int, int],
+                    rate: float) -> jax.Array:
+  """Rows of `hash_keep_mask`: the [R, K] block whose first element has flat index `first`."""
+  rows = jax.lax.broadcasted_iota(jnp.uint32, shape, 0)
+  cols = jax.lax.broadcasted_iota(jnp.uint32, shape, 1)
+  return _keep(seed, first + rows * jnp.uint32(shape[1]) + cols, rate)
 
 
 # Key sequences at least this long are attended one head at a time (see dot_product_attention).
@@ -104,23 +114,26 @@ def per_head_attention(qs: Sequence[jax.Array], ks: Sequence[jax.Array], vs: Seq
                        deterministic: bool = True) -> list[jax.Array]:
   """The same attention given per head: qs[h] [B,Q,Dh], ks[h]/vs[h] [B,K,Dh] -> [B,Q,Dh] each.
 
-  Plain batched matrix products per head, which XLA can also run concurrently; each head's
-  dropout mask is drawn from its own fold of one key. Without dropout the value (not its
-  gradient) is computed in query chunks (see `_chunked_head`).
+  Each head is its own computation, which XLA can run concurrently; its dropout mask is drawn
+  from its own fold of one key. When Q is a multiple of QUERY_CHUNK (the encoder's 192
+  latents) a head runs in query chunks with a matching backward (`_chunked_head`), else in one
+  pass (`_head`); both give the same values, masks and gradients.
   """
   scale = jnp.asarray(qs[0].shape[-1] ** -0.5, qs[0].dtype)
   bias = None if key_mask is None else jnp.where(key_mask, 0.0, _MASKED_LOGIT)[:, None, :]
+  rate = 0.0
   drop_key = None
   if dropout is not None and dropout.rate > 0.0 and not deterministic:
-    drop_key = dropout.rngs()
+    rate, drop_key = float(dropout.rate), dropout.rngs()
   heads = []
   for h, (q, k, v) in enumerate(zip(qs, ks, vs)):
-    q = q * scale
-    if drop_key is None and q.shape[1] % QUERY_CHUNK == 0 and q.shape[1] > QUERY_CHUNK:
-      heads.append(_chunked_head(q, k, v, bias))
+    key = None if drop_key is None else jax.random.fold_in(drop_key, h)
+    if q.shape[1] % QUERY_CHUNK == 0 and q.shape[1] > QUERY_CHUNK:
+      seed = jnp.zeros((), jnp.uint32) if key is None else jax.random.bits(key, (), jnp.uint32)
+      bias_rows = jnp.zeros((q.shape[0], 1, k.shape[1]), jnp.float32) if bias is None else bias
+      heads.append(_chunked_head(q * scale, k, v, bias_rows, seed, rate))
     else:
-      key = None if drop_key is None else jax.random.fold_in(drop_key, h)
-      heads.append(_head(q, k, v, bias, key, 0.0 if dropout is None else dropout.rate))
+      heads.append(_head(q * scale, k, v, bias, key, rate))
   return heads
 
 
@@ -141,35 +154,92 @@ def _head(q: jax.Array, k: jax.Array, v: jax.Array, bias: jax.Array | None,
   return (out / total[..., None]).astype(v.dtype)
 
 
-@jax.custom_vjp
-def _chunked_head(q: jax.Array, k: jax.Array, v: jax.Array, bias: jax.Array | None) -> jax.Array:
-  """`_head` without dropout, evaluated QUERY_CHUNK queries of one example at a time.
+def _chunk_weights(q, k, bias, seed, first, rate):
+  """One chunk's softmax numerators: (w [C,K] float32, dropped-and-rescaled w, keep mask)."""
+  logits = jnp.dot(q, k.T, preferred_element_type=jnp.float32) + bias
+  w = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
+  if rate == 0.0:
+    return w, w, None
+  keep = _rows_keep_mask(seed, first, w.shape, rate)
+  return w, jnp.where(keep, w * (1.0 / (1.0 - rate)), 0.0), keep
 
-  Each query's softmax row is complete within its chunk, so this is the same arithmetic in a
-  different order of loops: the [chunk, K] logits are produced, exponentiated, summed and
-  multiplied by V while still in cache, instead of streaming [B,Q,K] arrays through memory
-  four times (measured about 25% less time for this part of a batch-1 forward). Differentiated,
-  it is `_head` itself (the custom VJP's forward rule), so training runs the unchunked kernel
-  and its usual backward.
+
+def _chunk_starts(b: int, nq: int, nk: int):
+  """Flat index (into a [B,Q,K] mask) of each (example, chunk)'s first element: [B, Q/C]."""
+  rows = (jnp.arange(b, dtype=jnp.uint32)[:, None] * jnp.uint32(nq)
+          + jnp.arange(nq // QUERY_CHUNK, dtype=jnp.uint32) * jnp.uint32(QUERY_CHUNK))
+  return rows * jnp.uint32(nk)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5,))
+def _chunked_head(q: jax.Array, k: jax.Array, v: jax.Array, bias: jax.Array, seed: jax.Array,
+                  rate: float) -> jax.Array:
+  """`_head` evaluated QUERY_CHUNK queries of one example at a time, with its own backward.
+
+  Each query's softmax row is complete within its chunk, so this is the same arithmetic in
+  another loop order: a [chunk, K] block of logits is exponentiated, summed, masked and
+  multiplied by V (and, backward, recomputed and differentiated) while still in cache, instead
+  of streaming [B,Q,K] arrays through memory several times; no [B,Q,K] array is kept for the
+  backward either. Dropout uses the same hash mask as `_head` (flat [B,Q,K] element indices).
+  Measured on the encoder's cross-attention (192 x 12,213, one core): about 25% less time
+  forward, 17% less forward + backward. bias is [B,1,K]; seed is the head's uint32 mask seed.
   """
+  return _chunked_head_fwd(q, k, v, bias, seed, rate)[0]
+
+
+def _chunked_head_fwd(q, k, v, bias, seed, rate):
   b, nq, dh = q.shape
-  chunks = q.reshape(b, nq // QUERY_CHUNK, QUERY_CHUNK, dh)
+  n = nq // QUERY_CHUNK
 
   def example(args):
-    qe, ke, ve, be = args
-    return jax.lax.map(lambda qc: _head(qc[None], ke[None], ve[None], be, None, 0.0)[0], qe)
+    qe, ke, ve, be, starts = args
 
-  bias_rows = jnp.zeros((b, 1, k.shape[1]), jnp.float32) if bias is None else bias
-  return jax.lax.map(example, (chunks, k, v, bias_rows[:, None])).reshape(b, nq, v.shape[-1])
+    def chunk(args):
+      qc, first = args
+      w, dropped, _ = _chunk_weights(qc, ke, be, seed, first, rate)
+      total = jnp.sum(w, axis=-1)
+      out = jnp.dot(dropped.astype(ve.dtype), ve, preferred_element_type=jnp.float32)
+      return out / total[:, None], total
+
+    return jax.lax.map(chunk, (qe.reshape(n, QUERY_CHUNK, dh), starts))
+
+  out, total = jax.lax.map(example, (q, k, v, bias, _chunk_starts(b, nq, k.shape[1])))
+  out = out.reshape(b, nq, v.shape[-1])
+  return out.astype(v.dtype), (q, k, v, bias, seed, out, total.reshape(b, nq))
 
 
-def _chunked_head_fwd(q, k, v, bias):
-  out, vjp = jax.vjp(lambda q, k, v, bias: _head(q, k, v, bias, None, 0.0), q, k, v, bias)
-  return out, vjp
+def _chunked_head_bwd(rate, residuals, g):
+  q, k, v, bias, seed, out, total = residuals
+  b, nq, dh = q.shape
+  n = nq // QUERY_CHUNK
+  chunked = lambda x: x.reshape(n, QUERY_CHUNK, *x.shape[1:])  # noqa: E731
 
+  def example(args):
+    qe, ke, ve, be, ge, oe, te, starts = args
 
-def _chunked_head_bwd(vjp, g):
-  return vjp(g)
+    def chunk(carry, args):
+      dk, dv = carry
+      qc, gc, oc, tc, first = args
+      w, dropped, keep = _chunk_weights(qc, ke, be, seed, first, rate)
+      inv = 1.0 / tc
+      # out = dropped @ v / total, total = sum(w): through both to the logits (w = exp(.)).
+      d_dropped = jnp.dot(gc, ve.T, preferred_element_type=jnp.float32) * inv[:, None]
+      d_total = -jnp.sum(gc * oc, axis=-1) * inv
+      dw = d_dropped if keep is None else jnp.where(keep, d_dropped * (1.0 / (1.0 - rate)), 0.0)
+      d_logits = (dw + d_total[:, None]) * w
+      dq = jnp.dot(d_logits, ke.astype(jnp.float32))
+      dk = dk + jnp.dot(d_logits.T, qc.astype(jnp.float32))
+      dv = dv + jnp.dot((dropped * inv[:, None]).T, gc)
+      return (dk, dv), dq
+
+    zeros = jnp.zeros(ke.shape, jnp.float32)
+    (dk, dv), dq = jax.lax.scan(chunk, (zeros, zeros),
+                                (chunked(qe), chunked(ge), chunked(oe), chunked(te), starts))
+    return dq.reshape(nq, dh), dk, dv
+
+  dq, dk, dv = jax.lax.map(example, (q, k, v, bias, g.astype(jnp.float32), out, total,
+                                     _chunk_starts(b, nq, k.shape[1])))
+  return dq.astype(q.dtype), dk.astype(k.dtype), dv.astype(v.dtype), None, None
 
 
 _chunked_head.defvjp(_chunked_head_fwd, _chunked_head_bwd)

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from pnf_jax.models import attention
 from pnf_jax.models.attention import dot_product_attention, hash_keep_mask, normalized_projection
 
 
@@ -57,6 +58,22 @@ def test_inference_runs_query_chunks_with_the_same_values_and_gradients():
   for a, b in zip(jax.grad(loss(chunked), argnums=(0, 1, 2))(q, k, v),
                   jax.grad(loss(plain), argnums=(0, 1, 2))(q, k, v)):
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_the_chunked_kernel_drops_the_same_probabilities_and_has_the_same_gradients():
+  rng = np.random.default_rng(5)
+  q = jnp.asarray(rng.normal(size=(2, 128, 4)), jnp.float32)
+  k, v = (jnp.asarray(rng.normal(size=(2, 50, 4)), jnp.float32) for _ in range(2))
+  bias = jnp.where(jnp.asarray(rng.random((2, 50)) < 0.7), 0.0, -1e9)[:, None, :]
+  key = jax.random.key(7)
+  seed = jax.random.bits(key, (), jnp.uint32)
+  chunked = lambda q, k, v: attention._chunked_head(q, k, v, bias, seed, 0.3)  # noqa: E731
+  one_pass = lambda q, k, v: attention._head(q, k, v, bias, key, 0.3)  # noqa: E731
+  np.testing.assert_allclose(jax.jit(chunked)(q, k, v), one_pass(q, k, v), rtol=1e-5, atol=1e-6)
+  loss = lambda f: lambda q, k, v: jnp.sum(jnp.sin(3 * f(q, k, v)))  # noqa: E731
+  for a, b in zip(jax.jit(jax.grad(loss(chunked), argnums=(0, 1, 2)))(q, k, v),
+                  jax.grad(loss(one_pass), argnums=(0, 1, 2))(q, k, v)):
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
 
 def test_normalized_projection_is_the_layer_norm_then_the_linear_layer():
