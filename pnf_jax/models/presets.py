@@ -40,7 +40,7 @@ def _base_config() -> config_dict.ConfigDict:
   c.encoder.num_cross_attention_layers = 1
   c.encoder.num_self_attention_layers = 2
   c.encoder.use_traffic_lights = True
-  c.encoder.fusion = "early"  # the only fusion implemented
+  c.encoder.fusion = "early"  # one of pnf_jax.models.encoder.FUSIONS: "early", "late", "factorized"
 
   c.decoder = config_dict.ConfigDict()
   c.decoder.num_modes = 64  # K learned mode queries
