@@ -14,16 +14,24 @@ random arrays (`random_batch`), not data. Runs on whatever backend JAX picks (CP
 
 from __future__ import annotations
 
-import ctypes
 import os
 import platform
 import resource
 import statistics
+import sys
 import time
 
 from absl import app, flags
 
-import jax
+from pnf_jax import host_memory  # imports no JAX
+
+# The heap policy of `python -m pnf_jax.main` (pnf_jax/host_memory.py) must be set before JAX
+# starts its threads, so before the flags are parsed; --noretain_heap measures without it.
+_RETAINED = ("--noretain_heap" not in sys.argv[1:]
+             and not host_memory.accelerator_plugin_installed()
+             and host_memory.retain_freed_memory())
+
+import jax  # pylint: disable=g-import-not-at-top,wrong-import-position
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -43,24 +51,10 @@ _STEPS = flags.DEFINE_integer("steps", 10, "Timed repetitions per measurement (m
 _DTYPE = flags.DEFINE_enum("compute_dtype", "float32", ["float32", "bfloat16"],
                            "Precision of params and inputs inside the step.")
 _REMAT = flags.DEFINE_bool("remat", None, "Override the preset's model.remat.")
-_RETAIN_HEAP = flags.DEFINE_bool(
+flags.DEFINE_bool(
     "retain_heap", True,
-    "CPU: keep freed memory in the process heap (glibc mallopt) instead of returning it to the "
-    "OS, so XLA's per-call buffers are not page-faulted and zeroed again on every step.")
-
-
-def _retain_heap() -> bool:
-  """glibc: serve large blocks from the heap (M_MMAP_MAX=0) and never trim it (M_TRIM_THRESHOLD).
-
-  Measured here on the unitraj_parity batch-1 forward: minor page faults per call fell from
-  about 25,000 to 4,700 and CPU time by about 15%. Memory then stays at its high-water mark.
-  """
-  try:
-    libc = ctypes.CDLL("libc.so.6")
-  except OSError:
-    return False
-  m_trim_threshold, m_mmap_max = -1, -4
-  return bool(libc.mallopt(m_mmap_max, 0)) and bool(libc.mallopt(m_trim_threshold, 2**31 - 1))
+    "Where no GPU/TPU plugin is installed: keep freed memory in the process heap (as the main "
+    "does; read from sys.argv before JAX starts, see _RETAINED).")
 
 
 def _cast(tree, dtype):
@@ -144,7 +138,7 @@ def _peak_memory() -> str:
 
 def main(argv):
   del argv
-  retained = _retain_heap() if _RETAIN_HEAP.value and jax.default_backend() == "cpu" else False
+  retained = _RETAINED
   load_before = os.getloadavg()
   preset = _PRESET.value
   config = presets.get_model_config(preset)
