@@ -2,6 +2,8 @@
 
   python bench/train_step.py --preset=unitraj_parity            # UniTraj's shapes, fp32
   python bench/train_step.py --preset=paper --batch_sizes=4 --steps=10
+  python bench/train_step.py --preset=unitraj_parity \
+      --reference_name=UniTraj --reference_seconds=train4=1.83,train16=6.63,forward1=0.0885
 
 Prints one table: train step (forward, loss, backward, AdamW update; median of --steps after
 warm-up) at each training batch size, inference latency (forward; forward + aggregation to 6
@@ -10,6 +12,8 @@ compiled step, the achieved FLOP/s and the fraction of a matrix-product peak mea
 same run (a step cannot beat FLOPs / peak), and the machine's load average (other users' work
 slows every row; on a shared machine compare rows of one run, or CPU seconds). Inputs are
 random arrays (`random_batch`), not data. Runs on whatever backend JAX picks (CPU or GPU).
+With --reference_seconds (another implementation timed beside it on the same machine) it adds
+the speed-ups and the GFLOP/s that a 2x speed-up on the same work would need.
 """
 
 from __future__ import annotations
@@ -48,6 +52,13 @@ _PRESET = flags.DEFINE_enum("preset", "unitraj_parity", presets.PRESETS, "Model 
 _TRAIN_BATCHES = flags.DEFINE_list("batch_sizes", ["4", "16"], "Training batch sizes.")
 _INFER_BATCHES = flags.DEFINE_list("inference_batch_sizes", ["1", "16"], "Inference batch sizes.")
 _STEPS = flags.DEFINE_integer("steps", 10, "Timed repetitions per measurement (median).")
+_REFERENCE = flags.DEFINE_list(
+    "reference_seconds", [],
+    "Another implementation's wall seconds on the same shapes and machine, measured beside this "
+    "run, as ROW=SECONDS with ROW one of train<B>, forward<B> (e.g. train4=1.83,forward1=0.088): "
+    "prints the speed-up and the GFLOP/s a 2x speed-up would need against the matmul peak.")
+_REFERENCE_NAME = flags.DEFINE_string("reference_name", "reference",
+                                      "Name of the --reference_seconds implementation.")
 _DTYPE = flags.DEFINE_enum("compute_dtype", "float32", ["float32", "bfloat16"],
                            "Precision of params and inputs inside the step.")
 _REMAT = flags.DEFINE_bool("remat", None, "Override the preset's model.remat.")
@@ -192,14 +203,16 @@ def main(argv):
     loss = float(run())
     if not np.isfinite(loss):
       raise FloatingPointError(f"non-finite loss {loss} at batch {bs}")
-    rows.append((f"train step, batch {bs}", _median_seconds(run, _STEPS.value), compile_s, flops))
+    rows.append((f"train step, batch {bs}", _median_seconds(run, _STEPS.value), compile_s, flops,
+                 f"train{bs}"))
   for bs in (int(b) for b in _INFER_BATCHES.value):
     batch = jax.device_put(random_batch(layout, bs, seed=100 + bs))
     for name, fn in (("forward", forward), ("forward + aggregation", infer)):
       compiled, compile_s, _ = _compile(fn, params, rest, batch)
       flops = _flops_without_query_chunks(fn, params, rest, batch)
       rows.append((f"{name}, batch {bs}", _median_seconds(lambda: compiled(params, rest, batch),
-                                                         _STEPS.value), compile_s, flops))
+                                                         _STEPS.value), compile_s, flops,
+                   f"forward{bs}" if fn is forward else ""))
 
   load_after = os.getloadavg()
   device = jax.devices()[0]
@@ -224,17 +237,41 @@ def main(argv):
             f"{'GFLOP/s':>9} {'% peak':>7}")
   print(header)
   print("-" * len(header))
-  for name, (seconds, cpu_s), compile_s, flops in rows:
+  for name, (seconds, cpu_s), compile_s, flops, _ in rows:
     rate = flops / seconds / 1e9
     use = (flops / cpu_s / 1e9 / peak_cpu) if on_cpu else rate / peak
     print(f"{name:<30} {seconds:>10.4f} {cpu_s:>8.3f} {compile_s:>10.1f} {flops / 1e9:>9.1f} "
           f"{rate:>9.1f} {100 * use:>6.1f}%")
   print(f"peak memory: {_peak_memory()}; steps timed per row: {_STEPS.value} (median)")
-  if preset == "unitraj_parity":
-    print("UniTraj's PyTorch Wayformer on these shapes, as quoted in issue 6 for this machine "
-          "class "
-          "(not measured in this run): ~2.7 s/train step at batch 4, ~9.6 s at batch 16, "
-          "~165 ms batch-1 forward.")
+  if _REFERENCE.value:
+    _print_reference(rows, peak)
+
+
+def _print_reference(rows, peak: float) -> None:
+  """Speed-ups against --reference_seconds, and what 2x would take on this machine."""
+  reference = {}
+  for item in _REFERENCE.value:
+    key, _, value = item.partition("=")
+    reference[key.strip()] = float(value)
+  known = {key for *_, key in rows if key}
+  unknown = set(reference) - known
+  if unknown:
+    raise app.UsageError(f"--reference_seconds: unknown rows {sorted(unknown)}; "
+                         f"measured here: {sorted(known)}")
+  name = _REFERENCE_NAME.value
+  print(f"\nagainst {name} (its seconds as given; same shapes, measured beside this run). A step "
+        "doing the same FLOPs 2x faster than it needs FLOPs / (its seconds / 2):")
+  header = (f"{'measurement':<30} {name + ' s':>12} {'this s':>8} {'speed-up':>9} "
+            f"{'2x needs GFLOP/s':>17} {'= % of peak':>12}")
+  print(header)
+  print("-" * len(header))
+  for label, (seconds, _), _, flops, key in rows:
+    if key in reference:
+      theirs = reference[key]
+      needed = flops / (theirs / 2) / 1e9
+      print(f"{label:<30} {theirs:>12.4f} {seconds:>8.4f} {theirs / seconds:>8.2f}x "
+            f"{needed:>17.1f} {100 * needed / peak:>11.1f}%")
+  print(f"(% of peak: of the {peak:,.0f} GFLOP/s wall-clock matmul peak measured in this run)")
 
 
 if __name__ == "__main__":

@@ -163,7 +163,8 @@ def choose_targets(rng, seen, visible, labels, meta, sdc, max_targets, speed) ->
   (meta.decision: turn-or-straight vehicles at a manoeuvre, planned slow-downs, walkers at a
   kerb, parked cars that may pull out) come first, whichever way their plan goes; then agents
   doing something (signals, turns, crossings), pedestrians and cyclists; fully still agents
-  only when there is little else. At least one pedestrian and one cyclist when there is one.
+  only when there is little else. At least one pedestrian and one cyclist when there is one,
+  placed third and fourth (after the two best).
   """
   c = womd_spec.CURRENT_INDEX
   future_ok = visible[:, womd_spec.NUM_HISTORY:].mean(1) >= 0.75
@@ -187,13 +188,24 @@ def choose_targets(rng, seen, visible, labels, meta, sdc, max_targets, speed) ->
     cand = movers
   ranked = sorted(cand, key=score.get, reverse=True)
   chosen = ranked[:max_targets]
+  promoted = []
   for cls in ("pedestrian", "cyclist"):  # at least one of each when there is one
     of_cls = [a for a in ranked if meta.agent_class[a] == cls]
+    if not of_cls:
+      continue
     vehicles = [a for a in chosen if meta.agent_class[a] == "vehicle"]
-    if of_cls and of_cls[0] not in chosen and len(vehicles) > 1:  # replaces the last vehicle
-      chosen.remove(vehicles[-1])
+    if of_cls[0] not in chosen:
+      if len(vehicles) <= 1:
+        continue
+      chosen.remove(vehicles[-1])  # replaces the last vehicle
       chosen.append(of_cls[0])
-  return sorted(chosen, key=score.get, reverse=True)
+    promoted.append(of_cls[0])
+  # Best first, except that the best pedestrian and cyclist come right after the two best
+  # agents: readers that keep only the first few targets (the demo keeps 4) still get every
+  # class when the scene has it, as WOMD's type-balanced selection does. Otherwise the rare
+  # cyclists fall off the end and the per-type average rests on a handful of them.
+  order = [a for a in sorted(chosen, key=score.get, reverse=True) if a not in promoted]
+  return order[:2] + promoted + order[2:]
 
 
 def objects_of_interest(ro, visible, seen, sdc) -> list[int]:
