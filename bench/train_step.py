@@ -150,6 +150,7 @@ def _peak_memory() -> str:
 def main(argv):
   del argv
   retained = _RETAINED
+  _reference_seconds()  # a typo fails now, not after the measurements
   load_before = os.getloadavg()
   preset = _PRESET.value
   config = presets.get_model_config(preset)
@@ -247,17 +248,23 @@ def main(argv):
     _print_reference(rows, peak)
 
 
-def _print_reference(rows, peak: float) -> None:
-  """Speed-ups against --reference_seconds, and what 2x would take on this machine."""
+def _reference_seconds() -> dict[str, float]:
+  """--reference_seconds as {row key: seconds}; checked before anything is measured."""
+  known = ({f"train{b}" for b in _TRAIN_BATCHES.value}
+           | {f"forward{b}" for b in _INFER_BATCHES.value})
   reference = {}
   for item in _REFERENCE.value:
     key, _, value = item.partition("=")
+    if key.strip() not in known:
+      raise app.UsageError(f"--reference_seconds: {key.strip()!r} is not a row of this run "
+                           f"(rows: {sorted(known)})")
     reference[key.strip()] = float(value)
-  known = {key for *_, key in rows if key}
-  unknown = set(reference) - known
-  if unknown:
-    raise app.UsageError(f"--reference_seconds: unknown rows {sorted(unknown)}; "
-                         f"measured here: {sorted(known)}")
+  return reference
+
+
+def _print_reference(rows, peak: float) -> None:
+  """Speed-ups against --reference_seconds, and what 2x would take on this machine."""
+  reference = _reference_seconds()
   name = _REFERENCE_NAME.value
   print(f"\nagainst {name} (its seconds as given; same shapes, measured beside this run). A step "
         "doing the same FLOPs 2x faster than it needs FLOPs / (its seconds / 2):")
