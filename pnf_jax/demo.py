@@ -13,8 +13,8 @@
        {"baseline": {"minADE": .., "minADE_stderr": .., "minFDE": .., ..., "SoftmAP_stderr": ..},
         "pnf": {...}, "synthetic": true, "comparison": {...}, "meta": {...}}
      and DIR/demo_report.md (per type and horizon, `pnf_jax.eval.tables` format).
-Every PnF option of the config (gain, groups, MLLM time offset) and the decoder's trajectory
-prior carry over, so `--config=configs/womd_wayformer.py:gain=constant` demos that ablation.
+Every PnF option of the config (gain, groups, MLLM time offset), the decoder's trajectory
+prior, the loss and the mode aggregation carry over, so `--config=configs/womd_wayformer.py:gain=constant` demos that ablation.
 """
 
 from __future__ import annotations
@@ -118,6 +118,9 @@ def run_config(config: ml_collections.ConfigDict, train_glob: str, eval_glob: st
   c.model.pnf.enabled = pnf
   for key in ("trajectory_prior", "offset_scale_m"):  # the decoder's kinematic prior carries over
     c.model.decoder[key] = config.model.decoder[key]
+  # So do the loss and the mode aggregation (the demo preset differs only in its sizes).
+  c.model.loss = ml_collections.ConfigDict(config.model.loss.to_dict())
+  c.model.aggregation = ml_collections.ConfigDict(config.model.aggregation.to_dict())
   c.model.d_model, c.model.ffn_dim = d.d_model, 2 * d.d_model
   c.model.encoder.num_latents, c.model.decoder.num_modes = d.num_latents, d.num_modes
   c.train.num_steps, c.train.learning_rate = d.num_steps, d.learning_rate

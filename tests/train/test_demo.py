@@ -48,6 +48,18 @@ def test_run_config_keeps_the_pnf_options_and_switches_only_pnf():
   assert pnf.train.num_steps == config.demo.num_steps
 
 
+def test_run_config_carries_the_loss_aggregation_and_prior_over():
+  config = womd_wayformer.get_config("")
+  config.model.loss.classification_weight = 3.0
+  config.model.aggregation.nms_threshold = 4.0
+  config.model.decoder.trajectory_prior = "none"
+  c = demo.run_config(config, "tr*", "va*", "side", pnf=True)
+  assert c.model.loss.classification_weight == 3.0
+  assert c.model.aggregation.nms_threshold == 4.0
+  assert c.model.decoder.trajectory_prior == "none"
+  assert c.model.d_model == config.demo.d_model  # the sizes are still the demo's
+
+
 def test_dataset_cache_key_follows_the_generator_settings():
   a = womd_wayformer.get_config()
   b = womd_wayformer.get_config()
