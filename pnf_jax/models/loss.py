@@ -55,7 +55,8 @@ def compute_loss(prediction: Prediction, batch: Batch,
                  loss_config: config_dict.ConfigDict) -> tuple[jax.Array, dict[str, jax.Array]]:
   """Returns (scalar loss, metrics) averaged over the counted targets.
 
-  loss = regression_weight * sum_f NLL(winner, f) + classification_weight * CE(logits, winner).
+  loss = regression_weight * NLL + classification_weight * CE(logits, winner), with NLL the
+  winner's bivariate NLL averaged (nll_reduction "mean") or summed ("sum") over its valid steps.
   Metrics: loss, nll, classification, min_ade / min_fde (of the winning mode, metres),
   num_targets.
   """
@@ -69,6 +70,10 @@ def compute_loss(prediction: Prediction, batch: Batch,
   winner = closest_mode(gmm[..., :2], future_xy, weights)  # [B,T]
   best = jnp.take_along_axis(gmm, winner[:, :, None, None, None], axis=2)[:, :, 0]  # [B,T,F,5]
   nll = jnp.sum(gaussian_nll(best, future_xy, loss_config) * weights, axis=-1)  # [B,T]
+  if loss_config.nll_reduction == "mean":
+    nll = nll / jnp.maximum(jnp.sum(weights, axis=-1), 1.0)
+  elif loss_config.nll_reduction != "sum":
+    raise ValueError(f"loss.nll_reduction={loss_config.nll_reduction!r}: expected 'mean' or 'sum'")
 
   logits = prediction.mode_logits.astype(jnp.float32)
   log_probs = jax.nn.log_softmax(logits, axis=-1)

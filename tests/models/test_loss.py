@@ -5,6 +5,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from jax.scipy.stats import multivariate_normal
 
 from pnf_jax.data.batch import BatchLayout, random_batch, zeros_batch
@@ -46,10 +47,23 @@ def test_winner_is_the_closest_mode_and_loss_averages_valid_targets():
   gmm[:, :, 1, :, :2] = batch.target_future_xy + 0.01  # mode 1 sits on the ground truth
   pred = Prediction(gmm=jnp.asarray(gmm), mode_logits=pred.mode_logits)
   loss, metrics = compute_loss(pred, batch, CONFIG)
-  nll = gaussian_nll(jnp.asarray(gmm[:, :, 1]), jnp.asarray(batch.target_future_xy), CONFIG).sum(-1)
+  nll = gaussian_nll(jnp.asarray(gmm[:, :, 1]), jnp.asarray(batch.target_future_xy), CONFIG)
   ce = -jax.nn.log_softmax(pred.mode_logits, -1)[..., 1]
-  np.testing.assert_allclose(loss, jnp.mean(nll + ce), rtol=1e-5)
+  assert CONFIG.nll_reduction == "mean"  # the default: per valid step
+  np.testing.assert_allclose(loss, jnp.mean(nll.mean(-1) + ce), rtol=1e-5)
   assert metrics["min_ade"] < 0.02 and metrics["num_targets"] == 4
+  summed = CONFIG.copy_and_resolve_references()
+  summed.nll_reduction = "sum"
+  np.testing.assert_allclose(compute_loss(pred, batch, summed)[0], jnp.mean(nll.sum(-1) + ce),
+                             rtol=1e-5)
+  # A target with fewer valid steps: the mean is over its own valid steps only.
+  batch.target_future_valid[0, 0, 2:] = False
+  weights = batch.target_future_valid.astype(np.float32)
+  want = (nll * weights).sum(-1) / weights.sum(-1)
+  np.testing.assert_allclose(compute_loss(pred, batch, CONFIG)[0], jnp.mean(want + ce), rtol=1e-5)
+  summed.nll_reduction = "median"
+  with pytest.raises(ValueError, match="nll_reduction"):
+    compute_loss(pred, batch, summed)
 
 
 def test_edge_case_batches_give_finite_loss_and_gradients():
