@@ -35,19 +35,24 @@ GAINS = ("none", "constant", "learned")
 class Gain(nnx.Module):
   """Scalar gain in (-1, 1) per embedding row: z [..., D] -> [..., 1]."""
 
-  def __init__(self, kind: str, dim: int, hidden_dim: int, *, rngs: nnx.Rngs):
+  def __init__(self, kind: str, dim: int, hidden_dim: int, initial_gain: float = 0.0, *,
+               rngs: nnx.Rngs):
     if kind not in GAINS:
       raise ValueError(f"unknown PnF gain {kind!r}; expected one of {GAINS}")
+    if not -1.0 < initial_gain < 1.0:
+      raise ValueError(f"PnF initial_gain={initial_gain}: must lie in (-1, 1) (a tanh)")
     self.kind = kind
-    # The gate starts closed (alpha = 0, as Flamingo's tanh gates): a +PnF model starts as its
-    # baseline and opens the gate as far as the answers help; the gradient reaching the gate
-    # at alpha = 0 is <z, dL/df'>, so it opens from the first step.
+    # By default the gate starts closed (alpha = 0, as Flamingo's tanh gates): a +PnF model
+    # starts as its baseline and opens the gate as far as the answers help; the gradient
+    # reaching the gate at alpha = 0 is <z, dL/df'>, so it opens from the first step.
+    # `initial_gain` starts every row's alpha at that value instead.
+    logit = float(np.arctanh(initial_gain))
     if kind == "learned":
       self.fc1 = nnx.Linear(dim, hidden_dim, rngs=rngs)
       self.fc2 = nnx.Linear(hidden_dim, 1, kernel_init=nnx.initializers.zeros_init(),
-                            rngs=rngs)
+                            bias_init=nnx.initializers.constant(logit), rngs=rngs)
     elif kind == "constant":
-      self.logit = nnx.Param(jnp.zeros((), jnp.float32))
+      self.logit = nnx.Param(jnp.full((), logit, jnp.float32))
 
   def __call__(self, z: jax.Array) -> jax.Array:
     if self.kind == "learned":
@@ -61,9 +66,9 @@ class GatedEmbedding(nnx.Module):
   """x [..., in_dim] -> alpha * emb(mask * x) [..., dim], zero where x is zero."""
 
   def __init__(self, in_dim: int, dim: int, column_mask: np.ndarray, gain: str,
-               gain_hidden_dim: int, *, rngs: nnx.Rngs):
+               gain_hidden_dim: int, initial_gain: float = 0.0, *, rngs: nnx.Rngs):
     self.embed = nnx.Linear(in_dim, dim, use_bias=False, rngs=rngs)
-    self.gain = Gain(gain, dim, gain_hidden_dim, rngs=rngs)
+    self.gain = Gain(gain, dim, gain_hidden_dim, initial_gain, rngs=rngs)
     # Static (hashable) column indices kept by the enabled groups; None keeps every column.
     kept = tuple(int(i) for i in np.flatnonzero(column_mask))
     self.kept_columns = None if len(kept) == in_dim else kept
@@ -83,7 +88,7 @@ class PnfFusion(nnx.Module):
   """The agent-level and scene-level PnF paths for a model of width `dim`."""
 
   def __init__(self, dim: int, agent_multihot_dim: int, scene_multihot_dim: int, *,
-               gain: str = "learned", gain_hidden_dim: int = 8,
+               gain: str = "learned", gain_hidden_dim: int = 8, initial_gain: float = 0.0,
                groups: Sequence[str] = vocab.GROUPS,
                use_agent: bool = True, use_scene: bool = True, rngs: nnx.Rngs):
     groups = tuple(groups)
@@ -94,11 +99,11 @@ class PnfFusion(nnx.Module):
     if use_agent and agent_multihot_dim > 0:
       _check_width("agent_multihot_dim", agent_multihot_dim, vocab.AGENT_MULTIHOT_DIM)
       agent = GatedEmbedding(agent_multihot_dim, dim, vocab.agent_group_mask(groups), gain,
-                             gain_hidden_dim, rngs=rngs)
+                             gain_hidden_dim, initial_gain, rngs=rngs)
     if use_scene and scene_multihot_dim > 0:
       _check_width("scene_multihot_dim", scene_multihot_dim, vocab.SCENE_MULTIHOT_DIM)
       scene = GatedEmbedding(scene_multihot_dim, dim, vocab.scene_group_mask(groups), gain,
-                             gain_hidden_dim, rngs=rngs)
+                             gain_hidden_dim, initial_gain, rngs=rngs)
     self.agent = nnx.data(agent)
     self.scene = nnx.data(scene)
 

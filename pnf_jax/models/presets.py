@@ -56,6 +56,7 @@ def _base_config() -> config_dict.ConfigDict:
   c.pnf.enabled = False
   c.pnf.gain = "learned"  # one of PNF_GAINS
   c.pnf.gain_hidden_dim = 8  # hidden width of the 2-layer gain MLP f_a / f_S
+  c.pnf.initial_gain = 0.0  # alpha at initialisation ("learned", "constant"); 0: a closed gate
   c.pnf.agent = True  # the agent-level (VSA) path
   c.pnf.scene = True  # the scene-level (SC) path
   c.pnf.groups = list(PNF_GROUPS)  # enabled reasoning groups; other columns are masked out

@@ -57,6 +57,7 @@ class Wayformer(nnx.Module):
     if config.pnf.enabled:
       pnf = PnfFusion(d, layout.agent_multihot_dim, layout.scene_multihot_dim,
                       gain=config.pnf.gain, gain_hidden_dim=config.pnf.gain_hidden_dim,
+                      initial_gain=config.pnf.initial_gain,
                       groups=tuple(config.pnf.groups), use_agent=config.pnf.agent,
                       use_scene=config.pnf.scene, rngs=rngs)
     self.pnf = nnx.data(pnf)
