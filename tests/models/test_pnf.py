@@ -107,3 +107,15 @@ def test_width_mismatch_with_the_vocabulary_is_a_clear_error():
   layout = dataclasses.replace(helpers.LAYOUT, agent_multihot_dim=vocab.AGENT_MULTIHOT_DIM + 1)
   with pytest.raises(ValueError, match="agent_multihot_dim"):
     helpers.build(helpers.tiny_config(enabled=True), layout=layout)
+
+
+@pytest.mark.parametrize("gain", ["learned", "constant"])
+def test_initial_gain_sets_alpha_at_initialisation(gain):
+  from pnf_jax.models.pnf import Gain  # pylint: disable=g-import-not-at-top
+  z = jax.random.normal(jax.random.key(0), (3, 5, 16))
+  closed = Gain(gain, 16, 4, rngs=nnx.Rngs(0))
+  half = Gain(gain, 16, 4, initial_gain=0.5, rngs=nnx.Rngs(0))
+  np.testing.assert_allclose(closed(z), 0.0, atol=1e-7)
+  np.testing.assert_allclose(half(z), 0.5, rtol=1e-6)
+  with pytest.raises(ValueError, match="initial_gain"):
+    Gain(gain, 16, 4, initial_gain=1.0, rngs=nnx.Rngs(0))
