@@ -125,6 +125,12 @@ def _demo_config() -> config_dict.ConfigDict:
   c.d_model = 64
   c.num_latents = 16
   c.num_modes = 16
+  # The demo's PnF gain ("" = model.pnf.gain, the paper's learned tanh(MLP(z))). Plain addition:
+  # in 1000 steps the learned gate, closed at initialisation, hardly opens (alpha ~ 0.1-0.2 at
+  # the end). Measured, minADE gain over the baseline in seeds 0/1/2: "none" +0.074 / +0.040 /
+  # -0.000, "learned" +0.042 / +0.025 / -0.023. The paper finds the two equivalent after full
+  # training (0.531 vs 0.529 minADE). `:gain=G` sets this too.
+  c.pnf_gain = "none"
   # 1000 steps (16,000 scenario samples): about 5 CPU-minutes per run on a 2-core x86_64
   # (train + evaluate); the runs are not converged, which is the price of the 10-minute budget.
   c.num_steps = 1000
@@ -169,6 +175,7 @@ def get_config(arg: str = "") -> config_dict.ConfigDict:
     if gain not in _GAINS:
       raise ValueError(f"gain={gain!r}: expected one of {_GAINS}")
     config.model.pnf.gain = gain
+    config.demo.pnf_gain = gain
   if "groups" in options:
     groups = options.pop("groups").split("+")
     unknown = set(groups) - set(_GROUPS)

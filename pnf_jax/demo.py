@@ -13,8 +13,10 @@
        {"baseline": {"minADE": .., "minADE_stderr": .., "minFDE": .., ..., "SoftmAP_stderr": ..},
         "pnf": {...}, "synthetic": true, "comparison": {...}, "meta": {...}}
      and DIR/demo_report.md (per type and horizon, `pnf_jax.eval.tables` format).
-Every PnF option of the config (gain, groups, MLLM time offset), the decoder's trajectory
-prior, the loss and the mode aggregation carry over, so `--config=configs/womd_wayformer.py:gain=constant` demos that ablation.
+Every PnF option of the config (groups, MLLM time offset), the decoder's trajectory prior, the
+loss and the mode aggregation carry over; the PnF gain is `config.demo.pnf_gain` (plain
+addition by default, see the config), which `--config=configs/womd_wayformer.py:gain=constant`
+also sets, so that variant demos the ablation.
 """
 
 from __future__ import annotations
@@ -116,6 +118,7 @@ def run_config(config: ml_collections.ConfigDict, train_glob: str, eval_glob: st
   c.model = presets.get_model_config(d.model_preset)
   c.model.pnf.update(pnf_options)
   c.model.pnf.enabled = pnf
+  c.model.pnf.gain = d.pnf_gain or config.model.pnf.gain
   for key in ("trajectory_prior", "offset_scale_m"):  # the decoder's kinematic prior carries over
     c.model.decoder[key] = config.model.decoder[key]
   # So do the loss and the mode aggregation (the demo preset differs only in its sizes).
@@ -141,7 +144,9 @@ def run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   t_mllm = time.perf_counter()
   metrics, accumulators = {}, {}
   for name, pnf in RUNS:
-    print(f"[demo] training {name} ({'+PnF' if pnf else 'no MLLM features'})", flush=True)
+    gain = config.demo.pnf_gain or config.model.pnf.gain
+    print(f"[demo] training {name} ({f'+PnF, gain {gain}' if pnf else 'no MLLM features'})",
+          flush=True)
     run_workdir = os.path.join(workdir, name)
     metrics[name] = train.train_and_evaluate(
         run_config(config, train_glob, eval_glob, sidecar_dir, pnf), run_workdir)
@@ -151,6 +156,7 @@ def run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   report["meta"] = {
       "label": SYNTHETIC_LABEL, "data": os.path.dirname(train_glob), "sidecars": sidecar_dir,
       "mllm_backend": config.mllm.backend,
+      "pnf_gain": config.demo.pnf_gain or config.model.pnf.gain,
       "num_eval_scenarios": len(accumulators["pnf"].scenario_ids),
       "num_train_scenarios": config.demo.num_train_scenarios,
       "train_steps": config.demo.num_steps,

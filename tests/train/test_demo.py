@@ -48,6 +48,16 @@ def test_run_config_keeps_the_pnf_options_and_switches_only_pnf():
   assert pnf.train.num_steps == config.demo.num_steps
 
 
+def test_the_demo_gain_is_plain_addition_unless_a_gain_variant_is_chosen():
+  default = womd_wayformer.get_config("")
+  assert default.model.pnf.gain == "learned"  # the product's default stays the paper's
+  assert demo.run_config(default, "tr*", "va*", "side", pnf=True).model.pnf.gain == "none"
+  learned = womd_wayformer.get_config("gain=learned")
+  assert demo.run_config(learned, "tr*", "va*", "side", pnf=True).model.pnf.gain == "learned"
+  default.demo.pnf_gain = ""
+  assert demo.run_config(default, "tr*", "va*", "side", pnf=True).model.pnf.gain == "learned"
+
+
 def test_run_config_carries_the_loss_aggregation_and_prior_over():
   config = womd_wayformer.get_config("")
   config.model.loss.classification_weight = 3.0
