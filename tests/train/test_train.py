@@ -167,9 +167,11 @@ def _train_losses(workdir):
   return losses
 
 
-def _is_attention_key_bias(path) -> bool:
+def _is_softmax_shift_bias(path) -> bool:
+  """Biases that add one shift to every input of a softmax: attention key biases, and the mode
+  logit head's bias (one value for all modes)."""
   keys = jax.tree_util.keystr(path)
-  return "bias" in keys and ("kv_proj" in keys or "qkv_proj" in keys)
+  return "bias" in keys and ("kv_proj" in keys or "qkv_proj" in keys or "logit_head" in keys)
 
 
 def test_one_device_matches_eight_devices(reference, dataset, tmp_path):
@@ -185,12 +187,12 @@ def test_one_device_matches_eight_devices(reference, dataset, tmp_path):
     assert loss == pytest.approx(eight_losses[step], rel=1e-5), step
   assert metrics["minADE"] == pytest.approx(reference["metrics"]["minADE"], rel=1e-4)
   assert metrics["mAP"] == pytest.approx(reference["metrics"]["mAP"], rel=1e-3, abs=1e-6)
-  # Parameters agree except the attention key biases: softmax ignores a shift shared by all
-  # keys, so their true gradient is 0 and Adam scales float round-off into lr-sized steps.
+  # Parameters agree except the softmax-shift biases: softmax ignores a shift shared by all
+  # keys (or modes), so their true gradient is 0 and Adam scales float round-off into steps.
   compared = 0
   for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(one),
                           jax.tree.leaves(reference["params"])):
-    if not _is_attention_key_bias(path):
+    if not _is_softmax_shift_bias(path):
       np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5, err_msg=jax.tree_util.keystr(path))
       compared += 1
   assert compared > 0.8 * len(jax.tree.leaves(one))
