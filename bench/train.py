@@ -47,8 +47,7 @@ def _loop_rates(logdir: str) -> list[float]:
 def main(argv):
   del argv
   from pnf_jax import host_memory  # pylint: disable=g-import-not-at-top
-  if not host_memory.accelerator_plugin_installed():
-    host_memory.retain_freed_memory()  # as `python -m pnf_jax.main` does, before JAX starts
+  host_memory.retain_freed_memory_on_cpu()  # as `python -m pnf_jax.main` does, before JAX starts
   import jax  # pylint: disable=g-import-not-at-top
   import numpy as np  # pylint: disable=g-import-not-at-top
   from pnf_jax import demo, parallel, train  # pylint: disable=g-import-not-at-top

@@ -31,9 +31,7 @@ from pnf_jax import host_memory  # imports no JAX
 
 # The heap policy of `python -m pnf_jax.main` (pnf_jax/host_memory.py) must be set before JAX
 # starts its threads, so before the flags are parsed; --noretain_heap measures without it.
-_RETAINED = ("--noretain_heap" not in sys.argv[1:]
-             and not host_memory.accelerator_plugin_installed()
-             and host_memory.retain_freed_memory())
+_RETAINED = "--noretain_heap" not in sys.argv[1:] and host_memory.retain_freed_memory_on_cpu()
 
 import jax  # pylint: disable=g-import-not-at-top,wrong-import-position
 import jax.numpy as jnp
@@ -150,7 +148,7 @@ def _peak_memory() -> str:
 def main(argv):
   del argv
   retained = _RETAINED
-  _reference_seconds()  # a typo fails now, not after the measurements
+  reference = _reference_seconds()  # a typo fails now, not after the measurements
   load_before = os.getloadavg()
   preset = _PRESET.value
   config = presets.get_model_config(preset)
@@ -244,8 +242,8 @@ def main(argv):
     print(f"{name:<30} {seconds:>10.4f} {cpu_s:>8.3f} {compile_s:>10.1f} {flops / 1e9:>9.1f} "
           f"{rate:>9.1f} {100 * use:>6.1f}%")
   print(f"peak memory: {_peak_memory()}; steps timed per row: {_STEPS.value} (median)")
-  if _REFERENCE.value:
-    _print_reference(rows, peak)
+  if reference:
+    _print_reference(rows, peak, reference)
 
 
 def _reference_seconds() -> dict[str, float]:
@@ -262,9 +260,8 @@ def _reference_seconds() -> dict[str, float]:
   return reference
 
 
-def _print_reference(rows, peak: float) -> None:
+def _print_reference(rows, peak: float, reference: dict[str, float]) -> None:
   """Speed-ups against --reference_seconds, and what 2x would take on this machine."""
-  reference = _reference_seconds()
   name = _REFERENCE_NAME.value
   print(f"\nagainst {name} (its seconds as given; same shapes, measured beside this run). A step "
         "doing the same FLOPs 2x faster than it needs FLOPs / (its seconds / 2):")

@@ -102,6 +102,11 @@ def ensure_sidecars(config: ml_collections.ConfigDict, train_glob: str, eval_glo
   return sidecar_dir
 
 
+def pnf_gain(config: ml_collections.ConfigDict) -> str:
+  """The +PnF run's gain: `config.demo.pnf_gain`, or the model's where that is empty."""
+  return config.demo.pnf_gain or config.model.pnf.gain
+
+
 def run_config(config: ml_collections.ConfigDict, train_glob: str, eval_glob: str,
                sidecar_dir: str, pnf: bool) -> ml_collections.ConfigDict:
   """The config of one demo run: the user's config at the demo's sizes, PnF on or off."""
@@ -118,7 +123,7 @@ def run_config(config: ml_collections.ConfigDict, train_glob: str, eval_glob: st
   c.model = presets.get_model_config(d.model_preset)
   c.model.pnf.update(pnf_options)
   c.model.pnf.enabled = pnf
-  c.model.pnf.gain = d.pnf_gain or config.model.pnf.gain
+  c.model.pnf.gain = pnf_gain(config)
   for key in ("trajectory_prior", "offset_scale_m"):  # the decoder's kinematic prior carries over
     c.model.decoder[key] = config.model.decoder[key]
   # So do the loss and the mode aggregation (the demo preset differs only in its sizes).
@@ -144,9 +149,8 @@ def run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   t_mllm = time.perf_counter()
   metrics, accumulators = {}, {}
   for name, pnf in RUNS:
-    gain = config.demo.pnf_gain or config.model.pnf.gain
-    print(f"[demo] training {name} ({f'+PnF, gain {gain}' if pnf else 'no MLLM features'})",
-          flush=True)
+    print(f"[demo] training {name} "
+          f"({f'+PnF, gain {pnf_gain(config)}' if pnf else 'no MLLM features'})", flush=True)
     run_workdir = os.path.join(workdir, name)
     metrics[name] = train.train_and_evaluate(
         run_config(config, train_glob, eval_glob, sidecar_dir, pnf), run_workdir)
@@ -156,7 +160,7 @@ def run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   report["meta"] = {
       "label": SYNTHETIC_LABEL, "data": os.path.dirname(train_glob), "sidecars": sidecar_dir,
       "mllm_backend": config.mllm.backend,
-      "pnf_gain": config.demo.pnf_gain or config.model.pnf.gain,
+      "pnf_gain": pnf_gain(config),
       "num_eval_scenarios": len(accumulators["pnf"].scenario_ids),
       "num_train_scenarios": config.demo.num_train_scenarios,
       "train_steps": config.demo.num_steps,

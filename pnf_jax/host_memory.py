@@ -35,3 +35,9 @@ def retain_freed_memory() -> bool:
     return False
   settings = ((_M_ARENA_MAX, 1), (_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, 2**31 - 1))
   return all([bool(libc.mallopt(parameter, value)) for parameter, value in settings])
+
+
+def retain_freed_memory_on_cpu() -> bool:
+  """The policy of `python -m pnf_jax.main` and the benchmarks: applied where no GPU/TPU plugin
+  is installed (an accelerator's buffers are not in this heap); True if it took effect."""
+  return not accelerator_plugin_installed() and retain_freed_memory()

@@ -34,8 +34,8 @@ def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   from pnf_jax import host_memory
-  if _RETAIN_HEAP.value and not host_memory.accelerator_plugin_installed():
-    host_memory.retain_freed_memory()  # before JAX and TF start their threads
+  if _RETAIN_HEAP.value:
+    host_memory.retain_freed_memory_on_cpu()  # before JAX and TF start their threads
   import jax  # after flag parsing, so --help stays fast
   if _DISTRIBUTED.value:
     jax.distributed.initialize()

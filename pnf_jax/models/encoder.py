@@ -66,6 +66,8 @@ class SceneTokenizer(nnx.Module):
   def __init__(self, layout: BatchLayout, d_model: int, *, use_traffic_lights: bool,
                rngs: nnx.Rngs):
     self.use_traffic_lights = use_traffic_lights
+    # The names of the token groups `__call__` returns, in order.
+    self.modalities = ("agents", "roadgraph") + (("traffic_lights",) if use_traffic_lights else ())
     lin = lambda n: nnx.Linear(n, d_model, rngs=rngs)  # noqa: E731
     zeros = lambda *s: nnx.Param(jnp.zeros(s, jnp.float32))  # noqa: E731
     self.target_proj = lin(layout.agent_feature_dim)
@@ -100,14 +102,13 @@ class SceneTokenizer(nnx.Module):
       agent_tokens = agent_tokens + agent_offset.astype(dt)[:, :, None, :]
     roads = _masked(roadgraph_features, roadgraph_valid).astype(dt)
     road_tokens = jax.nn.selu(self.roadgraph_proj(roads)) + self.point_embedding[...].astype(dt)
-    groups = [TokenGroup("agents", agent_tokens, agent_valid),
-              TokenGroup("roadgraph", road_tokens, roadgraph_valid)]
+    parts = [(agent_tokens, agent_valid), (road_tokens, roadgraph_valid)]
     if self.use_traffic_lights:
       lights = _masked(light_features, light_valid).astype(dt)
       light_tokens = (jax.nn.selu(self.light_proj(lights))
                       + self.light_time_embedding[...].astype(dt)[:, None])
-      groups.append(TokenGroup("traffic_lights", light_tokens, light_valid))
-    return groups
+      parts.append((light_tokens, light_valid))
+    return [TokenGroup(name, t, v) for name, (t, v) in zip(self.modalities, parts)]
 
 
 class LatentEncoder(nnx.Module):

@@ -39,9 +39,7 @@ class Wayformer(nnx.Module):
              config.encoder.num_cross_attention_layers, config.encoder.num_self_attention_layers)
     self.late_fusion = fusion == "late"
     if self.late_fusion:
-      modalities = ["agents", "roadgraph"] + (
-          ["traffic_lights"] if config.encoder.use_traffic_lights else [])
-      self.encoder = LateFusionEncoder(modalities, *sizes, **common)
+      self.encoder = LateFusionEncoder(self.tokenizer.modalities, *sizes, **common)
     else:
       self.encoder = LatentEncoder(*sizes, **common)
     factorized = None

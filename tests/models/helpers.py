@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -42,3 +43,17 @@ def batch(seed: int = 0, layout: BatchLayout = LAYOUT, batch_size: int = 2) -> B
   b.agent_multihot = (rng.random(b.agent_multihot.shape) < 0.2).astype(np.float32)
   b.scene_multihot = (rng.random(b.scene_multihot.shape) < 0.2).astype(np.float32)
   return b
+
+
+def scramble_padding(batch, rng):
+  """Writes garbage (huge values and NaN) into every padded agent step, point and light."""
+  out = dataclasses.replace(batch)
+  for feat, valid in (("agent_features", "agent_valid"), ("roadgraph_features", "roadgraph_valid"),
+                      ("traffic_light_features", "traffic_light_valid")):
+    x = np.array(getattr(batch, feat))
+    pad = ~np.asarray(getattr(batch, valid))
+    garbage = rng.normal(size=x.shape).astype(np.float32) * 1e4
+    garbage.flat[::7] = np.nan
+    x[pad] = garbage[pad]
+    setattr(out, feat, x)
+  return out

@@ -12,7 +12,6 @@ from pnf_jax.models import presets
 from pnf_jax.models.encoder import FactorizedAgentAttention
 from pnf_jax.models.summary import abstract_model, parameter_counts
 from tests.models import helpers
-from tests.models.test_wayformer import scramble_padding
 
 
 def _config(fusion):
@@ -36,7 +35,8 @@ def test_shapes_and_padding(fused):
   k = presets.get_model_config("tiny").decoder.num_modes
   assert base.gmm.shape == (2, helpers.LAYOUT.num_targets, k, helpers.LAYOUT.num_future, 5)
   assert np.all(np.isfinite(base.gmm)) and np.all(np.isfinite(base.mode_logits))
-  moved = helpers.forward(graphdef, state, scramble_padding(batch, np.random.default_rng(2)))
+  scrambled = helpers.scramble_padding(batch, np.random.default_rng(2))
+  moved = helpers.forward(graphdef, state, scrambled)
   np.testing.assert_allclose(moved.gmm, base.gmm, rtol=1e-5, atol=1e-5)
   np.testing.assert_allclose(moved.mode_logits, base.mode_logits, rtol=1e-5, atol=1e-5)
 

@@ -28,20 +28,6 @@ def test_output_shapes_and_range(tiny):
   assert np.all(np.isfinite(pred.gmm)) and np.all(np.abs(pred.gmm[..., 4]) < 1)
 
 
-def scramble_padding(batch, rng):
-  """Writes garbage (huge values and NaN) into every padded agent step, point and light."""
-  out = dataclasses.replace(batch)
-  for feat, valid in (("agent_features", "agent_valid"), ("roadgraph_features", "roadgraph_valid"),
-                      ("traffic_light_features", "traffic_light_valid")):
-    x = np.array(getattr(batch, feat))
-    pad = ~np.asarray(getattr(batch, valid))
-    garbage = rng.normal(size=x.shape).astype(np.float32) * 1e4
-    garbage.flat[::7] = np.nan
-    x[pad] = garbage[pad]
-    setattr(out, feat, x)
-  return out
-
-
 def test_padded_values_do_not_move_the_output(tiny):
   graphdef, state = tiny
   batch = helpers.batch(seed=1)
@@ -50,7 +36,8 @@ def test_padded_values_do_not_move_the_output(tiny):
   batch.traffic_light_valid[1, 1] = False
   batch.agent_valid[1, 1, 0, -1] = True  # (it still has its current step)
   base = helpers.forward(graphdef, state, batch)
-  moved = helpers.forward(graphdef, state, scramble_padding(batch, np.random.default_rng(0)))
+  scrambled = helpers.scramble_padding(batch, np.random.default_rng(0))
+  moved = helpers.forward(graphdef, state, scrambled)
   np.testing.assert_allclose(moved.gmm, base.gmm, rtol=1e-5, atol=1e-5)
   np.testing.assert_allclose(moved.mode_logits, base.mode_logits, rtol=1e-5, atol=1e-5)
   # The masks are what hides them: changing a valid point does move the output.
@@ -70,7 +57,7 @@ def test_the_per_head_attention_layout_gives_the_same_model_and_hides_padding(ti
   forward = jax.jit(lambda s, b: nnx.merge(graphdef, s)(b, deterministic=True))
   per_head = forward(state, batch)
   np.testing.assert_allclose(per_head.gmm, base.gmm, rtol=1e-5, atol=1e-5)
-  moved = forward(state, scramble_padding(batch, np.random.default_rng(1)))
+  moved = forward(state, helpers.scramble_padding(batch, np.random.default_rng(1)))
   np.testing.assert_allclose(moved.gmm, base.gmm, rtol=1e-5, atol=1e-5)
   np.testing.assert_allclose(moved.mode_logits, base.mode_logits, rtol=1e-5, atol=1e-5)
   # ... and the same gradients (its K/V projection has its own backward).
