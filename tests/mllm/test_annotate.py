@@ -112,6 +112,9 @@ def test_transient_errors_are_retried(dataset, tmp_path):
   r = annotate.annotate(paths[:1], str(tmp_path / "t"), c)
   assert r.finished and r.retries > 0 and r.answered == r.requests_planned
   assert r.requests_made == r.answered + r.retries
+  # The failures are seeded by request and attempt: a second run fails the same attempts.
+  again = annotate.annotate(paths[:1], str(tmp_path / "t2"), c)
+  assert again.retries == r.retries
 
 
 def test_cost_ceiling_stops_without_partial_sidecars_then_resumes(dataset, tmp_path):

@@ -66,6 +66,7 @@ class SimulatedBackend(base.Backend):
     self._truth: dict[str, dict[str, Any]] = {}  # scenario id -> hidden record
     self._by_shard: dict[str, list[str]] = {}
     self.requests = 0
+    self._attempts: dict[tuple, int] = {}  # request -> attempts so far (transient errors)
 
   @classmethod
   def from_config(cls, c) -> "SimulatedBackend":
@@ -116,8 +117,13 @@ class SimulatedBackend(base.Backend):
                                   "k": request.time_offset_s}) + "\n")
     if self.delay_s:
       await asyncio.sleep(self.delay_s)
-    if self.transient_error_rate and random.random() < self.transient_error_rate:
-      raise base.BackendError("simulated 503", status=503, retryable=True)
+    if self.transient_error_rate:
+      # Seeded by the request and its attempt number, so a run's failures (and a test's) repeat.
+      key = (request.kind, request.scenario_id, request.agent_slots, request.time_offset_s)
+      attempt = self._attempts.get(key, 0)
+      self._attempts[key] = attempt + 1
+      if self._rng(request, f"503|{attempt}").random() < self.transient_error_rate:
+        raise base.BackendError("simulated 503", status=503, retryable=True)
     return self.answer(request)
 
   def answer(self, request: base.MLLMRequest) -> base.MLLMResponse:
