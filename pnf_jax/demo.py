@@ -124,7 +124,9 @@ def run_config(config: ml_collections.ConfigDict, train_glob: str, eval_glob: st
   c.model.pnf.update(pnf_options)
   c.model.pnf.enabled = pnf
   c.model.pnf.gain = pnf_gain(config)
-  for key in ("trajectory_prior", "offset_scale_m"):  # the decoder's kinematic prior carries over
+  # The decoder's kinematic prior and intention points carry over.
+  for key in ("trajectory_prior", "offset_scale_m", "intention_points",
+              "intention_fit_endpoints"):
     c.model.decoder[key] = config.model.decoder[key]
   # So do the loss and the mode aggregation (the demo preset differs only in its sizes).
   c.model.loss = ml_collections.ConfigDict(config.model.loss.to_dict())

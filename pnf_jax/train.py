@@ -34,7 +34,7 @@ from pnf_jax.data import pipeline
 from pnf_jax.data.batch import Batch, BatchLayout
 from pnf_jax.eval import stderr as stderr_lib
 from pnf_jax.metrics import womd
-from pnf_jax.models import aggregation, factory, loss as loss_lib
+from pnf_jax.models import aggregation, factory, intention_points, loss as loss_lib
 
 
 # ----------------------------------------------------------------------------------------------
@@ -50,7 +50,7 @@ class Run:
   graphdef: nnx.GraphDef
   tx: Any
   schedule: Any
-  create_state: Any  # () -> TrainState at step 0, jitted onto the mesh
+  create_state: Any  # (intention_points=None) -> TrainState at step 0, jitted onto the mesh
   abstract_state: Any  # TrainState of ShapeDtypeStructs with the replicated sharding
 
   @property
@@ -65,8 +65,9 @@ def setup_run(config: ml_collections.ConfigDict) -> Run:
   tx, schedule = step_lib.make_optimizer(config.train)
   use_ema = config.train.ema_decay > 0
 
-  def create_state() -> step_lib.TrainState:
-    model = factory.create_model(config.model, layout, rngs=nnx.Rngs(config.train.seed))
+  def create_state(intention_points=None) -> step_lib.TrainState:
+    model = factory.create_model(config.model, layout, rngs=nnx.Rngs(config.train.seed),
+                                 intention_points=intention_points)
     return step_lib.init_train_state(model, tx, use_ema)[1]
 
   # The graph definition is static; take it from an abstract model (no parameters are made).
@@ -151,6 +152,26 @@ def eval_batches(run: Run) -> Iterator[Batch]:
     if 0 <= max_batches <= i:
       return
     yield batch
+
+
+def fit_intention_points(run: Run) -> Optional[np.ndarray]:
+  """The decoder's intention points [C,K,2] from the training split, or None when it has none.
+
+  Every process reads the same files from the start (no shuffle, no cache), so all processes
+  fit the same points.
+  """
+  d = run.config.model.decoder
+  if d.intention_points == "none":
+    return None
+  c = ml_collections.ConfigDict(_process_data_config(run.config.data, run.mesh).to_dict())
+  c.cache_examples = False
+  batches = pipeline.iterate_batches(c.train_files, c, run.layout, training=False, seed=c.seed,
+                                     sidecar_dir=_sidecar_dir(run))
+  points, used = intention_points.fit_from_batches(
+      batches, d.num_modes, num_endpoints=d.intention_fit_endpoints, seed=run.config.train.seed)
+  logging.info("Intention points: k-means of %d final positions, %d per agent type.", used,
+               d.num_modes)
+  return points
 
 
 def _sidecar_dir(run: Run) -> Optional[str]:
@@ -327,7 +348,7 @@ def _restore_or_init(run: Run, checkpointer: ckpt_lib.Checkpointer
   """The latest checkpoint's state and data position, or a fresh state at step 0."""
   latest = checkpointer.latest_step()
   if latest is None:
-    return run.create_state(), ckpt_lib.DataPosition(
+    return run.create_state(fit_intention_points(run)), ckpt_lib.DataPosition(
         step=0, batches_consumed=0, data_seed=run.config.data.seed,
         process_count=jax.process_count())
   state, position = checkpointer.restore(latest, run.abstract_state)

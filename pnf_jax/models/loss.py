@@ -1,4 +1,7 @@
-"""Winner-takes-all GMM loss: bivariate Gaussian NLL of the closest mode + mode cross-entropy.
+"""Winner-takes-all GMM loss: bivariate Gaussian NLL of the winning mode + mode cross-entropy.
+
+The winner is the mode whose trajectory is closest ("closest_trajectory") or the mode whose
+intention point is nearest the final position ("intention_point", MTR; needs intention points).
 
 Shapes: B scenarios, T targets, K modes, F future steps. A target counts when it is a real
 target in a real scenario with at least one valid future step; steps count when valid.
@@ -33,6 +36,35 @@ def closest_mode(means: jax.Array, future_xy: jax.Array, weights: jax.Array) -> 
   return jnp.argmin(jnp.sum(dist * weights[:, :, None], axis=-1), axis=-1)
 
 
+MODE_ASSIGNMENTS = ("closest_trajectory", "intention_point")
+
+
+def nearest_point_mode(points: jax.Array, future_xy: jax.Array, weights: jax.Array,
+                       fallback: jax.Array) -> jax.Array:
+  """[B,T] int32: the mode whose intention point is nearest the final position (MTR), or
+  `fallback` [B,T] for targets whose last future step is not supervised.
+
+  points [B,T,K,2], future_xy [B,T,F,2], weights [B,T,F].
+  """
+  d2 = jnp.sum(jnp.square(points - future_xy[:, :, None, -1]), axis=-1)  # [B,T,K]
+  return jnp.where(weights[..., -1] > 0, jnp.argmin(d2, axis=-1), fallback)
+
+
+def winning_mode(prediction: Prediction, future_xy: jax.Array, weights: jax.Array,
+                 assignment: str) -> jax.Array:
+  """[B,T] int32: the mode trained on each target (`loss.mode_assignment`)."""
+  if assignment not in MODE_ASSIGNMENTS:
+    raise ValueError(f"loss.mode_assignment={assignment!r}: expected one of {MODE_ASSIGNMENTS}")
+  winner = closest_mode(prediction.gmm[..., :2].astype(jnp.float32), future_xy, weights)
+  if assignment == "closest_trajectory":
+    return winner
+  if prediction.intention_points is None:
+    raise ValueError("loss.mode_assignment='intention_point' needs a decoder with intention "
+                     "points (model.decoder.intention_points='kmeans')")
+  return nearest_point_mode(prediction.intention_points.astype(jnp.float32), future_xy,
+                            weights, winner)
+
+
 def gaussian_nll(gmm_step: jax.Array, target_xy: jax.Array, config: config_dict.ConfigDict):
   """Bivariate normal NLL (without the constant log 2 pi) per step, with the usual clipping.
 
@@ -55,8 +87,8 @@ def compute_loss(prediction: Prediction, batch: Batch,
                  loss_config: config_dict.ConfigDict) -> tuple[jax.Array, dict[str, jax.Array]]:
   """Returns (scalar loss, metrics) averaged over the counted targets.
 
-  loss = regression_weight * NLL + classification_weight * CE(logits, winner), with NLL the
-  winner's bivariate NLL averaged (nll_reduction "mean") or summed ("sum") over its valid steps.
+  loss = regression_weight * NLL + classification_weight * CE(logits, winner), with the winner
+  chosen by `loss.mode_assignment` (`winning_mode`) and NLL the winner's bivariate NLL averaged (nll_reduction "mean") or summed ("sum") over its valid steps.
   Metrics: loss, nll, classification, min_ade / min_fde (of the winning mode, metres),
   num_targets.
   """
@@ -67,7 +99,7 @@ def compute_loss(prediction: Prediction, batch: Batch,
   denom = jnp.maximum(num_targets, 1.0)
 
   gmm = prediction.gmm.astype(jnp.float32)
-  winner = closest_mode(gmm[..., :2], future_xy, weights)  # [B,T]
+  winner = winning_mode(prediction, future_xy, weights, loss_config.mode_assignment)  # [B,T]
   best = jnp.take_along_axis(gmm, winner[:, :, None, None, None], axis=2)[:, :, 0]  # [B,T,F,5]
   nll = jnp.sum(gaussian_nll(best, future_xy, loss_config) * weights, axis=-1)  # [B,T]
   if loss_config.nll_reduction == "mean":

@@ -19,9 +19,13 @@ class Prediction:
     gmm: [B,T,K,F,5] float32 per step: mean x, mean y, log sigma x, log sigma y (unclipped;
       the loss and aggregation clip them), correlation rho in (-1, 1).
     mode_logits: [B,T,K] float32, unnormalised log-probabilities of the modes.
+    intention_points: [B,T,K,2] float32, the point each mode is anchored on (metres, target
+      frame, last future step), or None for a decoder without intention points
+      (`pnf_jax.models.intention_points`).
   """
   gmm: Any
   mode_logits: Any
+  intention_points: Any = None
 
   @property
   def means(self) -> jax.Array:

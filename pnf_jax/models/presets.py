@@ -51,6 +51,11 @@ def _base_config() -> config_dict.ConfigDict:
   # "constant_velocity" (the target's current velocity held) or "none" (raw positions).
   c.decoder.trajectory_prior = "constant_velocity"
   c.decoder.offset_scale_m = 1.0
+  # "none": learned mode queries only; "kmeans": each mode is also anchored on an endpoint
+  # cluster of its target's type, fitted on the training split at the start of a fresh run
+  # (pnf_jax/models/intention_points.py).
+  c.decoder.intention_points = "none"
+  c.decoder.intention_fit_endpoints = 20_000  # final positions the k-means is fitted on
 
   c.pnf = config_dict.ConfigDict()
   c.pnf.enabled = False
@@ -69,6 +74,10 @@ def _base_config() -> config_dict.ConfigDict:
   # seed: minADE 1.126 -> 0.936, mAP 0.167 -> 0.275 with the mean.
   c.loss.nll_reduction = "mean"
   c.loss.classification_weight = 1.0
+  # Which mode a target trains (regression and classification label): "closest_trajectory"
+  # (the mode whose trajectory is closest) or "intention_point" (the mode whose intention point
+  # is nearest the final position, MTR; needs decoder.intention_points).
+  c.loss.mode_assignment = "closest_trajectory"
   c.loss.log_std_min = -1.609  # sigma >= 0.2 m
   c.loss.log_std_max = 5.0
   c.loss.rho_limit = 0.5

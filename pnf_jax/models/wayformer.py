@@ -16,7 +16,9 @@ from flax import nnx
 from ml_collections import config_dict
 
 from pnf_jax.data.batch import Batch, BatchLayout
+from pnf_jax.data.womd_spec import NUM_AGENT_TYPES
 from pnf_jax.models.decoder import GmmDecoder
+from pnf_jax.models.intention_points import check_kind
 from pnf_jax.models.encoder import (FUSIONS, FactorizedAgentAttention, LatentEncoder,
                                     LateFusionEncoder, SceneTokenizer, concatenated)
 from pnf_jax.models.outputs import Prediction
@@ -26,7 +28,10 @@ from pnf_jax.models.trajectory_prior import apply_prior, check_prior
 class Wayformer(nnx.Module):
   """`model(batch, deterministic=...) -> Prediction` in each target's frame."""
 
-  def __init__(self, config: config_dict.ConfigDict, layout: BatchLayout, *, rngs: nnx.Rngs):
+  def __init__(self, config: config_dict.ConfigDict, layout: BatchLayout, *, rngs: nnx.Rngs,
+               intention_points=None):
+    """intention_points: [C,K,2] anchors when `config.decoder.intention_points` is not "none"
+    (None there: zeros, to be restored from a checkpoint)."""
     fusion = config.encoder.fusion
     if fusion not in FUSIONS:
       raise ValueError(f"encoder.fusion={fusion!r}; expected one of {FUSIONS}")
@@ -46,8 +51,14 @@ class Wayformer(nnx.Module):
     if fusion == "factorized":
       factorized = FactorizedAgentAttention(d, config.num_heads, config.ffn_dim, **common)
     self.factorized = nnx.data(factorized)
+    check_kind(config.decoder.intention_points)
+    if config.decoder.intention_points == "none":
+      intention_points = None
+    elif intention_points is None:
+      intention_points = jnp.zeros((NUM_AGENT_TYPES, config.decoder.num_modes, 2), jnp.float32)
     self.decoder = GmmDecoder(d, config.num_heads, config.ffn_dim, config.decoder.num_modes,
-                              config.decoder.num_layers, layout.num_future, **common)
+                              config.decoder.num_layers, layout.num_future, **common,
+                              intention_points=intention_points)
     check_prior(config.decoder.trajectory_prior)
     self.trajectory_prior = config.decoder.trajectory_prior
     self.offset_scale_m = float(config.decoder.offset_scale_m)
@@ -87,9 +98,12 @@ class Wayformer(nnx.Module):
 
   def __call__(self, batch: Batch, *, deterministic: bool) -> Prediction:
     b, t = batch.target_valid.shape
-    gmm, logits = self.decoder(self.encode(batch, deterministic=deterministic),
-                               deterministic=deterministic)
+    gmm, logits, points = self.decoder(self.encode(batch, deterministic=deterministic),
+                                       batch.target_type.reshape(b * t),
+                                       deterministic=deterministic)
     gmm = apply_prior(gmm, batch.agent_features.reshape((b * t,) + batch.agent_features.shape[2:]),
                       self.trajectory_prior, self.offset_scale_m)
     return Prediction(gmm=gmm.reshape((b, t) + gmm.shape[1:]),
-                      mode_logits=logits.reshape(b, t, -1))
+                      mode_logits=logits.reshape(b, t, -1),
+                      intention_points=None if points is None else points.reshape(
+                          (b, t) + points.shape[1:]))

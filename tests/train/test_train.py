@@ -21,6 +21,7 @@ import pytest
 
 from configs import womd_wayformer
 from pnf_jax import predict, train
+from pnf_jax.data import womd_spec
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 # Long enough that a kill lands before the end; equal to the tiny demo's steps so that the demo
@@ -196,3 +197,24 @@ def test_one_device_matches_eight_devices(reference, dataset, tmp_path):
       np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5, err_msg=jax.tree_util.keystr(path))
       compared += 1
   assert compared > 0.8 * len(jax.tree.leaves(one))
+
+
+def test_intention_points_are_fitted_on_the_training_split_and_checkpointed(dataset, tmp_path):
+  config = _config(dataset, num_steps=2, eval_every_steps=2)
+  config.model.decoder.intention_points = "kmeans"
+  config.model.loss.mode_assignment = "intention_point"
+  run = train.setup_run(config)
+  fitted = train.fit_intention_points(run)
+  k = config.model.decoder.num_modes
+  assert fitted.shape == (womd_spec.NUM_AGENT_TYPES, k, 2) and np.isfinite(fitted).all()
+  # The points are final positions of the training targets (vehicles here: tens of metres).
+  assert np.abs(fitted[1]).max() > 5.0 and len(np.unique(fitted[1], axis=0)) > 1
+  workdir = str(tmp_path / "anchored")
+  metrics = train.train_and_evaluate(config, workdir)
+  assert np.isfinite(metrics["minADE"])
+  with train.make_checkpointer(config, workdir) as ckpt:
+    state, _ = ckpt.restore(ckpt.latest_step(), run.abstract_state)
+  stored = [leaf for path, leaf in jax.tree_util.tree_leaves_with_path(state.model_state)
+            if "intention_points" in jax.tree_util.keystr(path)]
+  assert len(stored) == 1
+  np.testing.assert_array_equal(jax.device_get(stored[0]), fitted)  # not trained, restored

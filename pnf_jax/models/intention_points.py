@@ -1,0 +1,116 @@
+"""Intention points: per agent type, K endpoint clusters of the training split (MTR's anchors).
+
+With `decoder.intention_points = "kmeans"`, mode k of a target of type c is anchored on the
+point P[c, k] (metres, the target frame, at the last future step):
+  - its decoder query is the learned query k plus an embedding of P[c, k]
+    (`pnf_jax.models.decoder.GmmDecoder`), so each mode has a fixed meaning from step 0;
+  - with `loss.mode_assignment = "intention_point"` the mode that is trained on a target (its
+    regression and its classification label) is the one whose point lies nearest the target's
+    final position (`pnf_jax.models.loss`), a label that does not move while the modes train.
+    With learned queries only, the label is the mode whose current trajectory is closest, which
+    keeps changing early in training, and the mode probabilities hardly train in a short run.
+
+The points are fitted once, at the start of a fresh run (`pnf_jax.train`), by k-means on the
+final positions of the first targets of the training stream, and live in the model's
+non-trainable state (`IntentionPoints`), so checkpoints, evaluation and prediction carry them.
+
+Shapes: N endpoints, C = womd_spec.NUM_AGENT_TYPES types, K points per type.
+"""
+
+from __future__ import annotations
+
+from typing import Iterable
+
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from pnf_jax.data import womd_spec
+from pnf_jax.data.batch import Batch
+
+KINDS = ("none", "kmeans")
+
+
+class IntentionPoints(nnx.Variable):
+  """[C,K,2] float32 anchors; not a Param, so the optimizer leaves them alone."""
+
+
+def check_kind(kind: str) -> None:
+  if kind not in KINDS:
+    raise ValueError(f"unknown decoder.intention_points {kind!r}; expected one of {KINDS}")
+
+
+def final_positions(batch: Batch) -> tuple[np.ndarray, np.ndarray]:
+  """(endpoints [N,2], types [N]) of the batch's real targets whose last future step is valid."""
+  valid = np.asarray(batch.target_future_valid)[..., -1] & np.asarray(batch.target_valid)
+  valid &= np.asarray(batch.scenario_valid)[:, None]
+  xy = np.asarray(batch.target_future_xy)[..., -1, :][valid]
+  return xy.astype(np.float64), np.asarray(batch.target_type)[valid].astype(np.int64)
+
+
+def kmeans(points: np.ndarray, k: int, *, seed: int, iterations: int = 50) -> np.ndarray:
+  """[N,2] -> [k,2] Lloyd's k-means from a k-means++ start; repeats points when N < k."""
+  if len(points) == 0:
+    raise ValueError("kmeans: no points")
+  rng = np.random.default_rng(seed)
+  if len(points) <= k:  # too few to cluster: every point is a centre, the rest repeat
+    return points[np.arange(k) % len(points)].astype(np.float32)
+  centres = [points[rng.integers(len(points))]]
+  for _ in range(1, k):
+    d2 = np.min(np.sum((points[:, None] - np.asarray(centres)[None]) ** 2, -1), axis=1)
+    total = d2.sum()
+    centres.append(points[rng.choice(len(points), p=d2 / total)] if total > 0
+                   else points[rng.integers(len(points))])
+  centres = np.asarray(centres)
+  for _ in range(iterations):
+    label = np.argmin(np.sum((points[:, None] - centres[None]) ** 2, -1), axis=1)
+    moved = centres.copy()
+    for j in range(k):
+      members = points[label == j]
+      if len(members):
+        moved[j] = members.mean(axis=0)
+    if np.allclose(moved, centres):
+      break
+    centres = moved
+  return centres.astype(np.float32)
+
+
+def fit(endpoints: np.ndarray, types: np.ndarray, k: int, *, seed: int = 0,
+        min_per_type: int = 0) -> np.ndarray:
+  """[C,K,2]: k-means per agent type; a type with fewer than max(k, min_per_type) endpoints
+  (cyclists in a small split, "unset", "other") gets the clusters of all types pooled."""
+  pooled = kmeans(endpoints, k, seed=seed)
+  out = np.broadcast_to(pooled, (womd_spec.NUM_AGENT_TYPES, k, 2)).copy()
+  for c in range(womd_spec.NUM_AGENT_TYPES):
+    own = endpoints[types == c]
+    if len(own) >= max(k, min_per_type):
+      out[c] = kmeans(own, k, seed=seed + c + 1)
+  return out
+
+
+def fit_from_batches(batches: Iterable[Batch], k: int, *, num_endpoints: int,
+                     seed: int = 0) -> tuple[np.ndarray, int]:
+  """Fits on the first `num_endpoints` valid final positions of `batches`.
+
+  Returns (points [C,K,2], endpoints used). Raises ValueError if the stream has none.
+  """
+  xys, types, n = [], [], 0
+  for batch in batches:
+    xy, t = final_positions(batch)
+    xys.append(xy)
+    types.append(t)
+    n += len(xy)
+    if n >= num_endpoints:
+      break
+  if n == 0:
+    raise ValueError("intention points: the training stream has no target with a valid final "
+                     "future step to fit them on")
+  xy, t = np.concatenate(xys)[:num_endpoints], np.concatenate(types)[:num_endpoints]
+  return fit(xy, t, k, seed=seed, min_per_type=4 * k), len(xy)
+
+
+def for_targets(points: jnp.ndarray, target_type: jnp.ndarray) -> jnp.ndarray:
+  """points [C,K,2], target_type [E] (WOMD types) -> [E,K,2]; unknown types use type 0's."""
+  c = points.shape[0]
+  index = jnp.where((target_type >= 0) & (target_type < c), target_type, 0)
+  return points[index]
