@@ -26,14 +26,18 @@ def step_weights(batch: Batch) -> jax.Array:
   return valid.astype(jnp.float32)
 
 
-def closest_mode(means: jax.Array, future_xy: jax.Array, weights: jax.Array) -> jax.Array:
-  """[B,T] int32: the mode with the smallest summed displacement over the weighted steps.
-
-  means [B,T,K,F,2], future_xy [B,T,F,2], weights [B,T,F].
-  """
+def mode_displacements(means: jax.Array, future_xy: jax.Array, weights: jax.Array) -> jax.Array:
+  """[B,T,K] float32: each mode's mean displacement (metres) over the weighted steps, without
+  gradient. means [B,T,K,F,2], future_xy [B,T,F,2], weights [B,T,F]."""
   diff = jax.lax.stop_gradient(means) - future_xy[:, :, None]
   dist = jnp.sqrt(jnp.sum(jnp.square(diff), axis=-1) + 1e-12)  # [B,T,K,F]
-  return jnp.argmin(jnp.sum(dist * weights[:, :, None], axis=-1), axis=-1)
+  count = jnp.maximum(jnp.sum(weights, axis=-1), 1.0)[:, :, None]
+  return jnp.sum(dist * weights[:, :, None], axis=-1) / count
+
+
+def closest_mode(means: jax.Array, future_xy: jax.Array, weights: jax.Array) -> jax.Array:
+  """[B,T] int32: the mode with the smallest displacement over the weighted steps."""
+  return jnp.argmin(mode_displacements(means, future_xy, weights), axis=-1)
 
 
 MODE_ASSIGNMENTS = ("closest_trajectory", "intention_point")
@@ -109,7 +113,16 @@ def compute_loss(prediction: Prediction, batch: Batch,
 
   logits = prediction.mode_logits.astype(jnp.float32)
   log_probs = jax.nn.log_softmax(logits, axis=-1)
-  ce = -jnp.take_along_axis(log_probs, winner[..., None], axis=-1)[..., 0]  # [B,T]
+  if loss_config.classification_target == "winner":
+    ce = -jnp.take_along_axis(log_probs, winner[..., None], axis=-1)[..., 0]  # [B,T]
+  elif loss_config.classification_target == "soft":
+    # Modes near the winner share its label: softmax(-displacement / temperature).
+    displacement = mode_displacements(gmm[..., :2], future_xy, weights)  # [B,T,K]
+    soft = jax.nn.softmax(-displacement / loss_config.soft_target_temperature_m, axis=-1)
+    ce = -jnp.sum(soft * log_probs, axis=-1)
+  else:
+    raise ValueError(f"loss.classification_target={loss_config.classification_target!r}: "
+                     "expected 'winner' or 'soft'")
 
   per_target = loss_config.regression_weight * nll + loss_config.classification_weight * ce
   loss = jnp.sum(per_target * target_weight) / denom

@@ -78,6 +78,10 @@ def _base_config() -> config_dict.ConfigDict:
   # (the mode whose trajectory is closest) or "intention_point" (the mode whose intention point
   # is nearest the final position, MTR; needs decoder.intention_points).
   c.loss.mode_assignment = "closest_trajectory"
+  # The mode classifier's label: "winner" (one-hot on the trained mode) or "soft"
+  # (softmax(-mean displacement / soft_target_temperature_m) over the modes).
+  c.loss.classification_target = "winner"
+  c.loss.soft_target_temperature_m = 1.0
   c.loss.log_std_min = -1.609  # sigma >= 0.2 m
   c.loss.log_std_max = 5.0
   c.loss.rho_limit = 0.5

@@ -83,3 +83,30 @@ def test_edge_case_batches_give_finite_loss_and_gradients():
   assert grad(pred, padding)[0] == 0.0
   _, metrics = compute_loss(pred, one_step, CONFIG)
   assert metrics["num_targets"] == 1 and np.isfinite(metrics["min_fde"])
+
+
+def test_soft_classification_target_spreads_the_label_over_near_modes():
+  rng = np.random.default_rng(3)
+  batch = random_batch(LAYOUT, 2, seed=3)
+  batch.target_future_valid[:] = True
+  batch.target_valid[:] = True
+  batch.scenario_valid[:] = True
+  pred = _prediction(rng)
+  gmm = np.array(pred.gmm)
+  gmm[:, :, 0, :, :2] = batch.target_future_xy  # mode 0 on the ground truth
+  gmm[:, :, 1, :, :2] = batch.target_future_xy + np.array([0.6, 0.8])  # 1 m away
+  gmm[:, :, 2, :, :2] = batch.target_future_xy + 50.0  # far
+  pred = Prediction(gmm=jnp.asarray(gmm), mode_logits=pred.mode_logits)
+  soft = CONFIG.copy_and_resolve_references()
+  soft.classification_target, soft.soft_target_temperature_m = "soft", 1.0
+  _, metrics = compute_loss(pred, batch, soft)
+  log_p = jax.nn.log_softmax(pred.mode_logits, -1)
+  q = jax.nn.softmax(-jnp.array([0.0, 1.0, 50 * np.sqrt(2)]))  # displacements 0, 1, 70.7 m
+  np.testing.assert_allclose(metrics["classification"], jnp.mean(-(log_p * q).sum(-1)),
+                             rtol=1e-4)
+  soft.soft_target_temperature_m = 1e-4  # a cold target is the winner's one-hot
+  np.testing.assert_allclose(compute_loss(pred, batch, soft)[1]["classification"],
+                             compute_loss(pred, batch, CONFIG)[1]["classification"], rtol=1e-5)
+  soft.classification_target = "mixture"
+  with pytest.raises(ValueError, match="classification_target"):
+    compute_loss(pred, batch, soft)
