@@ -25,6 +25,15 @@ def _prediction(rng, b=2, k=3):
   return Prediction(gmm=jnp.asarray(gmm), mode_logits=jnp.asarray(rng.normal(size=gmm.shape[:3])))
 
 
+def _fully_valid_batch(seed):
+  """Every target real, every future step valid."""
+  batch = random_batch(LAYOUT, 2, seed=seed)
+  batch.target_future_valid[:] = True
+  batch.target_valid[:] = True
+  batch.scenario_valid[:] = True
+  return batch
+
+
 def test_nll_matches_the_bivariate_normal_density():
   rng = np.random.default_rng(0)
   step = np.array([0.3, -1.2, 0.4, -0.2, 0.35], np.float32)
@@ -38,10 +47,7 @@ def test_nll_matches_the_bivariate_normal_density():
 
 def test_winner_is_the_closest_mode_and_loss_averages_valid_targets():
   rng = np.random.default_rng(1)
-  batch = random_batch(LAYOUT, 2, seed=1)
-  batch.target_future_valid[:] = True
-  batch.target_valid[:] = True
-  batch.scenario_valid[:] = True
+  batch = _fully_valid_batch(seed=1)
   pred = _prediction(rng)
   gmm = np.array(pred.gmm)
   gmm[:, :, 1, :, :2] = batch.target_future_xy + 0.01  # mode 1 sits on the ground truth
@@ -87,10 +93,7 @@ def test_edge_case_batches_give_finite_loss_and_gradients():
 
 def test_soft_classification_target_spreads_the_label_over_near_modes():
   rng = np.random.default_rng(3)
-  batch = random_batch(LAYOUT, 2, seed=3)
-  batch.target_future_valid[:] = True
-  batch.target_valid[:] = True
-  batch.scenario_valid[:] = True
+  batch = _fully_valid_batch(seed=3)
   pred = _prediction(rng)
   gmm = np.array(pred.gmm)
   gmm[:, :, 0, :, :2] = batch.target_future_xy  # mode 0 on the ground truth
