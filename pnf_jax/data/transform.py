@@ -212,7 +212,7 @@ def roadgraph_features(parsed: dict[str, tf.Tensor], origin: tf.Tensor, cos: tf.
   used = tf.reduce_max(seg_id - row_offset) + 1
   count = tf.reshape(count, [b, n + 1])[:, :used]
   centroid = tf.reshape(centroid, [b, n + 1, 2])[:, :used]
-  first = tf.reshape(first, [b, n + 1])[:, :used] - row_offset
+  first = tf.reshape(first, [b, n + 1])[:, :used]  # a sample index within its own row
 
   seg_dist = tf.norm(centroid[:, None] - origin[:, :, None], axis=-1)  # [B,T,used]
   real = (count > 0) & tf.not_equal(tf.range(used), 0)[None]

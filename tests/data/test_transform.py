@@ -6,6 +6,7 @@ import tensorflow as tf
 
 from pnf_jax.data import batch as batch_lib
 from pnf_jax.data import transform, womd_spec
+from tests.data import womd_records
 
 LAYOUT = batch_lib.BatchLayout(num_agents=16, num_polylines=64, points_per_polyline=10)
 
@@ -133,3 +134,25 @@ def test_ground_truth_and_ids_for_the_metrics(parsed_and_fields):
   assert (f["object_id"][0][~present] == -1).all()
   assert bytes(f["scenario_id"][0]).rstrip(b"\0") == parsed["scenario/id"][0]
   assert f["stats/nonfinite_states"][0] == 0
+
+
+def test_every_row_of_a_batch_is_transformed_as_if_alone(womd_fixture):
+  """Batched parsing must not mix rows: row r of a batch equals that record transformed alone
+  (the roadgraph's segment bookkeeping runs over the flattened batch)."""
+  (example,) = womd_records.read_examples(womd_fixture)
+
+  def drop_first_samples(f):  # a second, different map: the first 5000 samples invalid
+    valid = f["roadgraph_samples/valid"].int64_list.value
+    valid[:5000] = [0] * 5000
+  other = womd_records.variant(example, drop_first_samples, scenario_id="other")
+  spec = womd_spec.parsing_spec(20000)
+  raws = [other.SerializeToString(), example.SerializeToString()]
+  def run(records):
+    parsed = tf.io.parse_example(tf.constant(records), spec)
+    return {k: v.numpy() for k, v in transform.transform(parsed, LAYOUT).items()}
+  together = run(raws + raws[:1])
+  for row, raw in enumerate(raws + raws[:1]):
+    alone = run([raw])
+    for key, value in alone.items():
+      np.testing.assert_array_equal(together[key][row], value[0], err_msg=f"row {row}: {key}")
+  assert not np.array_equal(together["roadgraph_features"][0], together["roadgraph_features"][1])
