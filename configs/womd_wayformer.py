@@ -127,9 +127,10 @@ def _demo_config() -> config_dict.ConfigDict:
   c.num_modes = 16
   # The demo's PnF gain ("" = model.pnf.gain, the paper's learned tanh(MLP(z))). Plain addition:
   # in 1000 steps the learned gate, closed at initialisation, hardly opens (alpha ~ 0.1-0.2 at
-  # the end). Measured, minADE gain over the baseline in seeds 0/1/2: "none" +0.074 / +0.040 /
-  # -0.000, "learned" +0.042 / +0.025 / -0.023. The paper finds the two equivalent after full
-  # training (0.531 vs 0.529 minADE). `:gain=G` sets this too.
+  # the end). Measured (before the map fix of 5f40595, when 7 of 8 scenarios had no map),
+  # minADE gain over the baseline in seeds 0/1/2: "none" +0.074 / +0.040 / -0.000, "learned"
+  # +0.042 / +0.025 / -0.023. With the map, "none": +0.079 / -0.060 / -0.033. The paper finds
+  # the two equivalent after full training (0.531 vs 0.529 minADE). `:gain=G` sets this too.
   c.pnf_gain = "none"
   # 1000 steps (16,000 scenario samples): about 5 CPU-minutes per run on a 2-core x86_64
   # (train + evaluate); the runs are not converged, which is the price of the 10-minute budget.

@@ -71,7 +71,7 @@ def _base_config() -> config_dict.ConfigDict:
   # "mean": the winner's NLL averaged over its valid future steps; "sum": summed over them. The
   # sum is ~80x the mode cross-entropy at WOMD's horizon and dominates the clipped gradient;
   # the mean keeps both terms on one scale whatever the horizon. Demo baseline, same data and
-  # seed: minADE 1.126 -> 0.936, mAP 0.167 -> 0.275 with the mean.
+  # seed (before the map fix of 5f40595): minADE 1.126 -> 0.936, mAP 0.167 -> 0.275.
   c.loss.nll_reduction = "mean"
   c.loss.classification_weight = 1.0
   # Which mode a target trains (regression and classification label): "closest_trajectory"
