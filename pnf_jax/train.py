@@ -163,7 +163,7 @@ def fit_intention_points(run: Run) -> Optional[np.ndarray]:
   d = run.config.model.decoder
   if d.intention_points == "none":
     return None
-  c = ml_collections.ConfigDict(_process_data_config(run.config.data, run.mesh).to_dict())
+  c = _process_data_config(run.config.data, run.mesh)  # a copy
   c.cache_examples = False
   batches = pipeline.iterate_batches(c.train_files, c, run.layout, training=False, seed=c.seed,
                                      sidecar_dir=_sidecar_dir(run))

@@ -52,9 +52,8 @@ class GmmDecoder(nnx.Module):
     self.trajectory_head = nnx.Linear(d_model, num_future * 5, rngs=rngs)
     self.logit_head = nnx.Linear(d_model, 1, rngs=rngs)
 
-  def __call__(self, encoding: jax.Array, target_type: jax.Array | None = None, *,
-               deterministic: bool):
-    """encoding [E,M,D], target_type [E] (needed with intention points) ->
+  def __call__(self, encoding: jax.Array, target_type: jax.Array, *, deterministic: bool):
+    """encoding [E,M,D], target_type [E] (WOMD types; picks the intention points) ->
     (gmm [E,K,F,5], mode_logits [E,K], points [E,K,2] or None); rho squashed into (-1, 1)."""
     call = layer_call(deterministic, self.remat)
     e = encoding.shape[0]

@@ -56,11 +56,12 @@ def kmeans(points: np.ndarray, k: int, *, seed: int, iterations: int = 50) -> np
   if len(points) <= k:  # too few to cluster: every point is a centre, the rest repeat
     return points[np.arange(k) % len(points)].astype(np.float32)
   centres = [points[rng.integers(len(points))]]
+  d2 = np.sum((points - centres[0]) ** 2, -1)  # to the nearest centre so far
   for _ in range(1, k):
-    d2 = np.min(np.sum((points[:, None] - np.asarray(centres)[None]) ** 2, -1), axis=1)
     total = d2.sum()
     centres.append(points[rng.choice(len(points), p=d2 / total)] if total > 0
                    else points[rng.integers(len(points))])
+    d2 = np.minimum(d2, np.sum((points - centres[-1]) ** 2, -1))
   centres = np.asarray(centres)
   for _ in range(iterations):
     label = np.argmin(np.sum((points[:, None] - centres[None]) ** 2, -1), axis=1)

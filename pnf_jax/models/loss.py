@@ -35,11 +35,6 @@ def mode_displacements(means: jax.Array, future_xy: jax.Array, weights: jax.Arra
   return jnp.sum(dist * weights[:, :, None], axis=-1) / count
 
 
-def closest_mode(means: jax.Array, future_xy: jax.Array, weights: jax.Array) -> jax.Array:
-  """[B,T] int32: the mode with the smallest displacement over the weighted steps."""
-  return jnp.argmin(mode_displacements(means, future_xy, weights), axis=-1)
-
-
 MODE_ASSIGNMENTS = ("closest_trajectory", "intention_point")
 
 
@@ -54,12 +49,13 @@ def nearest_point_mode(points: jax.Array, future_xy: jax.Array, weights: jax.Arr
   return jnp.where(weights[..., -1] > 0, jnp.argmin(d2, axis=-1), fallback)
 
 
-def winning_mode(prediction: Prediction, future_xy: jax.Array, weights: jax.Array,
-                 assignment: str) -> jax.Array:
-  """[B,T] int32: the mode trained on each target (`loss.mode_assignment`)."""
+def winning_mode(prediction: Prediction, displacement: jax.Array, future_xy: jax.Array,
+                 weights: jax.Array, assignment: str) -> jax.Array:
+  """[B,T] int32: the mode trained on each target (`loss.mode_assignment`): the one with the
+  smallest `displacement` [B,T,K] (`mode_displacements`), or the nearest intention point."""
   if assignment not in MODE_ASSIGNMENTS:
     raise ValueError(f"loss.mode_assignment={assignment!r}: expected one of {MODE_ASSIGNMENTS}")
-  winner = closest_mode(prediction.gmm[..., :2].astype(jnp.float32), future_xy, weights)
+  winner = jnp.argmin(displacement, axis=-1)
   if assignment == "closest_trajectory":
     return winner
   if prediction.intention_points is None:
@@ -92,7 +88,8 @@ def compute_loss(prediction: Prediction, batch: Batch,
   """Returns (scalar loss, metrics) averaged over the counted targets.
 
   loss = regression_weight * NLL + classification_weight * CE(logits, winner), with the winner
-  chosen by `loss.mode_assignment` (`winning_mode`) and NLL the winner's bivariate NLL averaged (nll_reduction "mean") or summed ("sum") over its valid steps.
+  chosen by `loss.mode_assignment` (`winning_mode`) and NLL the winner's bivariate NLL
+  averaged (nll_reduction "mean") or summed ("sum") over its valid steps.
   Metrics: loss, nll, classification, min_ade / min_fde (of the winning mode, metres),
   num_targets.
   """
@@ -103,7 +100,9 @@ def compute_loss(prediction: Prediction, batch: Batch,
   denom = jnp.maximum(num_targets, 1.0)
 
   gmm = prediction.gmm.astype(jnp.float32)
-  winner = winning_mode(prediction, future_xy, weights, loss_config.mode_assignment)  # [B,T]
+  displacement = mode_displacements(gmm[..., :2], future_xy, weights)  # [B,T,K]
+  winner = winning_mode(prediction, displacement, future_xy, weights,
+                        loss_config.mode_assignment)  # [B,T]
   best = jnp.take_along_axis(gmm, winner[:, :, None, None, None], axis=2)[:, :, 0]  # [B,T,F,5]
   nll = jnp.sum(gaussian_nll(best, future_xy, loss_config) * weights, axis=-1)  # [B,T]
   if loss_config.nll_reduction == "mean":
@@ -117,7 +116,6 @@ def compute_loss(prediction: Prediction, batch: Batch,
     ce = -jnp.take_along_axis(log_probs, winner[..., None], axis=-1)[..., 0]  # [B,T]
   elif loss_config.classification_target == "soft":
     # Modes near the winner share its label: softmax(-displacement / temperature).
-    displacement = mode_displacements(gmm[..., :2], future_xy, weights)  # [B,T,K]
     soft = jax.nn.softmax(-displacement / loss_config.soft_target_temperature_m, axis=-1)
     ce = -jnp.sum(soft * log_probs, axis=-1)
   else:
