@@ -140,6 +140,9 @@ def _demo_config() -> config_dict.ConfigDict:
   c.batch_size = 16
   c.eval_batch_size = 40
   c.eval_every_steps = 1000  # evaluation only at the end
+  # Train the baseline and +PnF runs at once, one process each, where that is faster: CPU-only
+  # hosts with 2 or more cores (XLA runs the demo's small step on about one core).
+  c.side_by_side = True
   c.checkpoint_every_steps = 250
   # The training split is transformed once and kept in memory (data.cache_examples): the
   # demo's runs take many epochs over it.

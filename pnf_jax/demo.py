@@ -7,7 +7,9 @@
   2. annotates it with the simulated MLLM backend through the real prompt/parse/sidecar path
      (`pnf_jax.mllm.annotate`; cached answers make a re-run free);
   3. trains a baseline and a +PnF model of the demo size (`config.demo`) with the same data,
-     seed and steps (`train.train_and_evaluate` into DIR/baseline and DIR/pnf, resumable);
+     seed and steps (`train.train_and_evaluate` into DIR/baseline and DIR/pnf, resumable); on
+     a CPU-only host with two or more cores the two runs train side by side, each in its own
+     process (`pnf_jax.train_process`; `config.demo.side_by_side=False` runs them in turn);
   4. evaluates both on the held-out synthetic split, prints the comparison table (labelled
      SYNTHETIC) and writes DIR/demo_report.json:
        {"baseline": {"minADE": .., "minADE_stderr": .., "minFDE": .., ..., "SoftmAP_stderr": ..},
@@ -31,6 +33,7 @@ from typing import Any
 import ml_collections
 
 from pnf_jax import train
+from pnf_jax import train_process
 from pnf_jax.data.synthetic import config as synthetic_config_lib
 from pnf_jax.data.synthetic import writer as synthetic_writer
 from pnf_jax.eval import stderr, tables
@@ -149,15 +152,23 @@ def run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   t_data = time.perf_counter()
   sidecar_dir = ensure_sidecars(config, train_glob, eval_glob)
   t_mllm = time.perf_counter()
-  metrics, accumulators = {}, {}
-  for name, pnf in RUNS:
+  runs = [train_process.RunSpec(name, run_config(config, train_glob, eval_glob, sidecar_dir, pnf),
+                                os.path.join(workdir, name)) for name, pnf in RUNS]
+  side_by_side = config.demo.side_by_side and train_process.side_by_side_possible(len(runs))
+  for (name, pnf), spec in zip(RUNS, runs):
     print(f"[demo] training {name} "
-          f"({f'+PnF, gain {pnf_gain(config)}' if pnf else 'no MLLM features'})", flush=True)
-    run_workdir = os.path.join(workdir, name)
-    metrics[name] = train.train_and_evaluate(
-        run_config(config, train_glob, eval_glob, sidecar_dir, pnf), run_workdir)
-    accumulators[name] = womd.MotionMetricsAccumulator.load(
-        train.records_path(run_workdir, "eval", config.demo.num_steps))
+          f"({f'+PnF, gain {pnf_gain(config)}' if pnf else 'no MLLM features'}) in "
+          f"{spec.workdir}{', side by side' if side_by_side else ''}", flush=True)
+  if side_by_side:
+    results = train_process.train_side_by_side(runs)
+    metrics = {name: r.metrics for name, r in results.items()}
+    child_rss_mb = sum(r.peak_rss_mb for r in results.values())
+  else:
+    metrics = {spec.name: train.train_and_evaluate(spec.config, spec.workdir,
+                                                   progress_label=spec.name) for spec in runs}
+    child_rss_mb = 0.0
+  accumulators = {spec.name: womd.MotionMetricsAccumulator.load(
+      train.records_path(spec.workdir, "eval", config.demo.num_steps)) for spec in runs}
   report = build_report(metrics, accumulators)
   report["meta"] = {
       "label": SYNTHETIC_LABEL, "data": os.path.dirname(train_glob), "sidecars": sidecar_dir,
@@ -166,10 +177,12 @@ def run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
       "num_eval_scenarios": len(accumulators["pnf"].scenario_ids),
       "num_train_scenarios": config.demo.num_train_scenarios,
       "train_steps": config.demo.num_steps,
+      "side_by_side": side_by_side,
       "seconds": {"data": t_data - t0, "mllm": t_mllm - t_data,
                   "train_and_eval": time.perf_counter() - t_mllm,
                   "total": time.perf_counter() - t0},
-      "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+      # Side by side: this process's peak plus each child's (a bound on their sum at any time).
+      "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 + child_rss_mb}
   path = os.path.join(workdir, "demo_report.json")
   with open(path, "w") as f:
     json.dump(report, f, indent=1, sort_keys=True)

@@ -272,11 +272,15 @@ def _merge_over_processes(accumulator, workdir: str):
 # 4. Training
 # ----------------------------------------------------------------------------------------------
 
-def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[str, float]:
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
+                       progress_label: str = "train",
+                       progress_position: int | None = None) -> dict[str, float]:
   """Trains `config.model` on `config.data.train_files`, evaluating on `eval_files`.
 
   Resumes from the latest checkpoint in `workdir/checkpoints` if there is one, reading the
   same batches an uninterrupted run would have read. Returns the final evaluation metrics.
+  `progress_label` names the progress bar; `progress_position` is its terminal line when
+  several runs share one terminal (`pnf_jax.train_process`).
   """
   os.makedirs(workdir, exist_ok=True)
   _write_config(config, workdir)
@@ -293,7 +297,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
   logging.info("Model: %d parameters; starting at step %d on %d device(s).", num_params,
                start.step, run.mesh.devices.size)
   progress = train_logging.Progress(c.num_steps, start.step, config.data.batch_size,
-                                    enabled=config.logging.progress_bar)
+                                    enabled=config.logging.progress_bar,
+                                    description=progress_label, position=progress_position)
   if start.step:
     progress.write(f"{workdir}: resumed at step {start.step} of {c.num_steps}")
 

@@ -114,15 +114,17 @@ class Progress:
   """
 
   def __init__(self, total_steps: int, start_step: int, examples_per_step: int,
-               enabled: bool = True, description: str = "train"):
+               enabled: bool = True, description: str = "train", position: int | None = None):
     self._examples_per_step = examples_per_step
     self._bar = None
     if enabled and _is_writer_process():
       self._bar = tqdm.tqdm(total=total_steps, initial=start_step, desc=description,
-                            unit="step", dynamic_ncols=True, file=sys.stderr,
+                            position=position, unit="step", dynamic_ncols=True, file=sys.stderr,
                             mininterval=1.0 if sys.stderr.isatty() else 10.0)
     self._last_step, self._last_time = start_step, time.perf_counter()
     self._shown = start_step
+    # Runs sharing a terminal (side by side) name themselves in every line they print.
+    self._prefix = "" if description == "train" else f"[{description}] "
 
   def update(self, step: int, postfix: Optional[Mapping[str, float]] = None) -> None:
     if self._bar is None:
@@ -146,6 +148,7 @@ class Progress:
 
   def write(self, message: str) -> None:
     """Prints a line without breaking the bar."""
+    message = self._prefix + message
     if self._bar is not None:
       self._bar.write(message, file=sys.stderr)
     elif _is_writer_process():

@@ -6,20 +6,25 @@ import pytest
 
 from configs import womd_wayformer
 from pnf_jax import demo
+from pnf_jax import train_process
 
 METRICS = ("minADE", "minFDE", "MissRate", "mAP", "SoftmAP")
 
 
-def test_demo_writes_the_labelled_comparison(tiny_demo_dir, tmp_path, capsys,
+def test_demo_writes_the_labelled_comparison(tiny_demo_dir, tmp_path, capsys, monkeypatch,
                                              compilation_cache_env):
-  del compilation_cache_env
+  # The children of the side-by-side runs get this session's devices and compilation cache.
+  for k, v in compilation_cache_env.items():
+    monkeypatch.setenv(k, v)
   config = womd_wayformer.get_config("tiny")
   config.demo.data_dir = tiny_demo_dir  # generated and annotated already: both are cached
+  assert config.demo.side_by_side and train_process.side_by_side_possible()
   report = demo.run_demo(config, str(tmp_path))
   out = capsys.readouterr().out
   assert "SYNTHETIC DATA" in out and "generating" not in out  # cached dataset reused
   saved = json.load(open(tmp_path / "demo_report.json"))
   assert saved["synthetic"] is True and "SYNTHETIC" in saved["meta"]["label"]
+  assert saved["meta"]["side_by_side"] is True
   for run in ("baseline", "pnf"):
     for k in METRICS:
       assert saved[run][k] == pytest.approx(report[run][k])
@@ -33,6 +38,13 @@ def test_demo_writes_the_labelled_comparison(tiny_demo_dir, tmp_path, capsys,
   pnf_config = json.load(open(tmp_path / "pnf" / "config.json"))
   assert pnf_config["model"]["pnf"]["enabled"] and pnf_config["data"]["sidecar_dir"]
   assert "SYNTHETIC" in open(tmp_path / "demo_report.md").read()
+
+  # In turn, in this process: the same report.
+  config.demo.side_by_side = False
+  in_turn = demo.run_demo(config, str(tmp_path / "in_turn"))
+  assert in_turn["meta"]["side_by_side"] is False
+  for run in ("baseline", "pnf"):
+    assert in_turn[run] == report[run]
 
 
 def test_run_config_keeps_the_pnf_options_and_switches_only_pnf():

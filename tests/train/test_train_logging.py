@@ -54,3 +54,9 @@ def test_progress_rates_count_examples():
   progress = train_logging.Progress(10, 0, examples_per_step=4, enabled=False)
   rates = progress.rates(5)
   assert rates["examples_per_sec"] == 4 * rates["steps_per_sec"] > 0
+
+
+def test_progress_lines_name_their_run_when_it_has_a_label(capsys):
+  train_logging.Progress(10, 0, examples_per_step=4, enabled=False).write("step 5: minADE 1")
+  train_logging.Progress(10, 0, 4, enabled=False, description="pnf").write("step 5: minADE 1")
+  assert capsys.readouterr().err.splitlines() == ["step 5: minADE 1", "[pnf] step 5: minADE 1"]

@@ -1,0 +1,128 @@
+"""Training runs in child processes, side by side (the demo's baseline and +PnF runs on CPU).
+
+XLA on CPU runs the demo's small train step on about one core (its ops are too small to split
+over threads), so on a host with two or more cores two runs in two processes take little longer
+than one: measured on a 2-core x86_64, a pair of demo runs side by side took 292 s, one after
+the other about 430 s. Each child is a fresh interpreter (multiprocessing "spawn": nothing of the
+parent's JAX or TensorFlow state, no forked threads); it applies the process-heap policy before
+JAX starts (`host_memory`), runs `train.train_and_evaluate` and sends back its final metrics and
+peak RSS. A run that fails raises `RunFailed` naming it, after the other runs were stopped with
+SIGTERM (which saves a checkpoint); re-running resumes every run from its last checkpoint.
+
+This module imports no JAX or TensorFlow itself, so that the children start clean.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing
+import os
+import resource
+import traceback
+from multiprocessing import connection
+from typing import Any, Sequence
+
+from pnf_jax import host_memory
+
+
+class RunFailed(RuntimeError):
+  """A training run in a child process raised or was killed."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+  """One run: `config` (a ConfigDict or its dict) trained into `workdir`; `name` labels it."""
+  name: str
+  config: Any
+  workdir: str
+
+
+@dataclasses.dataclass(frozen=True)
+class RunResult:
+  metrics: dict[str, float]  # the final evaluation (train.train_and_evaluate's return value)
+  peak_rss_mb: float  # the child's peak resident memory
+
+
+def usable_cores() -> int:
+  """CPU cores this process may run on (its affinity mask where the OS has one)."""
+  try:
+    return len(os.sched_getaffinity(0))
+  except AttributeError:  # macOS, Windows
+    return os.cpu_count() or 1
+
+
+def side_by_side_possible(num_runs: int = 2) -> bool:
+  """Whether `num_runs` runs gain from running side by side: a CPU-only host with a core each.
+
+  With a JAX GPU/TPU plugin installed the runs go one after the other: two processes would
+  compete for the same accelerator (and each would pre-allocate most of its memory).
+  """
+  return not host_memory.accelerator_plugin_installed() and usable_cores() >= num_runs
+
+
+def _peak_rss_mb() -> float:
+  return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KB on Linux
+
+
+def _child(config_dict: dict, workdir: str, label: str, position: int, verbosity: int,
+           conn: connection.Connection) -> None:
+  host_memory.retain_freed_memory_on_cpu()  # before JAX and TensorFlow start their threads
+  try:
+    import ml_collections  # pylint: disable=g-import-not-at-top
+    from absl import logging  # pylint: disable=g-import-not-at-top
+    from pnf_jax import train  # pylint: disable=g-import-not-at-top
+    logging.set_verbosity(verbosity)
+    metrics = train.train_and_evaluate(ml_collections.ConfigDict(config_dict), workdir,
+                                       progress_label=label, progress_position=position)
+    conn.send(("ok", metrics, _peak_rss_mb()))
+  except BaseException:  # pylint: disable=broad-except
+    conn.send(("error", traceback.format_exc(), _peak_rss_mb()))
+    raise
+  finally:
+    conn.close()
+
+
+def train_side_by_side(specs: Sequence[RunSpec]) -> dict[str, RunResult]:
+  """Trains every spec in its own child process at once; returns each run's result by name.
+
+  Blocks until all finish. The children write their progress bars one line each (tqdm
+  positions 0, 1, ...) and their logs to this process's stdout/stderr.
+  """
+  from absl import logging  # pylint: disable=g-import-not-at-top
+  ctx = multiprocessing.get_context("spawn")
+  running: dict[Any, tuple[str, Any]] = {}  # receiving end -> (name, process)
+  try:
+    for position, spec in enumerate(specs):
+      receive, send = ctx.Pipe(duplex=False)
+      config = spec.config if isinstance(spec.config, dict) else spec.config.to_dict()
+      process = ctx.Process(target=_child, name=f"pnf_jax-{spec.name}",
+                            args=(config, spec.workdir, spec.name, position,
+                                  logging.get_verbosity(), send))
+      process.start()
+      send.close()  # the child holds the only sending end: its exit ends our receive
+      running[receive] = (spec.name, process)
+    results: dict[str, RunResult] = {}
+    while running:
+      for receive in connection.wait(list(running)):
+        name, process = running.pop(receive)
+        try:
+          status, payload, peak = receive.recv()
+        except EOFError:  # killed before it could answer (e.g. out of memory)
+          status, payload, peak = "killed", None, 0.0
+        receive.close()
+        process.join()
+        if status != "ok":
+          why = (f"raised:\n{payload}" if status == "error" else
+                 f"was killed (exit code {process.exitcode}; out of memory?)")
+          raise RunFailed(f"training run {name!r} ({process.name}) {why}\nIts workdir keeps "
+                          "every checkpoint it saved; re-run to resume.")
+        results[name] = RunResult(metrics=payload, peak_rss_mb=peak)
+    return results
+  finally:
+    # On a failure or an interrupt, stop the others: SIGTERM makes a run save and exit.
+    for receive, (_, process) in running.items():
+      if process.is_alive():
+        process.terminate()
+    for receive, (_, process) in running.items():
+      process.join(timeout=120)
+      receive.close()

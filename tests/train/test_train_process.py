@@ -1,0 +1,32 @@
+"""Training runs side by side in child processes: failures are reported by run name."""
+
+import pytest
+
+from configs import womd_wayformer
+from pnf_jax import demo
+from pnf_jax import train_process
+
+
+def test_a_failing_run_raises_with_its_name_and_traceback(dataset, tmp_path, monkeypatch,
+                                                          compilation_cache_env):
+  for k, v in compilation_cache_env.items():
+    monkeypatch.setenv(k, v)
+  train_glob, eval_glob, sidecar_dir = dataset
+  config = womd_wayformer.get_config("tiny")
+  good = demo.run_config(config, train_glob, eval_glob, sidecar_dir, pnf=False)
+  broken = demo.run_config(config, str(tmp_path / "missing-*"), eval_glob, sidecar_dir, pnf=False)
+  with pytest.raises(train_process.RunFailed) as failure:
+    train_process.train_side_by_side([
+        train_process.RunSpec("good", good, str(tmp_path / "good")),
+        train_process.RunSpec("broken", broken, str(tmp_path / "broken"))])
+  message = str(failure.value)
+  assert "'broken'" in message and "missing-" in message and "Traceback" in message
+
+
+def test_side_by_side_needs_a_core_per_run_and_no_accelerator(monkeypatch):
+  monkeypatch.setattr(train_process.host_memory, "accelerator_plugin_installed", lambda: False)
+  monkeypatch.setattr(train_process, "usable_cores", lambda: 2)
+  assert train_process.side_by_side_possible(2)
+  assert not train_process.side_by_side_possible(3)
+  monkeypatch.setattr(train_process.host_memory, "accelerator_plugin_installed", lambda: True)
+  assert not train_process.side_by_side_possible(2)
