@@ -141,8 +141,11 @@ def _demo_config() -> config_dict.ConfigDict:
   c.eval_batch_size = 40
   c.eval_every_steps = 1000  # evaluation only at the end
   # Train the baseline and +PnF runs at once, one process each, where that is faster: CPU-only
-  # hosts with 2 or more cores (XLA runs the demo's small step on about one core).
+  # hosts with 2 or more cores (XLA runs the demo's small step on about one core). Side by side
+  # the demo peaks at 6.0-6.7 GB in all (two runs of up to 2.8 GB and this process), in turn at
+  # 3.6 GB, so it goes side by side only with this much memory available.
   c.side_by_side = True
+  c.side_by_side_min_available_gb = 12.0
   c.checkpoint_every_steps = 250
   # The training split is transformed once and kept in memory (data.cache_examples): the
   # demo's runs take many epochs over it.

@@ -8,8 +8,9 @@
      (`pnf_jax.mllm.annotate`; cached answers make a re-run free);
   3. trains a baseline and a +PnF model of the demo size (`config.demo`) with the same data,
      seed and steps (`train.train_and_evaluate` into DIR/baseline and DIR/pnf, resumable); on
-     a CPU-only host with two or more cores the two runs train side by side, each in its own
-     process (`pnf_jax.train_process`; `config.demo.side_by_side=False` runs them in turn);
+     a CPU-only host with two or more cores and `config.demo.side_by_side_min_available_gb`
+     of available memory the two runs train side by side, each in its own process
+     (`pnf_jax.train_process`; `config.demo.side_by_side=False` runs them in turn);
   4. evaluates both on the held-out synthetic split, prints the comparison table (labelled
      SYNTHETIC) and writes DIR/demo_report.json:
        {"baseline": {"minADE": .., "minADE_stderr": .., "minFDE": .., ..., "SoftmAP_stderr": ..},
@@ -32,6 +33,7 @@ from typing import Any
 
 import ml_collections
 
+from pnf_jax import host_memory
 from pnf_jax import train
 from pnf_jax import train_process
 from pnf_jax.data.synthetic import config as synthetic_config_lib
@@ -154,12 +156,14 @@ def run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   t_mllm = time.perf_counter()
   runs = [train_process.RunSpec(name, run_config(config, train_glob, eval_glob, sidecar_dir, pnf),
                                 os.path.join(workdir, name)) for name, pnf in RUNS]
-  side_by_side = config.demo.side_by_side and train_process.side_by_side_possible(len(runs))
+  side_by_side = config.demo.side_by_side and train_process.side_by_side_possible(
+      len(runs), config.demo.side_by_side_min_available_gb)
   for (name, pnf), spec in zip(RUNS, runs):
     print(f"[demo] training {name} "
           f"({f'+PnF, gain {pnf_gain(config)}' if pnf else 'no MLLM features'}) in "
           f"{spec.workdir}{', side by side' if side_by_side else ''}", flush=True)
   if side_by_side:
+    host_memory.release_free_memory()  # this process waits while the runs train
     results = train_process.train_side_by_side(runs)
     metrics = {name: r.metrics for name, r in results.items()}
     child_rss_mb = sum(r.peak_rss_mb for r in results.values())

@@ -41,3 +41,19 @@ def retain_freed_memory_on_cpu() -> bool:
   """The policy of `python -m pnf_jax.main` and the benchmarks: applied where no GPU/TPU plugin
   is installed (an accelerator's buffers are not in this heap); True if it took effect."""
   return not accelerator_plugin_installed() and retain_freed_memory()
+
+
+def release_free_memory() -> bool:
+  """Returns the heap's free pages to the OS now (glibc `malloc_trim`), whatever the policy.
+
+  For a process that is about to idle while others work (the demo's parent while its training
+  runs train side by side): without it, the retained heap keeps its high-water mark. True if
+  memory was released.
+  """
+  if not sys.platform.startswith("linux"):
+    return False
+  try:
+    libc = ctypes.CDLL("libc.so.6")
+  except OSError:
+    return False
+  return bool(libc.malloc_trim(0))

@@ -2,8 +2,10 @@
 
 XLA on CPU runs the demo's small train step on about one core (its ops are too small to split
 over threads), so on a host with two or more cores two runs in two processes take little longer
-than one: measured on a 2-core x86_64, a pair of demo runs side by side took 292 s, one after
-the other about 430 s. Each child is a fresh interpreter (multiprocessing "spawn": nothing of the
+than one: on a 2-core x86_64 the whole demo took 5:58 side by side (the same report, bit for
+bit, as the same demo run in turn). Side by side their memory adds
+up: each child hands its retained heap's free pages back every TRIM_INTERVAL_S, which brought
+the demo's peak (both children and the parent) from 6.7 to 6.0-6.4 GB. Each child is a fresh interpreter (multiprocessing "spawn": nothing of the
 parent's JAX or TensorFlow state, no forked threads); it applies the process-heap policy before
 JAX starts (`host_memory`), runs `train.train_and_evaluate` and sends back its final metrics and
 peak RSS. A run that fails raises `RunFailed` naming it, after the other runs were stopped with
@@ -18,6 +20,8 @@ import dataclasses
 import multiprocessing
 import os
 import resource
+import threading
+import time
 import traceback
 from multiprocessing import connection
 from typing import Any, Sequence
@@ -51,13 +55,41 @@ def usable_cores() -> int:
     return os.cpu_count() or 1
 
 
-def side_by_side_possible(num_runs: int = 2) -> bool:
-  """Whether `num_runs` runs gain from running side by side: a CPU-only host with a core each.
+def available_memory_gb() -> float | None:
+  """Memory the OS can give without swapping (Linux MemAvailable), or None where unknown."""
+  try:
+    with open("/proc/meminfo") as f:
+      for line in f:
+        if line.startswith("MemAvailable:"):
+          return int(line.split()[1]) / 2**20  # kB -> GiB
+  except OSError:
+    pass
+  return None
+
+
+def side_by_side_possible(num_runs: int = 2, min_available_gb: float = 0.0) -> bool:
+  """Whether `num_runs` runs gain from running side by side: a CPU-only host with a core each
+  and at least `min_available_gb` of available memory (unknown memory counts as too little
+  when a minimum is asked for).
 
   With a JAX GPU/TPU plugin installed the runs go one after the other: two processes would
   compete for the same accelerator (and each would pre-allocate most of its memory).
   """
-  return not host_memory.accelerator_plugin_installed() and usable_cores() >= num_runs
+  if host_memory.accelerator_plugin_installed() or usable_cores() < num_runs:
+    return False
+  if min_available_gb > 0:
+    available = available_memory_gb()
+    return available is not None and available >= min_available_gb
+  return True
+
+
+TRIM_INTERVAL_S = 15.0
+
+
+def _release_free_memory_every(seconds: float) -> None:
+  while True:
+    time.sleep(seconds)
+    host_memory.release_free_memory()
 
 
 def _peak_rss_mb() -> float:
@@ -67,6 +99,11 @@ def _peak_rss_mb() -> float:
 def _child(config_dict: dict, workdir: str, label: str, position: int, verbosity: int,
            conn: connection.Connection) -> None:
   host_memory.retain_freed_memory_on_cpu()  # before JAX and TensorFlow start their threads
+  # Side by side, the runs' memory adds up: hand the retained heap's free pages (compilation,
+  # the first epoch's parsing) back now and then instead of keeping its high-water mark.
+  trimmer = threading.Thread(target=_release_free_memory_every, args=(TRIM_INTERVAL_S,),
+                             daemon=True)
+  trimmer.start()
   try:
     import ml_collections  # pylint: disable=g-import-not-at-top
     from absl import logging  # pylint: disable=g-import-not-at-top

@@ -46,3 +46,31 @@ def test_retained_heap_uses_one_arena_and_no_mmapped_blocks():
   assert arenas > 1 and mmapped >= 4 * (64 << 20)  # default: thread arenas, big blocks mmapped
   arenas, mmapped = _malloc_info("retain")
   assert arenas == 1 and mmapped < (64 << 20)  # only what the interpreter mapped before
+
+
+_RELEASE_CHILD = """
+import ctypes, os
+from pnf_jax import host_memory
+assert host_memory.retain_freed_memory()
+libc = ctypes.CDLL("libc.so.6")
+libc.malloc.restype = ctypes.c_void_p
+libc.free.argtypes = [ctypes.c_void_p]
+rss = lambda: int(open("/proc/self/statm").read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+blocks = [libc.malloc(1 << 20) for _ in range(256)]  # 256 MB in the heap, touched
+for b in blocks:
+  ctypes.memset(b, 1, 1 << 20)
+keep = libc.malloc(1 << 20)  # a live block above them: the heap's top cannot simply shrink
+for b in blocks:
+  libc.free(b)
+held = rss()
+released = host_memory.release_free_memory()
+print(released, held >> 20, rss() >> 20)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc only")
+def test_release_returns_the_retained_free_memory_to_the_os():
+  out = subprocess.run([sys.executable, "-c", _RELEASE_CHILD], check=True, capture_output=True,
+                       text=True).stdout.split()
+  released, held_mb, after_mb = out[0] == "True", int(out[1]), int(out[2])
+  assert released and held_mb - after_mb > 200, (held_mb, after_mb)

@@ -10,12 +10,16 @@ raw (unparsed) records of the current epoch only.
 
 `data.cache_examples` (small datasets such as the synthetic demo): the training split is read,
 parsed and transformed once, in file order, kept in memory as transformed scenarios, and every
-epoch is a seeded shuffle of those; later epochs cost no reading, parsing or transform.
+epoch is a seeded shuffle of those; later epochs cost no reading, parsing or transform. The
+cache leaves out `EVAL_ONLY_FIELDS` (every agent's 91-step track, for the eval's overlap
+metric: half of a scenario's bytes at the demo's sizes), which the train step never reads; its
+batches carry zeros there.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -28,6 +32,9 @@ import tensorflow as tf
 
 from pnf_jax.data import batch as batch_lib
 from pnf_jax.data import transform as transform_lib
+
+# Batch fields that only evaluation reads (the metrics' all-agent tracks).
+EVAL_ONLY_FIELDS = ("gt_trajectory", "gt_valid")
 from pnf_jax.data import womd_spec
 
 # TF is only the input pipeline here: it must neither grab accelerators nor every CPU thread.
@@ -224,10 +231,11 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
     scenarios = (tf.data.Dataset.range(len(files)).interleave(read_file, **interleave)
                  .batch(chunk).map(parse_and_transform, num_parallel_calls=num_calls,
                                    deterministic=True)
-                 .unbatch().cache())
+                 .unbatch().map(_without_eval_only_fields).cache())
     count = records_per_epoch or count_records(files)
     ds = (scenarios.shuffle(count, seed=_seed(seed, 2), reshuffle_each_iteration=True)
-          .repeat().skip(start_batch * batch_size).batch(batch_size, drop_remainder=True))
+          .repeat().skip(start_batch * batch_size).batch(batch_size, drop_remainder=True)
+          .map(functools.partial(_with_zero_eval_only_fields, layout=layout)))
     return ds.with_options(_options(threadpool_size)).prefetch(2)
 
   if training:
@@ -255,6 +263,19 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
   if not training:  # pad the final batch to a fixed size: one compiled eval step
     ds = ds.map(lambda out: _pad_batch(out, batch_size))
   return ds.with_options(_options(threadpool_size)).prefetch(2)
+
+
+def _without_eval_only_fields(scenario: dict[str, tf.Tensor]) -> dict[str, tf.Tensor]:
+  return {k: v for k, v in scenario.items() if k not in EVAL_ONLY_FIELDS}
+
+
+def _with_zero_eval_only_fields(fields: dict[str, tf.Tensor], layout) -> dict[str, tf.Tensor]:
+  """Puts the eval-only fields back as zeros of their `batch_spec` shapes and dtypes."""
+  size = tf.shape(fields["scenario_valid"])[0]
+  spec = batch_lib.batch_spec(layout, 1)
+  zeros = {k: tf.zeros(tf.concat([[size], spec[k].shape[1:]], 0), tf.as_dtype(spec[k].dtype))
+           for k in EVAL_ONLY_FIELDS}
+  return {**fields, **zeros}
 
 
 def _options(threadpool_size: int | None) -> tf.data.Options:

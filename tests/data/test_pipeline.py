@@ -105,7 +105,12 @@ def test_cached_training_transforms_once_and_keeps_the_order_contract(shards, mo
   batch.validate(layout)
   uncached = next(pipeline.iterate_batches(shards, data_config(), layout, training=False, seed=0))
   row = {i: k for k, i in enumerate(uncached.scenario_ids())}[batch.scenario_ids()[0]]
-  np.testing.assert_array_equal(batch.agent_features[0], uncached.agent_features[row])
+  for name in ("agent_features", "roadgraph_features", "target_future_xy", "object_id"):
+    np.testing.assert_array_equal(getattr(batch, name)[0], getattr(uncached, name)[row])
+  # The cache keeps no eval-only tracks: the training batch has zeros there.
+  assert uncached.gt_valid[row].any()
+  for name in pipeline.EVAL_ONLY_FIELDS:
+    assert not getattr(batch, name).any()
 
 
 def test_process_shards_are_disjoint_and_cover_all_files(shards):

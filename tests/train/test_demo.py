@@ -18,6 +18,7 @@ def test_demo_writes_the_labelled_comparison(tiny_demo_dir, tmp_path, capsys, mo
     monkeypatch.setenv(k, v)
   config = womd_wayformer.get_config("tiny")
   config.demo.data_dir = tiny_demo_dir  # generated and annotated already: both are cached
+  config.demo.side_by_side_min_available_gb = 0.0  # whatever memory the test machine has
   assert config.demo.side_by_side and train_process.side_by_side_possible()
   report = demo.run_demo(config, str(tmp_path))
   out = capsys.readouterr().out

@@ -23,10 +23,15 @@ def test_a_failing_run_raises_with_its_name_and_traceback(dataset, tmp_path, mon
   assert "'broken'" in message and "missing-" in message and "Traceback" in message
 
 
-def test_side_by_side_needs_a_core_per_run_and_no_accelerator(monkeypatch):
+def test_side_by_side_needs_a_core_per_run_memory_and_no_accelerator(monkeypatch):
   monkeypatch.setattr(train_process.host_memory, "accelerator_plugin_installed", lambda: False)
   monkeypatch.setattr(train_process, "usable_cores", lambda: 2)
   assert train_process.side_by_side_possible(2)
   assert not train_process.side_by_side_possible(3)
+  monkeypatch.setattr(train_process, "available_memory_gb", lambda: 8.0)
+  assert train_process.side_by_side_possible(2, min_available_gb=8.0)
+  assert not train_process.side_by_side_possible(2, min_available_gb=12.0)
+  monkeypatch.setattr(train_process, "available_memory_gb", lambda: None)
+  assert not train_process.side_by_side_possible(2, min_available_gb=12.0)
   monkeypatch.setattr(train_process.host_memory, "accelerator_plugin_installed", lambda: True)
   assert not train_process.side_by_side_possible(2)
