@@ -54,8 +54,8 @@ def _data_config() -> config_dict.ConfigDict:
   c.parse_batch_size = 8
   c.num_parallel_calls = -1  # -1: tf.data autotune
   # Keep the transformed training scenarios in memory after their first pass (later epochs
-  # skip read, parse and transform). For small datasets only: about 0.6 MB per scenario at
-  # the demo's sizes, several MB at the default sizes.
+  # skip read, parse and transform). For small datasets only: about 0.34 MB per scenario at
+  # the demo's sizes, several MB at the default sizes (eval-only tracks are not kept).
   c.cache_examples = False
   return c
 
@@ -142,8 +142,8 @@ def _demo_config() -> config_dict.ConfigDict:
   c.eval_every_steps = 1000  # evaluation only at the end
   # Train the baseline and +PnF runs at once, one process each, where that is faster: CPU-only
   # hosts with 2 or more cores (XLA runs the demo's small step on about one core). Side by side
-  # the demo peaks at 6.0-6.7 GB in all (two runs of up to 2.8 GB and this process), in turn at
-  # 3.6 GB, so it goes side by side only with this much memory available.
+  # the demo peaks at 6.0-6.4 GB in all (two runs of up to 2.8 GB and this process), in turn at
+  # 3.3 GB, so it goes side by side only with this much memory available.
   c.side_by_side = True
   c.side_by_side_min_available_gb = 12.0
   c.checkpoint_every_steps = 250

@@ -25,13 +25,20 @@ def accelerator_plugin_installed() -> bool:
              for m in pkgutil.iter_modules())
 
 
+def _glibc():
+  """glibc, or None (not Linux, or musl or another libc: leave the allocator alone)."""
+  if not sys.platform.startswith("linux"):
+    return None
+  try:
+    return ctypes.CDLL("libc.so.6")
+  except OSError:
+    return None
+
+
 def retain_freed_memory() -> bool:
   """Applies the policy (Linux glibc only); True if it took effect."""
-  if not sys.platform.startswith("linux"):
-    return False
-  try:
-    libc = ctypes.CDLL("libc.so.6")
-  except OSError:  # musl or another libc: leave the allocator alone
+  libc = _glibc()
+  if libc is None:
     return False
   settings = ((_M_ARENA_MAX, 1), (_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, 2**31 - 1))
   return all([bool(libc.mallopt(parameter, value)) for parameter, value in settings])
@@ -50,10 +57,5 @@ def release_free_memory() -> bool:
   runs train side by side): without it, the retained heap keeps its high-water mark. True if
   memory was released.
   """
-  if not sys.platform.startswith("linux"):
-    return False
-  try:
-    libc = ctypes.CDLL("libc.so.6")
-  except OSError:
-    return False
-  return bool(libc.malloc_trim(0))
+  libc = _glibc()
+  return libc is not None and bool(libc.malloc_trim(0))
