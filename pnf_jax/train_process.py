@@ -5,10 +5,11 @@ over threads), so on a host with two or more cores two runs in two processes tak
 than one: on a 2-core x86_64 the demo's two runs took 289 s side by side against 410 s in turn,
 with the same report bit for bit. Side by side their memory adds up: each child hands its
 retained heap's free pages back every TRIM_INTERVAL_S, which brought the demo's peak (both
-children and the parent) from 6.7 to 6.0-6.4 GB. Each child is a fresh interpreter (multiprocessing "spawn": nothing of the
-parent's JAX or TensorFlow state, no forked threads); it applies the process-heap policy before
-JAX starts (`host_memory`), runs `train.train_and_evaluate` and sends back its final metrics and
-peak RSS. A run that fails raises `RunFailed` naming it, after the other runs were stopped with
+children and the parent) from 6.7 to 6.0-6.4 GB.
+
+Each child is a fresh interpreter (multiprocessing "spawn": nothing of the parent's JAX or
+TensorFlow state, no forked threads); it applies the process-heap policy before JAX starts
+(`host_memory`), runs `train.train_and_evaluate` and sends back its final metrics and peak RSS. A run that fails raises `RunFailed` naming it, after the other runs were stopped with
 SIGTERM (which saves a checkpoint); re-running resumes every run from its last checkpoint.
 
 This module imports no JAX or TensorFlow itself, so that the children start clean.
