@@ -53,9 +53,9 @@ def retain_freed_memory_on_cpu() -> bool:
 def release_free_memory() -> bool:
   """Returns the heap's free pages to the OS now (glibc `malloc_trim`), whatever the policy.
 
-  For a process that is about to idle while others work (the demo's parent while its training
-  runs train side by side): without it, the retained heap keeps its high-water mark. True if
-  memory was released.
+  Under the retain policy the heap keeps its high-water mark; where processes' memory adds up
+  (the demo's side-by-side runs) this hands the free part back: the idle parent calls it once,
+  each run every `train_process.TRIM_INTERVAL_S`. True if memory was released.
   """
   libc = _glibc()
   return libc is not None and bool(libc.malloc_trim(0))

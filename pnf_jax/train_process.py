@@ -9,8 +9,9 @@ children and the parent) from 6.7 to 6.0-6.4 GB.
 
 Each child is a fresh interpreter (multiprocessing "spawn": nothing of the parent's JAX or
 TensorFlow state, no forked threads); it applies the process-heap policy before JAX starts
-(`host_memory`), runs `train.train_and_evaluate` and sends back its final metrics and peak RSS. A run that fails raises `RunFailed` naming it, after the other runs were stopped with
-SIGTERM (which saves a checkpoint); re-running resumes every run from its last checkpoint.
+(`host_memory`), runs `train.train_and_evaluate` and sends back its final metrics and peak RSS.
+A run that fails raises `RunFailed` naming it, after the other runs were stopped with SIGTERM
+(which saves a checkpoint); re-running resumes every run from its last checkpoint.
 
 This module imports no JAX or TensorFlow itself, so that the children start clean.
 """
@@ -102,9 +103,8 @@ def _child(config_dict: dict, workdir: str, label: str, position: int, verbosity
   host_memory.retain_freed_memory_on_cpu()  # before JAX and TensorFlow start their threads
   # Side by side, the runs' memory adds up: hand the retained heap's free pages (compilation,
   # the first epoch's parsing) back now and then instead of keeping its high-water mark.
-  trimmer = threading.Thread(target=_release_free_memory_every, args=(TRIM_INTERVAL_S,),
-                             daemon=True)
-  trimmer.start()
+  threading.Thread(target=_release_free_memory_every, args=(TRIM_INTERVAL_S,),
+                   daemon=True).start()
   try:
     import ml_collections  # pylint: disable=g-import-not-at-top
     from absl import logging  # pylint: disable=g-import-not-at-top
@@ -158,7 +158,7 @@ def train_side_by_side(specs: Sequence[RunSpec]) -> dict[str, RunResult]:
     return results
   finally:
     # On a failure or an interrupt, stop the others: SIGTERM makes a run save and exit.
-    for receive, (_, process) in running.items():
+    for _, process in running.values():
       if process.is_alive():
         process.terminate()
     for receive, (_, process) in running.items():

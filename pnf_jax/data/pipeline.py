@@ -32,10 +32,10 @@ import tensorflow as tf
 
 from pnf_jax.data import batch as batch_lib
 from pnf_jax.data import transform as transform_lib
+from pnf_jax.data import womd_spec
 
 # Batch fields that only evaluation reads (the metrics' all-agent tracks).
 EVAL_ONLY_FIELDS = ("gt_trajectory", "gt_valid")
-from pnf_jax.data import womd_spec
 
 # TF is only the input pipeline here: it must neither grab accelerators nor every CPU thread.
 for _kind in ("GPU", "TPU"):
