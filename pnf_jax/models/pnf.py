@@ -13,6 +13,9 @@ The gain g is one of (the paper's ablation):
   "none":     1 (plain addition).
 Reasoning groups (type, signal, intention, scene) are switched by masking the multi-hot
 columns that `pnf_jax.mllm.vocab` assigns to each group.
+Answer dropout (`answer_dropout`, training only): each agent's and each scene's answers are
+dropped whole with this probability, as if that agent or scene had not been annotated, so the
+model learns to forecast without them and leans on them less where they mislead.
 
 The module only needs the feature width it adds into, so it plugs into any encoder/decoder
 that has per-agent tokens and a scene encoding (the MotionLM model reuses it).
@@ -28,6 +31,7 @@ import numpy as np
 from flax import nnx
 
 from pnf_jax.mllm import vocab
+from pnf_jax.models.attention import hash_keep_mask
 
 GAINS = ("none", "constant", "learned")
 
@@ -90,7 +94,10 @@ class PnfFusion(nnx.Module):
   def __init__(self, dim: int, agent_multihot_dim: int, scene_multihot_dim: int, *,
                gain: str = "learned", gain_hidden_dim: int = 8, initial_gain: float = 0.0,
                groups: Sequence[str] = vocab.GROUPS,
-               use_agent: bool = True, use_scene: bool = True, rngs: nnx.Rngs):
+               use_agent: bool = True, use_scene: bool = True, answer_dropout: float = 0.0,
+               rngs: nnx.Rngs):
+    if not 0.0 <= answer_dropout < 1.0:
+      raise ValueError(f"PnF answer_dropout={answer_dropout}: must lie in [0, 1)")
     groups = tuple(groups)
     for g in groups:
       if g not in vocab.GROUPS:
@@ -106,14 +113,31 @@ class PnfFusion(nnx.Module):
                              gain_hidden_dim, initial_gain, rngs=rngs)
     self.agent = nnx.data(agent)
     self.scene = nnx.data(scene)
+    # Only its RNG stream is used (rows are dropped whole and not rescaled: a kept row must
+    # look exactly as at evaluation). Made only when on, so other streams stay as they were.
+    self.answer_drop = nnx.data(nnx.Dropout(answer_dropout, rngs=rngs)
+                                if answer_dropout > 0.0 else None)
 
-  def agent_offset(self, agent_multihot: jax.Array, dtype=jnp.float32) -> jax.Array | None:
+  def _dropped(self, multihot: jax.Array, deterministic: bool) -> jax.Array:
+    if self.answer_drop is None or deterministic:
+      return multihot
+    keep = hash_keep_mask(self.answer_drop.rngs(), multihot.shape[:-1] + (1,),
+                          float(self.answer_drop.rate))
+    return jnp.where(keep, multihot, jnp.zeros_like(multihot))
+
+  def agent_offset(self, agent_multihot: jax.Array, dtype=jnp.float32, *,
+                   deterministic: bool = True) -> jax.Array | None:
     """[..., A, D_a] -> [..., A, dim] to add to agent i's features (None if the path is off)."""
-    return None if self.agent is None else self.agent(agent_multihot, dtype)
+    if self.agent is None:
+      return None
+    return self.agent(self._dropped(agent_multihot, deterministic), dtype)
 
-  def scene_offset(self, scene_multihot: jax.Array, dtype=jnp.float32) -> jax.Array | None:
+  def scene_offset(self, scene_multihot: jax.Array, dtype=jnp.float32, *,
+                   deterministic: bool = True) -> jax.Array | None:
     """[..., D_s] -> [..., dim] to add to the scene encoding (None if the path is off)."""
-    return None if self.scene is None else self.scene(scene_multihot, dtype)
+    if self.scene is None:
+      return None
+    return self.scene(self._dropped(scene_multihot, deterministic), dtype)
 
 
 def _check_width(name: str, got: int, want: int) -> None:

@@ -64,6 +64,7 @@ def _base_config() -> config_dict.ConfigDict:
   c.pnf.initial_gain = 0.0  # alpha at initialisation ("learned", "constant"); 0: a closed gate
   c.pnf.agent = True  # the agent-level (VSA) path
   c.pnf.scene = True  # the scene-level (SC) path
+  c.pnf.answer_dropout = 0.0  # training: drop each agent's / scene's answers with this probability
   c.pnf.groups = list(PNF_GROUPS)  # enabled reasoning groups; other columns are masked out
 
   c.loss = config_dict.ConfigDict()

@@ -68,7 +68,8 @@ class Wayformer(nnx.Module):
                       gain=config.pnf.gain, gain_hidden_dim=config.pnf.gain_hidden_dim,
                       initial_gain=config.pnf.initial_gain,
                       groups=tuple(config.pnf.groups), use_agent=config.pnf.agent,
-                      use_scene=config.pnf.scene, rngs=rngs)
+                      use_scene=config.pnf.scene, answer_dropout=config.pnf.answer_dropout,
+                      rngs=rngs)
     self.pnf = nnx.data(pnf)
 
   def encode(self, batch: Batch, *, deterministic: bool) -> jax.Array:
@@ -77,7 +78,8 @@ class Wayformer(nnx.Module):
     flat = lambda x: x.reshape((b * t,) + x.shape[2:])  # noqa: E731
     agent_offset = None
     if self.pnf is not None:
-      agent_offset = self.pnf.agent_offset(flat(batch.agent_multihot), batch.agent_features.dtype)
+      agent_offset = self.pnf.agent_offset(flat(batch.agent_multihot), batch.agent_features.dtype,
+                                           deterministic=deterministic)
     groups = self.tokenizer(
         flat(batch.agent_features), flat(batch.agent_valid), flat(batch.roadgraph_features),
         flat(batch.roadgraph_valid), flat(batch.traffic_light_features),
@@ -91,7 +93,8 @@ class Wayformer(nnx.Module):
     else:
       encoding = self.encoder(*concatenated(groups), deterministic=deterministic)
     if self.pnf is not None:
-      scene = self.pnf.scene_offset(batch.scene_multihot, encoding.dtype)  # [B, D]
+      scene = self.pnf.scene_offset(batch.scene_multihot, encoding.dtype,
+                                    deterministic=deterministic)  # [B, D]
       if scene is not None:
         encoding = encoding + jnp.repeat(scene, t, axis=0)[:, None, :]
     return encoding

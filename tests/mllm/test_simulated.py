@@ -115,3 +115,56 @@ def test_read_hidden_contract(tmp_path):
   b.prepare_shard(str(shard), ["a"])
   with pytest.raises(ValueError, match="do not match"):
     b.prepare_shard(str(shard), ["b"])
+
+
+def test_misperceive_answers_as_for_another_agent_of_the_scene():
+  """error_model="misperceive": each agent's answers are all its own truth or all a peer's."""
+  b = simulated.SimulatedBackend(accuracy=0.7, unsure_rate=0.0, hallucination_rate=0.0,
+                                 format_defect_rate=0.0, error_model="misperceive", seed=3)
+  truth = _truth(n=400)
+  b.add_truth([truth])
+  slots = [s for s in range(400) if s % 2 == 1]  # vehicles
+  strip = lambda t: {k: v for k, v in t.items() if k != "class"}  # noqa: E731
+  own = peer = 0
+  for i in range(0, len(slots), 8):
+    part = slots[i:i + 8]
+    answers, _, _ = _ask(b, _request("vehicle", part))
+    for slot, a in zip(part, answers):
+      if a == strip(truth["agents"][str(slot)]):
+        own += 1
+      else:
+        # Never a mix: the whole answer set is one other vehicle's truth.
+        assert any(a == strip(truth["agents"][str(s)]) for s in slots if s != slot), (slot, a)
+        peer += 1
+  assert 0.6 < own / (own + peer) < 0.8
+
+
+def test_misperceive_keeps_rare_events_rare():
+  """A false "turn: YES" needs a turning peer: with none in the scene, every YES is right,
+  where per-question flips make most of them false alarms."""
+  agents = {}
+  for slot in range(200):
+    a = {q.name: q.choices[0] for q in vocab.VEHICLE.questions}  # a fixed plausible answer
+    a["turn"] = "YES" if slot < 6 else "NO"
+    agents[str(slot)] = {"class": "vehicle", **a}
+  truths = [{"scenario_id": "s", "scene": {}, "agents": agents}]
+  alarms = {}
+  for model in simulated.ERROR_MODELS:
+    b = simulated.SimulatedBackend(accuracy=0.85, unsure_rate=0.0, hallucination_rate=0.0,
+                                   format_defect_rate=0.0, error_model=model)
+    b.add_truth(truths)
+    yes = right = 0
+    for i in range(0, 200, 8):
+      part = list(range(i, i + 8))
+      answers, _, _ = _ask(b, _request("vehicle", part))
+      for slot, a in zip(part, answers):
+        yes += a["turn"] == "YES"
+        right += a["turn"] == "YES" and slot < 6
+    alarms[model] = (yes - right) / max(yes, 1)
+  assert alarms["flip"] > 0.6  # about 29 false of 34
+  assert alarms["misperceive"] < 0.4  # a misread vehicle is taken for a turning one 3% of the time
+
+
+def test_unknown_error_model_is_refused():
+  with pytest.raises(ValueError, match="error_model"):
+    simulated.SimulatedBackend(error_model="random")

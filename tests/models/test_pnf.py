@@ -119,3 +119,28 @@ def test_initial_gain_sets_alpha_at_initialisation(gain):
   np.testing.assert_allclose(half(z), 0.5, rtol=1e-6)
   with pytest.raises(ValueError, match="initial_gain"):
     Gain(gain, 16, 4, initial_gain=1.0, rngs=nnx.Rngs(0))
+
+
+def test_answer_dropout_drops_whole_rows_in_training_only():
+  from pnf_jax.models.pnf import PnfFusion
+  fusion = PnfFusion(16, vocab.AGENT_MULTIHOT_DIM, vocab.SCENE_MULTIHOT_DIM, gain="none",
+                     answer_dropout=0.5, rngs=nnx.Rngs(0))
+  rng = np.random.default_rng(0)
+  agents = jnp.asarray(rng.integers(0, 2, (4, 100, vocab.AGENT_MULTIHOT_DIM)), jnp.float32)
+  full = fusion.agent_offset(agents)  # deterministic by default: evaluation sees every answer
+  np.testing.assert_array_equal(fusion.agent_offset(agents, deterministic=True), full)
+  masks = []
+  for _ in range(2):
+    dropped = fusion.agent_offset(agents, deterministic=False)
+    zero = np.all(np.asarray(dropped) == 0.0, axis=-1)
+    # A row is either untouched (no rescaling) or exactly an unanswered agent's zero.
+    np.testing.assert_array_equal(np.asarray(dropped)[~zero], np.asarray(full)[~zero])
+    assert 0.4 < zero.mean() < 0.6
+    masks.append(zero)
+  assert (masks[0] != masks[1]).any()  # a fresh draw each step
+  scenes = jnp.ones((400, vocab.SCENE_MULTIHOT_DIM), jnp.float32)
+  dropped = np.asarray(fusion.scene_offset(scenes, deterministic=False))
+  assert 0.4 < np.all(dropped == 0.0, axis=-1).mean() < 0.6
+  with pytest.raises(ValueError, match="answer_dropout"):
+    PnfFusion(16, vocab.AGENT_MULTIHOT_DIM, vocab.SCENE_MULTIHOT_DIM, answer_dropout=1.0,
+              rngs=nnx.Rngs(0))

@@ -3,11 +3,21 @@
 No model is called. The "truth" is the synthetic generator's hidden variables
 (`<shard>.hidden.jsonl`, one line per record); the answer is written in the same text formats a
 real model uses (explanations + <ANSWER> table, `Final answer:` line, or JSON), so the real
-parser always runs. Knobs (config.mllm.simulated): accuracy (a non-UNSURE answer is right),
-unsure_rate, hallucination_rate (per agent, a rare event the truth lacks: an emergency
-vehicle, hazard lights, jaywalking, a scooter), format_defect_rate (per response, one of the
-defects real models make), seed. Deterministic: the same request gets the same answer.
+parser always runs. Knobs (config.mllm.simulated): accuracy, unsure_rate (per question),
+hallucination_rate (per agent, a rare event the truth lacks: an emergency vehicle, hazard
+lights, jaywalking, a scooter), format_defect_rate (per response, one of the defects real
+models make), error_model, seed. Deterministic: the same request gets the same answer.
 Everything derived from it is labelled simulated (backend name, sidecar manifest).
+
+How agent answers go wrong (`error_model`; scene answers always use "flip"):
+  "flip":         each question independently: a non-UNSURE answer is right with probability
+                  `accuracy`, else one of the question's other answers. Rare events then get
+                  many false alarms: at a 3% base rate, 15% flips make 5 of 6 "turn: YES" wrong.
+  "misperceive":  per agent: with probability 1 - `accuracy` the model misreads the agent and
+                  answers as for another agent of its class in the scene, picked at random (all
+                  of its answers at once, so they stay consistent with each other and are
+                  distributed as the scene's answers: a false "turn: YES" needs a turning
+                  peer). With no such peer, that agent's answers flip as above.
 
 Latency study (request.time_offset_s = k): the simulator's truth describes the current step
 t0 and the 3 s after it. An annotation made at t0 - k saw the scene k s earlier: static
@@ -39,6 +49,7 @@ SC_DEFECTS = ("missing_token", "extra_token", "plain_words", "bold_header", "key
               "truncated")
 JSON_DEFECTS = ("code_fence", "prose_after", "truncated", "lowercase", "top_level_list")
 _CASINGS = ("{a}", "{l}", "<{a}>", "{t}.", "{u}")
+ERROR_MODELS = ("flip", "misperceive")
 
 
 def read_hidden(shard_path: str) -> list[dict[str, Any]]:
@@ -54,10 +65,13 @@ class SimulatedBackend(base.Backend):
   def __init__(self, accuracy: float = 0.85, unsure_rate: float = 0.1,
                hallucination_rate: float = 0.02, format_defect_rate: float = 0.1,
                stale_per_second: float = 1.0 / 3.0, seed: int = 0, delay_s: float = 0.0,
-               transient_error_rate: float = 0.0, request_log: str = ""):
+               transient_error_rate: float = 0.0, request_log: str = "",
+               error_model: str = "flip"):
+    if error_model not in ERROR_MODELS:
+      raise ValueError(f"simulated error_model={error_model!r}; expected one of {ERROR_MODELS}")
     params = {"accuracy": accuracy, "unsure_rate": unsure_rate,
               "hallucination_rate": hallucination_rate, "format_defect_rate": format_defect_rate,
-              "stale_per_second": stale_per_second, "seed": seed}
+              "stale_per_second": stale_per_second, "seed": seed, "error_model": error_model}
     super().__init__("simulated-v1", params, base.Pricing())
     self.delay_s = delay_s  # per request, to mimic a slow endpoint (tests, demos)
     self.transient_error_rate = transient_error_rate  # fraction of attempts failing with 503
@@ -74,7 +88,8 @@ class SimulatedBackend(base.Backend):
     return cls(accuracy=s.accuracy, unsure_rate=s.unsure_rate,
                hallucination_rate=s.hallucination_rate, format_defect_rate=s.format_defect_rate,
                stale_per_second=s.stale_per_second, seed=s.seed, delay_s=s.delay_s,
-               transient_error_rate=s.transient_error_rate, request_log=s.request_log)
+               transient_error_rate=s.transient_error_rate, request_log=s.request_log,
+               error_model=s.error_model)
 
   def request_identity(self, request: base.MLLMRequest) -> dict[str, Any]:
     # The prompt does not carry the truth, so the answer also depends on which agents it is.
@@ -144,7 +159,9 @@ class SimulatedBackend(base.Backend):
         t = agents.get(str(slot), {})
         if t.get("class") != request.kind:
           t = {}  # not this class in the truth: the model cannot know, mostly UNSURE
-        a = self._noisy(qs, t, request, rng)
+        peers = [v for k, v in sorted(agents.items(), key=lambda kv: int(kv[0]))
+                 if k != str(slot) and v.get("class") == request.kind]
+        a = self._noisy(qs, t, request, rng, peers)
         if rng.random() < self.params["hallucination_rate"]:
           q, v = rng.choice(_RARE_EVENTS[request.kind])
           if t.get(q) != v:
@@ -163,9 +180,15 @@ class SimulatedBackend(base.Backend):
                              else base.FINISH_STOP)
 
   def _noisy(self, qs: vocab.QuestionSet, truth: dict[str, str], request: base.MLLMRequest,
-             rng: random.Random) -> dict[str, str]:
+             rng: random.Random, peers: list[dict[str, str]] = ()) -> dict[str, str]:
+    """Answers to `qs` about `truth`; `peers`: the truths of the other agents of its class in
+    the scene (the "misperceive" error model answers as for one of them)."""
     p = self.params
     stale = min(1.0, request.time_offset_s * p["stale_per_second"])
+    misperceive = p["error_model"] == "misperceive" and bool(peers) and bool(truth)
+    seen = truth
+    if misperceive and rng.random() > p["accuracy"]:
+      seen = rng.choice(peers)  # misread: everything said is about what it was taken for
     out = {}
     for q in qs.questions:
       options = q.choices[:-1]  # without UNSURE
@@ -174,10 +197,16 @@ class SimulatedBackend(base.Backend):
         out[q.name] = vocab.UNSURE if rng.random() > p["hallucination_rate"] else rng.choice(options)
         continue
       if q.time_varying and stale and rng.random() < stale:
-        t = rng.choice(options)
+        # What was true k s ago: under "misperceive" as some agent of the scene was then.
+        t = rng.choice(peers).get(q.name) if misperceive else None
+        t = t if t in options else rng.choice(options)
+        seen = {**seen, q.name: t}
+      t = seen.get(q.name, t) if misperceive else t
       r = rng.random()
       if r < p["unsure_rate"]:
         out[q.name] = vocab.UNSURE
+      elif misperceive:
+        out[q.name] = t if t in options else vocab.UNSURE
       elif r < p["unsure_rate"] + (1.0 - p["unsure_rate"]) * (1.0 - p["accuracy"]):
         out[q.name] = rng.choice([o for o in options if o != t] or [t])
       else:
