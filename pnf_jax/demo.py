@@ -147,6 +147,26 @@ def run_config(config: ml_collections.ConfigDict, train_glob: str, eval_glob: st
 
 def run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   """Runs the whole demo (see the module docstring) and returns the report dict."""
+  with host_memory.TreeMemoryPeak() as memory:
+    report = _run_demo(config, workdir)
+  # Sampled every 0.5 s over this process and its children (the side-by-side runs, the data
+  # generators): RSS counts shared library pages once per process, PSS once in all.
+  report["meta"]["peak_tree_rss_mb"] = memory.rss_mb
+  report["meta"]["peak_tree_pss_mb"] = memory.pss_mb
+  path = os.path.join(workdir, "demo_report.json")
+  with open(path, "w") as f:
+    json.dump(report, f, indent=1, sort_keys=True)
+  print(format_table(report), flush=True)
+  memory_note = ""
+  if memory.rss_mb is not None:
+    memory_note = (f", peak memory {memory.pss_mb / 1024:.1f} GB (PSS; RSS summed over the "
+                   f"processes {memory.rss_mb / 1024:.1f} GB)")
+  print(f"[demo] report: {path} (+ demo_report.md), "
+        f"{report['meta']['seconds']['total']:.0f} s{memory_note}", flush=True)
+  return report
+
+
+def _run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   t0 = time.perf_counter()
   os.makedirs(workdir, exist_ok=True)
   print(SYNTHETIC_LABEL, flush=True)
@@ -187,9 +207,6 @@ def run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
                   "total": time.perf_counter() - t0},
       # Side by side: this process's peak plus each child's (a bound on their sum at any time).
       "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 + child_rss_mb}
-  path = os.path.join(workdir, "demo_report.json")
-  with open(path, "w") as f:
-    json.dump(report, f, indent=1, sort_keys=True)
   # The full breakdown (per type and horizon) in the project's comparison-table format.
   table = tables.comparison({n: a.result() for n, a in accumulators.items()}, "baseline",
                             SYNTHETIC_LABEL, stderrs={n: {k: report[n][f"{k}_stderr"]
@@ -199,9 +216,6 @@ def run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   with open(os.path.join(workdir, "demo_report.md"), "w") as f:
     f.write(tables.to_markdown(table, ("leaderboard", "VEHICLE", "PEDESTRIAN", "CYCLIST",
                                        "3s", "5s", "8s")))
-  print(format_table(report), flush=True)
-  print(f"[demo] report: {path} (+ demo_report.md), "
-        f"{report['meta']['seconds']['total']:.0f} s", flush=True)
   return report
 
 

@@ -13,8 +13,10 @@ allocates, so this must run before JAX (or TensorFlow) starts its threads: befor
 from __future__ import annotations
 
 import ctypes
+import os
 import pkgutil
 import sys
+import threading
 
 _M_TRIM_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -4, -8  # glibc's mallopt parameters (malloc.h)
 
@@ -59,3 +61,85 @@ def release_free_memory() -> bool:
   """
   libc = _glibc()
   return libc is not None and bool(libc.malloc_trim(0))
+
+
+def _proc_children() -> dict[int, list[int]]:
+  """Linux: parent pid -> its child pids, from /proc/<pid>/stat."""
+  children: dict[int, list[int]] = {}
+  for entry in os.listdir("/proc"):
+    if not entry.isdigit():
+      continue
+    try:
+      with open(f"/proc/{entry}/stat") as f:
+        stat = f.read()
+    except OSError:  # exited meanwhile
+      continue
+    ppid = int(stat[stat.rfind(")") + 2:].split()[1])  # the name may hold spaces
+    children.setdefault(ppid, []).append(int(entry))
+  return children
+
+
+def _rss_and_pss_kb(pid: int) -> tuple[int, int]:
+  fields = {}
+  try:
+    with open(f"/proc/{pid}/smaps_rollup") as f:
+      for line in f:
+        key, _, value = line.partition(":")
+        if key in ("Rss", "Pss"):
+          fields[key] = int(value.split()[0])
+  except OSError:
+    pass
+  return fields.get("Rss", 0), fields.get("Pss", 0)
+
+
+def process_tree_memory_mb(pid: int | None = None) -> tuple[float, float] | None:
+  """(RSS, PSS) in MB summed over `pid` (default: this process) and all its descendants, or
+  None where /proc/<pid>/smaps_rollup is missing (not Linux 4.14+).
+
+  RSS counts the pages of shared libraries (TensorFlow's and XLA's, ~0.5 GB) once per process;
+  PSS splits each shared page between the processes that map it, so the PSS sum is the tree's
+  share of physical memory.
+  """
+  pid = os.getpid() if pid is None else pid
+  if not os.path.exists(f"/proc/{pid}/smaps_rollup"):
+    return None
+  children = _proc_children()
+  todo, rss, pss = [pid], 0, 0
+  while todo:
+    p = todo.pop()
+    r, s = _rss_and_pss_kb(p)
+    rss, pss = rss + r, pss + s
+    todo.extend(children.get(p, ()))
+  return rss / 1024, pss / 1024
+
+
+class TreeMemoryPeak:
+  """Samples `process_tree_memory_mb` every `interval_s` in a daemon thread while in a `with`
+  block; `rss_mb` / `pss_mb` are the peaks of the sums (None where it cannot be measured)."""
+
+  def __init__(self, interval_s: float = 0.5):
+    self.interval_s = interval_s
+    self.rss_mb: float | None = None
+    self.pss_mb: float | None = None
+    self._stop = threading.Event()
+    self._thread = threading.Thread(target=self._run, name="tree-memory-peak", daemon=True)
+
+  def _sample(self) -> None:
+    got = process_tree_memory_mb()
+    if got is not None:
+      self.rss_mb = max(self.rss_mb or 0.0, got[0])
+      self.pss_mb = max(self.pss_mb or 0.0, got[1])
+
+  def _run(self) -> None:
+    while not self._stop.wait(self.interval_s):
+      self._sample()
+
+  def __enter__(self) -> "TreeMemoryPeak":
+    self._sample()
+    self._thread.start()
+    return self
+
+  def __exit__(self, *exc) -> None:
+    self._stop.set()
+    self._thread.join()
+    self._sample()

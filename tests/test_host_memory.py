@@ -3,8 +3,11 @@
 import re
 import subprocess
 import sys
+import time
 
 import pytest
+
+from pnf_jax import host_memory
 
 # Four threads (like XLA's workers), one after the other, each keep a 64 MB block; glibc then reports its arenas and
 # the blocks it served with mmap (each such block is faulted in again after every free).
@@ -74,3 +77,23 @@ def test_release_returns_the_retained_free_memory_to_the_os():
                        text=True).stdout.split()
   released, held_mb, after_mb = out[0] == "True", int(out[1]), int(out[2])
   assert released and held_mb - after_mb > 200, (held_mb, after_mb)
+
+
+@pytest.mark.skipif(host_memory.process_tree_memory_mb() is None,
+                    reason="needs Linux /proc/<pid>/smaps_rollup")
+def test_tree_memory_peak_counts_the_children():
+  before_rss, _ = host_memory.process_tree_memory_mb()
+  child = ("import sys, time; import numpy as np; a = np.ones(40_000_000); "  # 320 MB, touched
+           "print('ready', flush=True); time.sleep(60)")
+  with host_memory.TreeMemoryPeak(interval_s=0.05) as peak:
+    p = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE, text=True)
+    try:
+      assert p.stdout.readline().strip() == "ready"
+      rss, pss = host_memory.process_tree_memory_mb()
+      time.sleep(0.2)  # a sample or more while the child holds its array
+    finally:
+      p.kill()
+      p.wait()
+  assert rss - before_rss > 300
+  assert peak.rss_mb >= rss - 1.0 and peak.pss_mb <= peak.rss_mb
+  assert 0 < pss <= rss

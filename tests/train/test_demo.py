@@ -26,6 +26,8 @@ def test_demo_writes_the_labelled_comparison(tiny_demo_dir, tmp_path, capsys, mo
   saved = json.load(open(tmp_path / "demo_report.json"))
   assert saved["synthetic"] is True and "SYNTHETIC" in saved["meta"]["label"]
   assert saved["meta"]["side_by_side"] is True
+  if saved["meta"]["peak_tree_rss_mb"] is not None:  # Linux: the children's memory is counted
+    assert saved["meta"]["peak_tree_rss_mb"] > saved["meta"]["peak_tree_pss_mb"] > 1000
   for run in ("baseline", "pnf"):
     for k in METRICS:
       assert saved[run][k] == pytest.approx(report[run][k])
