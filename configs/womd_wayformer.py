@@ -114,10 +114,11 @@ def _demo_config() -> config_dict.ConfigDict:
   """Sizes of the synthetic demo: two small runs that fit in minutes on a laptop CPU."""
   c = config_dict.ConfigDict()
   c.data_dir = ""  # synthetic dataset cache; "" = $PNF_JAX_CACHE or ~/.cache/pnf_jax
-  # 1600 training scenarios (with 800 the runs overfit more: 20 epochs in 1000 steps); 800
-  # held-out scenarios keep the minADE standard error near 4%.
+  # 1600 training scenarios (with 800 the runs overfit more: 20 epochs in 1000 steps). 1600
+  # held-out scenarios: each run's standard error is about 0.020 on minADE (0.033 with 800)
+  # and 0.022-0.027 on mAP (0.028-0.033), for about 30 s more generation and 40 s more eval.
   c.num_train_scenarios = 1600
-  c.num_eval_scenarios = 800
+  c.num_eval_scenarios = 1600
   c.num_shards = 4
   c.num_workers = 0  # generator processes; 0 = auto (1 for small sets, else the CPU count)
   c.seed = 0  # of the generated scenes
@@ -132,6 +133,12 @@ def _demo_config() -> config_dict.ConfigDict:
   # +0.042 / +0.025 / -0.023. With the map, "none": +0.079 / -0.060 / -0.033. The paper finds
   # the two equivalent after full training (0.531 vs 0.529 minADE). `:gain=G` sets this too.
   c.pnf_gain = "none"
+  # The decoder's mode queries ("" = model.decoder.intention_points). "kmeans": each mode is
+  # anchored on an endpoint cluster of the training split (MTR's intention points), so modes
+  # keep one meaning from step 0 and the runs diverge less. Measured, seeds 0/1/2 (800 held-out
+  # scenarios, misperceive answers): +PnF ahead on minADE by +0.057/+0.017/+0.054 with paired
+  # se 0.008-0.014 and on mAP by +0.010/+0.029/+0.028; with "none", +0.053/-0.177 (seeds 0/1).
+  c.intention_points = "kmeans"
   # 1000 steps (16,000 scenario samples): about 5 CPU-minutes per run on a 2-core x86_64
   # (train + evaluate); the runs are not converged, which is the price of the 10-minute budget.
   c.num_steps = 1000
@@ -226,6 +233,7 @@ def _make_tiny(config: config_dict.ConfigDict) -> None:
   dm.num_train_scenarios, dm.num_eval_scenarios, dm.num_shards = 16, 8, 2
   dm.d_model, dm.num_latents = config.model.d_model, config.model.encoder.num_latents
   dm.num_modes = config.model.decoder.num_modes
+  dm.intention_points = ""  # the model's (none): the train tests' compiled programs serve too
   dm.num_targets, dm.num_agents = d.num_targets, d.num_agents
   dm.num_polylines, dm.points_per_polyline = d.num_polylines, d.points_per_polyline
   dm.batch_size, dm.eval_batch_size = d.batch_size, d.eval_batch_size

@@ -129,10 +129,13 @@ def run_config(config: ml_collections.ConfigDict, train_glob: str, eval_glob: st
   c.model.pnf.update(pnf_options)
   c.model.pnf.enabled = pnf
   c.model.pnf.gain = pnf_gain(config)
-  # The decoder's kinematic prior and intention points carry over.
+  # The decoder's kinematic prior and intention points carry over (demo.intention_points,
+  # where set, chooses the latter).
   for key in ("trajectory_prior", "offset_scale_m", "intention_points",
               "intention_fit_endpoints"):
     c.model.decoder[key] = config.model.decoder[key]
+  if d.intention_points:
+    c.model.decoder.intention_points = d.intention_points
   # So do the loss and the mode aggregation (the demo preset differs only in its sizes).
   c.model.loss = ml_collections.ConfigDict(config.model.loss.to_dict())
   c.model.aggregation = ml_collections.ConfigDict(config.model.aggregation.to_dict())

@@ -46,10 +46,12 @@ def get_mllm_config() -> ml_collections.ConfigDict:
   c.batch = ml_collections.ConfigDict(dict(
       enabled=False, max_requests_per_job=1000, poll_s=30.0, max_wait_s=0.0, price_factor=0.5,
       look_up_before_create=True, online_fallback=True))
-  # The simulated backend (synthetic data only); error_model "flip" or "misperceive" (see
-  # pnf_jax/mllm/backends/simulated.py).
+  # The simulated backend (synthetic data only). error_model: "misperceive" (a misread agent
+  # is answered as another agent of its class in the scene, so rare events stay rare) or
+  # "flip" (each question independently; most rare-event YES answers are then false alarms).
+  # See pnf_jax/mllm/backends/simulated.py.
   c.simulated = ml_collections.ConfigDict(dict(
       accuracy=0.85, unsure_rate=0.1, hallucination_rate=0.02, format_defect_rate=0.1,
       stale_per_second=1.0 / 3.0, seed=0, delay_s=0.0, transient_error_rate=0.0,
-      request_log="", error_model="flip"))
+      request_log="", error_model="misperceive"))
   return c

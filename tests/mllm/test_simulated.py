@@ -55,7 +55,7 @@ def test_perfect_model_returns_the_truth_through_the_real_parser(mode):
 
 def test_noise_rates_and_defects_are_as_configured():
   b = simulated.SimulatedBackend(accuracy=0.8, unsure_rate=0.2, hallucination_rate=0.0,
-                                 format_defect_rate=0.5, seed=1)
+                                 format_defect_rate=0.5, seed=1, error_model="flip")
   truth = _truth(n=400)
   b.add_truth([truth])
   right = wrong = unsure = defective = 0
@@ -76,9 +76,11 @@ def test_noise_rates_and_defects_are_as_configured():
   assert 0.3 < defective / 50 <= 0.75
 
 
-def test_latency_makes_only_time_varying_answers_stale():
+@pytest.mark.parametrize("error_model", simulated.ERROR_MODELS)
+def test_latency_makes_only_time_varying_answers_stale(error_model):
   b = simulated.SimulatedBackend(accuracy=1.0, unsure_rate=0.0, hallucination_rate=0.0,
-                                 format_defect_rate=0.0, stale_per_second=0.5)
+                                 format_defect_rate=0.0, stale_per_second=0.5,
+                                 error_model=error_model)
   truth = _truth(n=400)
   b.add_truth([truth])
   changed = collections.Counter()
@@ -91,8 +93,11 @@ def test_latency_makes_only_time_varying_answers_stale():
       for q in vocab.VEHICLE.questions:
         counts[q.time_varying] += 1
         changed[q.time_varying] += a[q.name] != truth["agents"][str(slot)][q.name]
+        if error_model == "misperceive":  # a stale answer is what some vehicle showed
+          assert a[q.name] in {truth["agents"][str(s)][q.name] for s in slots}
   assert changed[False] == 0
-  # stale with p=0.5, and a stale draw repeats the truth with p=1/len(options)
+  # stale with p=0.5, and a stale draw repeats the truth with p=1/len(options) ("flip") or
+  # with the chance that a random peer shares it ("misperceive": about the same here)
   assert 0.25 < changed[True] / counts[True] < 0.45
 
 

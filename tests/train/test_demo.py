@@ -87,6 +87,14 @@ def test_run_config_carries_the_loss_aggregation_prior_and_intention_points_over
   assert c.model.decoder.intention_points == "kmeans"
   assert c.model.loss.mode_assignment == "intention_point"
   assert c.model.d_model == config.demo.d_model  # the sizes are still the demo's
+  # demo.intention_points chooses the demo's queries; "" leaves the model's.
+  def queries():
+    return demo.run_config(config, "tr*", "va*", "", False).model.decoder.intention_points
+  config.demo.intention_points = "none"
+  assert queries() == "none"
+  config.demo.intention_points = ""
+  assert queries() == "kmeans"
+  assert womd_wayformer.get_config("").demo.intention_points == "kmeans"  # the demo's default
 
 
 def test_dataset_cache_key_follows_the_generator_settings():

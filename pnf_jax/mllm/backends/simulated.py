@@ -9,7 +9,7 @@ lights, jaywalking, a scooter), format_defect_rate (per response, one of the def
 models make), error_model, seed. Deterministic: the same request gets the same answer.
 Everything derived from it is labelled simulated (backend name, sidecar manifest).
 
-How agent answers go wrong (`error_model`; scene answers always use "flip"):
+How agent answers go wrong (`error_model`, default "misperceive"; scene answers always flip):
   "flip":         each question independently: a non-UNSURE answer is right with probability
                   `accuracy`, else one of the question's other answers. Rare events then get
                   many false alarms: at a 3% base rate, 15% flips make 5 of 6 "turn: YES" wrong.
@@ -66,7 +66,7 @@ class SimulatedBackend(base.Backend):
                hallucination_rate: float = 0.02, format_defect_rate: float = 0.1,
                stale_per_second: float = 1.0 / 3.0, seed: int = 0, delay_s: float = 0.0,
                transient_error_rate: float = 0.0, request_log: str = "",
-               error_model: str = "flip"):
+               error_model: str = "misperceive"):
     if error_model not in ERROR_MODELS:
       raise ValueError(f"simulated error_model={error_model!r}; expected one of {ERROR_MODELS}")
     params = {"accuracy": accuracy, "unsure_rate": unsure_rate,
