@@ -149,10 +149,11 @@ def _demo_config() -> config_dict.ConfigDict:
   c.eval_every_steps = 1000  # evaluation only at the end
   # Train the baseline and +PnF runs at once, one process each, where that is faster: CPU-only
   # hosts with 2 or more cores (XLA runs the demo's small step on about one core). Side by side
-  # the demo peaks at 6.0-6.4 GB in all (two runs of up to 2.8 GB and this process), in turn at
-  # 3.3 GB, so it goes side by side only with this much memory available.
+  # the demo peaks at 5.6-6.4 GB of RSS summed over its processes (4.7 GB PSS: the libraries
+  # they share counted once), in turn at 3.3 GB, so it goes side by side only with this much
+  # memory available.
   c.side_by_side = True
-  c.side_by_side_min_available_gb = 12.0
+  c.side_by_side_min_available_gb = 8.0
   c.checkpoint_every_steps = 250
   # The training split is transformed once and kept in memory (data.cache_examples): the
   # demo's runs take many epochs over it.
