@@ -64,7 +64,9 @@ def _base_config() -> config_dict.ConfigDict:
   c.pnf.initial_gain = 0.0  # alpha at initialisation ("learned", "constant"); 0: a closed gate
   c.pnf.agent = True  # the agent-level (VSA) path
   c.pnf.scene = True  # the scene-level (SC) path
-  c.pnf.answer_dropout = 0.0  # training: drop each agent's / scene's answers with this probability
+  # Training only: drop each agent's / scene's answers whole with this probability. On the demo
+  # (intention points, seeds 0/1) 0.3 cut +PnF's minADE lead from 0.054/0.028 to 0.025/-0.098.
+  c.pnf.answer_dropout = 0.0
   c.pnf.groups = list(PNF_GROUPS)  # enabled reasoning groups; other columns are masked out
 
   c.loss = config_dict.ConfigDict()
