@@ -135,9 +135,10 @@ def _demo_config() -> config_dict.ConfigDict:
   c.pnf_gain = "none"
   # The decoder's mode queries ("" = model.decoder.intention_points). "kmeans": each mode is
   # anchored on an endpoint cluster of the training split (MTR's intention points), so modes
-  # keep one meaning from step 0 and the runs diverge less. Measured, seeds 0/1/2 (800 held-out
-  # scenarios, misperceive answers): +PnF ahead on minADE by +0.057/+0.017/+0.054 with paired
-  # se 0.008-0.014 and on mAP by +0.010/+0.029/+0.028; with "none", +0.053/-0.177 (seeds 0/1).
+  # keep one meaning from step 0 and the runs diverge less. Measured with misperceive answers,
+  # 1600 held-out scenarios, runs pinned to one core, seeds 0/1/2: +PnF ahead on minADE by
+  # +0.054/+0.028/+0.059 (paired se 0.006-0.010), mAP +0.010/+0.029/+0.055; but seed 0 unpinned
+  # (the demo's own run): -0.010. With "none" (800 held out), seeds 0/1: +0.053/-0.177.
   c.intention_points = "kmeans"
   # 1000 steps (16,000 scenario samples): about 5 CPU-minutes per run on a 2-core x86_64
   # (train + evaluate); the runs are not converged, which is the price of the 10-minute budget.
