@@ -151,7 +151,7 @@ def _demo_config() -> config_dict.ConfigDict:
   # Train the baseline and +PnF runs at once, one process each, where that is faster: CPU-only
   # hosts with 2 or more cores (XLA runs the demo's small step on about one core). Side by side
   # the demo peaks at 5.6-6.4 GB of RSS summed over its processes (4.7 GB PSS: the libraries
-  # they share counted once), in turn at 3.3 GB, so it goes side by side only with this much
+  # they share counted once), in turn at 3.9 GB, so it goes side by side only with this much
   # memory available.
   c.side_by_side = True
   c.side_by_side_min_available_gb = 8.0
