@@ -114,11 +114,12 @@ def _demo_config() -> config_dict.ConfigDict:
   """Sizes of the synthetic demo: two small runs that fit in minutes on a laptop CPU."""
   c = config_dict.ConfigDict()
   c.data_dir = ""  # synthetic dataset cache; "" = $PNF_JAX_CACHE or ~/.cache/pnf_jax
-  # 1600 training scenarios (with 800 the runs overfit more: 20 epochs in 1000 steps). 1600
-  # held-out scenarios: each run's standard error is about 0.020 on minADE (0.033 with 800)
-  # and 0.022-0.027 on mAP (0.028-0.033), for about 30 s more generation and 40 s more eval.
+  # 1600 training scenarios (with 800 the runs overfit more: 20 epochs in 1000 steps). Held
+  # out: each run's standard error on minADE is about 0.033 with 800 scenarios and 0.020 with
+  # 1600; on mAP 0.028-0.036 and 0.022-0.032. 1200 keeps the demo under 10 minutes in turn
+  # too (with 1600: 10:15 from an empty cache on a 2-core x86_64).
   c.num_train_scenarios = 1600
-  c.num_eval_scenarios = 1600
+  c.num_eval_scenarios = 1200
   c.num_shards = 4
   c.num_workers = 0  # generator processes; 0 = auto (1 for small sets, else the CPU count)
   c.seed = 0  # of the generated scenes
