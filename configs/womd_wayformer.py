@@ -116,8 +116,9 @@ def _demo_config() -> config_dict.ConfigDict:
   c.data_dir = ""  # synthetic dataset cache; "" = $PNF_JAX_CACHE or ~/.cache/pnf_jax
   # 1600 training scenarios (with 800 the runs overfit more: 20 epochs in 1000 steps). Held
   # out: each run's standard error on minADE is about 0.033 with 800 scenarios and 0.020 with
-  # 1600; on mAP 0.028-0.036 and 0.022-0.032. 1200 keeps the demo under 10 minutes in turn
-  # too (with 1600: 10:15 from an empty cache on a 2-core x86_64).
+  # 1600; on mAP 0.028-0.036 and 0.022-0.032. 1200 (0.021 and 0.032-0.041 in the demo's run)
+  # took the side-by-side demo from 8:20 to 7:27 on a 2-core x86_64; in turn 8:51 and 8:39
+  # with the data cached, within the machine's noise.
   c.num_train_scenarios = 1600
   c.num_eval_scenarios = 1200
   c.num_shards = 4
@@ -151,9 +152,9 @@ def _demo_config() -> config_dict.ConfigDict:
   c.eval_every_steps = 1000  # evaluation only at the end
   # Train the baseline and +PnF runs at once, one process each, where that is faster: CPU-only
   # hosts with 2 or more cores (XLA runs the demo's small step on about one core). Side by side
-  # the demo peaks at 5.6-6.4 GB of RSS summed over its processes (4.7 GB PSS: the libraries
-  # they share counted once), in turn at 3.9 GB, so it goes side by side only with this much
-  # memory available.
+  # the demo peaks at 5.6-5.8 GiB of RSS summed over its processes (4.7-4.9 GiB PSS: the
+  # libraries they share counted once), in turn at 3.0 GiB, so it goes side by side only with
+  # this much memory available.
   c.side_by_side = True
   c.side_by_side_min_available_gb = 8.0
   c.checkpoint_every_steps = 250
