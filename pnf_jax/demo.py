@@ -162,8 +162,8 @@ def run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   print(format_table(report), flush=True)
   memory_note = ""
   if memory.rss_mb is not None:
-    memory_note = (f", peak memory {memory.pss_mb / 1024:.1f} GB (PSS; RSS summed over the "
-                   f"processes {memory.rss_mb / 1024:.1f} GB)")
+    memory_note = (f", peak memory {memory.pss_mb / 1024:.1f} GiB (PSS; RSS summed over the "
+                   f"processes {memory.rss_mb / 1024:.1f} GiB)")
   print(f"[demo] report: {path} (+ demo_report.md), "
         f"{report['meta']['seconds']['total']:.0f} s{memory_note}", flush=True)
   return report

@@ -63,6 +63,18 @@ def release_free_memory() -> bool:
   return libc is not None and bool(libc.malloc_trim(0))
 
 
+def available_memory_gb() -> float | None:
+  """Memory the OS can give without swapping (Linux MemAvailable), or None where unknown."""
+  try:
+    with open("/proc/meminfo") as f:
+      for line in f:
+        if line.startswith("MemAvailable:"):
+          return int(line.split()[1]) / 2**20  # kB -> GiB
+  except OSError:
+    pass
+  return None
+
+
 def _proc_children() -> dict[int, list[int]]:
   """Linux: parent pid -> its child pids, from /proc/<pid>/stat."""
   children: dict[int, list[int]] = {}

@@ -57,18 +57,6 @@ def usable_cores() -> int:
     return os.cpu_count() or 1
 
 
-def available_memory_gb() -> float | None:
-  """Memory the OS can give without swapping (Linux MemAvailable), or None where unknown."""
-  try:
-    with open("/proc/meminfo") as f:
-      for line in f:
-        if line.startswith("MemAvailable:"):
-          return int(line.split()[1]) / 2**20  # kB -> GiB
-  except OSError:
-    pass
-  return None
-
-
 def side_by_side_possible(num_runs: int = 2, min_available_gb: float = 0.0) -> bool:
   """Whether `num_runs` runs gain from running side by side: a CPU-only host with a core each
   and at least `min_available_gb` of available memory (unknown memory counts as too little
@@ -80,7 +68,7 @@ def side_by_side_possible(num_runs: int = 2, min_available_gb: float = 0.0) -> b
   if host_memory.accelerator_plugin_installed() or usable_cores() < num_runs:
     return False
   if min_available_gb > 0:
-    available = available_memory_gb()
+    available = host_memory.available_memory_gb()
     return available is not None and available >= min_available_gb
   return True
 

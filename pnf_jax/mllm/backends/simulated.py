@@ -155,12 +155,13 @@ class SimulatedBackend(base.Backend):
       qs = vocab.question_set(request.kind)
       agents = truth.get("agents", {})
       answers = []
+      of_class = [(k, v) for k, v in sorted(agents.items(), key=lambda kv: int(kv[0]))
+                  if v.get("class") == request.kind]
       for slot in request.agent_slots:
         t = agents.get(str(slot), {})
         if t.get("class") != request.kind:
           t = {}  # not this class in the truth: the model cannot know, mostly UNSURE
-        peers = [v for k, v in sorted(agents.items(), key=lambda kv: int(kv[0]))
-                 if k != str(slot) and v.get("class") == request.kind]
+        peers = [v for k, v in of_class if k != str(slot)]
         a = self._noisy(qs, t, request, rng, peers)
         if rng.random() < self.params["hallucination_rate"]:
           q, v = rng.choice(_RARE_EVENTS[request.kind])
@@ -198,10 +199,14 @@ class SimulatedBackend(base.Backend):
         continue
       if q.time_varying and stale and rng.random() < stale:
         # What was true k s ago: under "misperceive" as some agent of the scene was then.
-        t = rng.choice(peers).get(q.name) if misperceive else None
-        t = t if t in options else rng.choice(options)
-        seen = {**seen, q.name: t}
-      t = seen.get(q.name, t) if misperceive else t
+        was = rng.choice(peers).get(q.name) if misperceive else None
+        was = was if was in options else rng.choice(options)
+        if misperceive:
+          seen = {**seen, q.name: was}
+        else:
+          t = was
+      if misperceive:
+        t = seen.get(q.name, t)
       r = rng.random()
       if r < p["unsure_rate"]:
         out[q.name] = vocab.UNSURE
