@@ -136,6 +136,9 @@ def run_config(config: ml_collections.ConfigDict, train_glob: str, eval_glob: st
     c.model.decoder[key] = config.model.decoder[key]
   if d.intention_points:
     c.model.decoder.intention_points = d.intention_points
+  # Both runs fit the same points (same files and seed): fitted once, kept with the dataset.
+  c.model.decoder.intention_points_cache_dir = (config.model.decoder.intention_points_cache_dir
+                                                or os.path.dirname(train_glob))
   # So do the loss and the mode aggregation (the demo preset differs only in its sizes).
   c.model.loss = ml_collections.ConfigDict(config.model.loss.to_dict())
   c.model.aggregation = ml_collections.ConfigDict(config.model.aggregation.to_dict())

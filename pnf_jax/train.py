@@ -165,12 +165,29 @@ def fit_intention_points(run: Run) -> Optional[np.ndarray]:
     return None
   c = _process_data_config(run.config.data, run.mesh)  # a copy
   c.cache_examples = False
-  batches = pipeline.iterate_batches(c.train_files, c, run.layout, training=False, seed=c.seed,
-                                     sidecar_dir=_sidecar_dir(run))
-  points, used = intention_points.fit_from_batches(
-      batches, d.num_modes, num_endpoints=d.intention_fit_endpoints, seed=run.config.train.seed)
-  logging.info("Intention points: k-means of %d final positions, %d per agent type.", used,
-               d.num_modes)
+
+  def fit() -> np.ndarray:
+    batches = pipeline.iterate_batches(c.train_files, c, run.layout, training=False,
+                                       seed=c.seed, sidecar_dir=_sidecar_dir(run))
+    points, used = intention_points.fit_from_batches(
+        batches, d.num_modes, num_endpoints=d.intention_fit_endpoints,
+        seed=run.config.train.seed)
+    logging.info("Intention points: k-means of %d final positions, %d per agent type.", used,
+                 d.num_modes)
+    return points
+
+  if not d.intention_points_cache_dir:
+    return fit()
+  # Everything the fit reads: the files (by path and size), the target selection and seeds.
+  files = pipeline.list_files(c.train_files)
+  settings = dict(files=[(f, os.path.getsize(f) if os.path.exists(f) else -1) for f in files],
+                  num_targets=c.num_targets, num_agents=c.num_agents,
+                  num_roadgraph_samples=c.num_roadgraph_samples, skip_corrupt=c.skip_corrupt,
+                  num_modes=d.num_modes, num_endpoints=d.intention_fit_endpoints,
+                  seed=run.config.train.seed)
+  points, hit = intention_points.cached(d.intention_points_cache_dir, settings, d.num_modes, fit)
+  if hit:
+    logging.info("Intention points: reused the fit in %s.", d.intention_points_cache_dir)
   return points
 
 

@@ -13,13 +13,18 @@ point P[c, k] (metres, the target frame, at the last future step):
 The points are fitted once, at the start of a fresh run (`pnf_jax.train`), by k-means on the
 final positions of the first targets of the training stream, and live in the model's
 non-trainable state (`IntentionPoints`), so checkpoints, evaluation and prediction carry them.
+With `decoder.intention_points_cache_dir` set, a fit is kept there (`cached`) and reused by
+every fresh run with the same settings (the demo's baseline and +PnF runs, repeated runs).
 
 Shapes: N endpoints, C = womd_spec.NUM_AGENT_TYPES types, K points per type.
 """
 
 from __future__ import annotations
 
-from typing import Iterable
+import hashlib
+import json
+import os
+from typing import Any, Callable, Iterable
 
 import jax.numpy as jnp
 import numpy as np
@@ -108,6 +113,31 @@ def fit_from_batches(batches: Iterable[Batch], k: int, *, num_endpoints: int,
                      "future step to fit them on")
   xy, t = np.concatenate(xys)[:num_endpoints], np.concatenate(types)[:num_endpoints]
   return fit(xy, t, k, seed=seed, min_per_type=4 * k), len(xy)
+
+
+def cached(cache_dir: str, settings: dict[str, Any], k: int,
+           fit_points: Callable[[], np.ndarray]) -> tuple[np.ndarray, bool]:
+  """`fit_points()` -> [C,K,2] once per `settings`, kept in cache_dir (returns points, hit).
+
+  `settings` must name everything the fit depends on (files, sizes, seeds); its digest names
+  the file. Written through a temporary file and a rename, so runs fitting at once (the demo's
+  side-by-side runs) or a killed run leave a whole file or none; a file of the wrong shape is
+  refitted.
+  """
+  digest = hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()
+  path = os.path.join(cache_dir, f"intention_points_{digest[:16]}.npy")
+  shape = (womd_spec.NUM_AGENT_TYPES, k, 2)
+  if os.path.exists(path):
+    points = np.load(path)
+    if points.shape == shape and np.isfinite(points).all():
+      return points.astype(np.float32), True
+  points = np.asarray(fit_points(), np.float32)
+  os.makedirs(cache_dir, exist_ok=True)
+  tmp = f"{path}.{os.getpid()}.tmp"
+  with open(tmp, "wb") as f:
+    np.save(f, points)
+  os.replace(tmp, path)
+  return points, False
 
 
 def for_targets(points: jnp.ndarray, target_type: jnp.ndarray) -> jnp.ndarray:

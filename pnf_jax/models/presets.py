@@ -56,6 +56,9 @@ def _base_config() -> config_dict.ConfigDict:
   # (pnf_jax/models/intention_points.py).
   c.decoder.intention_points = "none"
   c.decoder.intention_fit_endpoints = 20_000  # final positions the k-means is fitted on
+  # Where fits are kept and reused by fresh runs with the same files and settings; "" = fit
+  # in every fresh run (the fit reads the first intention_fit_endpoints targets' tracks).
+  c.decoder.intention_points_cache_dir = ""
 
   c.pnf = config_dict.ConfigDict()
   c.pnf.enabled = False

@@ -144,3 +144,30 @@ def test_the_mode_trained_is_the_one_whose_point_is_nearest_the_end():
   trajectory.mode_assignment = "nearest"
   with pytest.raises(ValueError, match="mode_assignment"):
     compute_loss(prediction, batch, trajectory)
+
+
+def test_cached_fits_once_per_settings_and_refits_a_bad_file(tmp_path):
+  k = 3
+  calls = []
+
+  def fit_points():
+    calls.append(1)
+    return np.full((womd_spec.NUM_AGENT_TYPES, k, 2), float(len(calls)), np.float32)
+
+  settings = dict(files=[("a.tfrecord", 10)], seed=0)
+  first, hit = ip.cached(str(tmp_path), settings, k, fit_points)
+  assert not hit and len(calls) == 1
+  again, hit = ip.cached(str(tmp_path), dict(settings), k, fit_points)
+  assert hit and len(calls) == 1
+  np.testing.assert_array_equal(again, first)
+  # Other settings (here the seed) get their own fit, the first one stays.
+  other, hit = ip.cached(str(tmp_path), dict(settings, seed=1), k, fit_points)
+  assert not hit and len(calls) == 2 and other[0, 0, 0] == 2.0
+  assert ip.cached(str(tmp_path), settings, k, fit_points)[1]
+  # A file of the wrong shape (other K) or with NaN is refitted, not used.
+  (path,) = [p for p in tmp_path.iterdir() if "intention_points_" in p.name
+             and np.load(p)[0, 0, 0] == 1.0]
+  np.save(path, np.full((womd_spec.NUM_AGENT_TYPES, k, 2), np.nan, np.float32))
+  refit, hit = ip.cached(str(tmp_path), settings, k, fit_points)
+  assert not hit and np.isfinite(refit).all() and len(calls) == 3
+  assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]

@@ -95,6 +95,13 @@ def test_run_config_carries_the_loss_aggregation_prior_and_intention_points_over
   config.demo.intention_points = ""
   assert queries() == "kmeans"
   assert womd_wayformer.get_config("").demo.intention_points == "kmeans"  # the demo's default
+  # Both runs keep their (identical) fit with the dataset, so the second one reuses it.
+  fits = [demo.run_config(config, "/cache/data/tr*", "/cache/data/va*", "side", pnf)
+          .model.decoder.intention_points_cache_dir for pnf in (False, True)]
+  assert fits == ["/cache/data", "/cache/data"]
+  config.model.decoder.intention_points_cache_dir = "/mine"
+  assert demo.run_config(config, "/cache/data/tr*", "va*", "", False
+                         ).model.decoder.intention_points_cache_dir == "/mine"
 
 
 def test_dataset_cache_key_follows_the_generator_settings():

@@ -199,7 +199,8 @@ def test_one_device_matches_eight_devices(reference, dataset, tmp_path):
   assert compared > 0.8 * len(jax.tree.leaves(one))
 
 
-def test_intention_points_are_fitted_on_the_training_split_and_checkpointed(dataset, tmp_path):
+def test_intention_points_are_fitted_on_the_training_split_and_checkpointed(dataset, tmp_path,
+                                                                            monkeypatch):
   config = _config(dataset, num_steps=2, eval_every_steps=2)
   config.model.decoder.intention_points = "kmeans"
   config.model.loss.mode_assignment = "intention_point"
@@ -218,3 +219,14 @@ def test_intention_points_are_fitted_on_the_training_split_and_checkpointed(data
             if "intention_points" in jax.tree_util.keystr(path)]
   assert len(stored) == 1
   np.testing.assert_array_equal(jax.device_get(stored[0]), fitted)  # not trained, restored
+  # With a cache folder, the first fresh run fits and keeps the points, later ones reuse them
+  # without reading the data (the demo's two runs fit once).
+  config.model.decoder.intention_points_cache_dir = str(tmp_path / "fits")
+  cached_run = train.setup_run(config)
+  np.testing.assert_array_equal(train.fit_intention_points(cached_run), fitted)
+
+  def no_reading(*args, **kwargs):
+    raise AssertionError("the cached fit read the training split again")
+
+  monkeypatch.setattr(train.pipeline, "iterate_batches", no_reading)
+  np.testing.assert_array_equal(train.fit_intention_points(cached_run), fitted)
