@@ -131,7 +131,7 @@ def run_config(config: ml_collections.ConfigDict, train_glob: str, eval_glob: st
   c.model.pnf.gain = pnf_gain(config)
   # The decoder's kinematic prior and intention points carry over (demo.intention_points,
   # where set, chooses the latter).
-  for key in ("trajectory_prior", "offset_scale_m", "intention_points",
+  for key in ("trajectory_prior", "offset_scale_m", "offset_growth", "intention_points",
               "intention_fit_endpoints"):
     c.model.decoder[key] = config.model.decoder[key]
   if d.intention_points:

@@ -8,6 +8,12 @@
     a linear head.
   "none": the means are offset_scale_m * raw (UniTraj's Wayformer: raw positions, scale 1).
 
+Offset scaling (`decoder.offset_growth`):
+  "constant": offset = offset_scale_m * raw at every step.
+  "linear":   offset = offset_scale_m * (t / 1 s) * raw at time t, so raw is a velocity-like
+    deviation: a step of the head moves a far point as much as a near one's share of the
+    error (10 cm at 0.1 s, 8 m at 8 s) instead of the same metres at every horizon.
+
 Only the means move; log-scales and correlations pass through.
 """
 
@@ -20,6 +26,7 @@ from pnf_jax.data import batch as batch_lib
 from pnf_jax.data import womd_spec
 
 PRIORS = ("none", "constant_velocity")
+GROWTHS = ("constant", "linear")
 _VX = batch_lib.AGENT_FEATURES.index("velocity_x")
 
 
@@ -28,14 +35,22 @@ def check_prior(kind: str) -> None:
     raise ValueError(f"unknown decoder.trajectory_prior {kind!r}; expected one of {PRIORS}")
 
 
+def check_growth(growth: str) -> None:
+  if growth not in GROWTHS:
+    raise ValueError(f"unknown decoder.offset_growth {growth!r}; expected one of {GROWTHS}")
+
+
 def apply_prior(gmm: jax.Array, agent_features: jax.Array, kind: str,
-                offset_scale_m: float) -> jax.Array:
+                offset_scale_m: float, growth: str = "constant") -> jax.Array:
   """gmm [E,K,F,5] (raw decoder output), agent_features [E,A,H,C] (slot 0 = the target, last
   step = the current one) -> gmm [E,K,F,5] with means in metres in the target frame."""
   check_prior(kind)
+  check_growth(growth)
+  seconds = womd_spec.STEP_SECONDS * jnp.arange(1, gmm.shape[2] + 1, dtype=gmm.dtype)  # [F]
   mean = gmm[..., :2] * offset_scale_m
+  if growth == "linear":
+    mean = mean * seconds[None, None, :, None]
   if kind == "constant_velocity":
     velocity = agent_features[:, 0, -1, _VX:_VX + 2].astype(gmm.dtype)  # [E,2]
-    seconds = womd_spec.STEP_SECONDS * jnp.arange(1, gmm.shape[2] + 1, dtype=gmm.dtype)
     mean = mean + velocity[:, None, None, :] * seconds[None, None, :, None]
   return jnp.concatenate([mean, gmm[..., 2:]], axis=-1)

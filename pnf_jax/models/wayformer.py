@@ -23,7 +23,7 @@ from pnf_jax.models.encoder import (FUSIONS, FactorizedAgentAttention, LatentEnc
                                     LateFusionEncoder, SceneTokenizer, concatenated)
 from pnf_jax.models.outputs import Prediction
 from pnf_jax.models.pnf import PnfFusion
-from pnf_jax.models.trajectory_prior import apply_prior, check_prior
+from pnf_jax.models.trajectory_prior import apply_prior, check_growth, check_prior
 
 class Wayformer(nnx.Module):
   """`model(batch, deterministic=...) -> Prediction` in each target's frame."""
@@ -62,6 +62,8 @@ class Wayformer(nnx.Module):
     check_prior(config.decoder.trajectory_prior)
     self.trajectory_prior = config.decoder.trajectory_prior
     self.offset_scale_m = float(config.decoder.offset_scale_m)
+    check_growth(config.decoder.offset_growth)
+    self.offset_growth = config.decoder.offset_growth
     pnf = None
     if config.pnf.enabled:
       pnf = PnfFusion(d, layout.agent_multihot_dim, layout.scene_multihot_dim,
@@ -105,7 +107,7 @@ class Wayformer(nnx.Module):
                                        batch.target_type.reshape(b * t),
                                        deterministic=deterministic)
     gmm = apply_prior(gmm, batch.agent_features.reshape((b * t,) + batch.agent_features.shape[2:]),
-                      self.trajectory_prior, self.offset_scale_m)
+                      self.trajectory_prior, self.offset_scale_m, self.offset_growth)
     return Prediction(gmm=gmm.reshape((b, t) + gmm.shape[1:]),
                       mode_logits=logits.reshape(b, t, -1),
                       intention_points=None if points is None else points.reshape(

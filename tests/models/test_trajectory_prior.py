@@ -36,6 +36,21 @@ def test_offsets_are_scaled_and_none_is_the_raw_positions():
     trajectory_prior.apply_prior(raw, features, "constant_acceleration", 1.0)
 
 
+def test_linear_growth_scales_each_offset_by_its_time():
+  raw = np.ones((1, 1, 3, 5), np.float32)
+  raw[..., 1] = -2.0
+  features = np.zeros((1, 2, 3, len(batch_lib.AGENT_FEATURES)), np.float32)
+  features[0, 0, -1, _VX] = 5.0
+  out = np.asarray(trajectory_prior.apply_prior(raw, features, "constant_velocity", 2.0,
+                                                "linear"))
+  t = 0.1 * np.arange(1, 4)
+  np.testing.assert_allclose(out[0, 0, :, 0], 5.0 * t + 2.0 * t, rtol=1e-6)  # prior + 2 m/s
+  np.testing.assert_allclose(out[0, 0, :, 1], -4.0 * t, rtol=1e-6)
+  np.testing.assert_array_equal(out[..., 2:], raw[..., 2:])
+  with pytest.raises(ValueError, match="offset_growth"):
+    trajectory_prior.apply_prior(raw, features, "constant_velocity", 1.0, "quadratic")
+
+
 def test_a_model_with_a_silent_head_forecasts_constant_velocity():
   config = helpers.tiny_config(enabled=False)
   config.decoder.trajectory_prior = "constant_velocity"

@@ -78,12 +78,14 @@ def test_run_config_carries_the_loss_aggregation_prior_and_intention_points_over
   config.model.loss.classification_weight = 3.0
   config.model.aggregation.nms_threshold = 4.0
   config.model.decoder.trajectory_prior = "none"
+  config.model.decoder.offset_growth = "linear"
   config.model.decoder.intention_points = "kmeans"
   config.model.loss.mode_assignment = "intention_point"
   c = demo.run_config(config, "tr*", "va*", "side", pnf=True)
   assert c.model.loss.classification_weight == 3.0
   assert c.model.aggregation.nms_threshold == 4.0
   assert c.model.decoder.trajectory_prior == "none"
+  assert c.model.decoder.offset_growth == "linear"
   assert c.model.decoder.intention_points == "kmeans"
   assert c.model.loss.mode_assignment == "intention_point"
   assert c.model.d_model == config.demo.d_model  # the sizes are still the demo's
