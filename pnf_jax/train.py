@@ -178,9 +178,8 @@ def fit_intention_points(run: Run) -> Optional[np.ndarray]:
 
   if not d.intention_points_cache_dir:
     return fit()
-  # Everything the fit reads: the files (by path and size), the target selection and seeds.
-  files = pipeline.list_files(c.train_files)
-  settings = dict(files=[(f, os.path.getsize(f) if os.path.exists(f) else -1) for f in files],
+  # Everything the fit reads: the files (path, size, mtime), the target selection and seeds.
+  settings = dict(files=[pipeline.file_identity(f) for f in pipeline.list_files(c.train_files)],
                   num_targets=c.num_targets, num_agents=c.num_agents,
                   num_roadgraph_samples=c.num_roadgraph_samples, skip_corrupt=c.skip_corrupt,
                   num_modes=d.num_modes, num_endpoints=d.intention_fit_endpoints,

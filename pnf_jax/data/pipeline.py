@@ -314,6 +314,12 @@ def _count_by_headers(path: str, size: int) -> int:
   return count
 
 
+def file_identity(path: str) -> str:
+  """"path|size|mtime" (local or gs://): names a file's version in the caches built on it."""
+  st = tf.io.gfile.stat(path)
+  return f"{path}|{st.length}|{st.mtime_nsec}"
+
+
 def count_records(files: Sequence[str]) -> int:
   """Records in `files` (raw reads, no parse), cached per file by path, size and mtime."""
   cache_path = pathlib.Path(os.environ.get("PNF_JAX_CACHE", "~/.cache/pnf_jax")).expanduser()
@@ -324,10 +330,9 @@ def count_records(files: Sequence[str]) -> int:
     cache = {}
   total = 0
   for f in files:
-    st = tf.io.gfile.stat(f)
-    key = f"{f}|{st.length}|{st.mtime_nsec}"
+    key = file_identity(f)
     if key not in cache:
-      cache[key] = _count_by_headers(f, st.length)
+      cache[key] = _count_by_headers(f, tf.io.gfile.stat(f).length)
     total += cache[key]
   try:
     cache_path.mkdir(parents=True, exist_ok=True)
