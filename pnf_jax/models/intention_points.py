@@ -121,8 +121,8 @@ def cached(cache_dir: str, settings: dict[str, Any], k: int,
 
   `settings` must name everything the fit depends on (files, sizes, seeds); its digest names
   the file. Written through a temporary file and a rename, so runs fitting at once (the demo's
-  side-by-side runs) or a killed run leave a whole file or none; a file of the wrong shape is
-  refitted.
+  side-by-side runs) or a killed run leave a whole file or none; a file of the wrong shape or
+  with non-finite values is refitted.
   """
   digest = hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()
   path = os.path.join(cache_dir, f"intention_points_{digest[:16]}.npy")
