@@ -121,16 +121,18 @@ def cached(cache_dir: str, settings: dict[str, Any], k: int,
 
   `settings` must name everything the fit depends on (files, sizes, seeds); its digest names
   the file. Written through a temporary file and a rename, so runs fitting at once (the demo's
-  side-by-side runs) or a killed run leave a whole file or none; a file of the wrong shape or
-  with non-finite values is refitted.
+  side-by-side runs) or a killed run leave a whole file or none; an unreadable file, or one of
+  the wrong shape or with non-finite values, is refitted.
   """
   digest = hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()
   path = os.path.join(cache_dir, f"intention_points_{digest[:16]}.npy")
   shape = (womd_spec.NUM_AGENT_TYPES, k, 2)
-  if os.path.exists(path):
+  try:
     points = np.load(path)
     if points.shape == shape and np.isfinite(points).all():
       return points.astype(np.float32), True
+  except (OSError, ValueError):  # none yet, or not a .npy array: fit it (again)
+    pass
   points = np.asarray(fit_points(), np.float32)
   os.makedirs(cache_dir, exist_ok=True)
   tmp = f"{path}.{os.getpid()}.tmp"

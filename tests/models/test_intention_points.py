@@ -164,10 +164,18 @@ def test_cached_fits_once_per_settings_and_refits_a_bad_file(tmp_path):
   other, hit = ip.cached(str(tmp_path), dict(settings, seed=1), k, fit_points)
   assert not hit and len(calls) == 2 and other[0, 0, 0] == 2.0
   assert ip.cached(str(tmp_path), settings, k, fit_points)[1]
-  # A file of the wrong shape (other K) or with NaN is refitted, not used.
+  # A file with NaN, of the wrong shape (other K) or unreadable is refitted, not used.
   (path,) = [p for p in tmp_path.iterdir() if "intention_points_" in p.name
              and np.load(p)[0, 0, 0] == 1.0]
   np.save(path, np.full((womd_spec.NUM_AGENT_TYPES, k, 2), np.nan, np.float32))
   refit, hit = ip.cached(str(tmp_path), settings, k, fit_points)
   assert not hit and np.isfinite(refit).all() and len(calls) == 3
+  for bad in (np.zeros((womd_spec.NUM_AGENT_TYPES, k + 1, 2), np.float32), None):
+    if bad is None:
+      path.write_bytes(b"not an npy file")  # e.g. a foreign or damaged file
+    else:
+      np.save(path, bad)
+    refit, hit = ip.cached(str(tmp_path), settings, k, fit_points)
+    assert not hit and refit.shape == (womd_spec.NUM_AGENT_TYPES, k, 2)
+  assert len(calls) == 5
   assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
