@@ -26,6 +26,10 @@ from pnf_jax.data.batch import BatchLayout
 from pnf_jax.models.attention import AttentionLayer, layer_call
 
 FUSIONS = ("early", "late", "factorized")
+# One token per roadgraph point (Wayformer, UniTraj) or per polyline (its points' projections
+# max-pooled, then projected again: VectorNet's and MTR's PointNet polyline encoder), which
+# cuts the encoder's input tokens by points_per_polyline.
+ROADGRAPH_TOKENS = ("points", "polylines")
 
 
 def _masked(x: jax.Array, valid: jax.Array) -> jax.Array:
@@ -59,13 +63,18 @@ def concatenated(groups: Sequence[TokenGroup]) -> tuple[jax.Array, jax.Array]:
 class SceneTokenizer(nnx.Module):
   """Projects each modality into D and adds learned (zero-initialised) position embeddings.
 
-  Modalities: the target's own history, the other agents' histories (interactions), roadgraph
-  points (one token per point) and traffic-light states per step (optional).
+  Modalities: the target's own history, the other agents' histories (interactions), the
+  roadgraph (a token per point, or per polyline: `ROADGRAPH_TOKENS`) and traffic-light states
+  per step (optional).
   """
 
   def __init__(self, layout: BatchLayout, d_model: int, *, use_traffic_lights: bool,
-               rngs: nnx.Rngs):
+               rngs: nnx.Rngs, roadgraph_tokens: str = "points"):
+    if roadgraph_tokens not in ROADGRAPH_TOKENS:
+      raise ValueError(f"encoder.roadgraph_tokens={roadgraph_tokens!r}; expected one of "
+                       f"{ROADGRAPH_TOKENS}")
     self.use_traffic_lights = use_traffic_lights
+    self.roadgraph_tokens = roadgraph_tokens
     # The names of the token groups `__call__` returns, in order.
     self.modalities = ("agents", "roadgraph") + (("traffic_lights",) if use_traffic_lights else ())
     lin = lambda n: nnx.Linear(n, d_model, rngs=rngs)  # noqa: E731
@@ -76,6 +85,8 @@ class SceneTokenizer(nnx.Module):
     self.agent_embedding = zeros(layout.num_agents, d_model)  # which agent slot
     self.time_embedding = zeros(layout.num_history, d_model)  # which history step
     self.point_embedding = zeros(layout.points_per_polyline, d_model)  # index along a polyline
+    if roadgraph_tokens == "polylines":
+      self.polyline_proj = lin(d_model)
     if use_traffic_lights:
       self.light_proj = lin(layout.traffic_light_feature_dim)
       self.light_time_embedding = zeros(layout.num_history, d_model)
@@ -102,6 +113,12 @@ class SceneTokenizer(nnx.Module):
       agent_tokens = agent_tokens + agent_offset.astype(dt)[:, :, None, :]
     roads = _masked(roadgraph_features, roadgraph_valid).astype(dt)
     road_tokens = jax.nn.selu(self.roadgraph_proj(roads)) + self.point_embedding[...].astype(dt)
+    if self.roadgraph_tokens == "polylines":
+      # [E,P,L,D] -> [E,P,1,D]: the max over a polyline's valid points; empty polylines are 0.
+      pooled = jnp.max(jnp.where(roadgraph_valid[..., None], road_tokens, jnp.finfo(dt).min), axis=2,
+                       keepdims=True)
+      roadgraph_valid = jnp.any(roadgraph_valid, axis=2, keepdims=True)
+      road_tokens = _masked(self.polyline_proj(_masked(pooled, roadgraph_valid)), roadgraph_valid)
     parts = [(agent_tokens, agent_valid), (road_tokens, roadgraph_valid)]
     if self.use_traffic_lights:
       lights = _masked(light_features, light_valid).astype(dt)

@@ -40,6 +40,9 @@ def _base_config() -> config_dict.ConfigDict:
   c.encoder.num_cross_attention_layers = 1
   c.encoder.num_self_attention_layers = 2
   c.encoder.use_traffic_lights = True
+  # "points": a token per roadgraph point (Wayformer); "polylines": one per polyline (its
+  # points max-pooled, as VectorNet and MTR), points_per_polyline times fewer map tokens.
+  c.encoder.roadgraph_tokens = "points"
   c.encoder.fusion = "early"  # one of pnf_jax.models.encoder.FUSIONS: "early", "late", "factorized"
 
   c.decoder = config_dict.ConfigDict()

@@ -39,7 +39,7 @@ class Wayformer(nnx.Module):
     common = dict(dropout=config.dropout, attention_dropout=config.attention_dropout,
                   remat=config.remat, rngs=rngs)
     self.tokenizer = SceneTokenizer(layout, d, use_traffic_lights=config.encoder.use_traffic_lights,
-                                    rngs=rngs)
+                                    roadgraph_tokens=config.encoder.roadgraph_tokens, rngs=rngs)
     sizes = (d, config.num_heads, config.ffn_dim, config.encoder.num_latents,
              config.encoder.num_cross_attention_layers, config.encoder.num_self_attention_layers)
     self.late_fusion = fusion == "late"
