@@ -142,14 +142,24 @@ def _demo_config() -> config_dict.ConfigDict:
   # +0.054/+0.028/+0.059 (paired se 0.006-0.010), mAP +0.010/+0.029/+0.055; but seed 0 unpinned
   # (the demo's own run): -0.010. With "none" (800 held out), seeds 0/1: +0.053/-0.177.
   c.intention_points = "kmeans"
-  # 1000 steps (16,000 scenario samples): about 5 CPU-minutes per run on a 2-core x86_64
+  # The map tokens ("" = model.encoder.roadgraph_tokens, Wayformer's "points"). "polylines":
+  # one token per polyline (its points max-pooled), 10x fewer map tokens at the demo's sizes:
+  # the train step 147 -> 95 ms on a 2-core x86_64 (bench/train.py), so 1500 steps cost what
+  # 1000 did. Measured, pinned one run per core, 1600 held out, seeds 0/1/2, baseline minADE:
+  # points, 1000 steps 1.000/1.083/1.021; polylines, 1500 steps 0.927/0.914/0.915 (the seeds
+  # 0.013 apart, not 0.08). +PnF ahead by (paired se): minADE +0.015 (0.012) / +0.044 (0.009)
+  # / +0.024 (0.007), minFDE +0.030/+0.083/+0.103, mAP +0.010 (0.016) / +0.041 (0.020) /
+  # +0.027 (0.015). At 2000 steps (seeds 0/1) the lead shrank: minADE +0.019/+0.012, mAP
+  # +0.001/+0.010, and the demo would take over 9 minutes in turn.
+  c.roadgraph_tokens = "polylines"
+  # 1500 steps (24,000 scenario samples): about 5 CPU-minutes per run on a 2-core x86_64
   # (train + evaluate); the runs are not converged, which is the price of the 10-minute budget.
-  c.num_steps = 1000
+  c.num_steps = 1500
   c.learning_rate = 2e-3
   c.warmup_steps = 40
   c.batch_size = 16
   c.eval_batch_size = 40
-  c.eval_every_steps = 1000  # evaluation only at the end
+  c.eval_every_steps = 1500  # evaluation only at the end
   # Train the baseline and +PnF runs at once, one process each, where that is faster: CPU-only
   # hosts with 2 or more cores (XLA runs the demo's small step on about one core). Side by side
   # the demo peaks at 5.6-5.8 GiB of RSS summed over its processes (4.7-4.9 GiB PSS: the
@@ -239,6 +249,7 @@ def _make_tiny(config: config_dict.ConfigDict) -> None:
   dm.d_model, dm.num_latents = config.model.d_model, config.model.encoder.num_latents
   dm.num_modes = config.model.decoder.num_modes
   dm.intention_points = ""  # the model's (none): the train tests' compiled programs serve too
+  dm.roadgraph_tokens = ""  # the model's (points), likewise
   dm.num_targets, dm.num_agents = d.num_targets, d.num_agents
   dm.num_polylines, dm.points_per_polyline = d.num_polylines, d.points_per_polyline
   dm.batch_size, dm.eval_batch_size = d.batch_size, d.eval_batch_size

@@ -73,7 +73,7 @@ def test_the_demo_gain_is_plain_addition_unless_a_gain_variant_is_chosen():
   assert demo.run_config(default, "tr*", "va*", "side", pnf=True).model.pnf.gain == "learned"
 
 
-def test_run_config_carries_the_loss_aggregation_prior_and_intention_points_over():
+def test_run_config_carries_the_loss_aggregation_prior_intention_points_and_map_tokens_over():
   config = womd_wayformer.get_config("")
   config.model.loss.classification_weight = 3.0
   config.model.aggregation.nms_threshold = 4.0
@@ -97,6 +97,16 @@ def test_run_config_carries_the_loss_aggregation_prior_and_intention_points_over
   config.demo.intention_points = ""
   assert queries() == "kmeans"
   assert womd_wayformer.get_config("").demo.intention_points == "kmeans"  # the demo's default
+  # demo.roadgraph_tokens likewise chooses the demo's map tokens over the model's.
+  def map_tokens():
+    return demo.run_config(config, "tr*", "va*", "", False).model.encoder.roadgraph_tokens
+  config.model.encoder.roadgraph_tokens = "polylines"
+  config.demo.roadgraph_tokens = ""
+  assert map_tokens() == "polylines"
+  config.demo.roadgraph_tokens = "points"
+  assert map_tokens() == "points"
+  assert womd_wayformer.get_config("").demo.roadgraph_tokens == "polylines"  # the demo's default
+  assert womd_wayformer.get_config("").model.encoder.roadgraph_tokens == "points"  # Wayformer's
   # Both runs keep their (identical) fit with the dataset, so the second one reuses it.
   fits = [demo.run_config(config, "/cache/data/tr*", "/cache/data/va*", "side", pnf)
           .model.decoder.intention_points_cache_dir for pnf in (False, True)]
