@@ -150,7 +150,9 @@ def _demo_config() -> config_dict.ConfigDict:
   # 0.013 apart, not 0.08). +PnF ahead by (paired se): minADE +0.015 (0.012) / +0.044 (0.009)
   # / +0.024 (0.007), minFDE +0.030/+0.083/+0.103, mAP +0.010 (0.016) / +0.041 (0.020) /
   # +0.027 (0.015). At 2000 steps (seeds 0/1) the lead shrank: minADE +0.019/+0.012, mAP
-  # +0.001/+0.010, and the demo would take over 9 minutes in turn.
+  # +0.001/+0.010, and the demo would take over 9 minutes in turn. The demo's own runs
+  # (unpinned, 1200 held out) at seeds 0/1/2: minADE +0.022/+0.006/+0.009, minFDE
+  # +0.055/-0.027/+0.013, mAP +0.028/-0.028/+0.001.
   c.roadgraph_tokens = "polylines"
   # 1500 steps (24,000 scenario samples): about 5 CPU-minutes per run on a 2-core x86_64
   # (train + evaluate); the runs are not converged, which is the price of the 10-minute budget.
