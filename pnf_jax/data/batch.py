@@ -84,6 +84,8 @@ class Batch:
     scene_multihot: [B,D_s] float32, MLLM scene answers (zeros: unanswered).
     gt_trajectory: [B,N,G,7] float32, GT_TRAJECTORY_FEATURES of all agents, global frame.
     gt_valid: [B,N,G] bool.
+      (These two are for the eval's metrics; training batches carry them empty, N = 0:
+      `batch_spec(..., training=True)`.)
     object_id: [B,N] int32, WOMD state/id (-1 padding).
     object_type: [B,N] int32, WOMD state/type (0 for empty slots).
     scenario_id: [B,32] uint8, utf-8 scenario id, zero padded (see `scenario_ids`).
@@ -123,21 +125,33 @@ class Batch:
     raw = np.asarray(self.scenario_id)
     return [bytes(row).rstrip(b"\0").decode("utf-8") for row in raw]
 
-  def validate(self, layout: BatchLayout) -> None:
-    """Raises ValueError if any field's shape or dtype differs from `batch_spec(layout, B)`."""
-    for name, want in batch_spec(layout, self.batch_size).items():
+  def validate(self, layout: BatchLayout, training: bool = False) -> None:
+    """Raises ValueError if any field's shape or dtype differs from
+    `batch_spec(layout, B, training)`."""
+    for name, want in batch_spec(layout, self.batch_size, training).items():
       got = getattr(self, name)
       if tuple(got.shape) != want.shape or np.dtype(got.dtype) != want.dtype:
         raise ValueError(f"Batch.{name}: expected {want.shape} {want.dtype}, "
                          f"found {tuple(got.shape)} {got.dtype}")
 
 
-def batch_spec(layout: BatchLayout, batch_size: int) -> dict[str, jax.ShapeDtypeStruct]:
-  """Shape and dtype of every Batch field, the single source for the layout."""
+# The fields only the eval reads (every agent's 91-step track, for the overlap metric): half
+# of a scenario's bytes at the demo's sizes. Training batches carry them with no agents.
+EVAL_ONLY_FIELDS = ("gt_trajectory", "gt_valid")
+
+
+def batch_spec(layout: BatchLayout, batch_size: int,
+               training: bool = False) -> dict[str, jax.ShapeDtypeStruct]:
+  """Shape and dtype of every Batch field, the single source for the layout.
+
+  training: the EVAL_ONLY_FIELDS have N = 0 agents (the train step never reads them, so the
+  input pipeline neither copies nor transfers them).
+  """
   b, t, a, h, f = (batch_size, layout.num_targets, layout.num_agents, layout.num_history,
                    layout.num_future)
   p, l, s = layout.num_polylines, layout.points_per_polyline, layout.num_traffic_lights
   n, g = womd_spec.NUM_AGENTS, womd_spec.NUM_STEPS
+  n_eval = 0 if training else n
   f32, i32, bool_ = np.dtype("float32"), np.dtype("int32"), np.dtype("bool")
   shapes = {
       "agent_features": ((b, t, a, h, layout.agent_feature_dim), f32),
@@ -158,8 +172,8 @@ def batch_spec(layout: BatchLayout, batch_size: int) -> dict[str, jax.ShapeDtype
       "frame_heading": ((b, t), f32),
       "agent_multihot": ((b, t, a, layout.agent_multihot_dim), f32),
       "scene_multihot": ((b, layout.scene_multihot_dim), f32),
-      "gt_trajectory": ((b, n, g, len(GT_TRAJECTORY_FEATURES)), f32),
-      "gt_valid": ((b, n, g), bool_),
+      "gt_trajectory": ((b, n_eval, g, len(GT_TRAJECTORY_FEATURES)), f32),
+      "gt_valid": ((b, n_eval, g), bool_),
       "object_id": ((b, n), i32),
       "object_type": ((b, n), i32),
       "scenario_id": ((b, SCENARIO_ID_BYTES), np.dtype("uint8")),

@@ -10,16 +10,17 @@ raw (unparsed) records of the current epoch only.
 
 `data.cache_examples` (small datasets such as the synthetic demo): the training split is read,
 parsed and transformed once, in file order, kept in memory as transformed scenarios, and every
-epoch is a seeded shuffle of those; later epochs cost no reading, parsing or transform. The
-cache leaves out `EVAL_ONLY_FIELDS` (every agent's 91-step track, for the eval's overlap
-metric: half of a scenario's bytes at the demo's sizes), which the train step never reads; its
-batches carry zeros there.
+epoch is a seeded shuffle of those; later epochs cost no reading, parsing or transform.
+
+Training batches (cached or not) carry the `EVAL_ONLY_FIELDS` (every agent's 91-step track,
+for the eval's overlap metric: half of a scenario's bytes at the demo's sizes) empty, with no
+agents (`batch_spec(..., training=True)`): the train step never reads them, so they are
+neither cached, batched nor sent to the devices.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import hashlib
 import json
 import os
@@ -35,7 +36,7 @@ from pnf_jax.data import transform as transform_lib
 from pnf_jax.data import womd_spec
 
 # Batch fields that only evaluation reads (the metrics' all-agent tracks).
-EVAL_ONLY_FIELDS = ("gt_trajectory", "gt_valid")
+EVAL_ONLY_FIELDS = batch_lib.EVAL_ONLY_FIELDS
 
 # TF is only the input pipeline here: it must neither grab accelerators nor every CPU thread.
 for _kind in ("GPU", "TPU"):
@@ -222,7 +223,7 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
       n = tf.shape(out["agent_slot"])
       out["agent_multihot"] = tf.zeros(tf.concat([n, [layout.agent_multihot_dim]], 0))
       out["scene_multihot"] = tf.zeros([n[0], layout.scene_multihot_dim])
-    return out
+    return _with_empty_eval_only_fields(out, layout) if training else out
 
   if training and data_config.cache_examples:
     # Transform once in file order, keep the scenarios in memory, shuffle them per epoch. The
@@ -231,11 +232,10 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
     scenarios = (tf.data.Dataset.range(len(files)).interleave(read_file, **interleave)
                  .batch(chunk).map(parse_and_transform, num_parallel_calls=num_calls,
                                    deterministic=True)
-                 .unbatch().map(_without_eval_only_fields).cache())
+                 .unbatch().cache())
     count = records_per_epoch or count_records(files)
     ds = (scenarios.shuffle(count, seed=_seed(seed, 2), reshuffle_each_iteration=True)
-          .repeat().skip(start_batch * batch_size).batch(batch_size, drop_remainder=True)
-          .map(functools.partial(_with_zero_eval_only_fields, layout=layout)))
+          .repeat().skip(start_batch * batch_size).batch(batch_size, drop_remainder=True))
     return ds.with_options(_options(threadpool_size)).prefetch(2)
 
   if training:
@@ -265,17 +265,13 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
   return ds.with_options(_options(threadpool_size)).prefetch(2)
 
 
-def _without_eval_only_fields(scenario: dict[str, tf.Tensor]) -> dict[str, tf.Tensor]:
-  return {k: v for k, v in scenario.items() if k not in EVAL_ONLY_FIELDS}
-
-
-def _with_zero_eval_only_fields(fields: dict[str, tf.Tensor], layout) -> dict[str, tf.Tensor]:
-  """Puts the eval-only fields back as zeros of their `batch_spec` shapes and dtypes."""
+def _with_empty_eval_only_fields(fields: dict[str, tf.Tensor], layout) -> dict[str, tf.Tensor]:
+  """Replaces the eval-only fields by empty ones of their training `batch_spec` shapes."""
   size = tf.shape(fields["scenario_valid"])[0]
-  spec = batch_lib.batch_spec(layout, 1)
-  zeros = {k: tf.zeros(tf.concat([[size], spec[k].shape[1:]], 0), tf.as_dtype(spec[k].dtype))
+  spec = batch_lib.batch_spec(layout, 1, training=True)
+  empty = {k: tf.zeros(tf.concat([[size], spec[k].shape[1:]], 0), tf.as_dtype(spec[k].dtype))
            for k in EVAL_ONLY_FIELDS}
-  return {**fields, **zeros}
+  return {**fields, **empty}
 
 
 def _options(threadpool_size: int | None) -> tf.data.Options:

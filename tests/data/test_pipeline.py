@@ -102,15 +102,20 @@ def test_cached_training_transforms_once_and_keeps_the_order_contract(shards, mo
   assert epochs[0] != epochs[1]
   assert _ids(_take(run(0, start=5), 4)) == first[10:18]
   batch = next(run(0))
-  batch.validate(layout)
+  batch.validate(layout, training=True)
   uncached = next(pipeline.iterate_batches(shards, data_config(), layout, training=False, seed=0))
   row = {i: k for k, i in enumerate(uncached.scenario_ids())}[batch.scenario_ids()[0]]
   for name in ("agent_features", "roadgraph_features", "target_future_xy", "object_id"):
     np.testing.assert_array_equal(getattr(batch, name)[0], getattr(uncached, name)[row])
-  # The cache keeps no eval-only tracks: the training batch has zeros there.
+  # Training batches carry no eval-only tracks (cached or not): those fields have no agents.
   assert uncached.gt_valid[row].any()
+  streamed = next(pipeline.iterate_batches(shards, data_config(), layout, training=True, seed=0))
+  streamed.validate(layout, training=True)
   for name in pipeline.EVAL_ONLY_FIELDS:
-    assert not getattr(batch, name).any()
+    assert getattr(batch, name).shape[:2] == (batch.batch_size, 0)
+    assert getattr(streamed, name).shape[:2] == (streamed.batch_size, 0)
+  with pytest.raises(ValueError, match="gt_trajectory"):
+    batch.validate(layout)  # an eval batch has every agent's track
 
 
 def test_process_shards_are_disjoint_and_cover_all_files(shards):
