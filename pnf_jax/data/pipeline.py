@@ -12,7 +12,7 @@ raw (unparsed) records of the current epoch only.
 parsed and transformed once, in file order, kept in memory as transformed scenarios, and every
 epoch is a seeded shuffle of those; later epochs cost no reading, parsing or transform.
 
-Training batches (cached or not) carry the `EVAL_ONLY_FIELDS` (every agent's 91-step track,
+Training batches (cached or not) carry `batch.EVAL_ONLY_FIELDS` (every agent's 91-step track,
 for the eval's overlap metric: half of a scenario's bytes at the demo's sizes) empty, with no
 agents (`batch_spec(..., training=True)`): the train step never reads them, so they are
 neither cached, batched nor sent to the devices.
@@ -34,9 +34,6 @@ import tensorflow as tf
 from pnf_jax.data import batch as batch_lib
 from pnf_jax.data import transform as transform_lib
 from pnf_jax.data import womd_spec
-
-# Batch fields that only evaluation reads (the metrics' all-agent tracks).
-EVAL_ONLY_FIELDS = batch_lib.EVAL_ONLY_FIELDS
 
 # TF is only the input pipeline here: it must neither grab accelerators nor every CPU thread.
 for _kind in ("GPU", "TPU"):
@@ -270,7 +267,7 @@ def _with_empty_eval_only_fields(fields: dict[str, tf.Tensor], layout) -> dict[s
   size = tf.shape(fields["scenario_valid"])[0]
   spec = batch_lib.batch_spec(layout, 1, training=True)
   empty = {k: tf.zeros(tf.concat([[size], spec[k].shape[1:]], 0), tf.as_dtype(spec[k].dtype))
-           for k in EVAL_ONLY_FIELDS}
+           for k in batch_lib.EVAL_ONLY_FIELDS}
   return {**fields, **empty}
 
 

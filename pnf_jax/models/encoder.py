@@ -115,8 +115,8 @@ class SceneTokenizer(nnx.Module):
     road_tokens = jax.nn.selu(self.roadgraph_proj(roads)) + self.point_embedding[...].astype(dt)
     if self.roadgraph_tokens == "polylines":
       # [E,P,L,D] -> [E,P,1,D]: the max over a polyline's valid points; empty polylines are 0.
-      pooled = jnp.max(jnp.where(roadgraph_valid[..., None], road_tokens, jnp.finfo(dt).min), axis=2,
-                       keepdims=True)
+      points = jnp.where(roadgraph_valid[..., None], road_tokens, jnp.finfo(dt).min)
+      pooled = jnp.max(points, axis=2, keepdims=True)
       roadgraph_valid = jnp.any(roadgraph_valid, axis=2, keepdims=True)
       road_tokens = _masked(self.polyline_proj(_masked(pooled, roadgraph_valid)), roadgraph_valid)
     parts = [(agent_tokens, agent_valid), (road_tokens, roadgraph_valid)]

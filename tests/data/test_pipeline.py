@@ -6,6 +6,7 @@ import ml_collections
 import numpy as np
 import pytest
 
+from pnf_jax.data import batch as batch_lib
 from pnf_jax.data import pipeline, womd_spec
 from tests.data import womd_records
 
@@ -111,7 +112,7 @@ def test_cached_training_transforms_once_and_keeps_the_order_contract(shards, mo
   assert uncached.gt_valid[row].any()
   streamed = next(pipeline.iterate_batches(shards, data_config(), layout, training=True, seed=0))
   streamed.validate(layout, training=True)
-  for name in pipeline.EVAL_ONLY_FIELDS:
+  for name in batch_lib.EVAL_ONLY_FIELDS:
     assert getattr(batch, name).shape[:2] == (batch.batch_size, 0)
     assert getattr(streamed, name).shape[:2] == (streamed.batch_size, 0)
   with pytest.raises(ValueError, match="gt_trajectory"):

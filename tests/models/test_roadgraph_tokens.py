@@ -1,4 +1,4 @@
-"""The encoder's roadgraph tokens (`encoder.roadgraph_tokens`): a token per point or per polyline."""
+"""The encoder's roadgraph tokens (`encoder.roadgraph_tokens`): one per point or per polyline."""
 
 import dataclasses
 
@@ -57,7 +57,8 @@ def test_polylines_hide_padding_and_read_every_valid_point(polylines):
   batch.roadgraph_valid[1, 0, 2] = False  # a polyline with no valid point
   base = helpers.forward(graphdef, state, batch)
   assert np.all(np.isfinite(base.gmm)) and np.all(np.isfinite(base.mode_logits))
-  moved = helpers.forward(graphdef, state, helpers.scramble_padding(batch, np.random.default_rng(3)))
+  scrambled = helpers.scramble_padding(batch, np.random.default_rng(3))
+  moved = helpers.forward(graphdef, state, scrambled)
   np.testing.assert_allclose(moved.gmm, base.gmm, rtol=1e-5, atol=1e-5)
   np.testing.assert_allclose(moved.mode_logits, base.mode_logits, rtol=1e-5, atol=1e-5)
   # A valid point still reaches the output through the pooling.
