@@ -17,7 +17,8 @@ from pnf_jax.metrics.womd_accumulator import MotionMetricsAccumulator
 
 
 def build_report(runs: dict[str, MotionMetricsAccumulator], baseline: str, dataset: str,
-                 hardest_fraction: float = 0.1, stderr_blocks: int = 20) -> dict:
+                 hardest_fraction: float = 0.1,
+                 stderr_blocks: int = stderr.NUM_BLOCKS) -> dict:
   """{"overall": comparison, "hardest": comparison, "hardest_scenarios": [...]}."""
   results = {name: acc.result() for name, acc in runs.items()}
   ses = {name: stderr.jackknife_standard_errors(acc, stderr_blocks)["leaderboard"]
@@ -45,7 +46,8 @@ def main(argv=None) -> None:
                       help="what the runs were evaluated on; printed with every table")
   parser.add_argument("--out", required=True, help="output path prefix (.md and .json)")
   parser.add_argument("--hardest-fraction", type=float, default=0.1)
-  parser.add_argument("--stderr-blocks", type=int, default=20)
+  parser.add_argument("--stderr-blocks", type=int, default=stderr.NUM_BLOCKS,
+                      help="jackknife blocks for mAP/SoftmAP (the means use delete-one)")
   args = parser.parse_args(argv)
   runs = {}
   for spec in args.run:

@@ -1,10 +1,19 @@
 """Standard errors of the headline WOMD metrics over scenarios (the paper's uncertainty table).
 
 The official numbers are pooled over groups, and mAP is not a mean of per-scenario values, so
-the standard error is estimated with the delete-a-group jackknife over scenarios: split the
-scenarios into J random blocks, recompute every metric without each block, and take
-SE = sqrt((J - 1) / J * sum_j (theta_j - mean(theta))^2). For a plain mean this reproduces
-the usual std / sqrt(n) up to block noise; it works the same for mAP and soft mAP.
+the standard error is the jackknife over scenarios, SE = sqrt((J - 1) / J * sum_j (theta_j -
+mean(theta))^2), where theta_j is the metric recomputed without the j-th part:
+- minADE, minFDE, MissRate, OverlapRate: the delete-one jackknife (J = the number of
+  scenarios), in closed form (`MotionMetricsAccumulator.leave_one_out_means`). For a plain
+  mean it is std / sqrt(n) exactly.
+- mAP, SoftmAP: the delete-a-block jackknife, J random blocks of scenarios (each theta_j a full
+  AP recomputation). Blocks are drawn over the sorted scenario ids, so the same scenarios give
+  the same SE in any evaluation order.
+
+The SE estimate is itself noisy, by about 1/sqrt(2(J - 1)) relative: on the demo's 1200
+held-out scenarios, 20 blocks gave minADE SEs from 0.019 to 0.027 over five block draws (the
+delete-one value: 0.025), 100 blocks 0.023-0.027. Hence the closed form where it exists, and
+100 blocks for AP.
 """
 
 from __future__ import annotations
@@ -13,65 +22,85 @@ from typing import Any, Callable
 
 import numpy as np
 
-from pnf_jax.metrics.womd_accumulator import MotionMetricsAccumulator
+from pnf_jax.metrics.womd_accumulator import MEAN_METRICS, MotionMetricsAccumulator
+
+NUM_BLOCKS = 100
+AP_METRICS = ("mAP", "SoftmAP")
 
 
-def jackknife(ids, statistic: Callable[[list], dict[Any, float]], num_blocks: int = 20,
+def _se(thetas: np.ndarray) -> float:
+  """Jackknife SE of replicates [J] (J >= 2)."""
+  j = thetas.shape[0]
+  return float(np.sqrt((j - 1) / j * np.sum((thetas - thetas.mean()) ** 2)))
+
+
+def jackknife(ids, statistic: Callable[[list], dict[Any, float]], num_blocks: int = NUM_BLOCKS,
               seed: int = 0) -> dict[Any, float]:
   """Delete-a-block jackknife SE of each value of `statistic(kept scenario ids)`.
 
-  Raises ValueError with fewer than 2 scenarios.
+  The blocks depend on the set of `ids` (sorted first), not on their order. Raises ValueError
+  with fewer than 2 scenarios.
   """
-  ids = np.array(list(ids), dtype=object)
+  ids = np.array(sorted(set(ids)), dtype=object)
   j = min(num_blocks, len(ids))
   if j < 2:
     raise ValueError("standard errors need at least 2 scenarios")
   block = np.random.default_rng(seed).permutation(len(ids)) % j
   thetas = [statistic(ids[block != b].tolist()) for b in range(j)]
-  out = {}
-  for key in thetas[0]:
-    values = np.array([t[key] for t in thetas], np.float64)
-    out[key] = float(np.sqrt((j - 1) / j * np.sum((values - values.mean()) ** 2)))
-  return out
+  return {key: _se(np.array([t[key] for t in thetas], np.float64)) for key in thetas[0]}
 
 
-def jackknife_standard_errors(acc: MotionMetricsAccumulator, num_blocks: int = 20,
+def jackknife_standard_errors(acc: MotionMetricsAccumulator, num_blocks: int = NUM_BLOCKS,
                               seed: int = 0, breakdowns: tuple[str, ...] = ("leaderboard",)
                               ) -> dict[str, dict[str, float]]:
   """{breakdown: {metric: standard error}} for the accumulator's scenarios.
 
   Args:
     acc: the run's accumulated records.
-    num_blocks: J, the number of jackknife blocks (capped at the number of scenarios).
+    num_blocks: J for mAP and SoftmAP (capped at the number of scenarios); the mean metrics
+      use the delete-one jackknife.
     seed: the block assignment's seed (fixed, so reruns agree).
     breakdowns: result keys to report, e.g. ("leaderboard", "TYPE_VEHICLE_15").
   """
+  ids = sorted(acc.scenario_ids)
+  if len(ids) < 2:
+    raise ValueError("standard errors need at least 2 scenarios")
+  left_out = acc.leave_one_out_means(ids)
+  out = {name: {m: _se(left_out[name][m]) for m in MEAN_METRICS} for name in breakdowns}
+
   def statistic(keep):
     res = acc.result(keep)
-    return {(name, metric): v for name in breakdowns for metric, v in res[name].items()}
+    return {(name, m): res[name][m] for name in breakdowns for m in AP_METRICS}
 
-  flat = jackknife(acc.scenario_ids, statistic, num_blocks, seed)
-  out: dict[str, dict[str, float]] = {name: {} for name in breakdowns}
-  for (name, metric), se in flat.items():
+  for (name, metric), se in jackknife(ids, statistic, num_blocks, seed).items():
     out[name][metric] = se
   return out
 
 
 def paired_difference_stderr(base: MotionMetricsAccumulator, other: MotionMetricsAccumulator,
-                             metrics: tuple[str, ...], num_blocks: int = 20,
+                             metrics: tuple[str, ...], num_blocks: int = NUM_BLOCKS,
                              seed: int = 0) -> dict[str, float]:
   """Jackknife SE of (other - base) of each leaderboard metric, over their shared scenarios.
 
-  Both runs are evaluated on the same scenarios, so the per-block differences cancel most of
-  the scenario-to-scenario variance that dominates each run's own standard error. NaN for
-  fewer than 2 shared scenarios.
+  Both runs are evaluated on the same scenarios, so the differences of the replicates cancel
+  most of the scenario-to-scenario variance that dominates each run's own standard error.
+  Mean metrics: delete-one; mAP and SoftmAP: `num_blocks` blocks. NaN for fewer than 2
+  shared scenarios.
   """
   ids = sorted(set(base.scenario_ids) & set(other.scenario_ids))
   if len(ids) < 2:
     return {k: float("nan") for k in metrics}
+  out = {}
+  means = [k for k in metrics if k in MEAN_METRICS]
+  if means:
+    lo_base = base.leave_one_out_means(ids)["leaderboard"]
+    lo_other = other.leave_one_out_means(ids)["leaderboard"]
+    out.update({k: _se(lo_other[k] - lo_base[k]) for k in means})
+  rest = [k for k in metrics if k not in MEAN_METRICS]
+  if rest:
+    def statistic(keep):
+      lb_base, lb_other = base.result(keep)["leaderboard"], other.result(keep)["leaderboard"]
+      return {k: lb_other[k] - lb_base[k] for k in rest}
 
-  def statistic(keep):
-    lb_base, lb_other = base.result(keep)["leaderboard"], other.result(keep)["leaderboard"]
-    return {k: lb_other[k] - lb_base[k] for k in metrics}
-
-  return jackknife(ids, statistic, num_blocks, seed)
+    out.update(jackknife(ids, statistic, num_blocks, seed))
+  return {k: out[k] for k in metrics}

@@ -21,6 +21,11 @@ from pnf_jax.metrics.womd_groups import GroupRecords
 
 _FIELDS = tuple(f.name for f in dataclasses.fields(GroupRecords) if f.name != "valid")
 
+# The pooled-mean metrics: (record field, the field marking the groups it counts; None = every
+# group of the type).
+MEAN_METRICS = {"minADE": ("min_ade", "min_ade_valid"), "minFDE": ("min_fde", "min_fde_valid"),
+                "MissRate": ("miss", "has_result"), "OverlapRate": ("overlap", None)}
+
 
 def _exact_mean(values: np.ndarray) -> float:
   """Mean in float64, summed in sorted order so it does not depend on the record order."""
@@ -151,6 +156,56 @@ class MotionMetricsAccumulator:
     out["leaderboard"] = leaderboard_average(out, self.config)
     return out
 
+  def leave_one_out_means(self, scenario_ids: Sequence[str]) -> dict[str, dict[str, np.ndarray]]:
+    """The mean metrics over `scenario_ids` with each one of them left out, in closed form.
+
+    Equal (to float rounding) to `result(ids without ids[i])` for every i, but from one pass:
+    each breakdown is a pooled sum / count, so leaving a scenario out subtracts its own sum
+    and count. A type whose groups all lie in the left-out scenario drops out of the
+    leaderboard average, as in `result`; a breakdown with no group left gives -1.
+
+    Returns:
+      {breakdown (as in `result`, "leaderboard" included): {metric in MEAN_METRICS: [n]}}.
+    """
+    recs = self.records()
+    n = len(scenario_ids)
+    position = np.full(len(self._scenario_ids) + 1, -1, np.int64)  # [-1] for unknown ids
+    position[[self._scenario_index.get(s, -1) for s in scenario_ids]] = np.arange(n)
+    pos = position[recs["scenario"]]
+    recs = {k: v[pos >= 0] for k, v in recs.items()}
+    pos = pos[pos >= 0]
+
+    def without_each(weights):  # [G] -> [n]: the total minus each scenario's share
+      per = np.bincount(pos, weights=weights, minlength=n)
+      return per.sum() - per
+
+    out: dict[str, dict[str, np.ndarray]] = {}
+    per_type = {m: [] for m in MEAN_METRICS}
+    present = []
+    for type_name, type_id in cfg.REPORTED_TYPES:
+      of_type = recs["object_type"] == type_id
+      has_groups = without_each(of_type.astype(np.float64)) > 0  # [n]
+      present.append(has_groups)
+      steps = {m: [] for m in MEAN_METRICS}
+      for c, step in enumerate(self.config.step_configurations):
+        values = {}
+        for metric, (field, valid) in MEAN_METRICS.items():
+          counted = _counted(recs, of_type, valid, c)
+          total = without_each(np.where(counted, recs[field][:, c].astype(np.float64), 0.0))
+          count = without_each(counted.astype(np.float64))
+          mean = np.where(count > 0, total / np.maximum(count, 1.0), 0.0)  # empty: 0, as result
+          values[metric] = np.where(has_groups, mean, -1.0)
+          steps[metric].append(values[metric])
+        out[f"TYPE_{type_name}_{step.measurement_step}"] = values
+      for m in MEAN_METRICS:
+        per_type[m].append(np.mean(steps[m], axis=0))
+    present = np.array(present)  # [types, n]
+    num_present = present.sum(0)
+    out["leaderboard"] = {
+        m: np.where(num_present > 0, np.sum(np.where(present, per_type[m], 0.0), 0)
+                    / np.maximum(num_present, 1), -1.0) for m in MEAN_METRICS}
+    return out
+
   def per_scenario(self) -> dict[str, np.ndarray]:
     """Per-scenario means of the group metrics, pooled over the scenario's groups.
 
@@ -164,9 +219,7 @@ class MotionMetricsAccumulator:
     c = len(self.config.step_configurations)
     out = {"scenario_id": np.array(self._scenario_ids, dtype=object),
            "num_groups": np.bincount(recs["scenario"], minlength=s)}
-    columns = {"minADE": ("min_ade", "min_ade_valid"), "minFDE": ("min_fde", "min_fde_valid"),
-               "MissRate": ("miss", "has_result"), "OverlapRate": ("overlap", None)}
-    for metric, (value, valid) in columns.items():
+    for metric, (value, valid) in MEAN_METRICS.items():
       v = recs[value].astype(np.float64)
       ok = np.ones_like(v, bool) if valid is None else recs[valid]
       table = np.full((s, c), np.nan)
@@ -197,19 +250,18 @@ class MotionMetricsAccumulator:
 
 def _breakdown(recs, of_type, c) -> dict[str, float]:
   """The six metrics of one (object type, step configuration)."""
-  ade_ok = of_type & recs["min_ade_valid"][:, c]
-  fde_ok = of_type & recs["min_fde_valid"][:, c]
-  miss_ok = of_type & recs["has_result"][:, c]
-  values = {
-      "minADE": _exact_mean(recs["min_ade"][ade_ok, c]),
-      "minFDE": _exact_mean(recs["min_fde"][fde_ok, c]),
-      "MissRate": _exact_mean(recs["miss"][miss_ok, c]),
-      "OverlapRate": _exact_mean(recs["overlap"][of_type, c]),
-      "mAP": _mean_ap(recs, miss_ok, c, soft=False),
-      "SoftmAP": _mean_ap(recs, miss_ok, c, soft=True),
-  }
+  values = {metric: _exact_mean(recs[value][_counted(recs, of_type, valid, c), c])
+            for metric, (value, valid) in MEAN_METRICS.items()}
+  miss_ok = _counted(recs, of_type, MEAN_METRICS["MissRate"][1], c)
+  values["mAP"] = _mean_ap(recs, miss_ok, c, soft=False)
+  values["SoftmAP"] = _mean_ap(recs, miss_ok, c, soft=True)
   # The op returns float32.
   return {k: float(np.float32(v)) for k, v in values.items()}
+
+
+def _counted(recs, of_type: np.ndarray, valid: str | None, c: int) -> np.ndarray:
+  """[G] bool: the groups of the type that a mean metric counts at step configuration c."""
+  return of_type if valid is None else of_type & recs[valid][:, c]
 
 
 def _mean_ap(recs, counted, c, soft: bool) -> float:

@@ -12,7 +12,7 @@ from tests.metrics.womd_scenes import future_2hz, scene, stack_scenes, track
 DATASET = "synthetic WOMD-format data (test)"
 
 
-def run(offsets, types=None):
+def run(offsets, types=None, ids=None):
   """One scenario per offset: a straight vehicle predicted `offset` metres to its side."""
   scenes = []
   for i, dy in enumerate(offsets):
@@ -20,7 +20,7 @@ def run(offsets, types=None):
     pred = future_2hz(gt)[None, None, None] + np.array([0.0, dy], np.float32)
     scenes.append(scene([gt], pred, types=None if types is None else [types[i]]))
   inputs = stack_scenes(*scenes)
-  inputs["scenario_id"] = np.array([f"sc{i:02d}" for i in range(len(offsets))])
+  inputs["scenario_id"] = np.array(ids or [f"sc{i:02d}" for i in range(len(offsets))])
   return womd.motion_metrics_accumulator(**inputs)
 
 
@@ -31,10 +31,41 @@ def test_delete_one_jackknife_of_a_mean_is_std_over_sqrt_n():
   # One group per scenario, ADE = offset at every horizon: the headline is a plain mean.
   assert se["minADE"] == pytest.approx(np.std(offsets, ddof=1) / np.sqrt(12), rel=1e-5)
   assert se["minFDE"] == pytest.approx(se["minADE"], rel=1e-5)
+  # The means are delete-one whatever the blocks; the blocks serve mAP and SoftmAP.
   blocks = stderr.jackknife_standard_errors(acc, num_blocks=4, seed=1)["leaderboard"]
-  assert 0 < blocks["minADE"] < 3 * se["minADE"]  # block jackknife: same scale
+  assert blocks["minADE"] == pytest.approx(se["minADE"], rel=1e-9)
+  assert set(blocks) == set(se) == {"minADE", "minFDE", "MissRate", "OverlapRate", "mAP",
+                                     "SoftmAP"}
   with pytest.raises(ValueError):
     stderr.jackknife_standard_errors(run([1.0]))
+
+
+def test_standard_errors_do_not_depend_on_the_evaluation_order():
+  offsets = np.random.default_rng(1).uniform(0, 6, 30)  # misses and hits: mAP varies
+  types = [1, 2, 3] * 10
+  forward = run(offsets, types)
+  backward = womd.MotionMetricsAccumulator()
+  for i in reversed(range(30)):  # the same scenarios, added in the other order
+    backward.merge(run(offsets[i:i + 1], types[i:i + 1], ids=[f"sc{i:02d}"]))
+  assert backward.scenario_ids[0] == "sc29"
+  se_f = stderr.jackknife_standard_errors(forward, num_blocks=7)["leaderboard"]
+  se_b = stderr.jackknife_standard_errors(backward, num_blocks=7)["leaderboard"]
+  assert se_f["mAP"] > 0
+  for k in se_f:
+    assert se_b[k] == pytest.approx(se_f[k], rel=1e-9, abs=1e-12), k
+  paired = stderr.paired_difference_stderr(forward, run(offsets * 0.5, types),
+                                           ("minADE", "mAP"), num_blocks=7)
+  assert paired["minADE"] > 0 and np.isfinite(paired["mAP"])
+
+
+def test_a_type_in_one_scenario_leaves_the_leaderboard_when_that_scenario_is_left_out():
+  acc = run([1.0, 2.0, 0.5, 3.0], [1, 1, 2, 3])  # one cyclist scenario: sc03
+  left_out = acc.leave_one_out_means(acc.scenario_ids)["leaderboard"]["minADE"]
+  for i, skipped in enumerate(acc.scenario_ids):
+    kept = [s for s in acc.scenario_ids if s != skipped]
+    assert left_out[i] == pytest.approx(acc.result(kept)["leaderboard"]["minADE"], rel=1e-6)
+  # Without sc03, two types: mean(mean(1, 2), 0.5).
+  assert left_out[3] == pytest.approx((1.5 + 0.5) / 2, rel=1e-6)
 
 
 def test_hardest_split_is_top_fraction_of_reference_minade_and_uses_same_subset():

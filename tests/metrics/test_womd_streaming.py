@@ -65,6 +65,21 @@ def test_save_load_round_trip_and_subsets(tmp_path):
   assert len(lines) == 6 and lines[3].startswith("s2,")
 
 
+@HYP
+@given(seed=st.integers(0, 10_000))
+def test_leave_one_out_means_equal_recomputing_without_each_scenario(seed):
+  acc = _accumulate(random_case(seed, batch=6, agents=6, groups=3))
+  ids = acc.scenario_ids[::-1][:5]  # any order, any subset
+  left_out = acc.leave_one_out_means(ids)
+  assert set(left_out) == set(acc.result())
+  for i, skipped in enumerate(ids):
+    res = acc.result([s for s in ids if s != skipped])
+    for name, metrics in left_out.items():
+      assert set(metrics) == {"minADE", "minFDE", "MissRate", "OverlapRate"}
+      for metric, values in metrics.items():
+        assert values[i] == pytest.approx(res[name][metric], rel=1e-5, abs=1e-6), (name, metric)
+
+
 def test_empty_accumulator_reports_absent_types():
   r = MotionMetricsAccumulator().result()
   assert r["TYPE_VEHICLE_5"]["minADE"] == -1.0 and r["leaderboard"]["mAP"] == -1.0
