@@ -177,9 +177,9 @@ def _demo_config() -> config_dict.ConfigDict:
   c.eval_every_steps = 1500  # evaluation only at the end
   # Train the baseline and +PnF runs at once, one process each, where that is faster: CPU-only
   # hosts with 2 or more cores (XLA runs the demo's small step on about one core). Side by side
-  # the demo peaks at 5.2 GiB of RSS summed over its processes (4.3 GiB PSS: the libraries
-  # they share counted once; 6:57 from an empty cache on a 2-core x86_64), in turn at 2.8 GiB
-  # (8:55), so it goes side by side only with this much memory available.
+  # the demo peaks at 5.3 GiB of RSS summed over its processes (4.4 GiB PSS: the libraries
+  # they share counted once; 6:50 from an empty cache on a 2-core x86_64), in turn at 3.2 GiB
+  # (8:42), so it goes side by side only with this much memory available.
   c.side_by_side = True
   c.side_by_side_min_available_gb = 8.0
   c.checkpoint_every_steps = 250
