@@ -138,6 +138,8 @@ def _demo_config() -> config_dict.ConfigDict:
   c.d_model = 64
   c.num_latents = 16
   c.num_modes = 16
+  # (The standard errors quoted below, up to the 1500-step comment, are the 20-block jackknife
+  # estimates of their day, before 8a73fda; noisy by about +-20%.)
   # The demo's PnF gain ("" = model.pnf.gain, the paper's learned tanh(MLP(z))). Plain addition:
   # in 1000 steps the learned gate, closed at initialisation, hardly opens (alpha ~ 0.1-0.2 at
   # the end). Measured (before the map fix of 5f40595, when 7 of 8 scenarios had no map),
