@@ -120,12 +120,17 @@ def diagnose_schema(files: Sequence[str], num_roadgraph_samples: int) -> None:
 
 
 def locate_corrupt_record(files: Sequence[str]) -> None:
-  """Scans the files in Python (slow, error path only); raises CorruptRecordError on the first
-  record that fails its CRC or is truncated, naming file and record."""
+  """Raises CorruptRecordError on the first record that fails its CRC or is truncated, naming
+  file and record (error path only). Each file is read by tf.data first, in large batches; only
+  a file that fails is read again record by record, to count where."""
   reader = _RecordReader(PipelineStats(), skip_corrupt=False)
   for path in files:
-    for _ in reader(path):
-      pass
+    try:
+      for _ in tf.data.TFRecordDataset(path).batch(256):
+        pass
+    except tf.errors.DataLossError:
+      for _ in reader(path):
+        pass
 
 
 class _RecordReader:

@@ -62,17 +62,14 @@ def jackknife_standard_errors(acc: MotionMetricsAccumulator, num_blocks: int = N
     seed: the block assignment's seed (fixed, so reruns agree).
     breakdowns: result keys to report, e.g. ("leaderboard", "TYPE_VEHICLE_15").
   """
-  ids = sorted(acc.scenario_ids)
-  if len(ids) < 2:
-    raise ValueError("standard errors need at least 2 scenarios")
-  left_out = acc.leave_one_out_means(ids)
-  out = {name: {m: _se(left_out[name][m]) for m in MEAN_METRICS} for name in breakdowns}
-
   def statistic(keep):
     res = acc.result(keep)
     return {(name, m): res[name][m] for name in breakdowns for m in AP_METRICS}
 
-  for (name, metric), se in jackknife(ids, statistic, num_blocks, seed).items():
+  ap = jackknife(acc.scenario_ids, statistic, num_blocks, seed)  # raises below 2 scenarios
+  left_out = acc.leave_one_out_means(acc.scenario_ids)
+  out = {name: {m: _se(left_out[name][m]) for m in MEAN_METRICS} for name in breakdowns}
+  for (name, metric), se in ap.items():
     out[name][metric] = se
   return out
 
