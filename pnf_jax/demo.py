@@ -14,7 +14,8 @@
   4. evaluates both on the held-out synthetic split, prints the comparison table (labelled
      SYNTHETIC) and writes DIR/demo_report.json:
        {"baseline": {"minADE": .., "minADE_stderr": .., "minFDE": .., ..., "SoftmAP_stderr": ..},
-        "pnf": {...}, "synthetic": true, "comparison": {...}, "meta": {...}}
+        "pnf": {...}, "synthetic": true, "comparison": {...}, "by_type": {"VEHICLE": {"minADE":
+        {"baseline", "pnf", "improvement", "paired_stderr"}, ..}, ..}, "meta": {...}}
      and DIR/demo_report.md (per type and horizon, `pnf_jax.eval.tables` format).
 Every PnF option of the config (groups, MLLM time offset), the decoder's trajectory prior, the
 loss and the mode aggregation carry over; the PnF gain is `config.demo.pnf_gain` (plain
@@ -49,6 +50,11 @@ REPORT_METRICS = ("minADE", "minFDE", "MissRate", "mAP", "SoftmAP")
 LOWER_IS_BETTER = {"minADE": True, "minFDE": True, "MissRate": True, "mAP": False,
                    "SoftmAP": False}
 RUNS = (("baseline", False), ("pnf", True))
+# The report's per-type view: the leaderboard averages these types with equal weight, so a
+# type with few targets (the demo's cyclists, no MLLM prompt of their own) moves it as much as
+# the vehicles, whose answers carry most of the information.
+TYPES = ("VEHICLE", "PEDESTRIAN", "CYCLIST")
+BY_TYPE_METRICS = ("minADE", "minFDE", "mAP")
 
 
 def _cache_root() -> str:
@@ -235,17 +241,27 @@ def build_report(metrics: dict[str, dict[str, float]],
     for k in REPORT_METRICS:
       report[name][k] = metrics[name][k]
       report[name][f"{k}_stderr"] = metrics[name][f"{k}_stderr"]
-  paired = stderr.paired_difference_stderr(accumulators["baseline"], accumulators["pnf"],
-                                           REPORT_METRICS)
+  paired = stderr.paired_difference_stderrs(accumulators["baseline"], accumulators["pnf"],
+                                            REPORT_METRICS, ("leaderboard",) + TYPES)
   comparison = {}
   for k in REPORT_METRICS:
     delta = report["pnf"][k] - report["baseline"][k]
     gain = -delta if LOWER_IS_BETTER[k] else delta  # > 0: +PnF is better
     run_se = max(report["baseline"][f"{k}_stderr"], report["pnf"][f"{k}_stderr"])
+    se = paired["leaderboard"][k]
     comparison[k] = {"delta": delta, "improvement": gain, "max_run_stderr": run_se,
-                     "paired_stderr": paired[k],
+                     "paired_stderr": se,
                      "pnf_ahead_by_more_than_stderr": bool(gain > run_se),
-                     "pnf_ahead_by_more_than_paired_stderr": bool(gain > paired[k])}
+                     "pnf_ahead_by_more_than_paired_stderr": bool(gain > se)}
+  results = {name: acc.result() for name, acc in accumulators.items()}
+  by_type = {}
+  for t in TYPES:
+    by_type[t] = {}
+    for k in BY_TYPE_METRICS:
+      b, p = (float(stderr.breakdown_value(results[n], t, k)) for n, _ in RUNS)
+      by_type[t][k] = {"baseline": b, "pnf": p, "improvement": b - p if LOWER_IS_BETTER[k]
+                       else p - b, "paired_stderr": paired[t][k]}
+  report["by_type"] = by_type
   report["comparison"] = comparison
   return report
 
@@ -263,4 +279,8 @@ def format_table(report: dict[str, Any]) -> str:
                  f"{'yes' if c['pnf_ahead_by_more_than_paired_stderr'] else 'no'}")
   lines.append("(improvement > 0: +PnF better; ± is each run's jackknife standard error over "
                "scenarios; paired se: of the difference on the same scenarios)")
+  lines.append("per type (the leaderboard averages them), +PnF improvement (paired se):")
+  for t in TYPES:
+    lines.append(f"  {t:<11}" + "  ".join(f"{k} {c['improvement']:+.4f} ({c['paired_stderr']:.4f})"
+                                           for k, c in report["by_type"][t].items()))
   return "\n".join(lines)

@@ -74,30 +74,57 @@ def jackknife_standard_errors(acc: MotionMetricsAccumulator, num_blocks: int = N
   return out
 
 
-def paired_difference_stderr(base: MotionMetricsAccumulator, other: MotionMetricsAccumulator,
-                             metrics: tuple[str, ...], num_blocks: int = NUM_BLOCKS,
-                             seed: int = 0) -> dict[str, float]:
-  """Jackknife SE of (other - base) of each leaderboard metric, over their shared scenarios.
+def breakdown_value(breakdowns: dict[str, dict[str, Any]], name: str, metric: str):
+  """One metric of a `result()` or `leave_one_out_means()` dict (floats or [n] arrays alike).
+
+  `name` is one of their keys ("leaderboard", "TYPE_VEHICLE_5") or an object type
+  ("VEHICLE"): the mean over that type's horizons, as the leaderboard averages it.
+  """
+  if name in breakdowns:
+    return breakdowns[name][metric]
+  steps = [v[metric] for k, v in breakdowns.items() if k.startswith(f"TYPE_{name}_")]
+  if not steps:
+    raise KeyError(f"no breakdown {name!r} (a result key or a type such as VEHICLE)")
+  return np.mean(steps, axis=0)
+
+
+def paired_difference_stderrs(base: MotionMetricsAccumulator, other: MotionMetricsAccumulator,
+                              metrics: tuple[str, ...], breakdowns: tuple[str, ...],
+                              num_blocks: int = NUM_BLOCKS, seed: int = 0
+                              ) -> dict[str, dict[str, float]]:
+  """{breakdown: {metric: jackknife SE of (other - base)}} over the runs' shared scenarios.
 
   Both runs are evaluated on the same scenarios, so the differences of the replicates cancel
   most of the scenario-to-scenario variance that dominates each run's own standard error.
-  Mean metrics: delete-one; mAP and SoftmAP: `num_blocks` blocks. NaN for fewer than 2
-  shared scenarios.
+  Breakdowns as `breakdown_value` names them ("leaderboard", "VEHICLE", ...). Mean metrics:
+  delete-one; mAP and SoftmAP: `num_blocks` blocks (one pass for all breakdowns). NaN for
+  fewer than 2 shared scenarios.
   """
   ids = sorted(set(base.scenario_ids) & set(other.scenario_ids))
   if len(ids) < 2:
-    return {k: float("nan") for k in metrics}
-  out = {}
+    return {b: {k: float("nan") for k in metrics} for b in breakdowns}
+  out: dict[str, dict[str, float]] = {b: {} for b in breakdowns}
   means = [k for k in metrics if k in MEAN_METRICS]
   if means:
-    lo_base = base.leave_one_out_means(ids)["leaderboard"]
-    lo_other = other.leave_one_out_means(ids)["leaderboard"]
-    out.update({k: _se(lo_other[k] - lo_base[k]) for k in means})
+    lo_base, lo_other = base.leave_one_out_means(ids), other.leave_one_out_means(ids)
+    for b in breakdowns:
+      out[b].update({k: _se(breakdown_value(lo_other, b, k) - breakdown_value(lo_base, b, k))
+                     for k in means})
   rest = [k for k in metrics if k not in MEAN_METRICS]
   if rest:
     def statistic(keep):
-      lb_base, lb_other = base.result(keep)["leaderboard"], other.result(keep)["leaderboard"]
-      return {k: lb_other[k] - lb_base[k] for k in rest}
+      res_base, res_other = base.result(keep), other.result(keep)
+      return {(b, k): breakdown_value(res_other, b, k) - breakdown_value(res_base, b, k)
+              for b in breakdowns for k in rest}
 
-    out.update(jackknife(ids, statistic, num_blocks, seed))
-  return {k: out[k] for k in metrics}
+    for (b, k), se in jackknife(ids, statistic, num_blocks, seed).items():
+      out[b][k] = se
+  return {b: {k: out[b][k] for k in metrics} for b in breakdowns}
+
+
+def paired_difference_stderr(base: MotionMetricsAccumulator, other: MotionMetricsAccumulator,
+                             metrics: tuple[str, ...], num_blocks: int = NUM_BLOCKS,
+                             seed: int = 0) -> dict[str, float]:
+  """Jackknife SE of (other - base) of each leaderboard metric (`paired_difference_stderrs`)."""
+  return paired_difference_stderrs(base, other, metrics, ("leaderboard",), num_blocks,
+                                   seed)["leaderboard"]

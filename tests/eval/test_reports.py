@@ -58,6 +58,30 @@ def test_standard_errors_do_not_depend_on_the_evaluation_order():
   assert paired["minADE"] > 0 and np.isfinite(paired["mAP"])
 
 
+def test_per_type_paired_stderr_is_the_delete_one_jackknife_of_that_types_difference():
+  rng = np.random.default_rng(2)
+  offsets, types = rng.uniform(0, 4, 16), [1, 2] * 8
+  base, other = run(offsets, types), run(offsets * rng.uniform(0.3, 1.0, 16), types)
+  got = stderr.paired_difference_stderrs(base, other, ("minADE", "mAP"),
+                                         ("leaderboard", "VEHICLE", "PEDESTRIAN"), num_blocks=4)
+  ids = base.scenario_ids
+  for name in ("VEHICLE", "PEDESTRIAN"):
+    diffs = []
+    for skipped in ids:  # brute force: recompute both runs without each scenario
+      kept = [s for s in ids if s != skipped]
+      diffs.append(stderr.breakdown_value(other.result(kept), name, "minADE")
+                   - stderr.breakdown_value(base.result(kept), name, "minADE"))
+    diffs = np.array(diffs)
+    want = np.sqrt((len(ids) - 1) / len(ids) * np.sum((diffs - diffs.mean()) ** 2))
+    assert got[name]["minADE"] == pytest.approx(want, rel=1e-5)
+    assert np.isfinite(got[name]["mAP"])
+  assert got["leaderboard"] == stderr.paired_difference_stderr(base, other, ("minADE", "mAP"),
+                                                               num_blocks=4)
+  assert got["VEHICLE"]["minADE"] != pytest.approx(got["PEDESTRIAN"]["minADE"])
+  with pytest.raises(KeyError, match="TRUCK"):
+    stderr.breakdown_value(base.result(), "TRUCK", "minADE")
+
+
 def test_a_type_in_one_scenario_leaves_the_leaderboard_when_that_scenario_is_left_out():
   acc = run([1.0, 2.0, 0.5, 3.0], [1, 1, 2, 3])  # one cyclist scenario: sc03
   left_out = acc.leave_one_out_means(acc.scenario_ids)["leaderboard"]["minADE"]

@@ -37,6 +37,15 @@ def test_demo_writes_the_labelled_comparison(tiny_demo_dir, tmp_path, capsys, mo
     c = saved["comparison"][k]
     assert c["delta"] == pytest.approx(saved["pnf"][k] - saved["baseline"][k])
     assert c["paired_stderr"] >= 0
+  results = {run: demo.womd.MotionMetricsAccumulator.load(
+      demo.train.records_path(str(tmp_path / run), "eval", config.demo.num_steps)).result()
+      for run in ("baseline", "pnf")}
+  vehicle_ade = saved["by_type"]["VEHICLE"]["minADE"]
+  assert vehicle_ade["baseline"] == pytest.approx(
+      sum(results["baseline"][f"TYPE_VEHICLE_{s}"]["minADE"] for s in (5, 9, 15)) / 3)
+  assert vehicle_ade["improvement"] == pytest.approx(vehicle_ade["baseline"] - vehicle_ade["pnf"])
+  assert set(saved["by_type"]) == set(demo.TYPES) and vehicle_ade["paired_stderr"] >= 0
+  assert "per type" in out and "VEHICLE" in out
   assert not json.load(open(tmp_path / "baseline" / "config.json"))["model"]["pnf"]["enabled"]
   pnf_config = json.load(open(tmp_path / "pnf" / "config.json"))
   assert pnf_config["model"]["pnf"]["enabled"] and pnf_config["data"]["sidecar_dir"]
