@@ -112,6 +112,8 @@ def _logging_config() -> config_dict.ConfigDict:
 
 def _demo_config() -> config_dict.ConfigDict:
   """Sizes of the synthetic demo: two small runs that fit in minutes on a laptop CPU."""
+  # The figures below were measured on the 2-core x86_64 of the sessions before 2026-12-18, with
+  # NMS aggregation, unless they name the AMD EPYC (README: the two machines' reports differ).
   c = config_dict.ConfigDict()
   c.data_dir = ""  # synthetic dataset cache; "" = $PNF_JAX_CACHE or ~/.cache/pnf_jax
   # 1600 training scenarios (with 800 the runs overfit more: 20 epochs in 1000 steps; 3200
@@ -166,6 +168,14 @@ def _demo_config() -> config_dict.ConfigDict:
   # (unpinned, 1200 held out) at seeds 0/1/2: minADE +0.022/+0.006/+0.009, minFDE
   # +0.055/-0.027/+0.013, mAP +0.028/-0.028/+0.001.
   c.roadgraph_tokens = "polylines"
+  # The mode aggregation ("" = model.aggregation.method, MTR's NMS). "multipath": the NMS picks
+  # seed 6 centroids that 3 rounds of probability-weighted k-means refit (MultiPath++; close to
+  # Wayformer's trajectory aggregation). Re-scoring the same checkpoints (2000 held out, 2-core
+  # AMD EPYC, seeds 0/1/2), nms -> multipath, minADE: baseline 0.865 -> 0.824, 0.933 -> 0.905,
+  # 0.911 -> 0.872; +PnF 0.857 -> 0.815, 0.900 -> 0.864, 0.878 -> 0.858. minFDE (by 0.07-0.12)
+  # and MissRate are lower in all six runs too, mAP higher in four. +PnF's lead moves within
+  # its noise: minADE +0.008/+0.033/+0.032 -> +0.009/+0.042/+0.014.
+  c.aggregation = "multipath"
   # 1500 steps (24,000 scenario samples): about 5 CPU-minutes per run on a 2-core x86_64
   # (train + evaluate); the runs are not converged, which is the price of the 10-minute budget.
   # Neither answer dropout nor an EMA steadies +PnF's lead at this length (pinned, 1600 held

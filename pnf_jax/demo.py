@@ -149,6 +149,8 @@ def run_config(config: ml_collections.ConfigDict, train_glob: str, eval_glob: st
   # So do the loss and the mode aggregation (the demo preset differs only in its sizes).
   c.model.loss = ml_collections.ConfigDict(config.model.loss.to_dict())
   c.model.aggregation = ml_collections.ConfigDict(config.model.aggregation.to_dict())
+  if d.aggregation:  # demo.aggregation, where set, chooses the method
+    c.model.aggregation.method = d.aggregation
   c.model.d_model, c.model.ffn_dim = d.d_model, 2 * d.d_model
   c.model.encoder.num_latents, c.model.decoder.num_modes = d.num_latents, d.num_modes
   c.train.num_steps, c.train.learning_rate = d.num_steps, d.learning_rate

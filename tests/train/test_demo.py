@@ -116,6 +116,14 @@ def test_run_config_carries_the_loss_aggregation_prior_intention_points_and_map_
   assert map_tokens() == "points"
   assert womd_wayformer.get_config("").demo.roadgraph_tokens == "polylines"  # the demo's default
   assert womd_wayformer.get_config("").model.encoder.roadgraph_tokens == "points"  # Wayformer's
+  # demo.aggregation likewise chooses the method and keeps the other aggregation settings.
+  config.demo.aggregation = ""
+  assert demo.run_config(config, "tr*", "va*", "", False).model.aggregation.method == "nms"
+  config.demo.aggregation = "multipath"
+  agg = demo.run_config(config, "tr*", "va*", "", False).model.aggregation
+  assert agg.method == "multipath" and agg.nms_threshold == 4.0
+  assert womd_wayformer.get_config("").demo.aggregation == "multipath"  # the demo's default
+  assert womd_wayformer.get_config("").model.aggregation.method == "nms"
   # Both runs keep their (identical) fit with the dataset, so the second one reuses it.
   fits = [demo.run_config(config, "/cache/data/tr*", "/cache/data/va*", "side", pnf)
           .model.decoder.intention_points_cache_dir for pnf in (False, True)]
