@@ -50,11 +50,17 @@ REPORT_METRICS = ("minADE", "minFDE", "MissRate", "mAP", "SoftmAP")
 LOWER_IS_BETTER = {"minADE": True, "minFDE": True, "MissRate": True, "mAP": False,
                    "SoftmAP": False}
 RUNS = (("baseline", False), ("pnf", True))
+
 # The report's per-type view: the leaderboard averages these types with equal weight, so a
 # type with few targets (the demo's cyclists, no MLLM prompt of their own) moves it as much as
 # the vehicles, whose answers carry most of the information.
 TYPES = ("VEHICLE", "PEDESTRIAN", "CYCLIST")
 BY_TYPE_METRICS = ("minADE", "minFDE", "mAP")
+
+
+def _improvement(metric: str, baseline: float, pnf: float) -> float:
+  """+PnF's lead on `metric`: > 0 when +PnF is better."""
+  return baseline - pnf if LOWER_IS_BETTER[metric] else pnf - baseline
 
 
 def _cache_root() -> str:
@@ -248,7 +254,7 @@ def build_report(metrics: dict[str, dict[str, float]],
   comparison = {}
   for k in REPORT_METRICS:
     delta = report["pnf"][k] - report["baseline"][k]
-    gain = -delta if LOWER_IS_BETTER[k] else delta  # > 0: +PnF is better
+    gain = _improvement(k, report["baseline"][k], report["pnf"][k])
     run_se = max(report["baseline"][f"{k}_stderr"], report["pnf"][f"{k}_stderr"])
     se = paired["leaderboard"][k]
     comparison[k] = {"delta": delta, "improvement": gain, "max_run_stderr": run_se,
@@ -261,8 +267,8 @@ def build_report(metrics: dict[str, dict[str, float]],
     by_type[t] = {}
     for k in BY_TYPE_METRICS:
       b, p = (float(stderr.breakdown_value(results[n], t, k)) for n, _ in RUNS)
-      by_type[t][k] = {"baseline": b, "pnf": p, "improvement": b - p if LOWER_IS_BETTER[k]
-                       else p - b, "paired_stderr": paired[t][k]}
+      by_type[t][k] = {"baseline": b, "pnf": p, "improvement": _improvement(k, b, p),
+                       "paired_stderr": paired[t][k]}
   report["by_type"] = by_type
   report["comparison"] = comparison
   return report

@@ -60,6 +60,7 @@ class Run:
 
 def setup_run(config: ml_collections.ConfigDict) -> Run:
   """Builds the mesh, the layout and the model/optimizer constructors (no arrays yet)."""
+  aggregation.check_method(config.model.aggregation.method)
   mesh = parallel.make_mesh(config.train.num_devices)
   layout = pipeline.layout_from_config(config.data, use_mllm=bool(config.model.pnf.enabled))
   tx, schedule = step_lib.make_optimizer(config.train)

@@ -52,12 +52,18 @@ def _assign(points: jax.Array, centers: jax.Array) -> jax.Array:
   return jax.nn.one_hot(jnp.argmin(d2, axis=-1), centers.shape[1], dtype=points.dtype)
 
 
+def check_method(method: str) -> None:
+  """Raises ValueError unless `method` is one of METHODS (called when a run is set up, so a
+  misspelt method fails before training rather than at the first evaluation)."""
+  if method not in METHODS:
+    raise ValueError(f"unknown aggregation method {method!r}; expected one of {METHODS}")
+
+
 def aggregate_modes(prediction: Prediction,
                     agg_config: config_dict.ConfigDict) -> tuple[jax.Array, jax.Array]:
   """Returns (trajectories [B,T,N,F,2], scores [B,T,N]) in the target frame, scores summing to 1."""
   method = agg_config.method
-  if method not in METHODS:
-    raise ValueError(f"unknown aggregation method {method!r}; expected one of {METHODS}")
+  check_method(method)
   means = prediction.gmm[..., :2].astype(jnp.float32)  # [B,T,K,F,2]
   b, t, k, f, _ = means.shape
   n = agg_config.num_output_modes

@@ -55,3 +55,12 @@ def test_nms_fills_with_suppressed_modes_when_too_few_survive():
   probs = jax.nn.softmax(jnp.arange(8, dtype=jnp.float32))[None]
   picks = np.asarray(nms_select(ends, probs, 6, threshold=2.0))[0]
   assert picks[0] == 7 and len(set(picks.tolist())) == 6  # no repeats, best first
+
+
+def test_an_unknown_method_fails_when_the_run_is_set_up_not_at_its_first_evaluation():
+  from configs import womd_wayformer  # pylint: disable=g-import-not-at-top
+  from pnf_jax import train  # pylint: disable=g-import-not-at-top
+  config = womd_wayformer.get_config("tiny")
+  config.model.aggregation.method = "multipth"
+  with pytest.raises(ValueError, match="unknown aggregation method 'multipth'"):
+    train.setup_run(config)
