@@ -24,6 +24,7 @@ from typing import Any, Optional
 
 import jax
 import orbax.checkpoint as ocp
+from orbax.checkpoint._src.metadata import array_metadata_store
 
 _STATE, _DATA = "state", "data"
 
@@ -60,6 +61,21 @@ class DataPosition:
   process_count: int
 
 
+def _save_replicated_arrays_whole() -> None:
+  """On one process, saves each replicated array from one device instead of splitting it.
+
+  orbax's default (replica-parallel saving, meant for many hosts writing one array together)
+  slices every replicated array into one piece per device with an eagerly dispatched (and
+  compiled) slice op each. On one process that buys nothing: with 8 devices it made each save
+  of the tiny model 3 s on 2 cores instead of 0.6 s. The files written are the same.
+  """
+  if jax.process_count() == 1:
+    ocp.type_handlers.register_type_handler(
+        jax.Array, ocp.type_handlers.ArrayHandler(
+            use_replica_parallel=False, array_metadata_store=array_metadata_store.Store()),
+        override=True)
+
+
 class Checkpointer:
   """Saves and restores train states under `directory` (one sub-folder per step)."""
 
@@ -80,6 +96,7 @@ class Checkpointer:
     if max_to_keep < 1:
       raise ValueError(f"max_to_keep must be >= 1, got {max_to_keep}")
     self._best_metric = best_metric
+    _save_replicated_arrays_whole()
     policies: list[Any] = [ocp.checkpoint_managers.LatestN(n=max_to_keep)]
     best_fn = None
     if best_metric:

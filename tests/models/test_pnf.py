@@ -53,7 +53,7 @@ def test_the_gate_starts_closed_and_opens_under_the_gradient(gain):
   def loss(p):
     out = nnx.merge(split_graphdef, p, rest)(batch, deterministic=True)
     return jnp.mean(out.gmm[..., :2] ** 2) + jnp.mean(out.mode_logits ** 2)
-  grads = nnx.to_flat_state(jax.grad(loss)(params))
+  grads = nnx.to_flat_state(jax.jit(jax.grad(loss))(params))
   gate = [np.abs(np.asarray(v[...])).sum() for path, v in grads
           if "pnf" in map(str, path) and "gain" in map(str, path)]
   assert gate and sum(gate) > 0, grads

@@ -38,6 +38,35 @@ def test_round_trip_restores_values_position_and_sharding(tmp_path):
   assert len(restored["w"].sharding.device_set) == jax.device_count()
 
 
+def test_saving_a_replicated_state_runs_no_device_programs(tmp_path):
+  """On one process each replicated array is written from one device: no per-device slicing
+  (orbax's replica-parallel default compiles and runs a slice per array and device)."""
+  mesh = parallel.make_mesh()
+  assert len(mesh.devices.flat) == 8
+  # Shapes that split evenly over 8 replicas (what replica-parallel saving needs) and that no
+  # other test uses, so that a compile is not hidden by JAX's in-memory cache.
+  state = jax.device_put({"a": jnp.ones((24, 11)), "b": jnp.ones((7, 5, 16))},
+                         parallel.replicated(mesh))
+  compiles = []
+
+  def on_event(event, duration_secs, **kwargs):
+    if event == "/jax/core/compile/backend_compile_duration":
+      compiles.append(duration_secs)
+
+  jax.monitoring.register_event_duration_secs_listener(on_event)
+  try:
+    with checkpoint.Checkpointer(str(tmp_path), max_to_keep=1) as ckpt:
+      ckpt.save(1, state, _position(1))
+      ckpt.wait_until_finished()
+  finally:
+    jax.monitoring.unregister_event_duration_listener(on_event)
+  assert not compiles
+  with checkpoint.Checkpointer(str(tmp_path), max_to_keep=1) as ckpt:
+    restored, _ = ckpt.restore(1, checkpoint.with_sharding(jax.eval_shape(lambda: state),
+                                                           parallel.replicated(mesh)))
+  np.testing.assert_array_equal(restored["b"], np.ones((7, 5, 16)))
+
+
 @pytest.mark.parametrize("mode,best", [("min", 30), ("max", 10)])
 def test_keeps_latest_and_best(tmp_path, mode, best):
   metrics = {10: 3.0, 20: None, 30: 1.0, 40: None, 50: 2.0, 60: None}
