@@ -83,9 +83,24 @@ def gaussian_nll(gmm_step: jax.Array, target_xy: jax.Array, config: config_dict.
   return log_sx + log_sy + 0.5 * jnp.log(one_minus_rho2) + quad
 
 
+NUM_TYPES = 3  # WOMD state/type 1 vehicle, 2 pedestrian, 3 cyclist
+
+
+def type_weight(target_type: jax.Array, type_weights) -> jax.Array:
+  """[B,T] float32: `loss.type_weights` [vehicle, pedestrian, cyclist] looked up per target
+  (types outside 1..3, e.g. 0 on padding, get weight 1)."""
+  weights = tuple(float(w) for w in type_weights)
+  if len(weights) != NUM_TYPES or min(weights) < 0 or max(weights) <= 0:
+    raise ValueError(f"loss.type_weights={list(weights)}: expected {NUM_TYPES} non-negative "
+                     "weights (vehicle, pedestrian, cyclist), not all 0")
+  table = jnp.asarray((1.0,) + weights, jnp.float32)
+  return table[jnp.clip(target_type, 0, NUM_TYPES)]
+
+
 def compute_loss(prediction: Prediction, batch: Batch,
                  loss_config: config_dict.ConfigDict) -> tuple[jax.Array, dict[str, jax.Array]]:
-  """Returns (scalar loss, metrics) averaged over the counted targets.
+  """Returns (scalar loss, metrics) averaged over the counted targets (the loss weighted by
+  `loss.type_weights`, the metrics not).
 
   loss = regression_weight * NLL + classification_weight * CE(logits, winner), with the winner
   chosen by `loss.mode_assignment` (`winning_mode`) and NLL the winner's bivariate NLL
@@ -123,7 +138,8 @@ def compute_loss(prediction: Prediction, batch: Batch,
                      "expected 'winner' or 'soft'")
 
   per_target = loss_config.regression_weight * nll + loss_config.classification_weight * ce
-  loss = jnp.sum(per_target * target_weight) / denom
+  weighted = target_weight * type_weight(batch.target_type, loss_config.type_weights)
+  loss = jnp.sum(per_target * weighted) / jnp.maximum(jnp.sum(weighted), 1e-6)
 
   err = jnp.sqrt(jnp.sum(jnp.square(jax.lax.stop_gradient(best[..., :2]) - future_xy), -1)
                  + 1e-12) * weights  # [B,T,F]

@@ -101,6 +101,11 @@ def _base_config() -> config_dict.ConfigDict:
   c.loss.log_std_min = -1.609  # sigma >= 0.2 m
   c.loss.log_std_max = 5.0
   c.loss.rho_limit = 0.5
+  # Each target's weight in the loss by its type (vehicle, pedestrian, cyclist); the loss is
+  # the weighted mean over the batch's targets. The leaderboard averages the three types with
+  # equal weight while vehicles are most of the targets: weights above 1 for the rarer types
+  # move training towards that average.
+  c.loss.type_weights = (1.0, 1.0, 1.0)
 
   c.aggregation = config_dict.ConfigDict()
   c.aggregation.num_output_modes = 6

@@ -113,3 +113,29 @@ def test_soft_classification_target_spreads_the_label_over_near_modes():
   soft.classification_target = "mixture"
   with pytest.raises(ValueError, match="classification_target"):
     compute_loss(pred, batch, soft)
+
+
+def test_type_weights_give_the_weighted_mean_of_the_targets_losses():
+  rng = np.random.default_rng(7)
+  batch = _fully_valid_batch(seed=7)
+  batch.target_type[:] = [[1, 2], [3, 1]]
+  pred = _prediction(rng)
+
+  def alone(b, t):  # the loss of one target on its own
+    single = dataclasses.replace(batch, target_valid=np.zeros_like(batch.target_valid))
+    single.target_valid[b, t] = True
+    return float(compute_loss(pred, single, CONFIG)[0])
+
+  per_target = np.array([[alone(b, t) for t in range(2)] for b in range(2)])
+  weights = {1: 1.0, 2: 3.0, 3: 0.5}
+  config = CONFIG.copy_and_resolve_references()
+  config.type_weights = (weights[1], weights[2], weights[3])
+  w = np.vectorize(weights.get)(batch.target_type)
+  loss, metrics = compute_loss(pred, batch, config)
+  np.testing.assert_allclose(loss, (w * per_target).sum() / w.sum(), rtol=1e-5)
+  # Equal weights are the plain mean; the reported metrics are never weighted.
+  np.testing.assert_allclose(compute_loss(pred, batch, CONFIG)[0], per_target.mean(), rtol=1e-5)
+  np.testing.assert_allclose(metrics["min_ade"], compute_loss(pred, batch, CONFIG)[1]["min_ade"])
+  config.type_weights = (1.0, -1.0, 1.0)
+  with pytest.raises(ValueError, match="type_weights"):
+    compute_loss(pred, batch, config)
