@@ -37,7 +37,9 @@ class _QuietOrbax(logging.Filter):
   def filter(self, record: logging.LogRecord) -> bool:
     if "orbax" in record.pathname and record.levelno < logging.WARNING:
       return False
-    return "did not provide metrics" not in record.getMessage()
+    message = record.getMessage()
+    # ... and its notice that `_save_replicated_arrays_whole` replaced the jax.Array handler.
+    return "did not provide metrics" not in message and "overriding jax.Array" not in message
 
 
 logging.getLogger("absl").addFilter(_QuietOrbax())
@@ -61,6 +63,9 @@ class DataPosition:
   process_count: int
 
 
+_replicated_arrays_saved_whole = False
+
+
 def _save_replicated_arrays_whole() -> None:
   """On one process, saves each replicated array from one device instead of splitting it.
 
@@ -69,7 +74,9 @@ def _save_replicated_arrays_whole() -> None:
   compiled) slice op each. On one process that buys nothing: with 8 devices it made each save
   of the tiny model 3 s on 2 cores instead of 0.6 s. The files written are the same.
   """
-  if jax.process_count() == 1:
+  global _replicated_arrays_saved_whole
+  if jax.process_count() == 1 and not _replicated_arrays_saved_whole:
+    _replicated_arrays_saved_whole = True
     ocp.type_handlers.register_type_handler(
         jax.Array, ocp.type_handlers.ArrayHandler(
             use_replica_parallel=False, array_metadata_store=array_metadata_store.Store()),
