@@ -186,6 +186,12 @@ def _parse_sidecar(serialized: tf.Tensor) -> dict[str, tf.Tensor]:
   return tf.io.parse_example(serialized, sidecar.sidecar_parsing_spec())
 
 
+# The pipeline's functions are plain TensorFlow ops with no Python control flow on tensors, so
+# tf.data traces them as they are: AutoGraph's source conversion of the transform cost about
+# 3.5 s at each process's first pipeline on a 2-core machine (the demo's runs, every test).
+_graph_function = tf.autograph.experimental.do_not_convert
+
+
 def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayout, *,
                   training: bool, seed: int, start_batch: int = 0, sidecar_dir: str | None = None,
                   stats: PipelineStats | None = None, records_per_epoch: int | None = None,
@@ -204,6 +210,7 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
   file_names = tf.constant(files)
   sidecars = tf.constant([_sidecar_file(f, sidecar_dir) for f in files] if use_sidecar else [""])
 
+  @_graph_function
   def read_file(index):
     path = tf.gather(file_names, index)
     if data_config.skip_corrupt:
@@ -225,6 +232,7 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
   num_calls = data_config.num_parallel_calls
   num_calls = tf.data.AUTOTUNE if num_calls < 0 else num_calls
 
+  @_graph_function
   def parse_and_transform(serialized, side=None):
     parsed = tf.io.parse_example(serialized, spec)
     out = transform_lib.transform(parsed, layout)
@@ -257,6 +265,7 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
     return ds.with_options(_options(threadpool_size)).prefetch(2)
 
   if training:
+    @_graph_function
     def epoch(e):
       order = tf.random.experimental.stateless_shuffle(
           tf.range(len(files)), seed=tf.stack([tf.constant(_seed(seed, 0), tf.int64), e]))
@@ -279,7 +288,7 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
   if chunk != batch_size:
     ds = ds.rebatch(batch_size, drop_remainder=training)
   if not training:  # pad the final batch to a fixed size: one compiled eval step
-    ds = ds.map(lambda out: _pad_batch(out, batch_size))
+    ds = ds.map(_graph_function(lambda out: _pad_batch(out, batch_size)))
   return ds.with_options(_options(threadpool_size)).prefetch(2)
 
 
