@@ -35,13 +35,11 @@ from typing import Any
 import ml_collections
 
 from pnf_jax import host_memory
-from pnf_jax import train
 from pnf_jax import train_process
 from pnf_jax.data.synthetic import config as synthetic_config_lib
 from pnf_jax.data.synthetic import writer as synthetic_writer
 from pnf_jax.eval import stderr, tables
 from pnf_jax.metrics import womd
-from pnf_jax.mllm import annotate as annotate_lib
 from pnf_jax.models import presets
 
 SYNTHETIC_LABEL = ("SYNTHETIC DATA: generated WOMD-format scenes with SIMULATED MLLM answers; "
@@ -103,6 +101,7 @@ def ensure_dataset(config: ml_collections.ConfigDict) -> tuple[str, str]:
 
 def ensure_sidecars(config: ml_collections.ConfigDict, train_glob: str, eval_glob: str) -> str:
   """Annotates every shard with `config.mllm` (simulated by default); returns the sidecar dir."""
+  from pnf_jax.mllm import annotate as annotate_lib  # pylint: disable=g-import-not-at-top
   c = config.mllm
   # One folder per MLLM setting (the annotate job refuses to mix settings in one folder), so
   # demo ablations over the simulated backend's accuracy or rates each get their own answers.
@@ -187,18 +186,33 @@ def run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   return report
 
 
+def prepare_data(config_dict: dict) -> tuple[str, str, str, float, float]:
+  """`ensure_dataset` then `ensure_sidecars`: (train glob, eval glob, sidecar dir, seconds of
+  each). Takes the config as a dict so that it can run in a child process."""
+  config = ml_collections.ConfigDict(config_dict)
+  t0 = time.perf_counter()
+  train_glob, eval_glob = ensure_dataset(config)
+  t_data = time.perf_counter()
+  sidecar_dir = ensure_sidecars(config, train_glob, eval_glob)
+  return train_glob, eval_glob, sidecar_dir, t_data - t0, time.perf_counter() - t_data
+
+
 def _run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   t0 = time.perf_counter()
   os.makedirs(workdir, exist_ok=True)
   print(SYNTHETIC_LABEL, flush=True)
-  train_glob, eval_glob = ensure_dataset(config)
-  t_data = time.perf_counter()
-  sidecar_dir = ensure_sidecars(config, train_glob, eval_glob)
+  side_by_side = config.demo.side_by_side and train_process.side_by_side_possible(
+      len(RUNS), config.demo.side_by_side_min_available_gb)
+  if side_by_side:
+    # In a child: then this process, which waits while the runs train, never loads TensorFlow
+    # (about 0.6 GB of RSS that the side-by-side peak would count once more).
+    (train_glob, eval_glob, sidecar_dir, data_s, mllm_s), _ = train_process.call_in_child(
+        "data", prepare_data, config.to_dict())
+  else:
+    train_glob, eval_glob, sidecar_dir, data_s, mllm_s = prepare_data(config.to_dict())
   t_mllm = time.perf_counter()
   runs = [train_process.RunSpec(name, run_config(config, train_glob, eval_glob, sidecar_dir, pnf),
                                 os.path.join(workdir, name)) for name, pnf in RUNS]
-  side_by_side = config.demo.side_by_side and train_process.side_by_side_possible(
-      len(runs), config.demo.side_by_side_min_available_gb)
   for (name, pnf), spec in zip(RUNS, runs):
     print(f"[demo] training {name} "
           f"({f'+PnF, gain {pnf_gain(config)}' if pnf else 'no MLLM features'}) in "
@@ -208,7 +222,9 @@ def _run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]
     results = train_process.train_side_by_side(runs)
     metrics = {name: r.metrics for name, r in results.items()}
     child_rss_mb = sum(r.peak_rss_mb for r in results.values())
-  else:
+  # The training code (and TensorFlow with it) loads here only now, after any side-by-side runs.
+  from pnf_jax import train  # pylint: disable=g-import-not-at-top
+  if not side_by_side:
     metrics = {spec.name: train.train_and_evaluate(spec.config, spec.workdir,
                                                    progress_label=spec.name) for spec in runs}
     child_rss_mb = 0.0
@@ -223,7 +239,7 @@ def _run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]
       "num_train_scenarios": config.demo.num_train_scenarios,
       "train_steps": config.demo.num_steps,
       "side_by_side": side_by_side,
-      "seconds": {"data": t_data - t0, "mllm": t_mllm - t_data,
+      "seconds": {"data": data_s, "mllm": mllm_s,
                   "train_and_eval": time.perf_counter() - t_mllm,
                   "total": time.perf_counter() - t0},
       # Side by side: this process's peak plus each child's (a bound on their sum at any time).

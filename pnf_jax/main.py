@@ -39,16 +39,18 @@ def main(argv):
   import jax  # after flag parsing, so --help stays fast
   if _DISTRIBUTED.value:
     jax.distributed.initialize()
-  from pnf_jax import demo, train
   logging.info("JAX %s: process %d of %d, devices %s", jax.__version__, jax.process_index(),
                jax.process_count(), jax.devices())
   config, workdir = _CONFIG.value, _WORKDIR.value
+  if _MODE.value == "train_and_evaluate" and not config.data.train_files:
+    from pnf_jax import demo  # it loads the training code (and TensorFlow) only when it needs it
+    demo.run_demo(config, workdir)
+    return
+  from pnf_jax import train
   if _MODE.value == "evaluate":
     train.evaluate(config, workdir)
   elif _MODE.value == "predict":
     train.predict(config, workdir)
-  elif not config.data.train_files:
-    demo.run_demo(config, workdir)
   else:
     train.train_and_evaluate(config, workdir)
 

@@ -32,7 +32,7 @@ from pnf_jax import host_memory
 
 
 class RunFailed(RuntimeError):
-  """A training run in a child process raised or was killed."""
+  """A training run (or other work) in a child process raised or was killed."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -152,3 +152,44 @@ def train_side_by_side(specs: Sequence[RunSpec]) -> dict[str, RunResult]:
     for receive, (_, process) in running.items():
       process.join(timeout=120)
       receive.close()
+
+
+def _call_child(target, args: tuple, conn: connection.Connection) -> None:
+  try:
+    conn.send(("ok", target(*args), _peak_rss_mb()))
+  except BaseException:  # pylint: disable=broad-except
+    conn.send(("error", traceback.format_exc(), _peak_rss_mb()))
+    raise
+  finally:
+    conn.close()
+
+
+def call_in_child(name: str, target, *args) -> tuple[Any, float]:
+  """Runs `target(*args)` in a fresh interpreter; returns (its result, the child's peak RSS MB).
+
+  For work whose libraries this process need not keep: the demo prepares its data there, so
+  that TensorFlow is not loaded in the process that waits while the runs train (its pages would
+  count in the summed RSS of the side-by-side runs). `target` must be a module-level function
+  and its arguments and result picklable; a failure raises RunFailed with the child's traceback.
+  """
+  ctx = multiprocessing.get_context("spawn")
+  receive, send = ctx.Pipe(duplex=False)
+  process = ctx.Process(target=_call_child, name=f"pnf_jax-{name}", args=(target, args, send))
+  process.start()
+  send.close()
+  try:
+    try:
+      status, payload, peak = receive.recv()
+    except EOFError:
+      status, payload, peak = "killed", None, 0.0
+    process.join()
+  finally:
+    receive.close()
+    if process.is_alive():  # interrupted while it works: stop it (generated shards are kept)
+      process.terminate()
+      process.join(timeout=60)
+  if status != "ok":
+    why = (f"raised:\n{payload}" if status == "error" else
+           f"was killed (exit code {process.exitcode}; out of memory?)")
+    raise RunFailed(f"{name!r} ({process.name}) {why}")
+  return payload, peak

@@ -104,7 +104,10 @@ def _base_config() -> config_dict.ConfigDict:
   # Each target's weight in the loss by its type (vehicle, pedestrian, cyclist); the loss is
   # the weighted mean over the batch's targets. The leaderboard averages the three types with
   # equal weight while vehicles are most of the targets: weights above 1 for the rarer types
-  # move training towards that average.
+  # move training towards that average. On the demo (2-core AMD EPYC, seed 0), (1, 1.5, 4.5),
+  # about the square root of the inverse type frequencies: +PnF's lead minADE -0.002, minFDE
+  # +0.012, mAP -0.000 (equal weights: +0.009, -0.002, +0.006); +PnF's pedestrians stayed 0.05
+  # minADE behind the baseline's (paired se 0.003).
   c.loss.type_weights = (1.0, 1.0, 1.0)
 
   c.aggregation = config_dict.ConfigDict()

@@ -6,7 +6,9 @@ import pytest
 
 from configs import womd_wayformer
 from pnf_jax import demo
+from pnf_jax import train
 from pnf_jax import train_process
+from pnf_jax.metrics import womd
 
 METRICS = ("minADE", "minFDE", "MissRate", "mAP", "SoftmAP")
 
@@ -37,8 +39,8 @@ def test_demo_writes_the_labelled_comparison(tiny_demo_dir, tmp_path, capsys, mo
     c = saved["comparison"][k]
     assert c["delta"] == pytest.approx(saved["pnf"][k] - saved["baseline"][k])
     assert c["paired_stderr"] >= 0
-  results = {run: demo.womd.MotionMetricsAccumulator.load(
-      demo.train.records_path(str(tmp_path / run), "eval", config.demo.num_steps)).result()
+  results = {run: womd.MotionMetricsAccumulator.load(
+      train.records_path(str(tmp_path / run), "eval", config.demo.num_steps)).result()
       for run in ("baseline", "pnf")}
   vehicle_ade = saved["by_type"]["VEHICLE"]["minADE"]
   assert vehicle_ade["baseline"] == pytest.approx(

@@ -1,5 +1,8 @@
 """Training runs side by side in child processes: failures are reported by run name."""
 
+import subprocess
+import sys
+
 import pytest
 
 from configs import womd_wayformer
@@ -35,3 +38,17 @@ def test_side_by_side_needs_a_core_per_run_memory_and_no_accelerator(monkeypatch
   assert not train_process.side_by_side_possible(2, min_available_gb=12.0)
   monkeypatch.setattr(train_process.host_memory, "accelerator_plugin_installed", lambda: True)
   assert not train_process.side_by_side_possible(2)
+
+
+def test_call_in_child_returns_the_result_or_raises_with_the_traceback():
+  result, peak_mb = train_process.call_in_child("sum", sum, [1, 2, 3])
+  assert result == 6 and peak_mb > 0
+  with pytest.raises(train_process.RunFailed, match=r"(?s)'parse'.*Traceback.*ValueError"):
+    train_process.call_in_child("parse", int, "not a number")
+
+
+def test_the_demo_module_loads_no_tensorflow():
+  """The demo's waiting process (side by side) keeps TensorFlow out of its memory."""
+  code = ("import sys, pnf_jax.demo, pnf_jax.main; "
+          "assert 'tensorflow' not in sys.modules, 'tensorflow loaded'")
+  subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
