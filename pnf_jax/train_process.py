@@ -86,26 +86,43 @@ def _peak_rss_mb() -> float:
   return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KB on Linux
 
 
-def _child(config_dict: dict, workdir: str, label: str, position: int, verbosity: int,
-           conn: connection.Connection) -> None:
+def _train_run(config_dict: dict, workdir: str, label: str, position: int,
+               verbosity: int) -> dict[str, float]:
   host_memory.retain_freed_memory_on_cpu()  # before JAX and TensorFlow start their threads
   # Side by side, the runs' memory adds up: hand the retained heap's free pages (compilation,
   # the first epoch's parsing) back now and then instead of keeping its high-water mark.
   threading.Thread(target=_release_free_memory_every, args=(TRIM_INTERVAL_S,),
                    daemon=True).start()
+  import ml_collections  # pylint: disable=g-import-not-at-top
+  from absl import logging  # pylint: disable=g-import-not-at-top
+  from pnf_jax import train  # pylint: disable=g-import-not-at-top
+  logging.set_verbosity(verbosity)
+  return train.train_and_evaluate(ml_collections.ConfigDict(config_dict), workdir,
+                                  progress_label=label, progress_position=position)
+
+
+def _call_child(target, args: tuple, conn: connection.Connection) -> None:
+  """A child's main: sends ("ok", result, peak RSS MB) or ("error", traceback, peak)."""
   try:
-    import ml_collections  # pylint: disable=g-import-not-at-top
-    from absl import logging  # pylint: disable=g-import-not-at-top
-    from pnf_jax import train  # pylint: disable=g-import-not-at-top
-    logging.set_verbosity(verbosity)
-    metrics = train.train_and_evaluate(ml_collections.ConfigDict(config_dict), workdir,
-                                       progress_label=label, progress_position=position)
-    conn.send(("ok", metrics, _peak_rss_mb()))
+    conn.send(("ok", target(*args), _peak_rss_mb()))
   except BaseException:  # pylint: disable=broad-except
     conn.send(("error", traceback.format_exc(), _peak_rss_mb()))
     raise
   finally:
     conn.close()
+
+
+def _receive(receive: connection.Connection) -> tuple[str, Any, float]:
+  try:
+    return receive.recv()
+  except EOFError:  # killed before it could answer (e.g. out of memory)
+    return "killed", None, 0.0
+
+
+def _failure(what: str, process, status: str, payload: Any, hint: str = "") -> RunFailed:
+  why = (f"raised:\n{payload}" if status == "error" else
+         f"was killed (exit code {process.exitcode}; out of memory?)")
+  return RunFailed(f"{what} ({process.name}) {why}{hint}")
 
 
 def train_side_by_side(specs: Sequence[RunSpec]) -> dict[str, RunResult]:
@@ -121,9 +138,9 @@ def train_side_by_side(specs: Sequence[RunSpec]) -> dict[str, RunResult]:
     for position, spec in enumerate(specs):
       receive, send = ctx.Pipe(duplex=False)
       config = spec.config if isinstance(spec.config, dict) else spec.config.to_dict()
-      process = ctx.Process(target=_child, name=f"pnf_jax-{spec.name}",
-                            args=(config, spec.workdir, spec.name, position,
-                                  logging.get_verbosity(), send))
+      process = ctx.Process(target=_call_child, name=f"pnf_jax-{spec.name}",
+                            args=(_train_run, (config, spec.workdir, spec.name, position,
+                                               logging.get_verbosity()), send))
       process.start()
       send.close()  # the child holds the only sending end: its exit ends our receive
       running[receive] = (spec.name, process)
@@ -131,17 +148,12 @@ def train_side_by_side(specs: Sequence[RunSpec]) -> dict[str, RunResult]:
     while running:
       for receive in connection.wait(list(running)):
         name, process = running.pop(receive)
-        try:
-          status, payload, peak = receive.recv()
-        except EOFError:  # killed before it could answer (e.g. out of memory)
-          status, payload, peak = "killed", None, 0.0
+        status, payload, peak = _receive(receive)
         receive.close()
         process.join()
         if status != "ok":
-          why = (f"raised:\n{payload}" if status == "error" else
-                 f"was killed (exit code {process.exitcode}; out of memory?)")
-          raise RunFailed(f"training run {name!r} ({process.name}) {why}\nIts workdir keeps "
-                          "every checkpoint it saved; re-run to resume.")
+          raise _failure(f"training run {name!r}", process, status, payload,
+                         "\nIts workdir keeps every checkpoint it saved; re-run to resume.")
         results[name] = RunResult(metrics=payload, peak_rss_mb=peak)
     return results
   finally:
@@ -152,16 +164,6 @@ def train_side_by_side(specs: Sequence[RunSpec]) -> dict[str, RunResult]:
     for receive, (_, process) in running.items():
       process.join(timeout=120)
       receive.close()
-
-
-def _call_child(target, args: tuple, conn: connection.Connection) -> None:
-  try:
-    conn.send(("ok", target(*args), _peak_rss_mb()))
-  except BaseException:  # pylint: disable=broad-except
-    conn.send(("error", traceback.format_exc(), _peak_rss_mb()))
-    raise
-  finally:
-    conn.close()
 
 
 def call_in_child(name: str, target, *args) -> tuple[Any, float]:
@@ -178,10 +180,7 @@ def call_in_child(name: str, target, *args) -> tuple[Any, float]:
   process.start()
   send.close()
   try:
-    try:
-      status, payload, peak = receive.recv()
-    except EOFError:
-      status, payload, peak = "killed", None, 0.0
+    status, payload, peak = _receive(receive)
     process.join()
   finally:
     receive.close()
@@ -189,7 +188,5 @@ def call_in_child(name: str, target, *args) -> tuple[Any, float]:
       process.terminate()
       process.join(timeout=60)
   if status != "ok":
-    why = (f"raised:\n{payload}" if status == "error" else
-           f"was killed (exit code {process.exitcode}; out of memory?)")
-    raise RunFailed(f"{name!r} ({process.name}) {why}")
+    raise _failure(repr(name), process, status, payload)
   return payload, peak
