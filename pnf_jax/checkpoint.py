@@ -16,6 +16,7 @@ is caught by `PreemptionGuard` and the loop makes a final forced save.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import os
 import signal
@@ -63,20 +64,16 @@ class DataPosition:
   process_count: int
 
 
-_replicated_arrays_saved_whole = False
-
-
+@functools.cache  # once per process
 def _save_replicated_arrays_whole() -> None:
   """On one process, saves each replicated array from one device instead of splitting it.
 
   orbax's default (replica-parallel saving, meant for many hosts writing one array together)
   slices every replicated array into one piece per device with an eagerly dispatched (and
   compiled) slice op each. On one process that buys nothing: with 8 devices it made each save
-  of the tiny model 3 s on 2 cores instead of 0.6 s. The files written are the same.
+  of the tiny model 3 s on 2 cores instead of 0.7 s. The files written are the same.
   """
-  global _replicated_arrays_saved_whole
-  if jax.process_count() == 1 and not _replicated_arrays_saved_whole:
-    _replicated_arrays_saved_whole = True
+  if jax.process_count() == 1:
     ocp.type_handlers.register_type_handler(
         jax.Array, ocp.type_handlers.ArrayHandler(
             use_replica_parallel=False, array_metadata_store=array_metadata_store.Store()),

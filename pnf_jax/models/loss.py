@@ -93,8 +93,9 @@ def type_weight(target_type: jax.Array, type_weights) -> jax.Array:
   if len(weights) != NUM_TYPES or min(weights) < 0 or max(weights) <= 0:
     raise ValueError(f"loss.type_weights={list(weights)}: expected {NUM_TYPES} non-negative "
                      "weights (vehicle, pedestrian, cyclist), not all 0")
-  table = jnp.asarray((1.0,) + weights, jnp.float32)
-  return table[jnp.clip(target_type, 0, NUM_TYPES)]
+  # Indexed by WOMD type 0 (unset) .. 4 (other): only types 1-3 are weighted.
+  table = jnp.asarray((1.0,) + weights + (1.0,), jnp.float32)
+  return table[jnp.clip(target_type, 0, NUM_TYPES + 1)]
 
 
 def compute_loss(prediction: Prediction, batch: Batch,
