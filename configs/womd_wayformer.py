@@ -168,6 +168,11 @@ def _demo_config() -> config_dict.ConfigDict:
   # (unpinned, 1200 held out) at seeds 0/1/2: minADE +0.022/+0.006/+0.009, minFDE
   # +0.055/-0.027/+0.013, mAP +0.028/-0.028/+0.001.
   c.roadgraph_tokens = "polylines"
+  # The agent and traffic-light tokens ("" = model.encoder.agent_tokens / traffic_light_tokens,
+  # Wayformer's "steps"): "agents" / "lights" pool each agent's / light slot's history steps
+  # into one token.
+  c.agent_tokens = ""
+  c.traffic_light_tokens = ""
   # The mode aggregation ("" = model.aggregation.method, MTR's NMS). "multipath": the NMS picks
   # seed 6 centroids that 3 rounds of probability-weighted k-means refit (MultiPath++; close to
   # Wayformer's trajectory aggregation). Re-scoring the same checkpoints (2000 held out, 2-core
@@ -276,6 +281,7 @@ def _make_tiny(config: config_dict.ConfigDict) -> None:
   dm.num_modes = config.model.decoder.num_modes
   dm.intention_points = ""  # the model's (none): the train tests' compiled programs serve too
   dm.roadgraph_tokens = ""  # the model's (points), likewise
+  dm.agent_tokens = dm.traffic_light_tokens = ""  # the model's (steps), likewise
   dm.num_targets, dm.num_agents = d.num_targets, d.num_agents
   dm.num_polylines, dm.points_per_polyline = d.num_polylines, d.points_per_polyline
   dm.batch_size, dm.eval_batch_size = d.batch_size, d.eval_batch_size

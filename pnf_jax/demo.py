@@ -140,12 +140,13 @@ def run_config(config: ml_collections.ConfigDict, train_glob: str, eval_glob: st
   c.model.pnf.update(pnf_options)
   c.model.pnf.enabled = pnf
   c.model.pnf.gain = pnf_gain(config)
-  # The decoder's kinematic prior and intention points, and the roadgraph tokens, carry over
-  # (demo.intention_points and demo.roadgraph_tokens, where set, choose the last two).
+  # The decoder's kinematic prior and intention points, and the encoder's tokens, carry over
+  # (demo.intention_points and demo.<kind>_tokens, where set, choose instead of the model's).
   for key in ("trajectory_prior", "offset_scale_m", "offset_growth", "intention_points",
               "intention_fit_endpoints"):
     c.model.decoder[key] = config.model.decoder[key]
-  c.model.encoder.roadgraph_tokens = d.roadgraph_tokens or config.model.encoder.roadgraph_tokens
+  for key in ("roadgraph_tokens", "agent_tokens", "traffic_light_tokens"):
+    c.model.encoder[key] = d[key] or config.model.encoder[key]
   if d.intention_points:
     c.model.decoder.intention_points = d.intention_points
   # Both runs fit the same points (same files and seed): fitted once, kept with the dataset.

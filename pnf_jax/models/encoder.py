@@ -30,11 +30,32 @@ FUSIONS = ("early", "late", "factorized")
 # max-pooled, then projected again: VectorNet's and MTR's PointNet polyline encoder), which
 # cuts the encoder's input tokens by points_per_polyline.
 ROADGRAPH_TOKENS = ("points", "polylines")
+# One token per agent and history step (Wayformer) or per agent (its steps pooled likewise: MTR's
+# agent encoder), num_history times fewer agent tokens.
+AGENT_TOKENS = ("steps", "agents")
+# One token per traffic-light slot and history step (Wayformer) or per slot (its steps pooled).
+# WOMD has 16 slots; most are empty in most scenes, so per-step tokens are mostly padding.
+TRAFFIC_LIGHT_TOKENS = ("steps", "lights")
 
 
 def _masked(x: jax.Array, valid: jax.Array) -> jax.Array:
   """Zeroes padded rows, so nothing downstream can depend on (or be NaN from) padded values."""
   return jnp.where(valid[..., None], x, 0.0)
+
+
+def _pooled(tokens: jax.Array, valid: jax.Array, axis: int,
+            proj: nnx.Linear) -> tuple[jax.Array, jax.Array]:
+  """PointNet-style pooling: tokens [E,U,V,D], valid [E,U,V] -> the max over the valid
+  entries along `axis` (1 or 2, kept with size 1), projected again; an empty row is zero."""
+  masked = jnp.where(valid[..., None], tokens, jnp.finfo(tokens.dtype).min)
+  pooled = jnp.max(masked, axis=axis, keepdims=True)
+  pooled_valid = jnp.any(valid, axis=axis, keepdims=True)
+  return _masked(proj(_masked(pooled, pooled_valid)), pooled_valid), pooled_valid
+
+
+def _check_choice(key: str, value: str, choices: tuple[str, ...]) -> None:
+  if value not in choices:
+    raise ValueError(f"encoder.{key}={value!r}; expected one of {choices}")
 
 
 class TokenGroup(NamedTuple):
@@ -63,18 +84,22 @@ def concatenated(groups: Sequence[TokenGroup]) -> tuple[jax.Array, jax.Array]:
 class SceneTokenizer(nnx.Module):
   """Projects each modality into D and adds learned (zero-initialised) position embeddings.
 
-  Modalities: the target's own history, the other agents' histories (interactions), the
-  roadgraph (a token per point, or per polyline: `ROADGRAPH_TOKENS`) and traffic-light states
-  per step (optional).
+  Modalities: the target's own history, the other agents' histories (interactions; a token
+  per step or per agent: `AGENT_TOKENS`), the roadgraph (a token per point or per polyline:
+  `ROADGRAPH_TOKENS`) and traffic-light states (optional; a token per slot and step or per
+  slot: `TRAFFIC_LIGHT_TOKENS`).
   """
 
   def __init__(self, layout: BatchLayout, d_model: int, *, use_traffic_lights: bool,
-               rngs: nnx.Rngs, roadgraph_tokens: str = "points"):
-    if roadgraph_tokens not in ROADGRAPH_TOKENS:
-      raise ValueError(f"encoder.roadgraph_tokens={roadgraph_tokens!r}; expected one of "
-                       f"{ROADGRAPH_TOKENS}")
+               rngs: nnx.Rngs, roadgraph_tokens: str = "points", agent_tokens: str = "steps",
+               traffic_light_tokens: str = "steps"):
+    _check_choice("roadgraph_tokens", roadgraph_tokens, ROADGRAPH_TOKENS)
+    _check_choice("agent_tokens", agent_tokens, AGENT_TOKENS)
+    _check_choice("traffic_light_tokens", traffic_light_tokens, TRAFFIC_LIGHT_TOKENS)
     self.use_traffic_lights = use_traffic_lights
     self.roadgraph_tokens = roadgraph_tokens
+    self.agent_tokens = agent_tokens
+    self.traffic_light_tokens = traffic_light_tokens
     # The names of the token groups `__call__` returns, in order.
     self.modalities = ("agents", "roadgraph") + (("traffic_lights",) if use_traffic_lights else ())
     lin = lambda n: nnx.Linear(n, d_model, rngs=rngs)  # noqa: E731
@@ -87,9 +112,13 @@ class SceneTokenizer(nnx.Module):
     self.point_embedding = zeros(layout.points_per_polyline, d_model)  # index along a polyline
     if roadgraph_tokens == "polylines":
       self.polyline_proj = lin(d_model)
+    if agent_tokens == "agents":
+      self.agent_pool_proj = lin(d_model)
     if use_traffic_lights:
       self.light_proj = lin(layout.traffic_light_feature_dim)
       self.light_time_embedding = zeros(layout.num_history, d_model)
+      if traffic_light_tokens == "lights":
+        self.light_pool_proj = lin(d_model)
 
   def __call__(self, agent_features, agent_valid, roadgraph_features, roadgraph_valid,
                light_features, light_valid, agent_offset=None) -> list[TokenGroup]:
@@ -111,19 +140,19 @@ class SceneTokenizer(nnx.Module):
                     + self.time_embedding[...].astype(dt))
     if agent_offset is not None:
       agent_tokens = agent_tokens + agent_offset.astype(dt)[:, :, None, :]
+    if self.agent_tokens == "agents":  # [E,A,H,D] -> [E,A,1,D]
+      agent_tokens, agent_valid = _pooled(agent_tokens, agent_valid, 2, self.agent_pool_proj)
     roads = _masked(roadgraph_features, roadgraph_valid).astype(dt)
     road_tokens = jax.nn.selu(self.roadgraph_proj(roads)) + self.point_embedding[...].astype(dt)
-    if self.roadgraph_tokens == "polylines":
-      # [E,P,L,D] -> [E,P,1,D]: the max over a polyline's valid points; empty polylines are 0.
-      points = jnp.where(roadgraph_valid[..., None], road_tokens, jnp.finfo(dt).min)
-      pooled = jnp.max(points, axis=2, keepdims=True)
-      roadgraph_valid = jnp.any(roadgraph_valid, axis=2, keepdims=True)
-      road_tokens = _masked(self.polyline_proj(_masked(pooled, roadgraph_valid)), roadgraph_valid)
+    if self.roadgraph_tokens == "polylines":  # [E,P,L,D] -> [E,P,1,D]
+      road_tokens, roadgraph_valid = _pooled(road_tokens, roadgraph_valid, 2, self.polyline_proj)
     parts = [(agent_tokens, agent_valid), (road_tokens, roadgraph_valid)]
     if self.use_traffic_lights:
       lights = _masked(light_features, light_valid).astype(dt)
       light_tokens = (jax.nn.selu(self.light_proj(lights))
                       + self.light_time_embedding[...].astype(dt)[:, None])
+      if self.traffic_light_tokens == "lights":  # [E,H,S,D] -> [E,1,S,D]
+        light_tokens, light_valid = _pooled(light_tokens, light_valid, 1, self.light_pool_proj)
       parts.append((light_tokens, light_valid))
     return [TokenGroup(name, t, v) for name, (t, v) in zip(self.modalities, parts)]
 

@@ -43,6 +43,13 @@ def _base_config() -> config_dict.ConfigDict:
   # "points": a token per roadgraph point (Wayformer); "polylines": one per polyline (its
   # points max-pooled, as VectorNet and MTR), points_per_polyline times fewer map tokens.
   c.encoder.roadgraph_tokens = "points"
+  # "steps": a token per agent and history step (Wayformer); "agents": one per agent (its steps
+  # max-pooled, as MTR's agent encoder), num_history times fewer agent tokens.
+  c.encoder.agent_tokens = "steps"
+  # "steps": a token per traffic-light slot and step (Wayformer); "lights": one per slot (its
+  # steps max-pooled). WOMD has 16 slots, mostly empty: on the synthetic demo 11% of the
+  # per-step tokens are valid, and they were 176 of the encoder's 416 input tokens.
+  c.encoder.traffic_light_tokens = "steps"
   c.encoder.fusion = "early"  # one of pnf_jax.models.encoder.FUSIONS: "early", "late", "factorized"
 
   c.decoder = config_dict.ConfigDict()

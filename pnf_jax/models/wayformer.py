@@ -38,8 +38,14 @@ class Wayformer(nnx.Module):
     d = config.d_model
     common = dict(dropout=config.dropout, attention_dropout=config.attention_dropout,
                   remat=config.remat, rngs=rngs)
+    if fusion == "factorized" and config.encoder.agent_tokens != "steps":
+      raise ValueError("encoder.fusion='factorized' attends over each agent's history steps: "
+                       f"it needs encoder.agent_tokens='steps', not {config.encoder.agent_tokens!r}")
     self.tokenizer = SceneTokenizer(layout, d, use_traffic_lights=config.encoder.use_traffic_lights,
-                                    roadgraph_tokens=config.encoder.roadgraph_tokens, rngs=rngs)
+                                    roadgraph_tokens=config.encoder.roadgraph_tokens,
+                                    agent_tokens=config.encoder.agent_tokens,
+                                    traffic_light_tokens=config.encoder.traffic_light_tokens,
+                                    rngs=rngs)
     sizes = (d, config.num_heads, config.ffn_dim, config.encoder.num_latents,
              config.encoder.num_cross_attention_layers, config.encoder.num_self_attention_layers)
     self.late_fusion = fusion == "late"

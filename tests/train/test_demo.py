@@ -84,7 +84,7 @@ def test_the_demo_gain_is_plain_addition_unless_a_gain_variant_is_chosen():
   assert demo.run_config(default, "tr*", "va*", "side", pnf=True).model.pnf.gain == "learned"
 
 
-def test_run_config_carries_the_loss_aggregation_prior_intention_points_and_map_tokens_over():
+def test_run_config_carries_the_loss_aggregation_prior_intention_points_and_tokens_over():
   config = womd_wayformer.get_config("")
   config.model.loss.classification_weight = 3.0
   config.model.aggregation.nms_threshold = 4.0
@@ -108,16 +108,18 @@ def test_run_config_carries_the_loss_aggregation_prior_intention_points_and_map_
   config.demo.intention_points = ""
   assert queries() == "kmeans"
   assert womd_wayformer.get_config("").demo.intention_points == "kmeans"  # the demo's default
-  # demo.roadgraph_tokens likewise chooses the demo's map tokens over the model's.
-  def map_tokens():
-    return demo.run_config(config, "tr*", "va*", "", False).model.encoder.roadgraph_tokens
-  config.model.encoder.roadgraph_tokens = "polylines"
-  config.demo.roadgraph_tokens = ""
-  assert map_tokens() == "polylines"
-  config.demo.roadgraph_tokens = "points"
-  assert map_tokens() == "points"
+  # demo.<kind>_tokens likewise choose the demo's encoder tokens over the model's.
+  for key, wayformer, pooled in (("roadgraph_tokens", "points", "polylines"),
+                                 ("agent_tokens", "steps", "agents"),
+                                 ("traffic_light_tokens", "steps", "lights")):
+    tokens = lambda: demo.run_config(config, "tr*", "va*", "", False).model.encoder[key]  # noqa
+    config.model.encoder[key] = pooled
+    config.demo[key] = ""
+    assert tokens() == pooled, key
+    config.demo[key] = wayformer
+    assert tokens() == wayformer, key
+    assert womd_wayformer.get_config("").model.encoder[key] == wayformer  # Wayformer's
   assert womd_wayformer.get_config("").demo.roadgraph_tokens == "polylines"  # the demo's default
-  assert womd_wayformer.get_config("").model.encoder.roadgraph_tokens == "points"  # Wayformer's
   # demo.aggregation likewise chooses the method and keeps the other aggregation settings.
   config.demo.aggregation = ""
   assert demo.run_config(config, "tr*", "va*", "", False).model.aggregation.method == "nms"
