@@ -40,6 +40,7 @@ from pnf_jax.data.synthetic import config as synthetic_config_lib
 from pnf_jax.data.synthetic import writer as synthetic_writer
 from pnf_jax.eval import stderr, tables
 from pnf_jax.metrics import womd
+from pnf_jax.mllm import parse, prompts, vocab
 from pnf_jax.models import presets
 
 SYNTHETIC_LABEL = ("SYNTHETIC DATA: generated WOMD-format scenes with SIMULATED MLLM answers; "
@@ -100,7 +101,11 @@ def ensure_dataset(config: ml_collections.ConfigDict) -> tuple[str, str]:
 
 
 def ensure_sidecars(config: ml_collections.ConfigDict, train_glob: str, eval_glob: str) -> str:
-  """Annotates every shard with `config.mllm` (simulated by default); returns the sidecar dir."""
+  """Annotates every shard with `config.mllm` (simulated by default); returns the sidecar dir.
+
+  A finished annotation is marked `COMPLETE` with what it was made from (the shards, the MLLM
+  settings, the parser, prompt and vocabulary versions); while that still holds, nothing runs.
+  """
   from pnf_jax.mllm import annotate as annotate_lib  # pylint: disable=g-import-not-at-top
   c = config.mllm
   # One folder per MLLM setting (the annotate job refuses to mix settings in one folder), so
@@ -111,10 +116,24 @@ def ensure_sidecars(config: ml_collections.ConfigDict, train_glob: str, eval_glo
   sidecar_dir = os.path.join(os.path.dirname(train_glob),
                              f"mllm_{c.backend}_k{int(c.time_offset_s)}_{digest}")
   shards = annotate_lib.expand_inputs(f"{train_glob},{eval_glob}")
+  # What the sidecars were made from. When `COMPLETE` holds the same, the annotation is not run
+  # again: a run over cached answers still reads, plans and rewrites every shard (25 s of the
+  # demo on the 2-core AMD EPYC).
+  made_from = json.dumps({"shards": [os.path.basename(s) for s in shards],
+                          "settings": setting, "parser": parse.PARSER_VERSION,
+                          "prompts": prompts.PROMPT_VERSION, "vocab": vocab.VOCAB_VERSION},
+                         sort_keys=True)
+  complete = os.path.join(sidecar_dir, "COMPLETE")
+  if os.path.exists(complete):
+    with open(complete, encoding="utf-8") as f:
+      if f.read() == made_from:
+        return sidecar_dir
   report = annotate_lib.annotate(shards, sidecar_dir, c)
   if not report.finished:
     raise RuntimeError(f"MLLM annotation stopped early ({report.stopped or 'incomplete'}); "
                        f"re-run to continue:\n{report.table()}")
+  with open(complete, "w", encoding="utf-8") as f:
+    f.write(made_from)
   return sidecar_dir
 
 

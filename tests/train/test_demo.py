@@ -1,6 +1,8 @@
 """The one-command demo at tiny sizes: cached data and answers, two runs, the labelled report."""
 
 import json
+import os
+import shutil
 
 import pytest
 
@@ -9,6 +11,7 @@ from pnf_jax import demo
 from pnf_jax import train
 from pnf_jax import train_process
 from pnf_jax.metrics import womd
+from pnf_jax.mllm import parse
 
 METRICS = ("minADE", "minFDE", "MissRate", "mAP", "SoftmAP")
 
@@ -135,6 +138,30 @@ def test_run_config_carries_the_loss_aggregation_prior_intention_points_and_toke
   config.model.decoder.intention_points_cache_dir = "/mine"
   assert demo.run_config(config, "/cache/data/tr*", "va*", "", False
                          ).model.decoder.intention_points_cache_dir == "/mine"
+
+
+def test_finished_sidecars_are_not_annotated_again(tiny_demo, tmp_path, monkeypatch):
+  from pnf_jax.mllm import annotate as annotate_lib  # pylint: disable=g-import-not-at-top
+  data_dir, sidecar_dir = tiny_demo
+  copy = shutil.copytree(data_dir, tmp_path / "data")  # the session's dataset stays untouched
+  config = womd_wayformer.get_config("tiny")
+  config.demo.data_dir = str(copy)
+  train_glob, eval_glob = demo.ensure_dataset(config)
+  calls = []
+  annotate = annotate_lib.annotate
+  monkeypatch.setattr(annotate_lib, "annotate",
+                      lambda *a, **k: calls.append(a) or annotate(*a, **k))
+  copied_sidecars = str(copy / os.path.basename(sidecar_dir))
+  assert demo.ensure_sidecars(config, train_glob, eval_glob) == copied_sidecars
+  assert not calls  # marked COMPLETE by the fixture's annotation: nothing ran
+  monkeypatch.setattr(parse, "PARSER_VERSION", "pnf-parse-test")  # the answers need re-parsing
+  assert demo.ensure_sidecars(config, train_glob, eval_glob) == copied_sidecars
+  assert len(calls) == 1
+  assert demo.ensure_sidecars(config, train_glob, eval_glob) == copied_sidecars
+  assert len(calls) == 1  # marked again
+  os.remove(os.path.join(copied_sidecars, "COMPLETE"))  # e.g. a killed annotation
+  demo.ensure_sidecars(config, train_glob, eval_glob)
+  assert len(calls) == 2
 
 
 def test_dataset_cache_key_follows_the_generator_settings():
