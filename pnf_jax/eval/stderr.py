@@ -7,8 +7,9 @@ mean(theta))^2), where theta_j is the metric recomputed without the j-th part:
   scenarios), in closed form (`MotionMetricsAccumulator.leave_one_out_means`). For a plain
   mean it is std / sqrt(n) exactly.
 - mAP, SoftmAP: the delete-a-block jackknife, J random blocks of scenarios (each theta_j a full
-  AP recomputation). Blocks are drawn over the sorted scenario ids, so the same scenarios give
-  the same SE in any evaluation order.
+  AP recomputation, all J in one pass: `MotionMetricsAccumulator.leave_block_out_aps`). Blocks
+  are drawn over the sorted scenario ids, so the same scenarios give the same SE in any
+  evaluation order.
 
 The SE estimate is itself noisy, by about 1/sqrt(2(J - 1)) relative: on the demo's 1200
 held-out scenarios, 20 blocks gave minADE SEs from 0.019 to 0.027 over five block draws (the
@@ -18,7 +19,7 @@ delete-one value: 0.025), 100 blocks 0.023-0.027. Hence the closed form where it
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -34,20 +35,17 @@ def _se(thetas: np.ndarray) -> float:
   return float(np.sqrt((j - 1) / j * np.sum((thetas - thetas.mean()) ** 2)))
 
 
-def jackknife(ids, statistic: Callable[[list], dict[Any, float]], num_blocks: int = NUM_BLOCKS,
-              seed: int = 0) -> dict[Any, float]:
-  """Delete-a-block jackknife SE of each value of `statistic(kept scenario ids)`.
+def _blocks(ids, num_blocks: int, seed: int) -> tuple[list, np.ndarray, int]:
+  """(sorted unique ids, [n] block of each, J): J = min(num_blocks, n) random blocks.
 
-  The blocks depend on the set of `ids` (sorted first), not on their order. Raises ValueError
-  with fewer than 2 scenarios.
+  The blocks depend on the set of `ids`, not on their order. Raises ValueError with fewer
+  than 2 scenarios.
   """
-  ids = np.array(sorted(set(ids)), dtype=object)
+  ids = sorted(set(ids))
   j = min(num_blocks, len(ids))
   if j < 2:
     raise ValueError("standard errors need at least 2 scenarios")
-  block = np.random.default_rng(seed).permutation(len(ids)) % j
-  thetas = [statistic(ids[block != b].tolist()) for b in range(j)]
-  return {key: _se(np.array([t[key] for t in thetas], np.float64)) for key in thetas[0]}
+  return ids, np.random.default_rng(seed).permutation(len(ids)) % j, j
 
 
 def jackknife_standard_errors(acc: MotionMetricsAccumulator, num_blocks: int = NUM_BLOCKS,
@@ -62,16 +60,10 @@ def jackknife_standard_errors(acc: MotionMetricsAccumulator, num_blocks: int = N
     seed: the block assignment's seed (fixed, so reruns agree).
     breakdowns: result keys to report, e.g. ("leaderboard", "TYPE_VEHICLE_15").
   """
-  def statistic(keep):
-    res = acc.result(keep)
-    return {(name, m): res[name][m] for name in breakdowns for m in AP_METRICS}
-
-  ap = jackknife(acc.scenario_ids, statistic, num_blocks, seed)  # raises below 2 scenarios
+  ap = acc.leave_block_out_aps(*_blocks(acc.scenario_ids, num_blocks, seed))  # >= 2 scenarios
   left_out = acc.leave_one_out_means(acc.scenario_ids)
-  out = {name: {m: _se(left_out[name][m]) for m in MEAN_METRICS} for name in breakdowns}
-  for (name, metric), se in ap.items():
-    out[name][metric] = se
-  return out
+  return {name: {**{m: _se(left_out[name][m]) for m in MEAN_METRICS},
+                 **{m: _se(ap[name][m]) for m in AP_METRICS}} for name in breakdowns}
 
 
 def breakdown_value(breakdowns: dict[str, dict[str, Any]], name: str, metric: str):
@@ -110,15 +102,16 @@ def paired_difference_stderrs(base: MotionMetricsAccumulator, other: MotionMetri
     for b in breakdowns:
       out[b].update({k: _se(breakdown_value(lo_other, b, k) - breakdown_value(lo_base, b, k))
                      for k in means})
-  rest = [k for k in metrics if k not in MEAN_METRICS]
-  if rest:
-    def statistic(keep):
-      res_base, res_other = base.result(keep), other.result(keep)
-      return {(b, k): breakdown_value(res_other, b, k) - breakdown_value(res_base, b, k)
-              for b in breakdowns for k in rest}
-
-    for (b, k), se in jackknife(ids, statistic, num_blocks, seed).items():
-      out[b][k] = se
+  aps = [k for k in metrics if k not in MEAN_METRICS]
+  if aps:
+    unknown = set(aps) - set(AP_METRICS)
+    if unknown:
+      raise ValueError(f"no standard error for {sorted(unknown)}")
+    blocks = _blocks(ids, num_blocks, seed)
+    lb_base, lb_other = base.leave_block_out_aps(*blocks), other.leave_block_out_aps(*blocks)
+    for b in breakdowns:
+      out[b].update({k: _se(breakdown_value(lb_other, b, k) - breakdown_value(lb_base, b, k))
+                     for k in aps})
   return {b: {k: out[b][k] for k in metrics} for b in breakdowns}
 
 

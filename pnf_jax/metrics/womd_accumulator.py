@@ -16,7 +16,8 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from pnf_jax.metrics import womd_config as cfg
-from pnf_jax.metrics.average_precision import average_precision
+from pnf_jax.metrics.average_precision import (average_precision,
+                                               leave_block_out_average_precisions)
 from pnf_jax.metrics.womd_groups import GroupRecords
 
 _FIELDS = tuple(f.name for f in dataclasses.fields(GroupRecords) if f.name != "valid")
@@ -206,6 +207,56 @@ class MotionMetricsAccumulator:
                     / np.maximum(num_present, 1), -1.0) for m in MEAN_METRICS}
     return out
 
+  def leave_block_out_aps(self, scenario_ids: Sequence[str], block: np.ndarray,
+                          num_blocks: int) -> dict[str, dict[str, np.ndarray]]:
+    """mAP and SoftmAP over `scenario_ids` with each block of them left out, in one pass.
+
+    Equal (to float32 rounding) to `result(ids not in block j)` for every block j, as
+    `leave_one_out_means` is for the mean metrics; a type or bucket with no group left drops
+    out as it does there.
+
+    Args:
+      scenario_ids: the n scenarios; block: [n] int in [0, num_blocks), the block of each.
+
+    Returns:
+      {breakdown (as in `result`, "leaderboard" included): {"mAP", "SoftmAP": [num_blocks]}}.
+    """
+    recs = self.records()
+    position = np.full(len(self._scenario_ids) + 1, -1, np.int64)  # [-1] for unknown ids
+    position[[self._scenario_index.get(s, -1) for s in scenario_ids]] = np.arange(
+        len(scenario_ids))
+    pos = position[recs["scenario"]]
+    recs = {k: v[pos >= 0] for k, v in recs.items()}
+    group_block = np.asarray(block, np.int64)[pos[pos >= 0]]  # [G]
+
+    def left(mask):  # [G] bool -> [J]: how many of the masked groups remain without each block
+      return mask.sum() - np.bincount(group_block[mask], minlength=num_blocks)
+
+    out: dict[str, dict[str, np.ndarray]] = {}
+    per_type = {m: [] for m in _AP_METRICS}
+    present = []
+    for type_name, type_id in cfg.REPORTED_TYPES:
+      of_type = recs["object_type"] == type_id
+      has_groups = left(of_type) > 0
+      present.append(has_groups)
+      steps = {m: [] for m in _AP_METRICS}
+      for c, step in enumerate(self.config.step_configurations):
+        miss_ok = _counted(recs, of_type, MEAN_METRICS["MissRate"][1], c)
+        values = {}
+        for metric, soft in _AP_METRICS.items():
+          ap = _leave_block_out_mean_ap(recs, miss_ok, c, soft, group_block, num_blocks, left)
+          values[metric] = np.where(has_groups, ap.astype(np.float32), -1.0)
+          steps[metric].append(values[metric])
+        out[f"TYPE_{type_name}_{step.measurement_step}"] = values
+      for m in _AP_METRICS:
+        per_type[m].append(np.mean(steps[m], axis=0))
+    present = np.array(present)  # [types, J]
+    num_present = present.sum(0)
+    out["leaderboard"] = {
+        m: np.where(num_present > 0, np.sum(np.where(present, per_type[m], 0.0), 0)
+                    / np.maximum(num_present, 1), -1.0) for m in _AP_METRICS}
+    return out
+
   def per_scenario(self) -> dict[str, np.ndarray]:
     """Per-scenario means of the group metrics, pooled over the scenario's groups.
 
@@ -278,6 +329,32 @@ def _mean_ap(recs, counted, c, soft: bool) -> float:
       continue
     aps.append(average_precision(score[take], tp[take], int(groups.sum())))
   return float(np.mean(aps)) if aps else 0.0
+
+
+_AP_METRICS = {"mAP": False, "SoftmAP": True}  # metric: soft
+
+
+def _leave_block_out_mean_ap(recs, counted, c, soft: bool, group_block, num_blocks, left
+                             ) -> np.ndarray:
+  """`_mean_ap` with each block of groups left out: [J] (0 where no bucket is left)."""
+  total, buckets = np.zeros(num_blocks), np.zeros(num_blocks)
+  for bucket in range(cfg.NUM_TRAJECTORY_TYPES):
+    groups = counted & (recs["trajectory_type"] == bucket)
+    if not groups.any():
+      continue
+    take = recs["mode_soft_keep"][groups, c] if soft else recs["mode_valid"][groups]  # [g,R]
+    if not take.any():
+      continue
+    sample_block = np.broadcast_to(group_block[groups][:, None], take.shape)[take]
+    num_gt = left(groups)
+    ap = leave_block_out_average_precisions(recs["mode_score"][groups][take],
+                                            recs["mode_tp"][groups, c][take], sample_block,
+                                            num_gt)
+    # As `_mean_ap`: a bucket counts where a group and a taken sample are left.
+    counts = (num_gt > 0) & (take.sum() - np.bincount(sample_block, minlength=num_blocks) > 0)
+    total += np.where(counts, ap, 0.0)
+    buckets += counts
+  return np.where(buckets > 0, total / np.maximum(buckets, 1), 0.0)
 
 
 def leaderboard_average(breakdowns: dict[str, dict[str, float]],

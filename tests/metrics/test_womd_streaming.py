@@ -80,6 +80,22 @@ def test_leave_one_out_means_equal_recomputing_without_each_scenario(seed):
         assert values[i] == pytest.approx(res[name][metric], rel=1e-5, abs=1e-6), (name, metric)
 
 
+@HYP
+@given(seed=st.integers(0, 10_000), num_blocks=st.integers(2, 5))
+def test_leave_block_out_aps_equal_recomputing_without_each_block(seed, num_blocks):
+  acc = _accumulate(random_case(seed, batch=7, agents=6, groups=3, per_group=1 + seed % 2))
+  ids = acc.scenario_ids[::-1][:6]  # any order, any subset
+  block = np.random.default_rng(seed).permutation(len(ids)) % num_blocks
+  left_out = acc.leave_block_out_aps(ids, block, num_blocks)
+  assert set(left_out) == set(acc.result())
+  for j in range(num_blocks):
+    res = acc.result([s for s, b in zip(ids, block) if b != j])
+    for name, metrics in left_out.items():
+      assert set(metrics) == {"mAP", "SoftmAP"}
+      for metric, values in metrics.items():
+        assert values[j] == pytest.approx(res[name][metric], rel=1e-5, abs=1e-6), (name, metric)
+
+
 def test_empty_accumulator_reports_absent_types():
   r = MotionMetricsAccumulator().result()
   assert r["TYPE_VEHICLE_5"]["minADE"] == -1.0 and r["leaderboard"]["mAP"] == -1.0
