@@ -170,9 +170,17 @@ def _demo_config() -> config_dict.ConfigDict:
   c.roadgraph_tokens = "polylines"
   # The agent and traffic-light tokens ("" = model.encoder.agent_tokens / traffic_light_tokens,
   # Wayformer's "steps"): "agents" / "lights" pool each agent's / light slot's history steps
-  # into one token.
-  c.agent_tokens = ""
-  c.traffic_light_tokens = ""
+  # into one token, so the encoder reads 96 tokens, not 416 (16 agents x 11 steps, 64
+  # polylines, 11 steps x 16 light slots, of which 11% valid). On the 2-core AMD EPYC, side by
+  # side, the demo from a cached dataset took 14:11 with per-step tokens and 9:56 with these
+  # (seed 2; 1500 steps in 7:10-7:20 per run). +PnF ahead, 2000 held out, seeds 0/1/2
+  # (paired se; the runs' own se 0.019 / 0.049 / 0.022-0.026): minADE +0.034 (0.006) / +0.030
+  # (0.005) / +0.056 (0.005), minFDE +0.063 (0.018) / +0.050 (0.013) / +0.114 (0.015), mAP
+  # +0.029 (0.014) / +0.036 (0.009) / +0.047 (0.014): by more than both runs' SEs on all three
+  # in every seed. With per-step tokens (same machine, multipath): minADE +0.009 / +0.042 /
+  # +0.014, mAP +0.006 / +0.021 / -0.003.
+  c.agent_tokens = "agents"
+  c.traffic_light_tokens = "lights"
   # The mode aggregation ("" = model.aggregation.method, MTR's NMS). "multipath": the NMS picks
   # seed 6 centroids that 3 rounds of probability-weighted k-means refit (MultiPath++; close to
   # Wayformer's trajectory aggregation). Re-scoring the same checkpoints (2000 held out, 2-core
