@@ -157,6 +157,15 @@ class MotionMetricsAccumulator:
     out["leaderboard"] = leaderboard_average(out, self.config)
     return out
 
+  def _records_of(self, scenario_ids: Sequence[str]) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The records of `scenario_ids`' groups and, per group, its scenario's position there."""
+    recs = self.records()
+    position = np.full(len(self._scenario_ids) + 1, -1, np.int64)  # [-1] for unknown ids
+    position[[self._scenario_index.get(s, -1) for s in scenario_ids]] = np.arange(
+        len(scenario_ids))
+    pos = position[recs["scenario"]]
+    return {k: v[pos >= 0] for k, v in recs.items()}, pos[pos >= 0]
+
   def leave_one_out_means(self, scenario_ids: Sequence[str]) -> dict[str, dict[str, np.ndarray]]:
     """The mean metrics over `scenario_ids` with each one of them left out, in closed form.
 
@@ -168,13 +177,8 @@ class MotionMetricsAccumulator:
     Returns:
       {breakdown (as in `result`, "leaderboard" included): {metric in MEAN_METRICS: [n]}}.
     """
-    recs = self.records()
     n = len(scenario_ids)
-    position = np.full(len(self._scenario_ids) + 1, -1, np.int64)  # [-1] for unknown ids
-    position[[self._scenario_index.get(s, -1) for s in scenario_ids]] = np.arange(n)
-    pos = position[recs["scenario"]]
-    recs = {k: v[pos >= 0] for k, v in recs.items()}
-    pos = pos[pos >= 0]
+    recs, pos = self._records_of(scenario_ids)
 
     def without_each(weights):  # [G] -> [n]: the total minus each scenario's share
       per = np.bincount(pos, weights=weights, minlength=n)
@@ -200,11 +204,7 @@ class MotionMetricsAccumulator:
         out[f"TYPE_{type_name}_{step.measurement_step}"] = values
       for m in MEAN_METRICS:
         per_type[m].append(np.mean(steps[m], axis=0))
-    present = np.array(present)  # [types, n]
-    num_present = present.sum(0)
-    out["leaderboard"] = {
-        m: np.where(num_present > 0, np.sum(np.where(present, per_type[m], 0.0), 0)
-                    / np.maximum(num_present, 1), -1.0) for m in MEAN_METRICS}
+    out["leaderboard"] = _replicate_leaderboard(per_type, present)
     return out
 
   def leave_block_out_aps(self, scenario_ids: Sequence[str], block: np.ndarray,
@@ -221,13 +221,8 @@ class MotionMetricsAccumulator:
     Returns:
       {breakdown (as in `result`, "leaderboard" included): {"mAP", "SoftmAP": [num_blocks]}}.
     """
-    recs = self.records()
-    position = np.full(len(self._scenario_ids) + 1, -1, np.int64)  # [-1] for unknown ids
-    position[[self._scenario_index.get(s, -1) for s in scenario_ids]] = np.arange(
-        len(scenario_ids))
-    pos = position[recs["scenario"]]
-    recs = {k: v[pos >= 0] for k, v in recs.items()}
-    group_block = np.asarray(block, np.int64)[pos[pos >= 0]]  # [G]
+    recs, pos = self._records_of(scenario_ids)
+    group_block = np.asarray(block, np.int64)[pos]  # [G]
 
     def left(mask):  # [G] bool -> [J]: how many of the masked groups remain without each block
       return mask.sum() - np.bincount(group_block[mask], minlength=num_blocks)
@@ -250,11 +245,7 @@ class MotionMetricsAccumulator:
         out[f"TYPE_{type_name}_{step.measurement_step}"] = values
       for m in _AP_METRICS:
         per_type[m].append(np.mean(steps[m], axis=0))
-    present = np.array(present)  # [types, J]
-    num_present = present.sum(0)
-    out["leaderboard"] = {
-        m: np.where(num_present > 0, np.sum(np.where(present, per_type[m], 0.0), 0)
-                    / np.maximum(num_present, 1), -1.0) for m in _AP_METRICS}
+    out["leaderboard"] = _replicate_leaderboard(per_type, present)
     return out
 
   def per_scenario(self) -> dict[str, np.ndarray]:
@@ -332,6 +323,16 @@ def _mean_ap(recs, counted, c, soft: bool) -> float:
 
 
 _AP_METRICS = {"mAP": False, "SoftmAP": True}  # metric: soft
+
+
+def _replicate_leaderboard(per_type: dict[str, list[np.ndarray]], present: list[np.ndarray]
+                           ) -> dict[str, np.ndarray]:
+  """`leaderboard_average` of replicates: per_type {metric: [types] of [J] horizon means},
+  present [types] of [J] bool (the type has a group left) -> {metric: [J]}."""
+  present = np.array(present)
+  num_present = present.sum(0)
+  return {m: np.where(num_present > 0, np.sum(np.where(present, values, 0.0), 0)
+                      / np.maximum(num_present, 1), -1.0) for m, values in per_type.items()}
 
 
 def _leave_block_out_mean_ap(recs, counted, c, soft: bool, group_block, num_blocks, left
