@@ -103,8 +103,9 @@ def ensure_dataset(config: ml_collections.ConfigDict) -> tuple[str, str]:
 def ensure_sidecars(config: ml_collections.ConfigDict, train_glob: str, eval_glob: str) -> str:
   """Annotates every shard with `config.mllm` (simulated by default); returns the sidecar dir.
 
-  A finished annotation is marked `COMPLETE` with what it was made from (the shards, the MLLM
-  settings, the parser, prompt and vocabulary versions); while that still holds, nothing runs.
+  A finished annotation is marked `COMPLETE` with what it was made from (the shards' names,
+  sizes and modification times, the MLLM settings, the parser, prompt and vocabulary versions);
+  while that still holds, nothing runs.
   """
   from pnf_jax.mllm import annotate as annotate_lib  # pylint: disable=g-import-not-at-top
   c = config.mllm
@@ -119,7 +120,8 @@ def ensure_sidecars(config: ml_collections.ConfigDict, train_glob: str, eval_glo
   # What the sidecars were made from. When `COMPLETE` holds the same, the annotation is not run
   # again: a run over cached answers still reads, plans and rewrites every shard (25 s of the
   # demo on the 2-core AMD EPYC).
-  made_from = json.dumps({"shards": [os.path.basename(s) for s in shards],
+  made_from = json.dumps({"shards": [(os.path.basename(s), os.stat(s).st_size,
+                                      os.stat(s).st_mtime_ns) for s in shards],
                           "settings": setting, "parser": parse.PARSER_VERSION,
                           "prompts": prompts.PROMPT_VERSION, "vocab": vocab.VOCAB_VERSION},
                          sort_keys=True)

@@ -1,5 +1,6 @@
 """The one-command demo at tiny sizes: cached data and answers, two runs, the labelled report."""
 
+import glob
 import json
 import os
 import shutil
@@ -162,6 +163,10 @@ def test_finished_sidecars_are_not_annotated_again(tiny_demo, tmp_path, monkeypa
   os.remove(os.path.join(copied_sidecars, "COMPLETE"))  # e.g. a killed annotation
   demo.ensure_sidecars(config, train_glob, eval_glob)
   assert len(calls) == 2
+  shard = sorted(glob.glob(train_glob))[0]
+  os.utime(shard, ns=(os.stat(shard).st_atime_ns, os.stat(shard).st_mtime_ns + 10**9))
+  demo.ensure_sidecars(config, train_glob, eval_glob)  # a shard written again
+  assert len(calls) == 3
 
 
 def test_dataset_cache_key_follows_the_generator_settings():
