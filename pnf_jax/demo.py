@@ -120,8 +120,8 @@ def ensure_sidecars(config: ml_collections.ConfigDict, train_glob: str, eval_glo
   # What the sidecars were made from. When `COMPLETE` holds the same, the annotation is not run
   # again: a run over cached answers still reads, plans and rewrites every shard (25 s of the
   # demo on the 2-core AMD EPYC).
-  made_from = json.dumps({"shards": [(os.path.basename(s), os.stat(s).st_size,
-                                      os.stat(s).st_mtime_ns) for s in shards],
+  stats = [(os.path.basename(s), os.stat(s)) for s in shards]
+  made_from = json.dumps({"shards": [(name, st.st_size, st.st_mtime_ns) for name, st in stats],
                           "settings": setting, "parser": parse.PARSER_VERSION,
                           "prompts": prompts.PROMPT_VERSION, "vocab": vocab.VOCAB_VERSION},
                          sort_keys=True)

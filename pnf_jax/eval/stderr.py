@@ -23,10 +23,9 @@ from typing import Any
 
 import numpy as np
 
-from pnf_jax.metrics.womd_accumulator import MEAN_METRICS, MotionMetricsAccumulator
+from pnf_jax.metrics.womd_accumulator import AP_METRICS, MEAN_METRICS, MotionMetricsAccumulator
 
 NUM_BLOCKS = 100
-AP_METRICS = ("mAP", "SoftmAP")
 
 
 def _se(thetas: np.ndarray) -> float:

@@ -63,8 +63,9 @@ def leave_block_out_average_precisions(scores: np.ndarray, true_positive: np.nda
     [J] float64 APs; 0.0 where no sample is left.
   """
   num_blocks = num_ground_truth.shape[0]
-  order = np.lexsort((np.asarray(true_positive, bool), -np.asarray(scores, np.float32)))
-  tp = np.asarray(true_positive, bool)[order]
+  tp = np.asarray(true_positive, bool)
+  order = np.lexsort((tp, -np.asarray(scores, np.float32)))
+  tp = tp[order]
   kept = np.asarray(sample_block)[order][None, :] != np.arange(num_blocks)[:, None]  # [J,S]
   positives = np.cumsum(kept & tp, axis=1, dtype=np.float64)
   precision = np.where(kept, positives / np.maximum(np.cumsum(kept, axis=1), 1), 0.0)

@@ -26,6 +26,8 @@ _FIELDS = tuple(f.name for f in dataclasses.fields(GroupRecords) if f.name != "v
 # group of the type).
 MEAN_METRICS = {"minADE": ("min_ade", "min_ade_valid"), "minFDE": ("min_fde", "min_fde_valid"),
                 "MissRate": ("miss", "has_result"), "OverlapRate": ("overlap", None)}
+# The AP metrics: metric -> soft (SoftmAP keeps the modes the soft rule keeps, not all).
+AP_METRICS = {"mAP": False, "SoftmAP": True}
 
 
 def _exact_mean(values: np.ndarray) -> float:
@@ -228,22 +230,22 @@ class MotionMetricsAccumulator:
       return mask.sum() - np.bincount(group_block[mask], minlength=num_blocks)
 
     out: dict[str, dict[str, np.ndarray]] = {}
-    per_type = {m: [] for m in _AP_METRICS}
+    per_type = {m: [] for m in AP_METRICS}
     present = []
     for type_name, type_id in cfg.REPORTED_TYPES:
       of_type = recs["object_type"] == type_id
       has_groups = left(of_type) > 0
       present.append(has_groups)
-      steps = {m: [] for m in _AP_METRICS}
+      steps = {m: [] for m in AP_METRICS}
       for c, step in enumerate(self.config.step_configurations):
         miss_ok = _counted(recs, of_type, MEAN_METRICS["MissRate"][1], c)
         values = {}
-        for metric, soft in _AP_METRICS.items():
+        for metric, soft in AP_METRICS.items():
           ap = _leave_block_out_mean_ap(recs, miss_ok, c, soft, group_block, num_blocks, left)
           values[metric] = np.where(has_groups, ap.astype(np.float32), -1.0)
           steps[metric].append(values[metric])
         out[f"TYPE_{type_name}_{step.measurement_step}"] = values
-      for m in _AP_METRICS:
+      for m in AP_METRICS:
         per_type[m].append(np.mean(steps[m], axis=0))
     out["leaderboard"] = _replicate_leaderboard(per_type, present)
     return out
@@ -295,8 +297,7 @@ def _breakdown(recs, of_type, c) -> dict[str, float]:
   values = {metric: _exact_mean(recs[value][_counted(recs, of_type, valid, c), c])
             for metric, (value, valid) in MEAN_METRICS.items()}
   miss_ok = _counted(recs, of_type, MEAN_METRICS["MissRate"][1], c)
-  values["mAP"] = _mean_ap(recs, miss_ok, c, soft=False)
-  values["SoftmAP"] = _mean_ap(recs, miss_ok, c, soft=True)
+  values.update({metric: _mean_ap(recs, miss_ok, c, soft) for metric, soft in AP_METRICS.items()})
   # The op returns float32.
   return {k: float(np.float32(v)) for k, v in values.items()}
 
@@ -320,9 +321,6 @@ def _mean_ap(recs, counted, c, soft: bool) -> float:
       continue
     aps.append(average_precision(score[take], tp[take], int(groups.sum())))
   return float(np.mean(aps)) if aps else 0.0
-
-
-_AP_METRICS = {"mAP": False, "SoftmAP": True}  # metric: soft
 
 
 def _replicate_leaderboard(per_type: dict[str, list[np.ndarray]], present: list[np.ndarray]
