@@ -176,15 +176,21 @@ def roadgraph_features(parsed: dict[str, tf.Tensor], origin: tf.Tensor, cos: tf.
   from the target to the segment's centroid.
   """
   p, l = layout.num_polylines, layout.points_per_polyline
-  xyz = parsed["roadgraph_samples/xyz"]
-  n = tf.shape(xyz)[1]
+  # WOMD pads a scene's roadgraph at the end, and small maps use a fraction of the samples
+  # (the synthetic demo's 1-15k of 20k): every row is cut after the batch's last valid
+  # sample, so the work below runs over used samples only. The output is the same (what lies
+  # after the cut is invalid in every row).
+  claimed = parsed["roadgraph_samples/valid"][..., 0] > 0
+  width = tf.shape(claimed)[1]
+  n = tf.maximum(tf.reduce_max(tf.where(claimed, tf.range(1, width + 1)[None], 0)), 1)
+  xyz = parsed["roadgraph_samples/xyz"][:, :n]
   b = tf.shape(xyz)[0]
   xy = xyz[..., 0:2]
-  direction = parsed["roadgraph_samples/dir"][..., 0:2]
-  rg_type = tf.cast(parsed["roadgraph_samples/type"][..., 0], tf.int32)
-  rg_id = parsed["roadgraph_samples/id"][..., 0]
+  direction = parsed["roadgraph_samples/dir"][:, :n, 0:2]
+  rg_type = tf.cast(parsed["roadgraph_samples/type"][:, :n, 0], tf.int32)
+  rg_id = parsed["roadgraph_samples/id"][:, :n, 0]
   finite = tf.reduce_all(tf.math.is_finite(xy), -1) & tf.reduce_all(tf.math.is_finite(direction), -1)
-  valid = (parsed["roadgraph_samples/valid"][..., 0] > 0) & finite
+  valid = claimed[:, :n] & finite
   xy = tf.where(finite[..., None], xy, 0.0)
   direction = tf.where(finite[..., None], direction, 0.0)
   rg_type = tf.where((rg_type >= 0) & (rg_type < womd_spec.NUM_ROADGRAPH_TYPES), rg_type, 0)

@@ -138,15 +138,27 @@ def test_ground_truth_and_ids_for_the_metrics(parsed_and_fields):
 
 def test_every_row_of_a_batch_is_transformed_as_if_alone(womd_fixture):
   """Batched parsing must not mix rows: row r of a batch equals that record transformed alone
-  (the roadgraph's segment bookkeeping runs over the flattened batch)."""
+  (the roadgraph's segment bookkeeping runs over the flattened batch, cut after the batch's
+  last valid sample)."""
   (example,) = womd_records.read_examples(womd_fixture)
 
   def drop_first_samples(f):  # a second, different map: the first 5000 samples invalid
     valid = f["roadgraph_samples/valid"].int64_list.value
     valid[:5000] = [0] * 5000
+
+  def drop_last_samples(f):  # a small map (200 samples), padded at the end as WOMD pads
+    valid = f["roadgraph_samples/valid"].int64_list.value
+    valid[200:] = [0] * 19800
+
+  def drop_all_samples(f):  # no map at all
+    valid = f["roadgraph_samples/valid"].int64_list.value
+    valid[:] = [0] * 20000
   other = womd_records.variant(example, drop_first_samples, scenario_id="other")
+  small = womd_records.variant(example, drop_last_samples, scenario_id="small")
+  empty = womd_records.variant(example, drop_all_samples, scenario_id="empty")
   spec = womd_spec.parsing_spec(20000)
-  raws = [other.SerializeToString(), example.SerializeToString()]
+  raws = [other.SerializeToString(), example.SerializeToString(), small.SerializeToString(),
+          empty.SerializeToString()]
   def run(records):
     parsed = tf.io.parse_example(tf.constant(records), spec)
     return {k: v.numpy() for k, v in transform.transform(parsed, LAYOUT).items()}
@@ -156,3 +168,12 @@ def test_every_row_of_a_batch_is_transformed_as_if_alone(womd_fixture):
     for key, value in alone.items():
       np.testing.assert_array_equal(together[key][row], value[0], err_msg=f"row {row}: {key}")
   assert not np.array_equal(together["roadgraph_features"][0], together["roadgraph_features"][1])
+  # The small map has fewer segments than a target's 64 slots: every sample reaches each target.
+  small_targets = together["target_valid"][2]
+  assert small_targets.any()
+  np.testing.assert_array_equal(together["roadgraph_valid"][2][small_targets].sum((1, 2)), 200)
+  assert not together["roadgraph_valid"][3].any()
+  # Small maps alone or together, cut at their own last valid sample: the same rows.
+  small_rows = run(raws[2:])
+  for key, value in small_rows.items():
+    np.testing.assert_array_equal(together[key][2:4], value, err_msg=key)
