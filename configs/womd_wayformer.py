@@ -80,6 +80,9 @@ def _train_config() -> config_dict.ConfigDict:
   c.compute_dtype = "float32"
   c.num_devices = -1  # devices of the data-parallel mesh; -1: all
   c.prefetch = 2  # batches placed on the devices ahead of the step
+  # JAX's persistent compilation cache: a restarted run loads its compiled programs from here
+  # ("" = JAX's own setting, JAX_COMPILATION_CACHE_DIR; the demo's runs use the demo's).
+  c.compilation_cache_dir = ""
   c.log_every_steps = 100
   c.eval_every_steps = 10_000  # the last step is always evaluated
   return c
@@ -208,6 +211,10 @@ def _demo_config() -> config_dict.ConfigDict:
   c.side_by_side = True
   c.side_by_side_min_available_gb = 8.0
   c.checkpoint_every_steps = 250
+  # The runs keep their compiled programs in $PNF_JAX_CACHE/jax_compilation (unless
+  # train.compilation_cache_dir or JAX_COMPILATION_CACHE_DIR names a cache): on the 2-core AMD
+  # EPYC a run's first step then comes about 15 s sooner from the demo's second run on.
+  c.compilation_cache = True
   # The training split is transformed once and kept in memory (data.cache_examples): the
   # demo's runs take many epochs over it.
   c.cache_examples = True

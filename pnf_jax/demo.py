@@ -184,6 +184,8 @@ def run_config(config: ml_collections.ConfigDict, train_glob: str, eval_glob: st
   c.train.warmup_steps, c.train.eval_every_steps = d.warmup_steps, d.eval_every_steps
   c.train.log_every_steps = min(c.train.log_every_steps, d.eval_every_steps)
   c.checkpoint.every_steps = d.checkpoint_every_steps
+  if d.compilation_cache and not c.train.compilation_cache_dir:
+    c.train.compilation_cache_dir = os.path.join(_cache_root(), "jax_compilation")
   return c
 
 

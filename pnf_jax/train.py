@@ -58,8 +58,21 @@ class Run:
     return bool(self.config.model.pnf.enabled)
 
 
+def use_compilation_cache(directory: str) -> None:
+  """Keeps the compiled XLA programs in `directory` (JAX's persistent compilation cache), so a
+  run started again (resumed, or the demo's next run) loads them instead of compiling them.
+
+  "" leaves JAX's setting alone, and so does a cache JAX already has (JAX_COMPILATION_CACHE_DIR
+  or `jax_compilation_cache_dir`). JAX checks on load that an entry was compiled for this
+  machine's CPU, so a cache on a shared disk is safe.
+  """
+  if directory and not jax.config.jax_compilation_cache_dir:
+    jax.config.update("jax_compilation_cache_dir", os.path.expanduser(directory))
+
+
 def setup_run(config: ml_collections.ConfigDict) -> Run:
   """Builds the mesh, the layout and the model/optimizer constructors (no arrays yet)."""
+  use_compilation_cache(config.train.compilation_cache_dir)  # before anything compiles
   aggregation.check_method(config.model.aggregation.method)
   mesh = parallel.make_mesh(config.train.num_devices)
   layout = pipeline.layout_from_config(config.data, use_mllm=bool(config.model.pnf.enabled))

@@ -78,6 +78,18 @@ def test_run_config_keeps_the_pnf_options_and_switches_only_pnf():
   assert pnf.train.num_steps == config.demo.num_steps
 
 
+def test_the_demo_runs_share_a_compilation_cache_unless_told_otherwise(monkeypatch, tmp_path):
+  monkeypatch.setenv("PNF_JAX_CACHE", str(tmp_path))
+  config = womd_wayformer.get_config("")
+  runs = [demo.run_config(config, "tr*", "va*", "side", pnf=p) for p in (False, True)]
+  assert {r.train.compilation_cache_dir for r in runs} == {str(tmp_path / "jax_compilation")}
+  config.train.compilation_cache_dir = "/elsewhere"
+  assert demo.run_config(config, "tr*", "va*", "", False).train.compilation_cache_dir == "/elsewhere"
+  config.train.compilation_cache_dir = ""
+  config.demo.compilation_cache = False
+  assert demo.run_config(config, "tr*", "va*", "", False).train.compilation_cache_dir == ""
+
+
 def test_the_demo_gain_is_plain_addition_unless_a_gain_variant_is_chosen():
   default = womd_wayformer.get_config("")
   assert default.model.pnf.gain == "learned"  # the product's default stays the paper's

@@ -12,6 +12,7 @@ import os
 import signal
 import subprocess
 import sys
+import textwrap
 import threading
 import time
 
@@ -239,3 +240,28 @@ def test_intention_points_are_fitted_on_the_training_split_and_checkpointed(data
       train.fit_intention_points(cached_run)
   finally:
     os.utime(shard, ns=(st.st_atime_ns, st.st_mtime_ns))
+
+
+def test_a_run_keeps_its_compiled_programs_in_the_configured_cache(tmp_path):
+  """train.compilation_cache_dir: the run's programs are written there; a cache that JAX has
+  already (here: the first one) is kept."""
+  script = textwrap.dedent("""
+      import sys
+      import jax
+      from configs import womd_wayformer
+      from pnf_jax import train
+      config = womd_wayformer.get_config("tiny")
+      config.train.compilation_cache_dir = sys.argv[1]
+      jax.block_until_ready(train.setup_run(config).create_state())
+      train.use_compilation_cache(sys.argv[2])
+      print(jax.config.jax_compilation_cache_dir)
+  """)
+  env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+  env.update(JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PLATFORMS="cpu",
+             TF_CPP_MIN_LOG_LEVEL="2")
+  first, second = tmp_path / "first", tmp_path / "second"
+  done = subprocess.run([sys.executable, "-c", script, str(first), str(second)], cwd=REPO,
+                        env=env, capture_output=True, text=True, timeout=300)
+  assert done.returncode == 0, done.stderr[-3000:]
+  assert done.stdout.split()[-1] == str(first)
+  assert os.listdir(first) and not second.exists()
