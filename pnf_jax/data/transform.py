@@ -199,26 +199,27 @@ def roadgraph_features(parsed: dict[str, tf.Tensor], origin: tf.Tensor, cos: tf.
   prev_valid = tf.pad(valid[:, :-1], [[0, 0], [1, 0]])
   prev_id = tf.pad(rg_id[:, :-1], [[0, 0], [1, 0]], constant_values=-1)
   run_start = valid & (~prev_valid | tf.not_equal(rg_id, prev_id))
-  # Flat segment ids across the batch: row b uses ids [b*(n+1), (b+1)*(n+1)); id 0 of a row
-  # collects the invalid samples.
-  row_offset = (tf.range(b) * (n + 1))[:, None]
-  run_id = tf.where(valid, tf.cumsum(tf.cast(run_start, tf.int32), axis=1), 0) + row_offset
-  run_first = tf.math.unsorted_segment_min(idx, run_id, b * (n + 1))
+  # Ids are dense within a row (a cumsum; id 0 collects the invalid samples), so a row needs
+  # as many ids as the batch's largest count (~1-2k segments per scene, not n samples): row r
+  # uses the flat ids [r*U, (r+1)*U), and the distances and top-k run over real segments.
+  def flat_ids(starts):
+    local = tf.where(valid, tf.cumsum(tf.cast(starts, tf.int32), axis=1), 0)
+    width = tf.reduce_max(local) + 1
+    return local + (tf.range(b) * width)[:, None], width
+
+  run_id, runs = flat_ids(run_start)
+  run_first = tf.math.unsorted_segment_min(idx, run_id, b * runs)
   pos_in_run = idx - tf.gather(run_first, run_id)
   seg_start = run_start | (valid & tf.equal(pos_in_run % l, 0))
-  seg_id = tf.where(valid, tf.cumsum(tf.cast(seg_start, tf.int32), axis=1), 0) + row_offset
-  num_segments = b * (n + 1)
+  seg_id, used = flat_ids(seg_start)
+  num_segments = b * used
   ones = tf.cast(valid, tf.float32)
   count = tf.math.unsorted_segment_sum(ones, seg_id, num_segments)
   centroid = tf.math.unsorted_segment_sum(xy * ones[..., None], seg_id, num_segments)
-  centroid = centroid / tf.maximum(count, 1.0)[:, None]
-  first = tf.math.unsorted_segment_min(idx, seg_id, num_segments)
-  # Segment ids are dense (a cumsum), so only the first max-count slots of a row are used:
-  # distances and top-k run over real segments (~1-2k per scene), not over n slots.
-  used = tf.reduce_max(seg_id - row_offset) + 1
-  count = tf.reshape(count, [b, n + 1])[:, :used]
-  centroid = tf.reshape(centroid, [b, n + 1, 2])[:, :used]
-  first = tf.reshape(first, [b, n + 1])[:, :used]  # a sample index within its own row
+  centroid = tf.reshape(centroid / tf.maximum(count, 1.0)[:, None], [b, used, 2])
+  count = tf.reshape(count, [b, used])
+  # A sample index within its own row.
+  first = tf.reshape(tf.math.unsorted_segment_min(idx, seg_id, num_segments), [b, used])
 
   seg_dist = tf.norm(centroid[:, None] - origin[:, :, None], axis=-1)  # [B,T,used]
   real = (count > 0) & tf.not_equal(tf.range(used), 0)[None]
