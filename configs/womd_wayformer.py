@@ -213,7 +213,8 @@ def _demo_config() -> config_dict.ConfigDict:
   c.checkpoint_every_steps = 250
   # The runs keep their compiled programs in $PNF_JAX_CACHE/jax_compilation (unless
   # train.compilation_cache_dir or JAX_COMPILATION_CACHE_DIR names a cache): on the 2-core AMD
-  # EPYC a run's first step then comes about 15 s sooner from the demo's second run on.
+  # EPYC the runs' first step then comes 15 s after they start, not 36 s, from the demo's
+  # second run on (side by side).
   c.compilation_cache = True
   # The training split is transformed once and kept in memory (data.cache_examples): the
   # demo's runs take many epochs over it.
