@@ -35,6 +35,7 @@ from typing import Any
 import ml_collections
 
 from pnf_jax import host_memory
+from pnf_jax import train_logging
 from pnf_jax import train_process
 from pnf_jax.data.synthetic import config as synthetic_config_lib
 from pnf_jax.data.synthetic import writer as synthetic_writer
@@ -246,14 +247,14 @@ def _run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]
     results = train_process.train_side_by_side(runs)
     metrics = {name: r.metrics for name, r in results.items()}
     child_rss_mb = sum(r.peak_rss_mb for r in results.values())
-  # The training code (and TensorFlow with it) loads here only now, after any side-by-side runs.
-  from pnf_jax import train  # pylint: disable=g-import-not-at-top
   if not side_by_side:
+    # The training code (and TensorFlow with it) loads in this process only to train in turn.
+    from pnf_jax import train  # pylint: disable=g-import-not-at-top
     metrics = {spec.name: train.train_and_evaluate(spec.config, spec.workdir,
                                                    progress_label=spec.name) for spec in runs}
     child_rss_mb = 0.0
   accumulators = {spec.name: womd.MotionMetricsAccumulator.load(
-      train.records_path(spec.workdir, "eval", config.demo.num_steps)) for spec in runs}
+      train_logging.records_path(spec.workdir, "eval", config.demo.num_steps)) for spec in runs}
   report = build_report(metrics, accumulators)
   report["meta"] = {
       "label": SYNTHETIC_LABEL, "data": os.path.dirname(train_glob), "sidecars": sidecar_dir,

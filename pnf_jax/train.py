@@ -244,7 +244,7 @@ def evaluate_state(run: Run, eval_step, state: step_lib.TrainState, workdir: str
     add_records(accumulator, host_batch, batch, trajectories, scores)
   accumulator = _merge_over_processes(accumulator, workdir)
   if jax.process_index() == 0:
-    accumulator.save(records_path(workdir, tag, int(state.step)))
+    accumulator.save(train_logging.records_path(workdir, tag, int(state.step)))
   return flatten_metrics(accumulator)
 
 
@@ -254,12 +254,6 @@ def add_records(accumulator, host_batch: Batch, batch: Batch, trajectories, scor
   records = womd.batch_group_records(batch, trajectories, scores, config=accumulator.config)
   accumulator.add(jax.tree.map(parallel.to_local, records), host_batch.scenario_ids(),
                   host_batch.scenario_valid)
-
-
-def records_path(workdir: str, tag: str, step: int) -> str:
-  """Where `evaluate_state` saves the metric records of an evaluation."""
-  os.makedirs(os.path.join(workdir, "eval"), exist_ok=True)
-  return os.path.join(workdir, "eval", f"records_{tag}_{step}.npz")
 
 
 def flatten_metrics(accumulator: womd.MotionMetricsAccumulator) -> dict[str, float]:

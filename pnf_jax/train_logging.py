@@ -4,6 +4,7 @@ Layout under the workdir:
   tensorboard/             event files (tf.summary): train scalars, eval metrics, param count
   eval/metrics_<tag>_<step>.json  one file per evaluation (see `write_metrics_json`)
   eval/metrics.jsonl       the same records appended, one line per evaluation
+  eval/records_<tag>_<step>.npz  the evaluation's per-group metric records (`records_path`)
 Only process 0 writes; other processes get inert writers.
 """
 
@@ -104,6 +105,12 @@ def write_metrics_json(workdir: str, tag: str, step: int, metrics: Mapping[str, 
   with open(os.path.join(directory, "metrics.jsonl"), "a") as f:
     f.write(json.dumps(record, sort_keys=True) + "\n")
   return path
+
+
+def records_path(workdir: str, tag: str, step: int) -> str:
+  """Where `train.evaluate_state` saves the metric records of an evaluation."""
+  os.makedirs(os.path.join(workdir, "eval"), exist_ok=True)
+  return os.path.join(workdir, "eval", f"records_{tag}_{step}.npz")
 
 
 class Progress:

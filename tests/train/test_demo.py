@@ -9,7 +9,7 @@ import pytest
 
 from configs import womd_wayformer
 from pnf_jax import demo
-from pnf_jax import train
+from pnf_jax import train_logging
 from pnf_jax import train_process
 from pnf_jax.metrics import womd
 from pnf_jax.mllm import parse
@@ -44,7 +44,7 @@ def test_demo_writes_the_labelled_comparison(tiny_demo_dir, tmp_path, capsys, mo
     assert c["delta"] == pytest.approx(saved["pnf"][k] - saved["baseline"][k])
     assert c["paired_stderr"] >= 0
   results = {run: womd.MotionMetricsAccumulator.load(
-      train.records_path(str(tmp_path / run), "eval", config.demo.num_steps)).result()
+      train_logging.records_path(str(tmp_path / run), "eval", config.demo.num_steps)).result()
       for run in ("baseline", "pnf")}
   vehicle_ade = saved["by_type"]["VEHICLE"]["minADE"]
   assert vehicle_ade["baseline"] == pytest.approx(
@@ -83,11 +83,13 @@ def test_the_demo_runs_share_a_compilation_cache_unless_told_otherwise(monkeypat
   config = womd_wayformer.get_config("")
   runs = [demo.run_config(config, "tr*", "va*", "side", pnf=p) for p in (False, True)]
   assert {r.train.compilation_cache_dir for r in runs} == {str(tmp_path / "jax_compilation")}
+  def cache_dir():
+    return demo.run_config(config, "tr*", "va*", "", False).train.compilation_cache_dir
   config.train.compilation_cache_dir = "/elsewhere"
-  assert demo.run_config(config, "tr*", "va*", "", False).train.compilation_cache_dir == "/elsewhere"
+  assert cache_dir() == "/elsewhere"
   config.train.compilation_cache_dir = ""
   config.demo.compilation_cache = False
-  assert demo.run_config(config, "tr*", "va*", "", False).train.compilation_cache_dir == ""
+  assert cache_dir() == ""
 
 
 def test_the_demo_gain_is_plain_addition_unless_a_gain_variant_is_chosen():
