@@ -6,6 +6,8 @@ scalars after the first (compiling) interval, twice: with the demo's in-memory c
 transformed scenarios (`data.cache_examples`, what the demo runs) and without it (every batch
 read, parsed and transformed, as on real WOMD). The model-only figure times the same jitted
 step on one batch already on the devices. Goal: the loop loses < 10% to input and logging.
+Last, the input alone and the step's CPU time: on a CPU-only host both share the cores, which
+bounds the uncached loop (printed).
 
   python bench/train.py                      # demo sizes on the cached synthetic dataset
   python bench/train.py --config=configs/womd_wayformer.py:baseline --steps=60
@@ -73,8 +75,21 @@ def main(argv):
       rates = _loop_rates(os.path.join(workdir, "tensorboard"))[1:]  # drop the compile interval
     loop[cached] = float(np.median(rates))
 
-  # Model-only: the same jitted step on one batch resident on the devices.
+  # The input alone, uncached (config.data.cache_examples is False after the loops): wall and
+  # CPU time (all of this process's threads) per batch, after a warm-up.
   run = train.setup_run(config)
+  batches = train.train_batches(run, 0)
+  for _ in range(3):
+    next(batches)
+  n_input = max(FLAGS.steps // 2, 10)
+  wall, cpu = time.perf_counter(), time.process_time()
+  for _ in range(n_input):
+    next(batches)
+  input_wall = (time.perf_counter() - wall) / n_input
+  input_cpu = (time.process_time() - cpu) / n_input
+  del batches
+
+  # Model-only: the same jitted step on one batch resident on the devices.
   step = train.jit_train_step(run)
   host_batch = next(train.train_batches(run, 0))
   batch = parallel.to_global(host_batch, parallel.batch_sharded(run.mesh))
@@ -82,11 +97,13 @@ def main(argv):
   state, metrics = step(state, batch)
   jax.block_until_ready(metrics)
   times = []
+  cpu = time.process_time()
   for _ in range(max(FLAGS.steps // 2, 5)):
     t = time.perf_counter()
     state, metrics = step(state, batch)
     jax.block_until_ready(metrics)
     times.append(time.perf_counter() - t)
+  step_cpu = (time.process_time() - cpu) / len(times)
   step_rate = config.data.batch_size / float(np.median(times))
 
   print(f"\nmachine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
@@ -101,6 +118,16 @@ def main(argv):
     print(f"{name:<44}{rate:>12.1f}{1000 * config.data.batch_size / rate:>10.1f}"
           f"{rate / step_rate:>8.3f}")
   print("goal: full loop / step >= 0.90")
+  # Where the step runs on the host's CPU, the uncached loop needs the step's CPU time and the
+  # input's on the same cores: it cannot beat their sum over the cores.
+  cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+  step_wall = config.data.batch_size / step_rate
+  bound = max(step_wall, (step_cpu + input_cpu) / cores)
+  print(f"\ninput alone (read+parse+transform, uncached): {1000 * input_wall:.1f} ms/batch wall, "
+        f"{1000 * input_cpu:.1f} ms CPU; train step: {1000 * step_cpu:.1f} ms CPU per step")
+  if jax.devices()[0].platform == "cpu":
+    print(f"on {cores} cores the uncached loop takes at least {1000 * bound:.1f} ms/step "
+          f"(/ step <= {step_wall / bound:.3f})")
 
 
 if __name__ == "__main__":
