@@ -81,7 +81,7 @@ def _train_config() -> config_dict.ConfigDict:
   c.num_devices = -1  # devices of the data-parallel mesh; -1: all
   c.prefetch = 2  # batches placed on the devices ahead of the step
   # JAX's persistent compilation cache: a restarted run loads its compiled programs from here
-  # ("" = JAX's own setting, JAX_COMPILATION_CACHE_DIR; the demo's runs use the demo's).
+  # ("" = none, unless JAX_COMPILATION_CACHE_DIR names one; see demo.compilation_cache).
   c.compilation_cache_dir = ""
   c.log_every_steps = 100
   c.eval_every_steps = 10_000  # the last step is always evaluated

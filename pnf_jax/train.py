@@ -63,8 +63,8 @@ def use_compilation_cache(directory: str) -> None:
   run started again (resumed, or the demo's next run) loads them instead of compiling them.
 
   "" leaves JAX's setting alone, and so does a cache JAX already has (JAX_COMPILATION_CACHE_DIR
-  or `jax_compilation_cache_dir`). JAX checks on load that an entry was compiled for this
-  machine's CPU, so a cache on a shared disk is safe.
+  or `jax_compilation_cache_dir`). JAX's CPU loader rejects an entry compiled for another
+  machine's CPU (and compiles again).
   """
   if directory and not jax.config.jax_compilation_cache_dir:
     jax.config.update("jax_compilation_cache_dir", os.path.expanduser(directory))

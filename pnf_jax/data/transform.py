@@ -204,8 +204,8 @@ def roadgraph_features(parsed: dict[str, tf.Tensor], origin: tf.Tensor, cos: tf.
   # uses the flat ids [r*U, (r+1)*U), and the distances and top-k run over real segments.
   def flat_ids(starts):
     local = tf.where(valid, tf.cumsum(tf.cast(starts, tf.int32), axis=1), 0)
-    width = tf.reduce_max(local) + 1
-    return local + (tf.range(b) * width)[:, None], width
+    span = tf.reduce_max(local) + 1
+    return local + (tf.range(b) * span)[:, None], span
 
   run_id, runs = flat_ids(run_start)
   run_first = tf.math.unsorted_segment_min(idx, run_id, b * runs)
