@@ -87,11 +87,11 @@ def main(argv):
     next(batches)
   input_wall = (time.perf_counter() - wall) / n_input
   input_cpu = (time.process_time() - cpu) / n_input
+  host_batch = next(batches)  # the model-only step's batch
   del batches
 
   # Model-only: the same jitted step on one batch resident on the devices.
   step = train.jit_train_step(run)
-  host_batch = next(train.train_batches(run, 0))
   batch = parallel.to_global(host_batch, parallel.batch_sharded(run.mesh))
   state = run.create_state()
   state, metrics = step(state, batch)
