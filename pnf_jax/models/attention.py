@@ -15,6 +15,8 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from pnf_jax.models.dense import Dense, dense, kernel_gradient
+
 _MASKED_LOGIT = -1e9
 
 
@@ -272,7 +274,7 @@ def _column_blocks_bwd(num_blocks, residuals, cotangents):
   x, kernel, no_bias = residuals
   g = jnp.concatenate(cotangents, axis=-1)
   dx = (g @ kernel.T).astype(x.dtype)
-  dkernel = jnp.einsum("...c,...n->cn", x, g).astype(kernel.dtype)
+  dkernel = kernel_gradient(x, g).astype(kernel.dtype)
   dbias = None if no_bias else jnp.sum(g.reshape(-1, g.shape[-1]), axis=0)
   return dx, dkernel, dbias
 
@@ -304,7 +306,7 @@ def normalized_projection(norm: nnx.LayerNorm, proj: nnx.Linear, x: jax.Array, *
     shift = proj.bias[...] if shift is None else shift + proj.bias[...]
   shift = None if shift is None else shift.astype(dtype)
   if num_blocks == 1:
-    out = z @ kernel.astype(dtype)
+    out = dense(z, kernel.astype(dtype))
     return out if shift is None else out + shift
   return _column_blocks(z, kernel.astype(dtype), shift, num_blocks)
 
@@ -314,8 +316,8 @@ class Mlp(nnx.Module):
 
   def __init__(self, d_model: int, ffn_dim: int, *, rngs: nnx.Rngs):
     self.norm = nnx.LayerNorm(d_model, rngs=rngs)
-    self.fc1 = nnx.Linear(d_model, ffn_dim, rngs=rngs)
-    self.fc2 = nnx.Linear(ffn_dim, d_model, rngs=rngs)
+    self.fc1 = Dense(d_model, ffn_dim, rngs=rngs)
+    self.fc2 = Dense(ffn_dim, d_model, rngs=rngs)
 
   def __call__(self, x: jax.Array) -> jax.Array:
     return self.fc2(jax.nn.gelu(self.fc1(self.norm(x))))
@@ -338,11 +340,11 @@ class AttentionLayer(nnx.Module):
     self.q_norm = nnx.LayerNorm(d_model, rngs=rngs)
     if cross:
       self.kv_norm = nnx.LayerNorm(d_model, rngs=rngs)
-      self.q_proj = nnx.Linear(d_model, d_model, rngs=rngs)
-      self.kv_proj = nnx.Linear(d_model, 2 * d_model, rngs=rngs)
+      self.q_proj = Dense(d_model, d_model, rngs=rngs)
+      self.kv_proj = Dense(d_model, 2 * d_model, rngs=rngs)
     else:
-      self.qkv_proj = nnx.Linear(d_model, 3 * d_model, rngs=rngs)
-    self.out_proj = nnx.Linear(d_model, d_model, rngs=rngs)
+      self.qkv_proj = Dense(d_model, 3 * d_model, rngs=rngs)
+    self.out_proj = Dense(d_model, d_model, rngs=rngs)
     self.mlp = Mlp(d_model, ffn_dim, rngs=rngs)
     self.attention_dropout = nnx.Dropout(attention_dropout, rngs=rngs)
     self.dropout = nnx.Dropout(dropout, rngs=rngs)

@@ -14,6 +14,7 @@ from flax import nnx
 
 from pnf_jax.models import intention_points as points_lib
 from pnf_jax.models.attention import AttentionLayer, layer_call
+from pnf_jax.models.dense import Dense
 
 # Intention points are metres; the embedding reads them in units of this many metres.
 _POINT_SCALE_M = 20.0
@@ -38,8 +39,8 @@ class GmmDecoder(nnx.Module):
         raise ValueError(f"intention points {tuple(intention_points.shape)}: expected "
                          f"[types, {num_modes}, 2] (one point per mode)")
       points = points_lib.IntentionPoints(jnp.asarray(intention_points, jnp.float32))
-      point_embed = nnx.Sequential(nnx.Linear(2, d_model, rngs=rngs), jax.nn.relu,
-                                   nnx.Linear(d_model, d_model, rngs=rngs))
+      point_embed = nnx.Sequential(Dense(2, d_model, rngs=rngs), jax.nn.relu,
+                                   Dense(d_model, d_model, rngs=rngs))
     self.intention_points = nnx.data(points)
     self.point_embed = nnx.data(point_embed)
     kw = dict(dropout=dropout, attention_dropout=attention_dropout, rngs=rngs)
@@ -49,8 +50,8 @@ class GmmDecoder(nnx.Module):
                                  for _ in range(num_layers)])
     self.norm = nnx.LayerNorm(d_model, rngs=rngs)
     # Heads in float32: their outputs are metres and log-scales.
-    self.trajectory_head = nnx.Linear(d_model, num_future * 5, rngs=rngs)
-    self.logit_head = nnx.Linear(d_model, 1, rngs=rngs)
+    self.trajectory_head = Dense(d_model, num_future * 5, rngs=rngs)
+    self.logit_head = Dense(d_model, 1, rngs=rngs)
 
   def __call__(self, encoding: jax.Array, target_type: jax.Array, *, deterministic: bool):
     """encoding [E,M,D], target_type [E] (WOMD types; picks the intention points) ->

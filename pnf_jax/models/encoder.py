@@ -24,6 +24,7 @@ from flax import nnx
 
 from pnf_jax.data.batch import BatchLayout
 from pnf_jax.models.attention import AttentionLayer, layer_call
+from pnf_jax.models.dense import Dense
 
 FUSIONS = ("early", "late", "factorized")
 # One token per roadgraph point (Wayformer, UniTraj) or per polyline (its points' projections
@@ -38,13 +39,25 @@ AGENT_TOKENS = ("steps", "agents")
 TRAFFIC_LIGHT_TOKENS = ("steps", "lights")
 
 
+_SELU_ALPHA = 1.6732632423543772848170429916717
+_SELU_SCALE = 1.0507009873554804934193349852946
+
+
+def _selu(x: jax.Array) -> jax.Array:
+  """jax.nn.selu through exp, not expm1 (within 3e-7 of it in float32): XLA:CPU's expm1 is
+  twice as slow, and the demo's map tokens ([E,P,L,D], 2.6M values) pass through it each step:
+  8.3 -> 4.8 ms forward and 9.6 -> 4.8 ms backward on one core of the 2-core AMD EPYC."""
+  negative = _SELU_ALPHA * (jnp.exp(jnp.where(x > 0, 0.0, x)) - 1.0)
+  return _SELU_SCALE * jnp.where(x > 0, x, negative.astype(x.dtype))
+
+
 def _masked(x: jax.Array, valid: jax.Array) -> jax.Array:
   """Zeroes padded rows, so nothing downstream can depend on (or be NaN from) padded values."""
   return jnp.where(valid[..., None], x, 0.0)
 
 
 def _pooled(tokens: jax.Array, valid: jax.Array, axis: int,
-            proj: nnx.Linear) -> tuple[jax.Array, jax.Array]:
+            proj: Dense) -> tuple[jax.Array, jax.Array]:
   """PointNet-style pooling: tokens [E,U,V,D], valid [E,U,V] -> the max over the valid
   entries along `axis` (1 or 2, kept with size 1), projected again; an empty row is zero."""
   masked = jnp.where(valid[..., None], tokens, jnp.finfo(tokens.dtype).min)
@@ -102,7 +115,7 @@ class SceneTokenizer(nnx.Module):
     self.traffic_light_tokens = traffic_light_tokens
     # The names of the token groups `__call__` returns, in order.
     self.modalities = ("agents", "roadgraph") + (("traffic_lights",) if use_traffic_lights else ())
-    lin = lambda n: nnx.Linear(n, d_model, rngs=rngs)  # noqa: E731
+    lin = lambda n: Dense(n, d_model, rngs=rngs)  # noqa: E731
     zeros = lambda *s: nnx.Param(jnp.zeros(s, jnp.float32))  # noqa: E731
     self.target_proj = lin(layout.agent_feature_dim)
     self.interaction_proj = lin(layout.agent_feature_dim)
@@ -133,8 +146,8 @@ class SceneTokenizer(nnx.Module):
     dt = agent_features.dtype  # the compute dtype is the inputs' (see pnf_jax.train_step)
     agents = _masked(agent_features, agent_valid).astype(dt)
     agent_tokens = jnp.concatenate([
-        jax.nn.selu(self.target_proj(agents[:, :1])),
-        jax.nn.selu(self.interaction_proj(agents[:, 1:])),
+        _selu(self.target_proj(agents[:, :1])),
+        _selu(self.interaction_proj(agents[:, 1:])),
     ], axis=1)
     agent_tokens = (agent_tokens + self.agent_embedding[...].astype(dt)[:, None]
                     + self.time_embedding[...].astype(dt))
@@ -143,13 +156,13 @@ class SceneTokenizer(nnx.Module):
     if self.agent_tokens == "agents":  # [E,A,H,D] -> [E,A,1,D]
       agent_tokens, agent_valid = _pooled(agent_tokens, agent_valid, 2, self.agent_pool_proj)
     roads = _masked(roadgraph_features, roadgraph_valid).astype(dt)
-    road_tokens = jax.nn.selu(self.roadgraph_proj(roads)) + self.point_embedding[...].astype(dt)
+    road_tokens = _selu(self.roadgraph_proj(roads)) + self.point_embedding[...].astype(dt)
     if self.roadgraph_tokens == "polylines":  # [E,P,L,D] -> [E,P,1,D]
       road_tokens, roadgraph_valid = _pooled(road_tokens, roadgraph_valid, 2, self.polyline_proj)
     parts = [(agent_tokens, agent_valid), (road_tokens, roadgraph_valid)]
     if self.use_traffic_lights:
       lights = _masked(light_features, light_valid).astype(dt)
-      light_tokens = (jax.nn.selu(self.light_proj(lights))
+      light_tokens = (_selu(self.light_proj(lights))
                       + self.light_time_embedding[...].astype(dt)[:, None])
       if self.traffic_light_tokens == "lights":  # [E,H,S,D] -> [E,1,S,D]
         light_tokens, light_valid = _pooled(light_tokens, light_valid, 1, self.light_pool_proj)

@@ -32,6 +32,7 @@ from flax import nnx
 
 from pnf_jax.mllm import vocab
 from pnf_jax.models.attention import hash_keep_mask
+from pnf_jax.models.dense import Dense
 
 GAINS = ("none", "constant", "learned")
 
@@ -52,8 +53,8 @@ class Gain(nnx.Module):
     # `initial_gain` starts every row's alpha at that value instead.
     logit = float(np.arctanh(initial_gain))
     if kind == "learned":
-      self.fc1 = nnx.Linear(dim, hidden_dim, rngs=rngs)
-      self.fc2 = nnx.Linear(hidden_dim, 1, kernel_init=nnx.initializers.zeros_init(),
+      self.fc1 = Dense(dim, hidden_dim, rngs=rngs)
+      self.fc2 = Dense(hidden_dim, 1, kernel_init=nnx.initializers.zeros_init(),
                             bias_init=nnx.initializers.constant(logit), rngs=rngs)
     elif kind == "constant":
       self.logit = nnx.Param(jnp.full((), logit, jnp.float32))
@@ -71,7 +72,7 @@ class GatedEmbedding(nnx.Module):
 
   def __init__(self, in_dim: int, dim: int, column_mask: np.ndarray, gain: str,
                gain_hidden_dim: int, initial_gain: float = 0.0, *, rngs: nnx.Rngs):
-    self.embed = nnx.Linear(in_dim, dim, use_bias=False, rngs=rngs)
+    self.embed = Dense(in_dim, dim, use_bias=False, rngs=rngs)
     self.gain = Gain(gain, dim, gain_hidden_dim, initial_gain, rngs=rngs)
     # Static (hashable) column indices kept by the enabled groups; None keeps every column.
     kept = tuple(int(i) for i in np.flatnonzero(column_mask))

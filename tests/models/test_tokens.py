@@ -155,3 +155,13 @@ def test_unknown_token_kinds_fail_clearly(key, bad):
   assert encoder_lib.TRAFFIC_LIGHT_TOKENS == ("steps", "lights")
   with pytest.raises(ValueError, match=f"encoder.{key}='{bad}'"):
     helpers.build(_config(pooled=False, **{key: bad}))
+
+
+def test_the_token_activation_is_selu_in_value_and_gradient():
+  x = np.concatenate([np.linspace(-30, 30, 601), [-1e-6, 0.0, 1e-6]]).astype(np.float32)
+  np.testing.assert_allclose(encoder_lib._selu(x), jax.nn.selu(x), rtol=1e-6, atol=4e-7)
+  grad = lambda f: jax.vmap(jax.grad(f))(x)  # noqa: E731
+  np.testing.assert_allclose(grad(encoder_lib._selu), grad(jax.nn.selu), rtol=1e-6, atol=4e-7)
+  half = encoder_lib._selu(x.astype(jax.numpy.bfloat16))
+  assert half.dtype == jax.numpy.bfloat16
+  np.testing.assert_allclose(np.asarray(half, np.float32), jax.nn.selu(x), rtol=2e-2, atol=2e-2)
