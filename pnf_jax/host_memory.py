@@ -104,6 +104,30 @@ def _rss_and_pss_kb(pid: int) -> tuple[int, int]:
   return fields.get("Rss", 0), fields.get("Pss", 0)
 
 
+_PAGE_KB = os.sysconf("SC_PAGE_SIZE") // 1024 if hasattr(os, "sysconf") else 4
+
+
+def _rss_kb(pid: int) -> int:
+  """RSS from /proc/<pid>/statm: a counter the kernel keeps, so O(1) (smaps_rollup walks the
+  page tables: 64 ms of kernel time per sample of the demo's three processes)."""
+  try:
+    with open(f"/proc/{pid}/statm") as f:
+      return int(f.read().split()[1]) * _PAGE_KB
+  except (OSError, IndexError, ValueError):
+    return 0
+
+
+def _tree(pid: int) -> list[int]:
+  """`pid` and all its descendants."""
+  children = _proc_children()
+  todo, tree = [pid], []
+  while todo:
+    p = todo.pop()
+    tree.append(p)
+    todo.extend(children.get(p, ()))
+  return tree
+
+
 def process_tree_memory_mb(pid: int | None = None) -> tuple[float, float] | None:
   """(RSS, PSS) in MB summed over `pid` (default: this process) and all its descendants, or
   None where /proc/<pid>/smaps_rollup is missing (not Linux 4.14+).
@@ -115,43 +139,58 @@ def process_tree_memory_mb(pid: int | None = None) -> tuple[float, float] | None
   pid = os.getpid() if pid is None else pid
   if not os.path.exists(f"/proc/{pid}/smaps_rollup"):
     return None
-  children = _proc_children()
-  todo, rss, pss = [pid], 0, 0
-  while todo:
-    p = todo.pop()
+  rss = pss = 0
+  for p in _tree(pid):
     r, s = _rss_and_pss_kb(p)
     rss, pss = rss + r, pss + s
-    todo.extend(children.get(p, ()))
   return rss / 1024, pss / 1024
 
 
 class TreeMemoryPeak:
-  """Samples `process_tree_memory_mb` every `interval_s` in a daemon thread while in a `with`
-  block; `rss_mb` / `pss_mb` are the peaks of the sums (None where it cannot be measured)."""
+  """Samples the process tree's summed RSS every `interval_s` in a daemon thread while in a
+  `with` block; `rss_mb` / `pss_mb` are the peaks of the sums (None where they cannot be
+  measured).
 
-  def __init__(self, interval_s: float = 0.5):
+  RSS comes from the kernel's counters (cheap); PSS from smaps_rollup, read only when the RSS
+  sum passes its last reading's high by `pss_margin` (and on entry and exit), so the PSS peak
+  is the PSS at the RSS peaks, within that margin. Reading smaps_rollup every 0.5 s took 6% of
+  the demo's CPU on a 2-core host (kernel time, contended with the training runs).
+  """
+
+  def __init__(self, interval_s: float = 0.5, pss_margin: float = 0.01):
     self.interval_s = interval_s
+    self.pss_margin = pss_margin
     self.rss_mb: float | None = None
     self.pss_mb: float | None = None
+    self._rss_at_pss_mb = 0.0  # the largest RSS sum at which PSS was read
     self._stop = threading.Event()
     self._thread = threading.Thread(target=self._run, name="tree-memory-peak", daemon=True)
 
-  def _sample(self) -> None:
+  def _read_pss(self) -> None:
     got = process_tree_memory_mb()
     if got is not None:
       self.rss_mb = max(self.rss_mb or 0.0, got[0])
       self.pss_mb = max(self.pss_mb or 0.0, got[1])
+      self._rss_at_pss_mb = max(self._rss_at_pss_mb, got[0])
+
+  def _sample(self) -> None:
+    if self.pss_mb is None:  # not measurable here (see process_tree_memory_mb)
+      return
+    rss = sum(_rss_kb(p) for p in _tree(os.getpid())) / 1024
+    self.rss_mb = max(self.rss_mb, rss)
+    if rss > self._rss_at_pss_mb * (1.0 + self.pss_margin):
+      self._read_pss()
 
   def _run(self) -> None:
     while not self._stop.wait(self.interval_s):
       self._sample()
 
   def __enter__(self) -> "TreeMemoryPeak":
-    self._sample()
+    self._read_pss()
     self._thread.start()
     return self
 
   def __exit__(self, *exc) -> None:
     self._stop.set()
     self._thread.join()
-    self._sample()
+    self._read_pss()

@@ -81,19 +81,27 @@ def test_release_returns_the_retained_free_memory_to_the_os():
 
 @pytest.mark.skipif(host_memory.process_tree_memory_mb() is None,
                     reason="needs Linux /proc/<pid>/smaps_rollup")
-def test_tree_memory_peak_counts_the_children():
-  before_rss, _ = host_memory.process_tree_memory_mb()
+def test_tree_memory_peak_counts_the_children_and_reads_pss_only_at_new_highs(monkeypatch):
+  pss_reads = []
+  read = host_memory.TreeMemoryPeak._read_pss
+  monkeypatch.setattr(host_memory.TreeMemoryPeak, "_read_pss",
+                      lambda self: pss_reads.append(1) or read(self))
+  before_rss, before_pss = host_memory.process_tree_memory_mb()
   child = ("import sys, time; import numpy as np; a = np.ones(40_000_000); "  # 320 MB, touched
            "print('ready', flush=True); time.sleep(60)")
   with host_memory.TreeMemoryPeak(interval_s=0.05) as peak:
+    time.sleep(0.5)  # ten samples of a tree that does not grow: no smaps_rollup read
+    steady_reads = len(pss_reads)
     p = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE, text=True)
     try:
       assert p.stdout.readline().strip() == "ready"
       rss, pss = host_memory.process_tree_memory_mb()
-      time.sleep(0.2)  # a sample or more while the child holds its array
+      time.sleep(0.3)  # samples while the child holds its array
     finally:
       p.kill()
       p.wait()
+  assert steady_reads <= 2  # on entry (and one stray growth of this process at most), not 10
   assert rss - before_rss > 300
   assert peak.rss_mb >= rss - 1.0 and peak.pss_mb <= peak.rss_mb
+  assert peak.pss_mb - before_pss > 250  # read at the child's high, not only on entry and exit
   assert 0 < pss <= rss
