@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from pnf_jax.models.dense import Dense, dense, kernel_gradient
+from pnf_jax.models.dense import Dense, dense, dense_vjp
 
 _MASKED_LOGIT = -1e9
 
@@ -273,8 +273,7 @@ def _column_blocks_bwd(num_blocks, residuals, cotangents):
   del num_blocks
   x, kernel, no_bias = residuals
   g = jnp.concatenate(cotangents, axis=-1)
-  dx = (g @ kernel.T).astype(x.dtype)
-  dkernel = kernel_gradient(x, g).astype(kernel.dtype)
+  dx, dkernel = dense_vjp(x, kernel, g)
   dbias = None if no_bias else jnp.sum(g.reshape(-1, g.shape[-1]), axis=0)
   return dx, dkernel, dbias
 

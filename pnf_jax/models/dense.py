@@ -5,7 +5,8 @@ The gradient of a kernel, x^T g, contracts over every leading axis of the activa
 into a transposed layout and runs that product outside its fast (YNNPACK) dot path: on the
 2-core AMD EPYC it took 20.6 ms of the demo's 159 ms train step, one core. Written as one
 [C, rows] x [rows, N] product of the flattened arrays, the same sum took 4.5 ms and the whole
-step 125 ms (bench/train.py). The function and the parameters are nnx.Linear's.
+step 117 ms (the model-only step, pinned to one core). The function and the parameters are
+nnx.Linear's.
 """
 
 from __future__ import annotations
@@ -20,6 +21,11 @@ def kernel_gradient(x: jax.Array, g: jax.Array) -> jax.Array:
   return x.reshape(-1, x.shape[-1]).T @ g.reshape(-1, g.shape[-1])
 
 
+def dense_vjp(x: jax.Array, kernel: jax.Array, g: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """The cotangents (dx, dkernel) of x @ kernel for the output cotangent g [..., N]."""
+  return (g @ kernel.T).astype(x.dtype), kernel_gradient(x, g).astype(kernel.dtype)
+
+
 @jax.custom_vjp
 def dense(x: jax.Array, kernel: jax.Array) -> jax.Array:
   """x [..., C] @ kernel [C, N] -> [..., N], with the backward pass above."""
@@ -31,9 +37,7 @@ def _dense_fwd(x, kernel):
 
 
 def _dense_bwd(residuals, g):
-  x, kernel = residuals
-  return ((g @ kernel.T).astype(x.dtype),
-          kernel_gradient(x, g).astype(kernel.dtype))
+  return dense_vjp(*residuals, g)
 
 
 dense.defvjp(_dense_fwd, _dense_bwd)
