@@ -2,7 +2,9 @@
 
   python bench/synthetic.py [--scenarios 200] [--workers 2]
 
-Rows: the in-process generator by stage (CPU time per scenario, one process), and the full tool
+Rows: the in-process generator by stage (CPU time per scenario, one process), with one scene
+per simulation pass (`sample_scenario`) and with the writer's `scene.sample_scenarios` passes
+(several scenes simulated together, the same records), and the full tool
 path (`writer.write_dataset`: worker start-up, generation, serialisation, TFRecord writing) with
 1 and `--workers` processes, wall clock, with start-up and steady (after the first 10 records);
 the 10k projection is the steady rate plus the start-up once. The goal is 10,000 scenarios in under 5 minutes on 2
@@ -23,12 +25,13 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 from pnf_jax.data.synthetic import behaviour, config, maps, roadgraph, scene, sensor, writer  # noqa: E402
 
 
-def stage_times(n: int) -> tuple[float, dict]:
-  """CPU seconds per scenario, total and by stage, generating n scenarios in this process."""
+def stage_times(n: int, scenes_per_pass: int) -> tuple[float, dict]:
+  """CPU seconds per scenario, total and by stage, generating n scenarios in this process,
+  `scenes_per_pass` simulated together."""
   cfg = config.get_synthetic_config()
   spent = collections.Counter()
   originals = []
-  for mod, name in ((behaviour, "simulate"), (maps, "sample_map"), (sensor, "observe"),
+  for mod, name in ((behaviour, "simulate_scenes"), (maps, "sample_map"), (sensor, "observe"),
                     (sensor, "implausible_agents"), (roadgraph, "roadgraph_features")):
     f = getattr(mod, name)
     originals.append((mod, name, f))
@@ -42,8 +45,9 @@ def stage_times(n: int) -> tuple[float, dict]:
     setattr(mod, name, timed)
   try:
     t0 = time.process_time()
-    for i in range(n):
-      sc = scene.sample_scenario(writer.scenario_seed("train", 0, i), cfg, writer.scenario_id("train", 0, i))
+    jobs = [(writer.scenario_seed("train", 0, i), writer.scenario_id("train", 0, i))
+            for i in range(n)]
+    for sc in scene.sample_scenarios(jobs, cfg, scenes_per_pass):
       t = time.process_time()
       writer.serialize_example(sc.features, cfg.num_roadgraph_samples)
       spent["serialize_example"] += time.process_time() - t
@@ -76,12 +80,15 @@ def main():
   print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
         f"load average {os.getloadavg()[0]:.1f} (shared machine: noisy)")
   n_stage = max(args.scenarios // 4, 10)
-  total, stages = stage_times(n_stage)
+  passes = (1, scene.SCENES_PER_PASS)
+  results = {k: stage_times(n_stage, k) for k in passes}
   print(f"\nin-process generator, {n_stage} synthetic scenarios, CPU ms per scenario")
-  print(f"{'stage':24s} {'ms':>8s}")
-  for k, v in sorted(stages.items(), key=lambda kv: -kv[1]):
-    print(f"{k:24s} {1000 * v:8.1f}")
-  print(f"{'total':24s} {1000 * total:8.1f}   (= {1 / total:.1f} scenarios/s per core)")
+  print(f"{'stage':24s} " + " ".join(f"{f'{k} per pass':>12s}" for k in passes))
+  stages = results[passes[0]][1]
+  for name in sorted(stages, key=lambda x: -stages[x]):
+    print(f"{name:24s} " + " ".join(f"{1000 * results[k][1].get(name, 0.0):12.1f}" for k in passes))
+  print(f"{'total':24s} " + " ".join(f"{1000 * results[k][0]:12.1f}" for k in passes))
+  print(f"{'scenarios/s per core':24s} " + " ".join(f"{1 / results[k][0]:12.1f}" for k in passes))
   print(f"\nwrite_dataset, {args.scenarios} synthetic scenarios (wall clock)")
   print(f"{'workers':>8s} {'scenarios/s':>12s} {'steady/s':>9s} {'10k scenarios (min)':>20s}")
   for w in sorted({1, args.workers}):

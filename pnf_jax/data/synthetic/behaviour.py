@@ -121,37 +121,81 @@ class Rollout:
   blocked_by: np.ndarray
 
 
-def _gather(table: np.ndarray, s: np.ndarray) -> np.ndarray:
-  """Linear interpolation of the per-agent path table [N,K,C] at arc lengths s [N] or [N,J]."""
-  n, k, c = table.shape
-  idx = np.clip(s * (1.0 / maps.PATH_SPACING), 0.0, k - 1.001)
-  i0 = idx.astype(np.int64)
-  f = (idx - i0)[..., None]
-  flat = table.reshape(n * k, c)
-  i0 += (np.arange(n) * k).reshape((-1,) + (1,) * (s.ndim - 1))  # row offsets
-  a = flat[i0]
-  return a + (flat[i0 + 1] - a) * f
-
-
 # Columns of the path table.
 _X, _Y, _H, _C, _S, _VLIM = range(6)  # position, heading, its cosine and sine, speed limit
 
 
+def _gather(table: np.ndarray, first_row: np.ndarray, last: np.ndarray,
+            s: np.ndarray) -> np.ndarray:
+  """Linear interpolation of the agents' paths at arc lengths s [N] or [N,J]: [N(,J),C].
+
+  table: [R,C] the agents' path points, each agent's consecutive from `first_row` [N];
+  last: [N] each path's last usable index (its point count - 1.001)."""
+  col = (-1,) + (1,) * (s.ndim - 1)
+  idx = np.clip(s * (1.0 / maps.PATH_SPACING), 0.0, last.reshape(col))
+  i0 = idx.astype(np.int64)
+  f = (idx - i0)[..., None]
+  i0 += first_row.reshape(col)
+  a = np.take(table, i0, axis=0)  # (4x faster than table[i0] here)
+  return a + (np.take(table, i0 + 1, axis=0) - a) * f
+
+
+def _path_table(specs: list[AgentSpecs]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """All agents' paths as one table of rows (x, y, heading, cos, sin, speed limit): the table
+  [R,6], each agent's first row [N], each agent's point count [N]."""
+  sizes = [sp.path.shape[:2] for sp in specs]
+  points = np.concatenate([np.full(n, k, np.int64) for n, k in sizes] or [np.zeros(0, np.int64)])
+  first_row = np.concatenate([[0], np.cumsum(points)[:-1]]).astype(np.int64)
+  table = np.empty((int(points.sum()), 6))
+  r0 = 0
+  for sp, (n, k) in zip(specs, sizes):
+    rows = table[r0:r0 + n * k].reshape(n, k, 6)
+    rows[..., _X:_Y + 1] = sp.path
+    rows[..., _H] = sp.path_heading
+    rows[..., _C:_S + 1] = sp.path_dir
+    rows[..., _VLIM] = sp.path_vlim
+    r0 += n * k
+  return table, first_row, points
+
+
+_PATH_FIELDS = ("path", "path_heading", "path_dir", "path_vlim")
+
+
 def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: int,
              substeps: int = 3) -> Rollout:
+  """Simulates one scene: `simulate_scenes` of that scene alone."""
+  return simulate_scenes([spec], [map_data], num_steps, warmup, substeps)[0]
+
+
+def simulate_scenes(specs: list[AgentSpecs], map_datas: list[maps.MapData], num_steps: int,
+                    warmup: int, substeps: int = 3) -> list[Rollout]:
   """Simulates warmup + num_steps steps of DT (integrated as `1/substeps` fewer, longer steps
   for speed; the arc length re-interpolated at DT along each step's constant acceleration, so
-  that speeds stay continuous); returns the last num_steps."""
-  n = spec.num_agents
+  that speeds stay continuous); returns the last num_steps of each scene.
+
+  Several independent scenes run in one pass: their agents lie side by side in the arrays, so
+  numpy's per-call cost (most of the time of a scene of a few dozen agents) is paid once per
+  step for all.
+  Agents interact only within their scene (pair tests run on a [scene, agent, agent] padding)
+  and every value is computed as it would be for the scene alone, bit for bit: elementwise,
+  per agent, or per scene in that scene's agent order.
+  """
+  counts = np.array([sp.num_agents for sp in specs], np.int64)
+  offsets = np.concatenate([[0], np.cumsum(counts)])
+  n, num_scenes = int(offsets[-1]), len(specs)
+  scene_of = np.repeat(np.arange(num_scenes), counts)  # [N] scene of each agent
+  local = np.arange(n) - offsets[scene_of]  # [N] index within its scene
+  slices = [slice(int(offsets[k]), int(offsets[k + 1])) for k in range(num_scenes)]
+  spec = _concatenate_specs(specs)
+  table, first_row, path_points = _path_table(specs)
   dt = DT * substeps
   total = (warmup + num_steps + substeps - 1) // substeps + 1
   times = (np.arange(total) * substeps - warmup) * DT
-  lights = map_data.light_states(times)
-  table = np.empty(spec.path.shape[:2] + (6,))
-  table[..., _X:_Y + 1] = spec.path
-  table[..., _H] = spec.path_heading
-  table[..., _C:_S + 1] = spec.path_dir
-  table[..., _VLIM] = spec.path_vlim
+  # Each scene's lights are its own columns of one table; agents index them with an offset.
+  scene_lights = [m.light_states(times) for m in map_datas]
+  light_offset = np.concatenate([[0], np.cumsum([x.shape[1] for x in scene_lights])])[scene_of]
+  lights = np.concatenate(scene_lights, axis=1)
+  last_point = path_points - 1.001
   s, v = spec.s.astype(np.float64).copy(), spec.v.astype(np.float64).copy()
   a_prev = np.zeros(n)
   lat = np.zeros(n)
@@ -165,11 +209,13 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
   arrival = np.full(n, np.inf)
   yield_wall = np.full(n, np.inf)
   yielding = np.zeros(n, bool)
-  blocked_by = np.zeros((n, n), bool)  # [i,j]: j kept i waiting at its kerb
-  path_end = (spec.path.shape[1] - 1) * maps.PATH_SPACING - 1.0
+  path_end = (path_points - 1) * maps.PATH_SPACING - 1.0
   ev_idx = np.flatnonzero(spec.is_ev)
   # How far yielding vehicles pull right: little where parked cars line the curb.
-  pull_over = 0.4 if map_data.parking else 1.3
+  pull_over = np.array([0.4 if m.parking else 1.3 for m in map_datas])[scene_of]
+  box_x = np.array([m.box_center[0] for m in map_datas])[scene_of]
+  box_y = np.array([m.box_center[1] for m in map_datas])[scene_of]
+  box_reach = np.array([0.75 * m.box_radius for m in map_datas])[scene_of]
   steps_j = np.arange(1, LOOKAHEAD_POINTS + 1, dtype=np.float64)
   rec = {k: np.zeros((total, n)) for k in ("s", "v", "lat", "accel_cmd", "leader", "brake",
                                            "yield")}
@@ -177,13 +223,26 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
   half_len, half_wid = 0.5 * spec.length, 0.5 * spec.width
   gated = np.isfinite(spec.hold_s) & np.isfinite(spec.gate[:, 0, 0])
   walk_gated = gated & (spec.gate_light >= 0)
-  gate_light_idx = np.maximum(spec.gate_light, 0)
+  gate_light_idx = np.where(spec.gate_light >= 0, spec.gate_light + light_offset, 0)
   has_hold = np.isfinite(spec.hold_s)
   has_light = spec.light >= 0
-  light_idx = np.maximum(spec.light, 0)
+  light_idx = np.where(has_light, spec.light + light_offset, 0)
   can_light = has_light & ~spec.is_ev
   sqrt_ab = 2.0 * np.sqrt(spec.a_max * spec.b_comf)
   static_wall = np.minimum(spec.end_s, path_end)
+  # Pair tests: [scene, agent, agent] with padding; `pad_valid` marks real agents.
+  n_pad = max(int(counts.max()) if num_scenes else 1, 1)
+  pad_valid = np.zeros((num_scenes, n_pad), bool)
+  pad_valid[scene_of, local] = True
+  not_self = ~np.eye(n_pad, dtype=bool)
+  pad_index = np.arange(n_pad)
+  blocked_pad = np.zeros((num_scenes, n_pad, n_pad), bool)  # [k,i,j]: j kept i waiting at its kerb
+
+  def padded(x):  # [N] -> [scenes, n_pad] (0 in the padding)
+    out = np.zeros((num_scenes, n_pad), x.dtype)
+    out[scene_of, local] = x
+    return out
+
   for step in range(total):
     t = times[step]
     parked_now = spec.parked & ~released
@@ -194,8 +253,9 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
     # spacing grows with speed).
     spacing = np.clip(0.33 * v + 1.0, 1.2, 5.0)
     d = spacing[:, None] * steps_j[None, :]  # [N,J]
-    tab = _gather(table, np.concatenate([s[:, None], (s + v * ANTICIPATION_S)[:, None],
-                                         s[:, None] + d], axis=1))  # [N,J+2,C]
+    tab = _gather(table, first_row, last_point,
+                  np.concatenate([s[:, None], (s + v * ANTICIPATION_S)[:, None], s[:, None] + d],
+                                 axis=1))  # [N,J+2,C]
     cur, pred, ahead_tab = tab[:, 0], tab[:, 1], tab[:, 2:]
     ch, sh = cur[:, _C], cur[:, _S]
     px, py = cur[:, _X] - lat * sh, cur[:, _Y] + lat * ch  # lateral offset to the left
@@ -208,25 +268,27 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
     anticipated = np.zeros(n, bool)
     lead_v = np.zeros(n)
     leader = np.full(n, -1.0)
-    drv = np.flatnonzero(drives)
-    dx = px[None, :] - px[drv, None]  # [D,N]
-    dy = py[None, :] - py[drv, None]
-    chd, shd = ch[drv, None], sh[drv, None]
+    ppx, ppy, pch, psh = padded(px), padded(py), padded(ch), padded(sh)
+    dx = ppx[:, None, :] - ppx[:, :, None]  # [scenes, driver, other]
+    dy = ppy[:, None, :] - ppy[:, :, None]
+    chd, shd = pch[:, :, None], psh[:, :, None]
     along0 = dx * chd + dy * shd
     across0 = dy * chd - dx * shd
-    reach = d[drv, -1:] + 8.0
+    reach = padded(d[:, -1] + 8.0)[:, :, None]
     # Candidates: ahead, within a cone that widens with how much the path ahead bends.
-    bend = np.abs(ahead_tab[drv, -1, _H] - cur[drv, _H])
-    cone = np.tan(np.minimum(bend + 0.25, 1.4))[:, None]
+    bend = np.abs(ahead_tab[:, -1, _H] - cur[:, _H])
+    cone = padded(np.tan(np.minimum(bend + 0.25, 1.4)))[:, :, None]
     cand = (along0 > -3.0) & (along0 < reach) & (np.abs(across0) < cone * np.maximum(along0, 0.0) + 6.0)
-    cand[np.arange(len(drv)), drv] = False
-    if len(drv) and cand.sum(1).max() > MAX_CANDIDATES:  # keep the nearest few per agent
-      dist2 = np.where(cand, dx * dx + dy * dy, np.inf)
+    cand &= (padded(drives) & pad_valid)[:, :, None] & pad_valid[:, None, :] & not_self
+    crowded = np.nonzero(cand.sum(2) > MAX_CANDIDATES)
+    if len(crowded[0]):  # keep the nearest few per agent
+      rx, ry, rc = dx[crowded], dy[crowded], cand[crowded]  # [R, n_pad]
+      dist2 = np.where(rc, rx * rx + ry * ry, np.inf)
       nearest = np.argpartition(dist2, MAX_CANDIDATES - 1, axis=1)[:, :MAX_CANDIDATES]
-      cand &= np.take_along_axis(dist2, nearest, 1).max(1, keepdims=True) >= dist2
-    rows, jj = np.nonzero(cand)
+      cand[crowded] = rc & (np.take_along_axis(dist2, nearest, 1).max(1, keepdims=True) >= dist2)
+    scene_p, rows, cols = np.nonzero(cand)
     if len(rows):
-      ii = drv[rows]
+      ii, jj = offsets[scene_p] + rows, offsets[scene_p] + cols
       # Anticipation: where each agent will be in ANTICIPATION_S (cut-ins, merging turns);
       # axis 0 of the hit test is (now, anticipated).
       pc, ps = pred[:, _C], pred[:, _S]
@@ -250,7 +312,7 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
                & (np.abs(along_b) < 0.5 * spacing[ii, None] + ext_b))
       hit, along, ext_l = hit_b[0], along_b[0], ext_b[0]
       now = hit.any(1)
-      a0 = along0[rows, jj]
+      a0 = along0[scene_p, rows, cols]
       keep = now | (hit_b[1].any(1) & (a0 > 0))
       if keep.any():
         first = np.argmax(hit, axis=1)
@@ -280,21 +342,24 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
       yellow = (state == maps.LIGHT_CAUTION) & (to_line > v * v / (2 * spec.b_comf))
       light_wall = can_light & (red | yellow) & (to_line > -0.5)
       wall = np.where(light_wall, np.minimum(wall, spec.stop_s), wall)
-    if any_sign:
+    if any_sign:  # (changes nothing in a scene whose signs are all released)
       to_line = spec.stop_s - s - half_len
       at_line = ~sign_done & (to_line < 3.0) & (v < 0.3)
       arrival = np.where(at_line & ~np.isfinite(arrival), t - spec.sign_head_start_s, arrival)
       dwell = np.where(at_line, dwell + dt, dwell)
-      # First come, first served: the earliest arrival goes once it has stood long enough
-      # and the box is clear.
+      # First come, first served (per scene): the earliest arrival goes once it has stood
+      # long enough and the scene's box is clear.
       waiting = np.flatnonzero(~sign_done & np.isfinite(arrival))
       if waiting.size:
-        first = waiting[np.argmin(arrival[waiting])]
-        if dwell[first] >= spec.sign_wait[first]:
-          inbox = drives & (np.hypot(px - map_data.box_center[0], py - map_data.box_center[1])
-                            < 0.75 * map_data.box_radius)
-          if not inbox.any():
-            sign_done[first] = True
+        in_scene = scene_of[waiting]
+        order = np.lexsort((arrival[waiting], in_scene))  # stable: ties go in agent order
+        firsts = np.concatenate([[True], in_scene[order][1:] != in_scene[order][:-1]])
+        first = waiting[order[firsts]]  # each scene's earliest arrival
+        first = first[dwell[first] >= spec.sign_wait[first]]
+        if first.size:
+          inbox = drives & (np.hypot(px - box_x, py - box_y) < box_reach)
+          box_busy = np.bincount(scene_of[inbox], minlength=num_scenes) > 0
+          sign_done[first[~box_busy[scene_of[first]]]] = True
       sign_done |= spec.is_ev & (to_line < 0.5)
       any_sign = not sign_done.all()
       wall = np.where(~sign_done, np.minimum(wall, spec.stop_s), wall)
@@ -303,29 +368,38 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
       due = hold & (t >= spec.t_go)
       if walk_gated.any():  # walkers at a signalled crosswalk wait for the walk phase
         due &= ~walk_gated | (lights[step][gate_light_idx] == maps.LIGHT_STOP)
-      if (due & gated).any() and step % 2 == 0:  # kerb checks every other step
-        danger = _crossing_blocked(spec, np.stack([px, py], -1), ch, sh, v, drives)  # [N,N]
-        danger &= (due & gated)[:, None]
-        blocked_by |= danger
-        due &= ~danger.any(1)
-      elif (due & gated).any():
+      due_gated = due & gated
+      if due_gated.any() and step % 2 == 0:  # kerb checks every other step
+        rows = np.flatnonzero(due_gated)  # [R] agents at their kerb, each against its scene
+        scene_r = scene_of[rows]
+        cols = offsets[scene_r][:, None] + pad_index[None, :]  # [R, n_pad]
+        col_ok = pad_index[None, :] < counts[scene_r][:, None]
+        cols = np.where(col_ok, cols, rows[:, None])
+        danger = _crossing_blocked(spec, rows, cols, np.stack([px, py], -1), ch, sh, v,
+                                   drives) & col_ok  # [R, n_pad]
+        blocked_pad[scene_r, local[rows]] |= danger
+        due[rows] &= ~danger.any(1)
+      elif due_gated.any():
         due &= ~gated  # decided at the next check
       released |= due
       hold &= ~due
       wall = np.where(hold, np.minimum(wall, spec.hold_s + half_len), wall)
-    for e in ev_idx:
-      ex_, ey_ = px - px[e], py - py[e]
+    for e in ev_idx:  # in agent order within each scene
+      sl = slices[scene_of[e]]
+      ex_, ey_ = px[sl] - px[e], py[sl] - py[e]
       ahead = ex_ * ch[e] + ey_ * sh[e]
-      trigger = drives & ~spec.is_ev & (np.hypot(ex_, ey_) < 70.0) & (ahead > -4.0) & ~yielding
-      stop_at = s + np.maximum(v * v / (2 * spec.b_comf), 3.0) + half_len
-      same_dir = ch * ch[e] + sh * sh[e] > 0.3
-      yield_wall = np.where(trigger, stop_at, yield_wall)
-      lat_target = np.where(trigger, np.where(same_dir, -pull_over, -0.6 * pull_over), lat_target)
-      yielding |= trigger
-      passed = yielding & (ahead < -12.0)
-      yielding &= ~passed
-      yield_wall = np.where(passed, np.inf, yield_wall)
-      lat_target = np.where(passed, 0.0, lat_target)
+      trigger = (drives[sl] & ~spec.is_ev[sl] & (np.hypot(ex_, ey_) < 70.0) & (ahead > -4.0)
+                 & ~yielding[sl])
+      stop_at = s[sl] + np.maximum(v[sl] * v[sl] / (2 * spec.b_comf[sl]), 3.0) + half_len[sl]
+      same_dir = ch[sl] * ch[e] + sh[sl] * sh[e] > 0.3
+      pull = pull_over[sl]
+      yield_wall[sl] = np.where(trigger, stop_at, yield_wall[sl])
+      lat_target[sl] = np.where(trigger, np.where(same_dir, -pull, -0.6 * pull), lat_target[sl])
+      yielding[sl] |= trigger
+      passed = yielding[sl] & (ahead < -12.0)
+      yielding[sl] &= ~passed
+      yield_wall[sl] = np.where(passed, np.inf, yield_wall[sl])
+      lat_target[sl] = np.where(passed, 0.0, lat_target[sl])
       lat_target[e] = 1.0
     if ev_idx.size:
       wall = np.minimum(wall, np.where(yielding, yield_wall, np.inf))
@@ -374,7 +448,7 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
   quad = s0 + v0 * tau + (ds - v0 * dt) * (tau / dt) ** 2
   s_f = np.where(ds >= 0.5 * v0 * dt, quad, s0 + ds * frac[:, None]).T
   held = lambda x: x[w_idx].T
-  tab = _gather(table, s_f)
+  tab = _gather(table, first_row, last_point, s_f)
   xy = np.stack([tab[..., _X] - lat_f * tab[..., _S], tab[..., _Y] + lat_f * tab[..., _C]], -1)
   heading = tab[..., _H]
   speed = np.gradient(s_f, DT, axis=1)
@@ -382,32 +456,43 @@ def simulate(spec: AgentSpecs, map_data: maps.MapData, num_steps: int, warmup: i
   velocity = np.gradient(xy, DT, axis=1)
   velocity = np.where((speed < 0.05)[..., None], 0.0, velocity)
   heading = np.arctan2(np.sin(heading), np.cos(heading))
-  light_f = map_data.light_states((np.arange(num_steps)) * DT)
   # A planned slow-down lights the brakes from brake_t (the foot on the pedal) on, at DT.
   t_f = (np.arange(num_steps) * DT)[None, :]
   pre_brake = (t_f >= spec.brake_t[:, None]) & (t_f < spec.slow_t[:, None] + dt)
   brake = held(rec["brake"]).astype(bool) | (pre_brake & ~spec.parked[:, None] & ~is_ped[:, None])
-  return Rollout(xy=xy, heading=heading, speed=speed, velocity=velocity,
-                 accel_cmd=held(rec["accel_cmd"]), brake_light=brake,
-                 s=s_f, leader=held(rec["leader"]).astype(np.int64),
-                 yielding=held(rec["yield"]).astype(bool), light_states=light_f,
-                 blocked_by=blocked_by)
+  leader_f = held(rec["leader"]).astype(np.int64)
+  leader_f = np.where(leader_f >= 0, leader_f - offsets[scene_of][:, None], -1)  # scene's index
+  accel_f, yield_f = held(rec["accel_cmd"]), held(rec["yield"]).astype(bool)
+  return [Rollout(xy=xy[sl], heading=heading[sl], speed=speed[sl], velocity=velocity[sl],
+                  accel_cmd=accel_f[sl], brake_light=brake[sl], s=s_f[sl], leader=leader_f[sl],
+                  yielding=yield_f[sl], light_states=m.light_states(np.arange(num_steps) * DT),
+                  blocked_by=blocked_pad[k, :sl.stop - sl.start, :sl.stop - sl.start])
+          for k, (sl, m) in enumerate(zip(slices, map_datas))]
 
 
-def _crossing_blocked(spec: AgentSpecs, pos, ch, sh, v, drives) -> np.ndarray:
-  """[N,N]: whether moving vehicle j, not yet past it, is too close to agent i's road crossing."""
-  a, b = spec.gate[:, 0], spec.gate[:, 1]  # [N,2]
+def _concatenate_specs(specs: list[AgentSpecs]) -> AgentSpecs:
+  """The scenes' agents in one AgentSpecs, without their paths (see _path_table)."""
+  return AgentSpecs(**{f.name: None if f.name in _PATH_FIELDS else
+                       np.concatenate([getattr(sp, f.name) for sp in specs])
+                       for f in dataclasses.fields(AgentSpecs)})
+
+
+def _crossing_blocked(spec: AgentSpecs, rows, cols, pos, ch, sh, v, drives) -> np.ndarray:
+  """[R,C]: whether moving vehicle cols[r, c], not yet past it, is too close to agent rows[r]'s
+  road crossing (pos [N,2], ch, sh, v, drives [N]: every agent's state)."""
+  a, b = spec.gate[rows, 0], spec.gate[rows, 1]  # [R,2]
   ab = b - a
   denom = np.maximum(np.sum(ab * ab, -1), 1e-6)
-  ap = pos[None, :, :] - a[:, None, :]  # [N ped, N veh, 2]
+  p = pos[cols]  # [R,C,2]
+  ap = p - a[:, None, :]
   t = np.clip(np.einsum("ijk,ik->ij", ap, ab) / denom[:, None], 0.0, 1.0)
   closest = a[:, None, :] + t[..., None] * ab[:, None, :]
-  to = closest - pos[None]
+  to = closest - p
   dist = np.linalg.norm(to, axis=-1)
-  half = 0.5 * spec.length[None, :]
-  heading_to = to[..., 0] * ch[None, :] + to[..., 1] * sh[None, :] > -half
+  half = 0.5 * spec.length[cols]
+  heading_to = to[..., 0] * ch[cols] + to[..., 1] * sh[cols] > -half
   # A 1.5 s gap (at least 5 m); at a crosswalk, the distance the vehicle needs to stop.
   stopping = np.maximum(4.0, v * v / (2.0 * spec.b_comf) + 0.5 * v)
-  reach = np.where(spec.gate_yield[:, None], stopping[None, :], np.maximum(5.0, 1.5 * v)[None, :])
-  danger = drives[None, :] & (v[None, :] > 0.5) & heading_to & (dist < reach + half)
+  reach = np.where(spec.gate_yield[rows][:, None], stopping[cols], np.maximum(5.0, 1.5 * v)[cols])
+  danger = drives[cols] & (v[cols] > 0.5) & heading_to & (dist < reach + half)
   return danger & np.isfinite(a[:, 0])[:, None]

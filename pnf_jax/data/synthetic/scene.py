@@ -2,12 +2,14 @@
 
 `sample_scenario(seed_sequence, cfg, scenario_id)` returns a `Scenario` whose `features` are the
 WOMD tf.Example arrays (keys and shapes of `womd_spec.feature_shapes`) and whose `hidden` is the
-JSON record of the hidden variables (see `hidden.py`).
+JSON record of the hidden variables (see `hidden.py`). `sample_scenarios` makes many, the same
+ones, several at a time: their simulations run together (`behaviour.simulate_scenes`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+from typing import Generator, Iterable, Iterator
 
 import numpy as np
 
@@ -15,6 +17,9 @@ from pnf_jax.data import womd_spec
 from pnf_jax.data.synthetic import agents as agents_lib
 from pnf_jax.data.synthetic import behaviour, hidden, maps, roadgraph, sensor
 
+# Scenes simulated together by sample_scenarios (16 were no faster than 8 on the 2-core AMD
+# EPYC: the pair tests, which grow with the scenes, then dominate).
+SCENES_PER_PASS = 8
 CLASS_TO_TYPE = {"vehicle": womd_spec.TYPE_VEHICLE, "pedestrian": womd_spec.TYPE_PEDESTRIAN,
                  "cyclist": womd_spec.TYPE_CYCLIST}
 
@@ -42,13 +47,13 @@ def _weighted(rng, weights) -> str:
   return keys[int(rng.choice(len(keys), p=p / p.sum()))]
 
 
-def _simulate_clean(rng, m, spec, meta, cfg):
+def _simulate_clean(m, spec, meta):
   """Simulates; agents that overlap another or exceed physical limits are removed. The scene
   is simulated again (twice at most) only when a kept agent reacted to a removed one (braked
   for it, waited for it at a kerb, or yielded to it as an emergency vehicle); otherwise the
   removal changes no one else's motion. The output has neither overlaps nor violations."""
   for attempt in range(3):
-    ro = behaviour.simulate(spec, m, womd_spec.NUM_STEPS, cfg.warmup_steps)
+    ro = yield spec, m  # simulated by the caller (see sample_scenarios)
     bad = sensor.implausible_agents(ro, spec, meta)
     if not bad.any():
       return spec, meta, ro
@@ -75,6 +80,54 @@ def _subset_rollout(ro, keep):
 
 def sample_scenario(seed: np.random.SeedSequence, cfg, scenario_id: str) -> Scenario:
   """Generates one scenario, deterministic for `seed`."""
+  return next(sample_scenarios([(seed, scenario_id)], cfg))
+
+
+def sample_scenarios(jobs: Iterable[tuple[np.random.SeedSequence, str]], cfg,
+                     scenes_per_pass: int = SCENES_PER_PASS) -> Iterator[Scenario]:
+  """The scenario of each (seed, scenario id) in `jobs`, in order: each the one
+  `sample_scenario` gives (bit for bit), made `scenes_per_pass` at a time.
+
+  Each scenario is a coroutine that draws its own random numbers and stops at every simulation
+  it needs; the waiting simulations run as one `behaviour.simulate_scenes` pass. That halves
+  the simulation's cost per scene (8 per pass: 29 against 56 ms of CPU on the 2-core AMD EPYC,
+  bench/synthetic.py): numpy's per-call overhead dominates a scene of a few dozen agents.
+  """
+  jobs = iter(jobs)
+  waiting: dict[int, tuple[Generator, tuple]] = {}  # job index -> (coroutine, its request)
+  finished: dict[int, Scenario] = {}
+  started = emitted = 0
+  more = True
+  while True:
+    while more and len(waiting) < scenes_per_pass:
+      job = next(jobs, None)
+      if job is None:
+        more = False
+        break
+      steps = _scenario_steps(*job, cfg)
+      waiting[started] = (steps, next(steps))  # every scenario simulates at least once
+      started += 1
+    while emitted in finished:
+      yield finished.pop(emitted)
+      emitted += 1
+    if not waiting:
+      return
+    order = list(waiting)
+    rollouts = behaviour.simulate_scenes([waiting[i][1][0] for i in order],
+                                         [waiting[i][1][1] for i in order],
+                                         womd_spec.NUM_STEPS, cfg.warmup_steps)
+    for i, rollout in zip(order, rollouts):
+      steps = waiting.pop(i)[0]
+      try:
+        waiting[i] = (steps, steps.send(rollout))
+      except StopIteration as done:
+        finished[i] = done.value
+
+
+def _scenario_steps(seed: np.random.SeedSequence, scenario_id: str,
+                    cfg) -> Generator[tuple, behaviour.Rollout, Scenario]:
+  """The scenario as a coroutine: yields (AgentSpecs, MapData) to be simulated, is sent the
+  Rollout, returns the Scenario."""
   if len(scenario_id.encode("utf-8")) > 32:
     raise ValueError(f"scenario id {scenario_id!r} is longer than 32 bytes")
   rng = np.random.default_rng(seed)
@@ -87,7 +140,7 @@ def sample_scenario(seed: np.random.SeedSequence, cfg, scenario_id: str) -> Scen
     if weather == "DARK":
       time_of_day = "NIGHT"
     spec, meta = agents_lib.sample_agents(rng, m, cfg, weather, time_of_day)
-    spec, meta, ro = _simulate_clean(rng, m, spec, meta, cfg)
+    spec, meta, ro = yield from _simulate_clean(m, spec, meta)
     sdc = sensor.choose_sdc(rng, ro, spec, meta, m)
     if sdc < 0:
       continue

@@ -64,25 +64,33 @@ def _init_worker(cfg_dict: dict) -> None:
   _CFG = ml_collections.ConfigDict(cfg_dict)
 
 
-def _generate_one(job) -> tuple[bytes, dict]:
+# Scenarios per pool task: a few simulation passes of `scene.sample_scenarios` each, so the
+# per-scene work is batched and the pickling of tasks stays small.
+SCENARIOS_PER_TASK = 16
+
+
+def _generate_chunk(jobs) -> list[tuple[bytes, dict]]:
   from pnf_jax.data.synthetic import scene  # imported in the worker
-  split, seed, index = job
-  sc = scene.sample_scenario(scenario_seed(split, seed, index), _CFG,
-                             scenario_id(split, seed, index))
-  return serialize_example(sc.features, _CFG.num_roadgraph_samples), sc.hidden
+  scenarios = scene.sample_scenarios(
+      ((scenario_seed(split, seed, index), scenario_id(split, seed, index))
+       for split, seed, index in jobs), _CFG)
+  return [(serialize_example(sc.features, _CFG.num_roadgraph_samples), sc.hidden)
+          for sc in scenarios]
 
 
 def generate_records(split: str, seed: int, indices, cfg, num_workers: int = 1) -> Iterator[tuple[bytes, dict]]:
   """(serialized tf.Example, hidden record) per index, in order, using `num_workers` processes."""
   jobs = [(split, int(seed), int(i)) for i in indices]
+  chunks = [jobs[i:i + SCENARIOS_PER_TASK] for i in range(0, len(jobs), SCENARIOS_PER_TASK)]
   if num_workers <= 1:
     _init_worker(cfg.to_dict())
-    for job in jobs:
-      yield _generate_one(job)
+    for chunk in chunks:
+      yield from _generate_chunk(chunk)
     return
   ctx = multiprocessing.get_context("spawn")  # TF in the parent is not fork-safe
   with ctx.Pool(num_workers, initializer=_init_worker, initargs=(cfg.to_dict(),)) as pool:
-    yield from pool.imap(_generate_one, jobs, chunksize=2)
+    for records in pool.imap(_generate_chunk, chunks):
+      yield from records
 
 
 def write_dataset(out_dir: str, split: str, num_scenarios: int, num_shards: int, seed: int,

@@ -87,3 +87,24 @@ def test_rain_lowers_speeds_and_lengthens_gaps():
     np.testing.assert_allclose(wet_spec.headway - dry_spec.headway, CFG.weather_extra_headway_s["RAINY"])
     drops.append(1.0 - wet.speed.mean() / dry.speed.mean())
   assert min(drops) > 0.1, drops
+
+
+def test_scenes_simulated_together_equal_each_alone():
+  """simulate_scenes: scenes in one pass move exactly (bit for bit) as each does alone. The
+  maps all lie around the origin, so any interaction across scenes would show."""
+  scenes = [_scene(kind, seed) for kind, seed in (("four_way_stop", 1), ("four_way_signal", 2),
+                                                  ("residential", 3), ("highway", 4),
+                                                  ("t_junction", 5))]
+  specs = [spec for _, spec, _ in scenes]
+  # A highway EV in one scene, to test yielding next to scenes without one.
+  specs[3] = _copy(specs[3], is_ev=np.arange(specs[3].num_agents) == 0)
+  # What the pass must keep per scene: stop-sign queues, lights, kerb checks, an EV.
+  assert specs[0].stop_sign.any() and (specs[1].light >= 0).any() and specs[3].is_ev.any()
+  assert any(np.isfinite(sp.gate[:, 0, 0]).any() for sp in specs)
+  maps_ = [m for m, _, _ in scenes]
+  together = behaviour.simulate_scenes(specs, maps_, 91, 10)
+  for spec, m, got in zip(specs, maps_, together):
+    alone = behaviour.simulate(spec, m, 91, 10)
+    for f in dataclasses.fields(alone):
+      np.testing.assert_array_equal(getattr(got, f.name), getattr(alone, f.name), err_msg=f.name)
+  assert sum(int((ro.leader >= 0).any()) for ro in together) >= 3  # interactions did happen

@@ -37,3 +37,17 @@ def test_scenario_ids_fit_the_batch_layout():
     assert "32 bytes" in str(e)
   else:
     raise AssertionError("an over-long id must be refused")
+
+
+def test_scenarios_made_together_equal_each_made_alone():
+  """sample_scenarios (simulations of several scenarios in one pass, refilled as each one
+  finishes) gives the same records as sample_scenario."""
+  cfg = config.get_synthetic_config()
+  jobs = [(writer.scenario_seed("train", 7, i), writer.scenario_id("train", 7, i)) for i in range(7)]
+  together = list(scene.sample_scenarios(jobs, cfg, scenes_per_pass=3))
+  assert [sc.scenario_id for sc in together] == [sid for _, sid in jobs]
+  for (seed, sid), sc in zip(jobs, together):
+    alone = scene.sample_scenario(seed, cfg, sid)
+    assert (writer.serialize_example(sc.features, cfg.num_roadgraph_samples)
+            == writer.serialize_example(alone.features, cfg.num_roadgraph_samples))
+    assert sc.hidden == alone.hidden and sc.target_plans == alone.target_plans
