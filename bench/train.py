@@ -93,14 +93,14 @@ def main(argv):
   # Model-only: the same jitted step on one batch resident on the devices.
   step = train.jit_train_step(run)
   batch = parallel.to_global(host_batch, parallel.batch_sharded(run.mesh))
-  state = run.create_state()
-  state, metrics = step(state, batch)
+  leaves = jax.tree.leaves(run.create_state())
+  leaves, metrics = step(leaves, batch)
   jax.block_until_ready(metrics)
   times = []
   cpu = time.process_time()
   for _ in range(max(FLAGS.steps // 2, 5)):
     t = time.perf_counter()
-    state, metrics = step(state, batch)
+    leaves, metrics = step(leaves, batch)
     jax.block_until_ready(metrics)
     times.append(time.perf_counter() - t)
   step_cpu = (time.process_time() - cpu) / len(times)

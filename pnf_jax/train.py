@@ -57,6 +57,10 @@ class Run:
   def uses_mllm(self) -> bool:
     return bool(self.config.model.pnf.enabled)
 
+  def state(self, leaves: list) -> step_lib.TrainState:
+    """The TrainState of its leaves (`jax.tree.leaves(state)`, as the train step takes them)."""
+    return jax.tree.unflatten(jax.tree.structure(self.abstract_state), leaves)
+
 
 def use_compilation_cache(directory: str) -> None:
   """Keeps the compiled XLA programs in `directory` (JAX's persistent compilation cache), so a
@@ -103,13 +107,22 @@ def make_checkpointer(config: ml_collections.ConfigDict, workdir: str) -> ckpt_l
 
 
 def jit_train_step(run: Run):
-  """The whole optimizer step as one jitted function over the mesh (state donated)."""
+  """The whole optimizer step as one jitted function over the mesh, on the TrainState's leaves:
+  `(leaves, batch) -> (leaves, metrics)`, leaves donated (`jax.tree.leaves(state)`; `run.state`
+  rebuilds the TrainState). Jitted on the TrainState itself, every call would flatten and
+  rebuild its ~280 nnx Variables in Python: 14.6 against 7.2 ms of CPU per call at the demo's
+  sizes on the 2-core AMD EPYC, of a step of ~175 ms."""
   loss_fn = functools.partial(_loss, loss_config=run.config.model.loss)
   step = step_lib.make_train_step(run.graphdef, run.tx, run.schedule, loss_fn,
                                   ema_decay=run.config.train.ema_decay,
                                   compute_dtype=run.config.train.compute_dtype)
+
+  def leaf_step(leaves, batch):
+    state, metrics = step(run.state(leaves), batch)
+    return jax.tree.leaves(state), metrics
+
   replicated = parallel.replicated(run.mesh)
-  return jax.jit(step, out_shardings=(replicated, replicated), donate_argnums=0)
+  return jax.jit(leaf_step, out_shardings=(replicated, replicated), donate_argnums=0)
 
 
 def jit_eval_step(run: Run):
@@ -328,12 +341,14 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
 
   eval_metrics: dict[str, float] = {}
   step = start.step
+  leaves = jax.tree.leaves(state)  # what the jitted step takes and returns (see jit_train_step)
+  del state
   with ckpt_lib.PreemptionGuard() as guard, parallel.DevicePrefetcher(
       train_batches(run, start.batches_consumed), parallel.batch_sharded(run.mesh),
       size=c.prefetch) as stream, checkpointer:
     while step < c.num_steps:
       _, batch = next(stream)
-      state, metrics = train_step(state, batch)
+      leaves, metrics = train_step(leaves, batch)
       step += 1
       progress.update(step)
 
@@ -348,7 +363,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
 
       evaluated = step % c.eval_every_steps == 0 or step == c.num_steps
       if evaluated:
-        eval_metrics = evaluate_state(run, eval_step, state, workdir)
+        eval_metrics = evaluate_state(run, eval_step, run.state(leaves), workdir)
         writer.write_scalars(step, {f"eval/{k}": v for k, v in eval_metrics.items()})
         train_logging.write_metrics_json(workdir, "eval", step, eval_metrics,
                                          extra={"num_params": num_params})
@@ -359,13 +374,13 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
         position = ckpt_lib.DataPosition(step=step, batches_consumed=step,
                                          data_seed=config.data.seed,
                                          process_count=jax.process_count())
-        checkpointer.save(step, state, position, metrics=eval_metrics if evaluated else None,
-                          force=guard.requested)
+        checkpointer.save(step, run.state(leaves), position,
+                          metrics=eval_metrics if evaluated else None, force=guard.requested)
       if guard.requested:
         progress.write(f"Stopped by SIGTERM at step {step}; checkpoint saved.")
         break
     if not eval_metrics and not guard.requested:  # resumed a finished run: report it again
-      eval_metrics = evaluate_state(run, eval_step, state, workdir)
+      eval_metrics = evaluate_state(run, eval_step, run.state(leaves), workdir)
     writer.flush()
   writer.close()
   progress.close()
