@@ -91,10 +91,12 @@ def ensure_dataset(config: ml_collections.ConfigDict) -> tuple[str, str]:
   if not os.path.exists(os.path.join(directory, "COMPLETE")):
     t0 = time.perf_counter()
     workers = d.num_workers or (1 if d.num_train_scenarios < 200 else min(os.cpu_count() or 1, 8))
-    for split, count in (("train", d.num_train_scenarios), ("validation", d.num_eval_scenarios)):
-      print(f"[demo] generating {count} synthetic {split} scenarios into {directory}", flush=True)
-      synthetic_writer.write_dataset(directory, split, count, max(1, min(d.num_shards, count)),
-                                     d.seed, config.synthetic, num_workers=workers)
+    splits = [(split, count, max(1, min(d.num_shards, count))) for split, count in
+              (("train", d.num_train_scenarios), ("validation", d.num_eval_scenarios))]
+    print(f"[demo] generating {d.num_train_scenarios} synthetic train and "
+          f"{d.num_eval_scenarios} validation scenarios into {directory}", flush=True)
+    synthetic_writer.write_splits(directory, splits, d.seed, config.synthetic,
+                                  num_workers=workers)
     with open(os.path.join(directory, "COMPLETE"), "w") as f:
       f.write(f"generated in {time.perf_counter() - t0:.1f} s\n")
   return (os.path.join(directory, "train.tfrecord-*"),

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
-from typing import Callable, Iterator, Optional
+from typing import Callable, Iterator, Optional, Sequence
 
 import ml_collections
 import numpy as np
@@ -64,9 +64,11 @@ def _init_worker(cfg_dict: dict) -> None:
   _CFG = ml_collections.ConfigDict(cfg_dict)
 
 
-# Scenarios per pool task: a few simulation passes of `scene.sample_scenarios` each, so the
-# per-scene work is batched and the pickling of tasks stays small.
-SCENARIOS_PER_TASK = 16
+# Scenarios per pool task: several simulation passes of `scene.sample_scenarios` each (its last
+# passes, as its scenarios finish, hold fewer scenes: 16 per task cost 68 ms of CPU per scenario,
+# 64 cost 63 ms on the 2-core AMD EPYC). The last tasks are smaller, so that no worker idles
+# long while another finishes.
+SCENARIOS_PER_TASK = 48
 
 
 def _generate_chunk(jobs) -> list[tuple[bytes, dict]]:
@@ -78,10 +80,20 @@ def _generate_chunk(jobs) -> list[tuple[bytes, dict]]:
           for sc in scenarios]
 
 
-def generate_records(split: str, seed: int, indices, cfg, num_workers: int = 1) -> Iterator[tuple[bytes, dict]]:
-  """(serialized tf.Example, hidden record) per index, in order, using `num_workers` processes."""
-  jobs = [(split, int(seed), int(i)) for i in indices]
-  chunks = [jobs[i:i + SCENARIOS_PER_TASK] for i in range(0, len(jobs), SCENARIOS_PER_TASK)]
+def _chunks(jobs: list, size: int, num_workers: int) -> list[list]:
+  """`jobs` in consecutive chunks of `size`, the last `num_workers * size` in quarter chunks."""
+  tail_start = max(len(jobs) - num_workers * size, 0)
+  small = max(size // 4, 1)
+  return ([jobs[i:min(i + size, tail_start)] for i in range(0, tail_start, size)]
+          + [jobs[i:i + small] for i in range(tail_start, len(jobs), small)])
+
+
+def generate_records(jobs: Sequence[tuple[str, int, int]], cfg,
+                     num_workers: int = 1) -> Iterator[tuple[bytes, dict]]:
+  """(serialized tf.Example, hidden record) of each (split, seed, index) job, in order, using
+  `num_workers` processes."""
+  jobs = [(split, int(seed), int(i)) for split, seed, i in jobs]
+  chunks = _chunks(jobs, SCENARIOS_PER_TASK, max(num_workers, 1))
   if num_workers <= 1:
     _init_worker(cfg.to_dict())
     for chunk in chunks:
@@ -102,30 +114,44 @@ def write_dataset(out_dir: str, split: str, num_scenarios: int, num_shards: int,
   temporary name, then renamed); a shard whose two files already exist is kept, so a killed
   run continues where it stopped.
   """
+  return write_splits(out_dir, [(split, num_scenarios, num_shards)], seed, cfg, num_workers,
+                      progress)[split]
+
+
+def write_splits(out_dir: str, splits: Sequence[tuple[str, int, int]], seed: int, cfg,
+                 num_workers: int = 1,
+                 progress: Optional[Callable[[int], None]] = None) -> dict[str, list[str]]:
+  """`write_dataset` of each (split, num_scenarios, num_shards), one after the other from one
+  pool of generator processes (no pool start-up, and no worker idle at the end of a split,
+  but the last); returns each split's shard paths."""
   import tensorflow as tf  # the parent only: the record framing and its CRCs
 
-  if num_shards < 1 or num_scenarios < num_shards:
-    raise ValueError(f"need 1 <= num_shards <= num_scenarios, got {num_shards} shards for "
-                     f"{num_scenarios} scenarios")
+  for split, num_scenarios, num_shards in splits:
+    if split not in SPLIT_CODES:
+      raise ValueError(f"unknown split {split!r}; expected one of {sorted(SPLIT_CODES)}")
+    if num_shards < 1 or num_scenarios < num_shards:
+      raise ValueError(f"need 1 <= num_shards <= num_scenarios, got {num_shards} shards for "
+                       f"{num_scenarios} scenarios")
   os.makedirs(out_dir, exist_ok=True)
-  bounds = np.linspace(0, num_scenarios, num_shards + 1).astype(int)
-  paths, todo = [], []
-  for k in range(num_shards):
-    path = os.path.join(out_dir, shard_name(split, k, num_shards))
-    paths.append(path)
-    if os.path.exists(path) and os.path.exists(hidden_lib.hidden_path(path)):
-      if progress:
-        progress(int(bounds[k + 1] - bounds[k]))
-      continue
-    todo.append(k)
-  indices = [i for k in todo for i in range(bounds[k], bounds[k + 1])]
-  records = generate_records(split, seed, indices, cfg, num_workers)
-  for k in todo:
-    path = paths[k]
+  paths: dict[str, list[str]] = {}
+  todo = []  # (path, first index, end index) of each shard to write
+  for split, num_scenarios, num_shards in splits:
+    bounds = np.linspace(0, num_scenarios, num_shards + 1).astype(int)
+    paths[split] = [os.path.join(out_dir, shard_name(split, k, num_shards))
+                    for k in range(num_shards)]
+    for k, path in enumerate(paths[split]):
+      if os.path.exists(path) and os.path.exists(hidden_lib.hidden_path(path)):
+        if progress:
+          progress(int(bounds[k + 1] - bounds[k]))
+        continue
+      todo.append((split, path, int(bounds[k]), int(bounds[k + 1])))
+  records = generate_records([(split, seed, i) for split, _, lo, hi in todo
+                              for i in range(lo, hi)], cfg, num_workers)
+  for _, path, lo, hi in todo:
     tmp = path + ".tmp"
     hidden_records = []
     with tf.io.TFRecordWriter(tmp) as w:
-      for _ in range(bounds[k], bounds[k + 1]):
+      for _ in range(lo, hi):
         data, rec = next(records)
         w.write(data)
         hidden_records.append(rec)

@@ -54,3 +54,16 @@ def test_same_bytes_with_one_or_two_workers(tmp_path):
   for a, b in zip(one, two):
     assert pathlib.Path(a).read_bytes() == pathlib.Path(b).read_bytes()
     assert pathlib.Path(hidden.hidden_path(a)).read_bytes() == pathlib.Path(hidden.hidden_path(b)).read_bytes()
+
+
+def test_splits_written_from_one_pool_equal_each_split_alone(tmp_path):
+  cfg = config.get_synthetic_config()
+  together = writer.write_splits(str(tmp_path / "both"), [("train", 3, 2), ("validation", 2, 1)],
+                                 seed=4, cfg=cfg, num_workers=2)
+  for split, count, shards in (("train", 3, 2), ("validation", 2, 1)):
+    alone = writer.write_dataset(str(tmp_path / split), split, count, shards, seed=4, cfg=cfg)
+    assert len(together[split]) == shards
+    for a, b in zip(together[split], alone):
+      assert pathlib.Path(a).read_bytes() == pathlib.Path(b).read_bytes()
+      assert (pathlib.Path(hidden.hidden_path(a)).read_bytes()
+              == pathlib.Path(hidden.hidden_path(b)).read_bytes())
