@@ -66,9 +66,11 @@ def _init_worker(cfg_dict: dict) -> None:
 
 # Scenarios per pool task: several simulation passes of `scene.sample_scenarios` each (its last
 # passes, as its scenarios finish, hold fewer scenes: 16 per task cost 68 ms of CPU per scenario,
-# 64 cost 63 ms on the 2-core AMD EPYC). The last tasks are smaller, so that no worker idles
-# long while another finishes.
-SCENARIOS_PER_TASK = 48
+# 32 cost 65 ms, 64 cost 63 ms on the 2-core AMD EPYC). 32 records (~22 MB) stay under glibc's
+# largest mmap threshold (32 MB), so the parent reuses its heap for each task's result instead
+# of faulting in fresh pages. The last tasks are smaller, so that no worker idles long while
+# another finishes.
+SCENARIOS_PER_TASK = 32
 
 
 def _generate_chunk(jobs) -> list[tuple[bytes, dict]]:
