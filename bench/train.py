@@ -5,9 +5,9 @@ step, logging, checkpoints), measured from its own `train/examples_per_sec` Tens
 scalars after the first (compiling) interval, twice: with the demo's in-memory cache of
 transformed scenarios (`data.cache_examples`, what the demo runs) and without it (every batch
 read, parsed and transformed, as on real WOMD). The model-only figure times the same jitted
-step on one batch already on the devices. Goal: the loop loses < 10% to input and logging.
-Last, the input alone and the step's CPU time: on a CPU-only host both share the cores, which
-bounds the uncached loop (printed).
+step on one batch already on the devices, timed first, while nothing else runs. Goal: the
+loop loses < 10% to input and logging. Also printed: the input alone and the step's CPU time
+(on a CPU-only host both share the cores, which bounds the uncached loop).
 
   python bench/train.py                      # demo sizes on the cached synthetic dataset
   python bench/train.py --config=configs/womd_wayformer.py:baseline --steps=60
@@ -66,17 +66,11 @@ def main(argv):
   config.checkpoint.every_steps = config.train.num_steps
   config.logging.progress_bar = False
 
-  # Full loop, with and without the cache of transformed scenarios.
-  loop = {}
-  for cached in (True, False):
-    config.data.cache_examples = cached
-    with tempfile.TemporaryDirectory() as workdir:
-      train.train_and_evaluate(config, workdir)
-      rates = _loop_rates(os.path.join(workdir, "tensorboard"))[1:]  # drop the compile interval
-    loop[cached] = float(np.median(rates))
-
-  # The input alone, uncached (config.data.cache_examples is False after the loops): wall and
-  # CPU time (all of this process's threads) per batch, after a warm-up.
+  # First, with nothing else running: the input alone, uncached (wall and CPU time of all of
+  # this process's threads per batch, after a warm-up), then the model-only step on its last
+  # batch. (Timed after the loops, the step read 196 ms, against 133 ms in a fresh process, on
+  # the 2-core AMD EPYC of 2026-12-20.)
+  config.data.cache_examples = False
   run = train.setup_run(config)
   batches = train.train_batches(run, 0)
   for _ in range(3):
@@ -88,7 +82,7 @@ def main(argv):
   input_wall = (time.perf_counter() - wall) / n_input
   input_cpu = (time.process_time() - cpu) / n_input
   host_batch = next(batches)  # the model-only step's batch
-  del batches
+  batches.close()
 
   # Model-only: the same jitted step on one batch resident on the devices.
   step = train.jit_train_step(run)
@@ -105,6 +99,15 @@ def main(argv):
     times.append(time.perf_counter() - t)
   step_cpu = (time.process_time() - cpu) / len(times)
   step_rate = config.data.batch_size / float(np.median(times))
+
+  # Full loop, with and without the cache of transformed scenarios.
+  loop = {}
+  for cached in (True, False):
+    config.data.cache_examples = cached
+    with tempfile.TemporaryDirectory() as workdir:
+      train.train_and_evaluate(config, workdir)
+      rates = _loop_rates(os.path.join(workdir, "tensorboard"))[1:]  # drop the compile interval
+    loop[cached] = float(np.median(rates))
 
   print(f"\nmachine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
         f"{jax.device_count()} {jax.devices()[0].platform} device(s); "
