@@ -144,8 +144,8 @@ def _path_table(specs: list[AgentSpecs]) -> tuple[np.ndarray, np.ndarray, np.nda
   """All agents' paths as one table of rows (x, y, heading, cos, sin, speed limit): the table
   [R,6], each agent's first row [N], each agent's point count [N]."""
   sizes = [sp.path.shape[:2] for sp in specs]
-  points = np.concatenate([np.full(n, k, np.int64) for n, k in sizes] or [np.zeros(0, np.int64)])
-  first_row = np.concatenate([[0], np.cumsum(points)[:-1]]).astype(np.int64)
+  points = np.repeat(np.array([k for _, k in sizes], np.int64), [n for n, _ in sizes])
+  first_row = np.cumsum(points) - points
   table = np.empty((int(points.sum()), 6))
   r0 = 0
   for sp, (n, k) in zip(specs, sizes):
@@ -478,8 +478,9 @@ def _concatenate_specs(specs: list[AgentSpecs]) -> AgentSpecs:
 
 
 def _crossing_blocked(spec: AgentSpecs, rows, cols, pos, ch, sh, v, drives) -> np.ndarray:
-  """[R,C]: whether moving vehicle cols[r, c], not yet past it, is too close to agent rows[r]'s
-  road crossing (pos [N,2], ch, sh, v, drives [N]: every agent's state)."""
+  """[R,C]: whether moving vehicle cols[r, c], not yet past it, is too close to the road
+  crossing of agent rows[r] (which has one: a finite gate); pos [N,2], ch, sh, v, drives [N]:
+  every agent's state."""
   a, b = spec.gate[rows, 0], spec.gate[rows, 1]  # [R,2]
   ab = b - a
   denom = np.maximum(np.sum(ab * ab, -1), 1e-6)
@@ -494,5 +495,4 @@ def _crossing_blocked(spec: AgentSpecs, rows, cols, pos, ch, sh, v, drives) -> n
   # A 1.5 s gap (at least 5 m); at a crosswalk, the distance the vehicle needs to stop.
   stopping = np.maximum(4.0, v * v / (2.0 * spec.b_comf) + 0.5 * v)
   reach = np.where(spec.gate_yield[rows][:, None], stopping[cols], np.maximum(5.0, 1.5 * v)[cols])
-  danger = drives[cols] & (v[cols] > 0.5) & heading_to & (dist < reach + half)
-  return danger & np.isfinite(a[:, 0])[:, None]
+  return drives[cols] & (v[cols] > 0.5) & heading_to & (dist < reach + half)

@@ -129,14 +129,13 @@ def write_splits(out_dir: str, splits: Sequence[tuple[str, int, int]], seed: int
   import tensorflow as tf  # the parent only: the record framing and its CRCs
 
   for split, num_scenarios, num_shards in splits:
-    if split not in SPLIT_CODES:
-      raise ValueError(f"unknown split {split!r}; expected one of {sorted(SPLIT_CODES)}")
+    scenario_seed(split, seed, 0)  # an unknown split fails here, before any work
     if num_shards < 1 or num_scenarios < num_shards:
       raise ValueError(f"need 1 <= num_shards <= num_scenarios, got {num_shards} shards for "
                        f"{num_scenarios} scenarios")
   os.makedirs(out_dir, exist_ok=True)
   paths: dict[str, list[str]] = {}
-  todo = []  # (path, first index, end index) of each shard to write
+  todo = []  # (split, path, first index, end index) of each shard to write
   for split, num_scenarios, num_shards in splits:
     bounds = np.linspace(0, num_scenarios, num_shards + 1).astype(int)
     paths[split] = [os.path.join(out_dir, shard_name(split, k, num_shards))
