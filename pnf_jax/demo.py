@@ -5,7 +5,8 @@
   1. generates a synthetic WOMD-format dataset once (cached under `config.demo.data_dir`, by
      default $PNF_JAX_CACHE or ~/.cache/pnf_jax, keyed by the generator settings);
   2. annotates it with the simulated MLLM backend through the real prompt/parse/sidecar path
-     (`pnf_jax.mllm.annotate`; cached answers make a re-run free);
+     (`pnf_jax.mllm.annotate`; cached answers make a re-run free); side by side (3.), this
+     runs in the +PnF run's process while the baseline already starts;
   3. trains a baseline and a +PnF model of the demo size (`config.demo`) with the same data,
      seed and steps (`train.train_and_evaluate` into DIR/baseline and DIR/pnf, resumable); on
      a CPU-only host with two or more cores and `config.demo.side_by_side_min_available_gb`
@@ -103,6 +104,24 @@ def ensure_dataset(config: ml_collections.ConfigDict) -> tuple[str, str]:
           os.path.join(directory, "validation.tfrecord-*"))
 
 
+def _mllm_setting(config: ml_collections.ConfigDict) -> str:
+  c = config.mllm
+  return json.dumps({"model": c.model, "mode": c.mode, "simulated": c.simulated.to_dict()},
+                    sort_keys=True, default=str)
+
+
+def sidecar_dir(config: ml_collections.ConfigDict, train_glob: str) -> str:
+  """Where `ensure_sidecars` keeps the answers of `config.mllm` for the dataset of train_glob.
+
+  One folder per MLLM setting (the annotate job refuses to mix settings in one folder), so
+  demo ablations over the simulated backend's accuracy or rates each get their own answers.
+  """
+  c = config.mllm
+  digest = hashlib.sha256(_mllm_setting(config).encode()).hexdigest()[:8]
+  return os.path.join(os.path.dirname(train_glob),
+                      f"mllm_{c.backend}_k{int(c.time_offset_s)}_{digest}")
+
+
 def ensure_sidecars(config: ml_collections.ConfigDict, train_glob: str, eval_glob: str) -> str:
   """Annotates every shard with `config.mllm` (simulated by default); returns the sidecar dir.
 
@@ -112,13 +131,8 @@ def ensure_sidecars(config: ml_collections.ConfigDict, train_glob: str, eval_glo
   """
   from pnf_jax.mllm import annotate as annotate_lib  # pylint: disable=g-import-not-at-top
   c = config.mllm
-  # One folder per MLLM setting (the annotate job refuses to mix settings in one folder), so
-  # demo ablations over the simulated backend's accuracy or rates each get their own answers.
-  setting = json.dumps({"model": c.model, "mode": c.mode, "simulated": c.simulated.to_dict()},
-                       sort_keys=True, default=str)
-  digest = hashlib.sha256(setting.encode()).hexdigest()[:8]
-  sidecar_dir = os.path.join(os.path.dirname(train_glob),
-                             f"mllm_{c.backend}_k{int(c.time_offset_s)}_{digest}")
+  setting = _mllm_setting(config)
+  directory = sidecar_dir(config, train_glob)
   shards = annotate_lib.expand_inputs(f"{train_glob},{eval_glob}")
   # What the sidecars were made from. When `COMPLETE` holds the same, the annotation is not run
   # again: a run over cached answers still reads, plans and rewrites every shard (25 s of the
@@ -128,18 +142,18 @@ def ensure_sidecars(config: ml_collections.ConfigDict, train_glob: str, eval_glo
                           "settings": setting, "parser": parse.PARSER_VERSION,
                           "prompts": prompts.PROMPT_VERSION, "vocab": vocab.VOCAB_VERSION},
                          sort_keys=True)
-  complete = os.path.join(sidecar_dir, "COMPLETE")
+  complete = os.path.join(directory, "COMPLETE")
   if os.path.exists(complete):
     with open(complete, encoding="utf-8") as f:
       if f.read() == made_from:
-        return sidecar_dir
-  report = annotate_lib.annotate(shards, sidecar_dir, c)
+        return directory
+  report = annotate_lib.annotate(shards, directory, c)
   if not report.finished:
     raise RuntimeError(f"MLLM annotation stopped early ({report.stopped or 'incomplete'}); "
                        f"re-run to continue:\n{report.table()}")
   with open(complete, "w", encoding="utf-8") as f:
     f.write(made_from)
-  return sidecar_dir
+  return directory
 
 
 def pnf_gain(config: ml_collections.ConfigDict) -> str:
@@ -213,15 +227,17 @@ def run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   return report
 
 
-def prepare_data(config_dict: dict) -> tuple[str, str, str, float, float]:
-  """`ensure_dataset` then `ensure_sidecars`: (train glob, eval glob, sidecar dir, seconds of
-  each). Takes the config as a dict so that it can run in a child process."""
-  config = ml_collections.ConfigDict(config_dict)
+def prepare_dataset(config_dict: dict) -> tuple[str, str, float]:
+  """`ensure_dataset`: (train glob, eval glob, seconds). Takes the config as a dict so that it
+  can run in a child process."""
   t0 = time.perf_counter()
-  train_glob, eval_glob = ensure_dataset(config)
-  t_data = time.perf_counter()
-  sidecar_dir = ensure_sidecars(config, train_glob, eval_glob)
-  return train_glob, eval_glob, sidecar_dir, t_data - t0, time.perf_counter() - t_data
+  train_glob, eval_glob = ensure_dataset(ml_collections.ConfigDict(config_dict))
+  return train_glob, eval_glob, time.perf_counter() - t0
+
+
+def prepare_sidecars(config_dict: dict, train_glob: str, eval_glob: str) -> None:
+  """`ensure_sidecars` from the config as a dict: the +PnF run's `prepare` work."""
+  ensure_sidecars(ml_collections.ConfigDict(config_dict), train_glob, eval_glob)
 
 
 def _run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
@@ -231,15 +247,20 @@ def _run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]
   side_by_side = config.demo.side_by_side and train_process.side_by_side_possible(
       len(RUNS), config.demo.side_by_side_min_available_gb)
   if side_by_side:
-    # In a child: then this process, which waits while the runs train, never loads TensorFlow
-    # (about 0.6 GB of RSS that the side-by-side peak would count once more).
-    (train_glob, eval_glob, sidecar_dir, data_s, mllm_s), _ = train_process.call_in_child(
-        "data", prepare_data, config.to_dict())
+    # In a child: then this process, which waits while the runs train, never loads the
+    # generator's libraries (its RSS would count once more in the side-by-side peak).
+    (train_glob, eval_glob, data_s), _ = train_process.call_in_child(
+        "data", prepare_dataset, config.to_dict())
   else:
-    train_glob, eval_glob, sidecar_dir, data_s, mllm_s = prepare_data(config.to_dict())
-  t_mllm = time.perf_counter()
-  runs = [train_process.RunSpec(name, run_config(config, train_glob, eval_glob, sidecar_dir, pnf),
-                                os.path.join(workdir, name)) for name, pnf in RUNS]
+    train_glob, eval_glob, data_s = prepare_dataset(config.to_dict())
+  t_data = time.perf_counter()
+  sidecars = sidecar_dir(config, train_glob)
+  # The +PnF run's MLLM annotation is its `prepare` work: side by side, in its own process
+  # while the baseline already starts (that process loads TensorFlow to train anyway).
+  annotate = (prepare_sidecars, (config.to_dict(), train_glob, eval_glob))
+  runs = [train_process.RunSpec(name, run_config(config, train_glob, eval_glob, sidecars, pnf),
+                                os.path.join(workdir, name), annotate if pnf else None)
+          for name, pnf in RUNS]
   for (name, pnf), spec in zip(RUNS, runs):
     print(f"[demo] training {name} "
           f"({f'+PnF, gain {pnf_gain(config)}' if pnf else 'no MLLM features'}) in "
@@ -249,25 +270,32 @@ def _run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]
     results = train_process.train_side_by_side(runs)
     metrics = {name: r.metrics for name, r in results.items()}
     child_rss_mb = sum(r.peak_rss_mb for r in results.values())
+    mllm_s = results["pnf"].prepare_s
   if not side_by_side:
     # The training code (and TensorFlow with it) loads in this process only to train in turn.
     from pnf_jax import train  # pylint: disable=g-import-not-at-top
-    metrics = {spec.name: train.train_and_evaluate(spec.config, spec.workdir,
-                                                   progress_label=spec.name) for spec in runs}
-    child_rss_mb = 0.0
+    metrics, child_rss_mb = {}, 0.0
+    for spec in runs:
+      t_prepare = time.perf_counter()
+      if spec.prepare:
+        spec.prepare[0](*spec.prepare[1])
+        mllm_s = time.perf_counter() - t_prepare
+      metrics[spec.name] = train.train_and_evaluate(spec.config, spec.workdir,
+                                                    progress_label=spec.name)
   accumulators = {spec.name: womd.MotionMetricsAccumulator.load(
       train_logging.records_path(spec.workdir, "eval", config.demo.num_steps)) for spec in runs}
   report = build_report(metrics, accumulators)
   report["meta"] = {
-      "label": SYNTHETIC_LABEL, "data": os.path.dirname(train_glob), "sidecars": sidecar_dir,
+      "label": SYNTHETIC_LABEL, "data": os.path.dirname(train_glob), "sidecars": sidecars,
       "mllm_backend": config.mllm.backend,
       "pnf_gain": pnf_gain(config),
       "num_eval_scenarios": len(accumulators["pnf"].scenario_ids),
       "num_train_scenarios": config.demo.num_train_scenarios,
       "train_steps": config.demo.num_steps,
       "side_by_side": side_by_side,
+      # Side by side, "mllm" is spent in the +PnF run's process, within "train_and_eval".
       "seconds": {"data": data_s, "mllm": mllm_s,
-                  "train_and_eval": time.perf_counter() - t_mllm,
+                  "train_and_eval": time.perf_counter() - t_data,
                   "total": time.perf_counter() - t0},
       # Side by side: this process's peak plus each child's (a bound on their sum at any time).
       "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 + child_rss_mb}

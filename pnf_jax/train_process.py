@@ -26,7 +26,7 @@ import threading
 import time
 import traceback
 from multiprocessing import connection
-from typing import Any, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 from pnf_jax import host_memory
 
@@ -37,16 +37,23 @@ class RunFailed(RuntimeError):
 
 @dataclasses.dataclass(frozen=True)
 class RunSpec:
-  """One run: `config` (a ConfigDict or its dict) trained into `workdir`; `name` labels it."""
+  """One run: `config` (a ConfigDict or its dict) trained into `workdir`; `name` labels it.
+
+  `prepare`, if set, is (function, args): work only this run needs, done in its process before
+  it trains (the demo's MLLM annotation for the +PnF run, while the baseline already starts).
+  The function must be module-level and its arguments picklable; its result is ignored.
+  """
   name: str
   config: Any
   workdir: str
+  prepare: Optional[tuple[Callable[..., Any], tuple]] = None
 
 
 @dataclasses.dataclass(frozen=True)
 class RunResult:
   metrics: dict[str, float]  # the final evaluation (train.train_and_evaluate's return value)
   peak_rss_mb: float  # the child's peak resident memory
+  prepare_s: float = 0.0  # seconds of the spec's `prepare` work
 
 
 def usable_cores() -> int:
@@ -86,19 +93,27 @@ def _peak_rss_mb() -> float:
   return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KB on Linux
 
 
-def _train_run(config_dict: dict, workdir: str, label: str, position: int,
-               verbosity: int) -> dict[str, float]:
+def _train_run(config_dict: dict, workdir: str, label: str, position: int, verbosity: int,
+               prepare: Optional[tuple[Callable[..., Any], tuple]]
+               ) -> tuple[dict[str, float], float]:
+  """A child's run: `prepare`, then training; returns (final metrics, seconds of `prepare`)."""
   host_memory.retain_freed_memory_on_cpu()  # before JAX and TensorFlow start their threads
   # Side by side, the runs' memory adds up: hand the retained heap's free pages (compilation,
   # the first epoch's parsing) back now and then instead of keeping its high-water mark.
   threading.Thread(target=_release_free_memory_every, args=(TRIM_INTERVAL_S,),
                    daemon=True).start()
-  import ml_collections  # pylint: disable=g-import-not-at-top
   from absl import logging  # pylint: disable=g-import-not-at-top
-  from pnf_jax import train  # pylint: disable=g-import-not-at-top
   logging.set_verbosity(verbosity)
-  return train.train_and_evaluate(ml_collections.ConfigDict(config_dict), workdir,
-                                  progress_label=label, progress_position=position)
+  t0 = time.perf_counter()
+  if prepare is not None:
+    function, args = prepare
+    function(*args)
+  prepare_s = time.perf_counter() - t0
+  import ml_collections  # pylint: disable=g-import-not-at-top
+  from pnf_jax import train  # pylint: disable=g-import-not-at-top
+  metrics = train.train_and_evaluate(ml_collections.ConfigDict(config_dict), workdir,
+                                     progress_label=label, progress_position=position)
+  return metrics, prepare_s
 
 
 def _call_child(target, args: tuple, conn: connection.Connection) -> None:
@@ -140,7 +155,7 @@ def train_side_by_side(specs: Sequence[RunSpec]) -> dict[str, RunResult]:
       config = spec.config if isinstance(spec.config, dict) else spec.config.to_dict()
       process = ctx.Process(target=_call_child, name=f"pnf_jax-{spec.name}",
                             args=(_train_run, (config, spec.workdir, spec.name, position,
-                                               logging.get_verbosity()), send))
+                                               logging.get_verbosity(), spec.prepare), send))
       process.start()
       send.close()  # the child holds the only sending end: its exit ends our receive
       running[receive] = (spec.name, process)
@@ -154,7 +169,8 @@ def train_side_by_side(specs: Sequence[RunSpec]) -> dict[str, RunResult]:
         if status != "ok":
           raise _failure(f"training run {name!r}", process, status, payload,
                          "\nIts workdir keeps every checkpoint it saved; re-run to resume.")
-        results[name] = RunResult(metrics=payload, peak_rss_mb=peak)
+        metrics, prepare_s = payload
+        results[name] = RunResult(metrics=metrics, peak_rss_mb=peak, prepare_s=prepare_s)
     return results
   finally:
     # On a failure or an interrupt, stop the others: SIGTERM makes a run save and exit.

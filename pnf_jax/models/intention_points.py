@@ -21,10 +21,11 @@ Shapes: N endpoints, C = womd_spec.NUM_AGENT_TYPES types, K points per type.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, Iterable, Iterator
 
 import jax.numpy as jnp
 import numpy as np
@@ -120,26 +121,45 @@ def cached(cache_dir: str, settings: dict[str, Any], k: int,
   """`fit_points()` -> [C,K,2] once per `settings`, kept in cache_dir (returns points, hit).
 
   `settings` must name everything the fit depends on (files, sizes, seeds); its digest names
-  the file. Written through a temporary file and a rename, so runs fitting at once (the demo's
-  side-by-side runs) or a killed run leave a whole file or none; an unreadable file, or one of
-  the wrong shape or with non-finite values, is refitted.
+  the file. Written through a temporary file and a rename, so a killed run leaves a whole file
+  or none; an unreadable file, or one of the wrong shape or with non-finite values, is
+  refitted. Runs that ask at once (the demo's side-by-side runs) fit once: a lock beside the
+  file makes the others wait for that fit, then read it.
   """
   digest = hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()
   path = os.path.join(cache_dir, f"intention_points_{digest[:16]}.npy")
   shape = (womd_spec.NUM_AGENT_TYPES, k, 2)
-  try:
-    points = np.load(path)
-    if points.shape == shape and np.isfinite(points).all():
-      return points.astype(np.float32), True
-  except (OSError, ValueError):  # none yet, or not a .npy array: fit it (again)
-    pass
-  points = np.asarray(fit_points(), np.float32)
   os.makedirs(cache_dir, exist_ok=True)
-  tmp = f"{path}.{os.getpid()}.tmp"
-  with open(tmp, "wb") as f:
-    np.save(f, points)
-  os.replace(tmp, path)
+  with _exclusive(os.path.join(cache_dir, f".fit-{digest[:16]}.lock")):
+    try:
+      points = np.load(path)
+      if points.shape == shape and np.isfinite(points).all():
+        return points.astype(np.float32), True
+    except (OSError, ValueError):  # none yet, or not a .npy array: fit it (again)
+      pass
+    points = np.asarray(fit_points(), np.float32)
+    tmp = f"{path}.{os.getpid()}.tmp"
+    with open(tmp, "wb") as f:
+      np.save(f, points)
+    os.replace(tmp, path)
   return points, False
+
+
+@contextlib.contextmanager
+def _exclusive(lock_path: str) -> Iterator[None]:
+  """Holds an exclusive lock on `lock_path` (flock; released when the holder exits, killed or
+  not). Where the OS has no flock (Windows), holds nothing: runs then may fit twice."""
+  try:
+    import fcntl  # pylint: disable=g-import-not-at-top
+  except ImportError:
+    yield
+    return
+  with open(lock_path, "a") as f:
+    fcntl.flock(f, fcntl.LOCK_EX)
+    try:
+      yield
+    finally:
+      fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def for_targets(points: jnp.ndarray, target_type: jnp.ndarray) -> jnp.ndarray:

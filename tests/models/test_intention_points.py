@@ -1,5 +1,7 @@
 """Intention points: the k-means fit, the anchored decoder queries and the MTR mode assignment."""
 
+import threading
+import time
 import types
 
 import jax
@@ -179,3 +181,22 @@ def test_cached_fits_once_per_settings_and_refits_a_bad_file(tmp_path):
     assert not hit and refit.shape == (womd_spec.NUM_AGENT_TYPES, k, 2)
   assert len(calls) == 5
   assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_runs_asking_at_once_fit_once(tmp_path):
+  k, calls = 2, []
+
+  def slow_fit():
+    calls.append(1)
+    time.sleep(0.3)  # long enough for the other thread to ask meanwhile
+    return np.ones((womd_spec.NUM_AGENT_TYPES, k, 2), np.float32)
+
+  results = []
+  threads = [threading.Thread(target=lambda: results.append(
+      ip.cached(str(tmp_path), {"seed": 0}, k, slow_fit))) for _ in range(2)]
+  for t in threads:
+    t.start()
+  for t in threads:
+    t.join()
+  assert len(calls) == 1 and sorted(hit for _, hit in results) == [False, True]
+  np.testing.assert_array_equal(results[0][0], results[1][0])

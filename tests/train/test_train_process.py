@@ -1,5 +1,6 @@
 """Training runs side by side in child processes: failures are reported by run name."""
 
+import os
 import subprocess
 import sys
 
@@ -18,12 +19,15 @@ def test_a_failing_run_raises_with_its_name_and_traceback(dataset, tmp_path, mon
   config = womd_wayformer.get_config("tiny")
   good = demo.run_config(config, train_glob, eval_glob, sidecar_dir, pnf=False)
   broken = demo.run_config(config, str(tmp_path / "missing-*"), eval_glob, sidecar_dir, pnf=False)
+  prepared = tmp_path / "prepared"
   with pytest.raises(train_process.RunFailed) as failure:
     train_process.train_side_by_side([
         train_process.RunSpec("good", good, str(tmp_path / "good")),
-        train_process.RunSpec("broken", broken, str(tmp_path / "broken"))])
+        train_process.RunSpec("broken", broken, str(tmp_path / "broken"),
+                              prepare=(os.mkdir, (str(prepared),)))])
   message = str(failure.value)
   assert "'broken'" in message and "missing-" in message and "Traceback" in message
+  assert prepared.is_dir()  # its `prepare` ran in its process before it trained
 
 
 def test_side_by_side_needs_a_core_per_run_memory_and_no_accelerator(monkeypatch):

@@ -13,7 +13,7 @@ from typing import Callable, Iterator, Optional, Sequence
 import ml_collections
 import numpy as np
 
-from pnf_jax.data import example_wire, womd_spec
+from pnf_jax.data import example_wire, tfrecord_file, womd_spec
 from pnf_jax.data.synthetic import hidden as hidden_lib
 
 SPLIT_CODES = {"train": 0, "validation": 1, "testing": 2}
@@ -126,8 +126,6 @@ def write_splits(out_dir: str, splits: Sequence[tuple[str, int, int]], seed: int
   """`write_dataset` of each (split, num_scenarios, num_shards), one after the other from one
   pool of generator processes (no pool start-up, and no worker idle at the end of a split,
   but the last); returns each split's shard paths."""
-  import tensorflow as tf  # the parent only: the record framing and its CRCs
-
   for split, num_scenarios, num_shards in splits:
     scenario_seed(split, seed, 0)  # an unknown split fails here, before any work
     if num_shards < 1 or num_scenarios < num_shards:
@@ -151,7 +149,7 @@ def write_splits(out_dir: str, splits: Sequence[tuple[str, int, int]], seed: int
   for _, path, lo, hi in todo:
     tmp = path + ".tmp"
     hidden_records = []
-    with tf.io.TFRecordWriter(tmp) as w:
+    with tfrecord_file.TFRecordFile(tmp) as w:
       for _ in range(lo, hi):
         data, rec = next(records)
         w.write(data)
