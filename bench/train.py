@@ -5,7 +5,8 @@ step, logging, checkpoints), measured from its own `train/examples_per_sec` Tens
 scalars after the first (compiling) interval, twice: with the demo's in-memory cache of
 transformed scenarios (`data.cache_examples`, what the demo runs) and without it (every batch
 read, parsed and transformed, as on real WOMD). The model-only figure times the same jitted
-step on one batch already on the devices, timed first, while nothing else runs. Goal: the
+step on one batch already on the devices, from the loop's initial state, timed first, while
+nothing else runs, and again after the loops (the drift of a shared machine). Goal: the
 loop loses < 10% to input and logging. Also printed: the input alone and the step's CPU time
 (on a CPU-only host both share the cores, which bounds the uncached loop).
 
@@ -84,21 +85,28 @@ def main(argv):
   host_batch = next(batches)  # the model-only step's batch
   batches.close()
 
-  # Model-only: the same jitted step on one batch resident on the devices.
+  # Model-only: the same jitted step, from the state the loop starts from (its intention
+  # points), on one batch resident on the devices.
   step = train.jit_train_step(run)
   batch = parallel.to_global(host_batch, parallel.batch_sharded(run.mesh))
-  leaves = jax.tree.leaves(run.create_state())
-  leaves, metrics = step(leaves, batch)
-  jax.block_until_ready(metrics)
-  times = []
-  cpu = time.process_time()
-  for _ in range(max(FLAGS.steps // 2, 5)):
-    t = time.perf_counter()
+  points = train.fit_intention_points(run)
+
+  def model_only() -> tuple[float, float]:
+    """(examples/s from the median step, CPU seconds per step) over FLAGS.steps // 2 steps."""
+    leaves = jax.tree.leaves(run.create_state(points))
     leaves, metrics = step(leaves, batch)
     jax.block_until_ready(metrics)
-    times.append(time.perf_counter() - t)
-  step_cpu = (time.process_time() - cpu) / len(times)
-  step_rate = config.data.batch_size / float(np.median(times))
+    times = []
+    cpu = time.process_time()
+    for _ in range(max(FLAGS.steps // 2, 5)):
+      t = time.perf_counter()
+      leaves, metrics = step(leaves, batch)
+      jax.block_until_ready(metrics)
+      times.append(time.perf_counter() - t)
+    return (config.data.batch_size / float(np.median(times)),
+            (time.process_time() - cpu) / len(times))
+
+  step_rate, step_cpu = model_only()
 
   # Full loop, with and without the cache of transformed scenarios.
   loop = {}
@@ -108,6 +116,9 @@ def main(argv):
       train.train_and_evaluate(config, workdir)
       rates = _loop_rates(os.path.join(workdir, "tensorboard"))[1:]  # drop the compile interval
     loop[cached] = float(np.median(rates))
+  # Once more after the loops: on a shared host the machine's speed drifts within minutes
+  # (the same step read 84 to 120 ms in one process on the 2-core AMD EPYC, 2026-12-20).
+  step_rate_after, _ = model_only()
 
   print(f"\nmachine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
         f"{jax.device_count()} {jax.devices()[0].platform} device(s); "
@@ -116,7 +127,8 @@ def main(argv):
   print(f"{'measure':<44}{'examples/s':>12}{'ms/step':>10}{'/ step':>8}")
   rows = (("model-only train step", step_rate),
           ("full loop, cached scenarios (the demo)", loop[True]),
-          ("full loop, read+parse+transform each batch", loop[False]))
+          ("full loop, read+parse+transform each batch", loop[False]),
+          ("model-only train step, after the loops", step_rate_after))
   for name, rate in rows:
     print(f"{name:<44}{rate:>12.1f}{1000 * config.data.batch_size / rate:>10.1f}"
           f"{rate / step_rate:>8.3f}")
