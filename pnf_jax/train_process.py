@@ -9,7 +9,8 @@ children and the parent) from 6.7 to 6.0-6.4 GB.
 
 Each child is a fresh interpreter (multiprocessing "spawn": nothing of the parent's JAX or
 TensorFlow state, no forked threads); it applies the process-heap policy before JAX starts
-(`host_memory`), runs `train.train_and_evaluate` and sends back its final metrics and peak RSS.
+(`host_memory`), does its spec's `prepare` work, runs `train.train_and_evaluate` and sends
+back its final metrics and peak RSS.
 A run that fails raises `RunFailed` naming it, after the other runs were stopped with SIGTERM
 (which saves a checkpoint); re-running resumes every run from its last checkpoint.
 
