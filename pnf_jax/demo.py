@@ -26,6 +26,7 @@ also sets, so that variant demos the ablation.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -257,7 +258,7 @@ def _run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]
   sidecars = sidecar_dir(config, train_glob)
   # The +PnF run's MLLM annotation is its `prepare` work: side by side, in its own process
   # while the baseline already starts (that process loads TensorFlow to train anyway).
-  annotate = (prepare_sidecars, (config.to_dict(), train_glob, eval_glob))
+  annotate = functools.partial(prepare_sidecars, config.to_dict(), train_glob, eval_glob)
   runs = [train_process.RunSpec(name, run_config(config, train_glob, eval_glob, sidecars, pnf),
                                 os.path.join(workdir, name), annotate if pnf else None)
           for name, pnf in RUNS]
@@ -270,16 +271,13 @@ def _run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]
     results = train_process.train_side_by_side(runs)
     metrics = {name: r.metrics for name, r in results.items()}
     child_rss_mb = sum(r.peak_rss_mb for r in results.values())
-    mllm_s = results["pnf"].prepare_s
+    mllm_s = sum(r.prepare_s for r in results.values())
   if not side_by_side:
     # The training code (and TensorFlow with it) loads in this process only to train in turn.
     from pnf_jax import train  # pylint: disable=g-import-not-at-top
-    metrics, child_rss_mb = {}, 0.0
+    metrics, child_rss_mb, mllm_s = {}, 0.0, 0.0
     for spec in runs:
-      t_prepare = time.perf_counter()
-      if spec.prepare:
-        spec.prepare[0](*spec.prepare[1])
-        mllm_s = time.perf_counter() - t_prepare
+      mllm_s += train_process.run_prepare(spec.prepare)
       metrics[spec.name] = train.train_and_evaluate(spec.config, spec.workdir,
                                                     progress_label=spec.name)
   accumulators = {spec.name: womd.MotionMetricsAccumulator.load(

@@ -40,14 +40,15 @@ class RunFailed(RuntimeError):
 class RunSpec:
   """One run: `config` (a ConfigDict or its dict) trained into `workdir`; `name` labels it.
 
-  `prepare`, if set, is (function, args): work only this run needs, done in its process before
-  it trains (the demo's MLLM annotation for the +PnF run, while the baseline already starts).
-  The function must be module-level and its arguments picklable; its result is ignored.
+  `prepare`, if set, is work only this run needs, done in its process before it trains (the
+  demo's MLLM annotation for the +PnF run, while the baseline already starts): a picklable
+  callable of no arguments, e.g. `functools.partial` of a module-level function; its result is
+  ignored (`run_prepare`).
   """
   name: str
   config: Any
   workdir: str
-  prepare: Optional[tuple[Callable[..., Any], tuple]] = None
+  prepare: Optional[Callable[[], Any]] = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,9 +95,16 @@ def _peak_rss_mb() -> float:
   return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KB on Linux
 
 
+def run_prepare(prepare: Optional[Callable[[], Any]]) -> float:
+  """Does a RunSpec's `prepare` work, if any, in this process; returns its seconds."""
+  t0 = time.perf_counter()
+  if prepare is not None:
+    prepare()
+  return time.perf_counter() - t0
+
+
 def _train_run(config_dict: dict, workdir: str, label: str, position: int, verbosity: int,
-               prepare: Optional[tuple[Callable[..., Any], tuple]]
-               ) -> tuple[dict[str, float], float]:
+               prepare: Optional[Callable[[], Any]]) -> tuple[dict[str, float], float]:
   """A child's run: `prepare`, then training; returns (final metrics, seconds of `prepare`)."""
   host_memory.retain_freed_memory_on_cpu()  # before JAX and TensorFlow start their threads
   # Side by side, the runs' memory adds up: hand the retained heap's free pages (compilation,
@@ -105,11 +113,7 @@ def _train_run(config_dict: dict, workdir: str, label: str, position: int, verbo
                    daemon=True).start()
   from absl import logging  # pylint: disable=g-import-not-at-top
   logging.set_verbosity(verbosity)
-  t0 = time.perf_counter()
-  if prepare is not None:
-    function, args = prepare
-    function(*args)
-  prepare_s = time.perf_counter() - t0
+  prepare_s = run_prepare(prepare)
   import ml_collections  # pylint: disable=g-import-not-at-top
   from pnf_jax import train  # pylint: disable=g-import-not-at-top
   metrics = train.train_and_evaluate(ml_collections.ConfigDict(config_dict), workdir,

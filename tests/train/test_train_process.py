@@ -1,5 +1,6 @@
 """Training runs side by side in child processes: failures are reported by run name."""
 
+import functools
 import os
 import subprocess
 import sys
@@ -24,7 +25,7 @@ def test_a_failing_run_raises_with_its_name_and_traceback(dataset, tmp_path, mon
     train_process.train_side_by_side([
         train_process.RunSpec("good", good, str(tmp_path / "good")),
         train_process.RunSpec("broken", broken, str(tmp_path / "broken"),
-                              prepare=(os.mkdir, (str(prepared),)))])
+                              prepare=functools.partial(os.mkdir, str(prepared)))])
   message = str(failure.value)
   assert "'broken'" in message and "missing-" in message and "Traceback" in message
   assert prepared.is_dir()  # its `prepare` ran in its process before it trained
