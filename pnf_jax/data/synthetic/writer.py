@@ -6,6 +6,8 @@ Records are encoded by `pnf_jax.data.example_wire` (packed numpy arrays, not pro
 
 from __future__ import annotations
 
+import contextlib
+import glob
 import multiprocessing
 import os
 from typing import Callable, Iterator, Optional, Sequence
@@ -66,20 +68,35 @@ def _init_worker(cfg_dict: dict) -> None:
 
 # Scenarios per pool task: several simulation passes of `scene.sample_scenarios` each (its last
 # passes, as its scenarios finish, hold fewer scenes: 16 per task cost 68 ms of CPU per scenario,
-# 32 cost 65 ms, 64 cost 63 ms on the 2-core AMD EPYC). 32 records (~22 MB) stay under glibc's
-# largest mmap threshold (32 MB), so the parent reuses its heap for each task's result instead
-# of faulting in fresh pages. The last tasks are smaller, so that no worker idles long while
-# another finishes.
+# 32 cost 65 ms, 64 cost 63 ms on the 2-core AMD EPYC). The last tasks are smaller, so that no
+# worker idles long while another finishes.
 SCENARIOS_PER_TASK = 32
 
 
-def _generate_chunk(jobs) -> list[tuple[bytes, dict]]:
+def _generate_parts(parts: Sequence[tuple[str, Sequence[tuple[str, int, int]]]]) -> list[list[dict]]:
+  """Generates one task's scenarios and writes them, in TFRecord framing, to the part files of
+  the shards the task covers: `parts` is [(part path, its (split, seed, index) jobs)]. Returns
+  each part's hidden records.
+
+  The worker writes the records itself, not the parent: a scenario is ~1.4 MB, and moving it
+  through the pool's pipe cost CPU on the cores the generators need. The demo's 3600 scenarios
+  on the 2-core AMD EPYC, alternated: the data process 26-31 s of CPU before, 5-7 s after, the
+  generators' kernel time 7-9 s before, 2-3 s after; 97-123 s of wall time before, 74-95 s after.
+  """
   from pnf_jax.data.synthetic import scene  # imported in the worker
   scenarios = scene.sample_scenarios(
       ((scenario_seed(split, seed, index), scenario_id(split, seed, index))
-       for split, seed, index in jobs), _CFG)
-  return [(serialize_example(sc.features, _CFG.num_roadgraph_samples), sc.hidden)
-          for sc in scenarios]
+       for _, jobs in parts for split, seed, index in jobs), _CFG)
+  hidden = []
+  for path, jobs in parts:
+    records = []
+    with tfrecord_file.TFRecordFile(path) as w:
+      for _ in jobs:
+        sc = next(scenarios)
+        w.write(serialize_example(sc.features, _CFG.num_roadgraph_samples))
+        records.append(sc.hidden)
+    hidden.append(records)
+  return hidden
 
 
 def _chunks(jobs: list, size: int, num_workers: int) -> list[list]:
@@ -90,21 +107,25 @@ def _chunks(jobs: list, size: int, num_workers: int) -> list[list]:
           + [jobs[i:i + small] for i in range(tail_start, len(jobs), small)])
 
 
-def generate_records(jobs: Sequence[tuple[str, int, int]], cfg,
-                     num_workers: int = 1) -> Iterator[tuple[bytes, dict]]:
-  """(serialized tf.Example, hidden record) of each (split, seed, index) job, in order, using
-  `num_workers` processes."""
-  jobs = [(split, int(seed), int(i)) for split, seed, i in jobs]
-  chunks = _chunks(jobs, SCENARIOS_PER_TASK, max(num_workers, 1))
-  if num_workers <= 1:
-    _init_worker(cfg.to_dict())
-    for chunk in chunks:
-      yield from _generate_chunk(chunk)
-    return
-  ctx = multiprocessing.get_context("spawn")  # TF in the parent is not fork-safe
-  with ctx.Pool(num_workers, initializer=_init_worker, initargs=(cfg.to_dict(),)) as pool:
-    for records in pool.imap(_generate_chunk, chunks):
-      yield from records
+def _append_file(dst_fd: int, src_path: str) -> None:
+  """Appends the file `src_path` to `dst_fd` inside the kernel where it can (Linux), then
+  removes it."""
+  with open(src_path, "rb") as src:
+    size, done = os.fstat(src.fileno()).st_size, 0
+    try:
+      while done < size:
+        n = os.copy_file_range(src.fileno(), dst_fd, size - done)
+        if n == 0:
+          break
+        done += n
+    except (AttributeError, OSError):  # no copy_file_range (macOS, Windows, some filesystems)
+      src.seek(done)
+      while chunk := src.read(1 << 22):
+        os.write(dst_fd, chunk)
+      done = size
+    if done != size:
+      raise OSError(f"appending {src_path}: copied {done} of {size} bytes")
+  os.remove(src_path)
 
 
 def write_dataset(out_dir: str, split: str, num_scenarios: int, num_shards: int, seed: int,
@@ -144,18 +165,49 @@ def write_splits(out_dir: str, splits: Sequence[tuple[str, int, int]], seed: int
           progress(int(bounds[k + 1] - bounds[k]))
         continue
       todo.append((split, path, int(bounds[k]), int(bounds[k + 1])))
-  records = generate_records([(split, seed, i) for split, _, lo, hi in todo
-                              for i in range(lo, hi)], cfg, num_workers)
-  for _, path, lo, hi in todo:
-    tmp = path + ".tmp"
-    hidden_records = []
-    with tfrecord_file.TFRecordFile(tmp) as w:
-      for _ in range(lo, hi):
-        data, rec = next(records)
-        w.write(data)
-        hidden_records.append(rec)
-        if progress:
-          progress(1)
-    hidden_lib.write_hidden(hidden_lib.hidden_path(path), hidden_records)
-    os.replace(tmp, path)
+  # A task covers consecutive jobs, possibly of two shards: it writes one part file per shard.
+  jobs = [(t, (split, seed, i)) for t, (split, _, lo, hi) in enumerate(todo)
+          for i in range(lo, hi)]
+  tasks = []
+  for n, chunk in enumerate(_chunks(jobs, SCENARIOS_PER_TASK, max(num_workers, 1))):
+    shards = sorted({t for t, _ in chunk})
+    tasks.append([(f"{todo[t][1]}.part{n:05d}.tmp", [job for u, job in chunk if u == t])
+                  for t in shards])
+  for _, path, _, _ in todo:  # parts left by a killed run
+    for name in glob.glob(glob.escape(path) + ".part*.tmp"):
+      os.remove(name)
+
+  def written_parts() -> Iterator[tuple[str, list[dict]]]:
+    """(part path, its hidden records) of every task's parts, in job order."""
+    if num_workers <= 1:
+      _init_worker(cfg.to_dict())
+      results = map(_generate_parts, tasks)
+    else:
+      ctx = multiprocessing.get_context("spawn")  # TF in the parent is not fork-safe
+      pool = ctx.Pool(num_workers, initializer=_init_worker, initargs=(cfg.to_dict(),))
+      results = pool.imap(_generate_parts, tasks)
+    try:
+      for task, hidden in zip(tasks, results):
+        for (part, _), records in zip(task, hidden):
+          yield part, records
+    finally:
+      if num_workers > 1:
+        pool.terminate()
+
+  with contextlib.closing(written_parts()) as parts:
+    for _, path, lo, hi in todo:
+      tmp = path + ".tmp"
+      hidden_records: list[dict] = []
+      fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+      try:
+        while len(hidden_records) < hi - lo:
+          part, records = next(parts)
+          _append_file(fd, part)
+          hidden_records.extend(records)
+          if progress:
+            progress(len(records))
+      finally:
+        os.close(fd)
+      hidden_lib.write_hidden(hidden_lib.hidden_path(path), hidden_records)
+      os.replace(tmp, path)
   return paths

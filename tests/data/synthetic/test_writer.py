@@ -39,6 +39,18 @@ def test_finished_shards_are_kept_and_missing_ones_regenerated(tmp_path):
   assert not [n for n in os.listdir(tmp_path) if n.endswith(".tmp")]
 
 
+def test_parts_left_by_a_killed_run_are_replaced(tmp_path):
+  cfg = config.get_synthetic_config()
+  want = writer.write_dataset(str(tmp_path / "clean"), "train", 3, 1, seed=5, cfg=cfg)[0]
+  shard = tmp_path / "killed" / pathlib.Path(want).name
+  shard.parent.mkdir()
+  for name in (".part00000.tmp", ".part00007.tmp", ".tmp"):  # as a killed run leaves them
+    pathlib.Path(str(shard) + name).write_bytes(b"half a record")
+  writer.write_dataset(str(shard.parent), "train", 3, 1, seed=5, cfg=cfg)
+  assert shard.read_bytes() == pathlib.Path(want).read_bytes()
+  assert sorted(os.listdir(shard.parent)) == [shard.name, shard.name + hidden.HIDDEN_SUFFIX]
+
+
 def test_bad_arguments_are_refused():
   cfg = config.get_synthetic_config()
   with pytest.raises(ValueError, match="num_shards"):
