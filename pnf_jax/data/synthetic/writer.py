@@ -10,7 +10,8 @@ import contextlib
 import glob
 import multiprocessing
 import os
-from typing import Callable, Iterator, Optional, Sequence
+import shutil
+from typing import BinaryIO, Callable, Iterator, Optional, Sequence
 
 import ml_collections
 import numpy as np
@@ -107,21 +108,22 @@ def _chunks(jobs: list, size: int, num_workers: int) -> list[list]:
           + [jobs[i:i + small] for i in range(tail_start, len(jobs), small)])
 
 
-def _append_file(dst_fd: int, src_path: str) -> None:
-  """Appends the file `src_path` to `dst_fd` inside the kernel where it can (Linux), then
-  removes it."""
+def _append_file(dst: BinaryIO, src_path: str) -> None:
+  """Appends the file `src_path` to the file `dst` (inside the kernel where it can: Linux),
+  then removes it."""
+  dst.flush()
   with open(src_path, "rb") as src:
     size, done = os.fstat(src.fileno()).st_size, 0
     try:
       while done < size:
-        n = os.copy_file_range(src.fileno(), dst_fd, size - done)
+        n = os.copy_file_range(src.fileno(), dst.fileno(), size - done)  # moves both offsets
         if n == 0:
           break
         done += n
     except (AttributeError, OSError):  # no copy_file_range (macOS, Windows, some filesystems)
       src.seek(done)
-      while chunk := src.read(1 << 22):
-        os.write(dst_fd, chunk)
+      shutil.copyfileobj(src, dst)
+      dst.flush()
       done = size
     if done != size:
       raise OSError(f"appending {src_path}: copied {done} of {size} bytes")
@@ -198,16 +200,13 @@ def write_splits(out_dir: str, splits: Sequence[tuple[str, int, int]], seed: int
     for _, path, lo, hi in todo:
       tmp = path + ".tmp"
       hidden_records: list[dict] = []
-      fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-      try:
+      with open(tmp, "wb") as shard:
         while len(hidden_records) < hi - lo:
           part, records = next(parts)
-          _append_file(fd, part)
+          _append_file(shard, part)
           hidden_records.extend(records)
           if progress:
             progress(len(records))
-      finally:
-        os.close(fd)
       hidden_lib.write_hidden(hidden_lib.hidden_path(path), hidden_records)
       os.replace(tmp, path)
   return paths

@@ -51,6 +51,14 @@ def test_parts_left_by_a_killed_run_are_replaced(tmp_path):
   assert sorted(os.listdir(shard.parent)) == [shard.name, shard.name + hidden.HIDDEN_SUFFIX]
 
 
+def test_same_bytes_without_copy_file_range(tmp_path, monkeypatch):
+  cfg = config.get_synthetic_config()
+  want = writer.write_dataset(str(tmp_path / "kernel"), "train", 3, 1, seed=6, cfg=cfg)[0]
+  monkeypatch.delattr(os, "copy_file_range", raising=False)  # as on macOS and Windows
+  got = writer.write_dataset(str(tmp_path / "python"), "train", 3, 1, seed=6, cfg=cfg)[0]
+  assert pathlib.Path(got).read_bytes() == pathlib.Path(want).read_bytes()
+
+
 def test_bad_arguments_are_refused():
   cfg = config.get_synthetic_config()
   with pytest.raises(ValueError, match="num_shards"):
