@@ -199,27 +199,38 @@ def roadgraph_features(parsed: dict[str, tf.Tensor], origin: tf.Tensor, cos: tf.
   prev_valid = tf.pad(valid[:, :-1], [[0, 0], [1, 0]])
   prev_id = tf.pad(rg_id[:, :-1], [[0, 0], [1, 0]], constant_values=-1)
   run_start = valid & (~prev_valid | tf.not_equal(rg_id, prev_id))
-  # Ids are dense within a row (a cumsum; id 0 collects the invalid samples), so a row needs
-  # as many ids as the batch's largest count (~1-2k segments per scene, not n samples): row r
-  # uses the flat ids [r*U, (r+1)*U), and the distances and top-k run over real segments.
+  # A sample's id counts the starts up to it, so ids ascend along a row (an invalid sample
+  # joins the segment before it with weight 0; id 0 holds what precedes the first start), and
+  # row r adds r * span: a row needs as many ids as the batch's largest count (~1-2k segments
+  # per scene, not n samples), and the flat ids are sorted, which the sorted segment ops take
+  # in one pass (0.6 of their 1.6 ms of CPU per scenario at the demo's sizes, 2-core AMD EPYC).
   def flat_ids(starts):
-    local = tf.where(valid, tf.cumsum(tf.cast(starts, tf.int32), axis=1), 0)
+    local = tf.cumsum(tf.cast(starts, tf.int32), axis=1)
     span = tf.reduce_max(local) + 1
-    return local + (tf.range(b) * span)[:, None], span
+    return tf.reshape(local + (tf.range(b) * span)[:, None], [-1]), span
 
-  run_id, runs = flat_ids(run_start)
-  run_first = tf.math.unsorted_segment_min(idx, run_id, b * runs)
-  pos_in_run = idx - tf.gather(run_first, run_id)
+  def per_segment(reduce, values, ids, size, empty):
+    """reduce (a sorted tf.math.segment_*) of flat values, padded to `size` segments."""
+    out = reduce(values, ids)  # as long as the last id + 1
+    return tf.pad(out, [[0, size - tf.shape(out)[0]]] + [[0, 0]] * (len(values.shape) - 1),
+                  constant_values=empty)
+
+  flat_idx = tf.reshape(idx, [-1])
+  run_id, _ = flat_ids(run_start)
+  run_first = tf.math.segment_min(flat_idx, run_id)
+  pos_in_run = idx - tf.reshape(tf.gather(run_first, run_id), [b, n])
   seg_start = run_start | (valid & tf.equal(pos_in_run % l, 0))
   seg_id, used = flat_ids(seg_start)
   num_segments = b * used
-  ones = tf.cast(valid, tf.float32)
-  count = tf.math.unsorted_segment_sum(ones, seg_id, num_segments)
-  centroid = tf.math.unsorted_segment_sum(xy * ones[..., None], seg_id, num_segments)
+  ones = tf.reshape(tf.cast(valid, tf.float32), [-1])
+  count = per_segment(tf.math.segment_sum, ones, seg_id, num_segments, 0.0)
+  centroid = per_segment(tf.math.segment_sum, tf.reshape(xy, [-1, 2]) * ones[:, None], seg_id,
+                         num_segments, 0.0)
   centroid = tf.reshape(centroid / tf.maximum(count, 1.0)[:, None], [b, used, 2])
   count = tf.reshape(count, [b, used])
-  # A sample index within its own row.
-  first = tf.reshape(tf.math.unsorted_segment_min(idx, seg_id, num_segments), [b, used])
+  # A sample index within its own row (the int32 maximum for an empty segment).
+  first = tf.reshape(per_segment(tf.math.segment_min, flat_idx, seg_id, num_segments,
+                                 tf.int32.max), [b, used])
 
   seg_dist = tf.norm(centroid[:, None] - origin[:, :, None], axis=-1)  # [B,T,used]
   real = (count > 0) & tf.not_equal(tf.range(used), 0)[None]

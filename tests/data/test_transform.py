@@ -153,12 +153,18 @@ def test_every_row_of_a_batch_is_transformed_as_if_alone(womd_fixture):
   def drop_all_samples(f):  # no map at all
     valid = f["roadgraph_samples/valid"].int64_list.value
     valid[:] = [0] * 20000
+  def drop_middle_samples(f):  # gaps inside polylines: invalid samples between valid ones
+    valid = f["roadgraph_samples/valid"].int64_list.value
+    for start in range(3000, 9000, 997):
+      valid[start:start + 3] = [0] * 3
+
   other = womd_records.variant(example, drop_first_samples, scenario_id="other")
+  gaps = womd_records.variant(example, drop_middle_samples, scenario_id="gaps")
   small = womd_records.variant(example, drop_last_samples, scenario_id="small")
   empty = womd_records.variant(example, drop_all_samples, scenario_id="empty")
   spec = womd_spec.parsing_spec(20000)
   raws = [other.SerializeToString(), example.SerializeToString(), small.SerializeToString(),
-          empty.SerializeToString()]
+          empty.SerializeToString(), gaps.SerializeToString()]
   def run(records):
     parsed = tf.io.parse_example(tf.constant(records), spec)
     return {k: v.numpy() for k, v in transform.transform(parsed, LAYOUT).items()}
@@ -173,7 +179,9 @@ def test_every_row_of_a_batch_is_transformed_as_if_alone(womd_fixture):
   assert small_targets.any()
   np.testing.assert_array_equal(together["roadgraph_valid"][2][small_targets].sum((1, 2)), 200)
   assert not together["roadgraph_valid"][3].any()
+  # The gaps cut polylines into other segments.
+  assert not np.array_equal(together["roadgraph_features"][4], together["roadgraph_features"][1])
   # Small maps alone or together, cut at their own last valid sample: the same rows.
-  small_rows = run(raws[2:])
+  small_rows = run(raws[2:4])
   for key, value in small_rows.items():
     np.testing.assert_array_equal(together[key][2:4], value, err_msg=key)
