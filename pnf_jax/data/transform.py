@@ -18,12 +18,6 @@ from pnf_jax.data import womd_spec
 _FAR = 1e9  # distance given to absent agents/segments so top-k never prefers them
 
 
-def _states(parsed: dict[str, tf.Tensor], field: str) -> tf.Tensor:
-  """[B,128,91] concatenation of past, current and future of one state field."""
-  return tf.concat([parsed[f"state/{span}/{field}"] for span in ("past", "current", "future")],
-                   axis=-1)
-
-
 def _rotate(xy: tf.Tensor, cos: tf.Tensor, sin: tf.Tensor) -> tf.Tensor:
   """Rotates [..., 2] vectors by the angle whose cos/sin broadcast against xy[..., 0]."""
   x, y = xy[..., 0], xy[..., 1]
@@ -47,40 +41,60 @@ _STATE_FIELDS = ("x", "y", "length", "width", "bbox_yaw", "velocity_x", "velocit
 
 
 class AgentStates:
-  """The 91-step states of all agents, kept field by field: [B,128,91] each.
+  """The states of all agents as WOMD parses them: field by field, per time span (past 10,
+  current 1, future 80 steps; steps are numbered 0..90 across the spans).
 
-  `finite` [B,128,91]: every field of the state is finite; `valid`: claimed valid and finite;
-  `nonfinite` [B]: states that claimed to be valid but held NaN/inf in a coordinate, heading,
-  velocity or size. `trajectory(select)` stacks what `select` picks of each field (a slice, a
-  gather) to [..., 7]: it stacks the steps and agents picked, not all 128 x 91 states, and the
-  whole trajectory only where it is an output (evaluation). Training's transform took 3.0 ms
-  of CPU per scenario at the demo's sizes with all states stacked, 2.5 ms so (one thread,
-  2-core AMD EPYC).
+  `valid(start, stop)` [B,128,W]: claimed valid and every field finite, over steps
+  [start, stop); `any_valid` [B,128]: valid at some step; `nonfinite` [B]: states that claimed
+  to be valid but held NaN/inf in a coordinate, heading, velocity or size.
+  `trajectory(start, stop, select)` stacks what `select` picks (a gather) of each field over
+  those steps to [..., 7]. Only the steps and agents picked are concatenated and stacked, not
+  all 128 x 91 states, and those only where they are an output (evaluation's gt_trajectory).
+  Training's transform took 3.0 ms of CPU per scenario at the demo's sizes with every state
+  concatenated and stacked, 2.5 ms with the picked ones stacked, 1.9 ms with the spans kept
+  apart too and the roadgraph's multiply_no_nan (one thread, 2-core AMD EPYC).
   """
 
   def __init__(self, parsed: dict[str, tf.Tensor]):
-    self.fields = {f: _states(parsed, f) for f in _STATE_FIELDS}
-    finite = [tf.math.is_finite(v) for v in self.fields.values()]
-    self.finite = functools.reduce(tf.logical_and, finite)
-    claimed_valid = _states(parsed, "valid") > 0
-    self.valid = claimed_valid & self.finite
-    self.nonfinite = tf.reduce_sum(tf.cast(claimed_valid & ~self.finite, tf.int32), axis=[1, 2])
+    self._spans = []  # (first step, end step, {field: [B,128,S]} with "finite" and "valid")
+    first, nonfinite, any_valid = 0, [], []
+    for span, length in womd_spec.TIME_SPANS.items():
+      fields = {f: parsed[f"state/{span}/{f}"] for f in _STATE_FIELDS}
+      finite = functools.reduce(tf.logical_and, [tf.math.is_finite(v) for v in fields.values()])
+      claimed = parsed[f"state/{span}/valid"] > 0
+      fields["finite"], fields["valid"] = finite, claimed & finite
+      self._spans.append((first, first + length, fields))
+      nonfinite.append(tf.reduce_sum(tf.cast(claimed & ~finite, tf.int32), axis=[1, 2]))
+      any_valid.append(tf.reduce_any(fields["valid"], axis=-1))
+      first += length
+    self.nonfinite = tf.add_n(nonfinite)
+    self.any_valid = functools.reduce(tf.logical_or, any_valid)
 
-  def trajectory(self, select=lambda x: x) -> tf.Tensor:
+  def _steps(self, key: str, start: int, stop: int) -> tf.Tensor:
+    """[B,128,stop-start] of one field over steps [start, stop), from the spans they cross."""
+    pieces = [f[key][:, :, max(start, a) - a:min(stop, b) - a]
+              for a, b, f in self._spans if a < stop and start < b]
+    return pieces[0] if len(pieces) == 1 else tf.concat(pieces, axis=-1)
+
+  def valid(self, start: int = 0, stop: int = womd_spec.NUM_STEPS) -> tf.Tensor:
+    return self._steps("valid", start, stop)
+
+  def trajectory(self, start: int = 0, stop: int = womd_spec.NUM_STEPS,
+                 select=lambda x: x) -> tf.Tensor:
     """[..., 7] (x, y, length, width, heading, velocity x, y) of the picked states; a
     non-finite state's values become WOMD's -1 fill, so that no NaN reaches any arithmetic."""
-    traj = tf.stack([select(self.fields[f]) for f in _STATE_FIELDS], axis=-1)
-    return tf.where(select(self.finite)[..., None], traj, -1.0)
+    traj = tf.stack([select(self._steps(f, start, stop)) for f in _STATE_FIELDS], axis=-1)
+    return tf.where(select(self._steps("finite", start, stop))[..., None], traj, -1.0)
 
 
-def select_targets(parsed: dict[str, tf.Tensor], gt_valid: tf.Tensor,
+def select_targets(parsed: dict[str, tf.Tensor], current_valid: tf.Tensor,
                    num_targets: int) -> tuple[tf.Tensor, tf.Tensor]:
   """The first `num_targets` tracks_to_predict valid at the current step, in slot order.
 
   Returns target_slot [B,T] int32 (-1 padding) and target_valid [B,T] bool.
   """
   n = womd_spec.NUM_AGENTS
-  wanted = (parsed["state/tracks_to_predict"] > 0) & gt_valid[:, :, womd_spec.CURRENT_INDEX]
+  wanted = (parsed["state/tracks_to_predict"] > 0) & current_valid  # [B,128]
   # Higher score for lower slot index among wanted agents: top-k keeps slot order.
   score = tf.where(wanted, tf.cast(n - tf.range(n), tf.int32)[None, :], 0)
   top, slot = tf.math.top_k(score, k=num_targets, sorted=True)
@@ -101,21 +115,21 @@ def transform(parsed: dict[str, tf.Tensor], layout: batch_lib.BatchLayout) -> di
   if hist > womd_spec.NUM_HISTORY:
     raise ValueError(f"num_history {hist} > {womd_spec.NUM_HISTORY} steps in a WOMD record")
   states = AgentStates(parsed)
-  valid = states.valid
-  target_slot, target_valid = select_targets(parsed, valid, t)
+  target_slot, target_valid = select_targets(parsed, states.valid(cur, cur + 1)[..., 0], t)
   agent_type = tf.cast(_finite_or(parsed["state/type"], 0.0), tf.int32)
   agent_type = tf.where((agent_type >= 0) & (agent_type < womd_spec.NUM_AGENT_TYPES), agent_type, 4)
 
   # Target frames at the current step.
-  target_state = states.trajectory(lambda x: _gather_slots(x[:, :, cur], target_slot))  # [B,T,7]
+  target_state = states.trajectory(cur, cur + 1,
+                                   lambda x: _gather_slots(x[:, :, 0], target_slot))  # [B,T,7]
   origin = target_state[..., 0:2]
   heading = tf.where(target_valid, target_state[..., 4], 0.0)
   origin = tf.where(target_valid[..., None], origin, 0.0)
   cos, sin = tf.cos(heading), tf.sin(heading)
 
   # Context agents: the nearest (at their last valid history position) to each target.
-  hist_valid = valid[:, :, cur - hist + 1:cur + 1]  # [B,128,H]
-  hist_traj = states.trajectory(lambda x: x[:, :, cur - hist + 1:cur + 1])  # [B,128,H,7]
+  hist_valid = states.valid(cur - hist + 1, cur + 1)  # [B,128,H]
+  hist_traj = states.trajectory(cur - hist + 1, cur + 1)  # [B,128,H,7]
   last = tf.argmax(tf.cast(hist_valid, tf.int32) * tf.range(1, hist + 1)[None, None], axis=-1,
                    output_type=tf.int32)  # index of the last valid history step
   ref_xy = tf.gather(hist_traj[..., 0:2], last, batch_dims=2)  # [B,128,2]
@@ -142,9 +156,9 @@ def transform(parsed: dict[str, tf.Tensor], layout: batch_lib.BatchLayout) -> di
   agent_features = tf.where(g_valid[..., None], agent_features, 0.0)
 
   # The target's future in its frame.
-  future = lambda x: _gather_slots(x[:, :, cur + 1:cur + 1 + layout.num_future], target_slot)  # noqa: E731
-  fut = states.trajectory(future)  # [B,T,F,7]
-  fut_valid = _gather_slots(valid[:, :, cur + 1:cur + 1 + layout.num_future], target_slot)
+  future = (cur + 1, cur + 1 + layout.num_future)
+  fut = states.trajectory(*future, lambda x: _gather_slots(x, target_slot))  # [B,T,F,7]
+  fut_valid = _gather_slots(states.valid(*future), target_slot)
   fut_valid &= target_valid[..., None]
   c3, s3 = cos[:, :, None], sin[:, :, None]
   fut_xy = _to_frame(fut[..., 0:2], origin[:, :, None], c3, s3)
@@ -166,10 +180,10 @@ def transform(parsed: dict[str, tf.Tensor], layout: batch_lib.BatchLayout) -> di
       "frame_origin": origin,
       "frame_heading": heading,
       "gt_trajectory": states.trajectory(),  # [B,128,91,7]; evaluation only
-      "gt_valid": valid,
+      "gt_valid": states.valid(),
       "object_id": tf.where(agent_type > 0, tf.cast(_finite_or(parsed["state/id"], -1.0),
                                                      tf.int32), -1),
-      "object_type": tf.where(tf.reduce_any(valid, axis=-1), agent_type, 0),
+      "object_type": tf.where(states.any_valid, agent_type, 0),
       "scenario_id": tf.io.decode_raw(parsed["scenario/id"], tf.uint8,
                                       fixed_length=batch_lib.SCENARIO_ID_BYTES),
       "scenario_valid": tf.reduce_any(target_valid, axis=-1),
@@ -205,8 +219,9 @@ def roadgraph_features(parsed: dict[str, tf.Tensor], origin: tf.Tensor, cos: tf.
   rg_id = parsed["roadgraph_samples/id"][:, :n, 0]
   finite = tf.reduce_all(tf.math.is_finite(xy), -1) & tf.reduce_all(tf.math.is_finite(direction), -1)
   valid = claimed[:, :n] & finite
-  xy = tf.where(finite[..., None], xy, 0.0)
-  direction = tf.where(finite[..., None], direction, 0.0)
+  # Non-finite samples are invalid; the sums and the gathered points below take their values
+  # through tf.math.multiply_no_nan with a zero weight (0 for NaN and inf), not a pass of
+  # tf.where over every sample.
   rg_type = tf.where((rg_type >= 0) & (rg_type < womd_spec.NUM_ROADGRAPH_TYPES), rg_type, 0)
 
   idx = tf.broadcast_to(tf.range(n)[None], [b, n])
@@ -238,7 +253,8 @@ def roadgraph_features(parsed: dict[str, tf.Tensor], origin: tf.Tensor, cos: tf.
   num_segments = b * used
   ones = tf.reshape(tf.cast(valid, tf.float32), [-1])
   count = per_segment(tf.math.segment_sum, ones, seg_id, num_segments, 0.0)
-  centroid = per_segment(tf.math.segment_sum, tf.reshape(xy, [-1, 2]) * ones[:, None], seg_id,
+  centroid = per_segment(tf.math.segment_sum,
+                         tf.math.multiply_no_nan(tf.reshape(xy, [-1, 2]), ones[:, None]), seg_id,
                          num_segments, 0.0)
   centroid = tf.reshape(centroid / tf.maximum(count, 1.0)[:, None], [b, used, 2])
   count = tf.reshape(count, [b, used])
@@ -266,8 +282,8 @@ def roadgraph_features(parsed: dict[str, tf.Tensor], origin: tf.Tensor, cos: tf.
   g = tf.reshape(tf.gather(packed, sample, batch_dims=1), [b, -1, p, l, 5])
   c4, s4 = cos[:, :, None, None], sin[:, :, None, None]
   mask = tf.cast(point_valid, tf.float32)[..., None]
-  local_xy = _to_frame(g[..., 0:2], origin[:, :, None, None], c4, s4) * mask
-  local_dir = _rotate(g[..., 2:4], c4, -s4) * mask
+  local_xy = tf.math.multiply_no_nan(_to_frame(g[..., 0:2], origin[:, :, None, None], c4, s4), mask)
+  local_dir = tf.math.multiply_no_nan(_rotate(g[..., 2:4], c4, -s4), mask)
   # Invalid points get type -1, whose one-hot is all zeros: no masking pass over the result.
   g_type = tf.where(point_valid, tf.cast(g[..., 4], tf.int32), -1)
   features = tf.concat([local_xy, local_dir,
