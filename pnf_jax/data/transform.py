@@ -49,10 +49,8 @@ class AgentStates:
   to be valid but held NaN/inf in a coordinate, heading, velocity or size.
   `trajectory(start, stop, select)` stacks what `select` picks (a gather) of each field over
   those steps to [..., 7]. Only the steps and agents picked are concatenated and stacked, not
-  all 128 x 91 states, and those only where they are an output (evaluation's gt_trajectory).
-  Training's transform took 3.0 ms of CPU per scenario at the demo's sizes with every state
-  concatenated and stacked, 2.5 ms with the picked ones stacked, 1.9 ms with the spans kept
-  apart too and the roadgraph's multiply_no_nan (one thread, 2-core AMD EPYC).
+  all 128 x 91 states, and those only where they are an output (evaluation's gt_trajectory):
+  stacking them all took a third of training's transform CPU at the demo's sizes.
   """
 
   def __init__(self, parsed: dict[str, tf.Tensor]):

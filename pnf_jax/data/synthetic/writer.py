@@ -7,6 +7,7 @@ Records are encoded by `pnf_jax.data.example_wire` (packed numpy arrays, not pro
 from __future__ import annotations
 
 import contextlib
+import errno
 import glob
 import multiprocessing
 import os
@@ -74,15 +75,15 @@ def _init_worker(cfg_dict: dict) -> None:
 SCENARIOS_PER_TASK = 32
 
 
-def _generate_parts(parts: Sequence[tuple[str, Sequence[tuple[str, int, int]]]]) -> list[list[dict]]:
+def _generate_parts(parts: Sequence[tuple[str, Sequence[tuple[str, int, int]]]]
+                    ) -> list[list[dict]]:
   """Generates one task's scenarios and writes them, in TFRecord framing, to the part files of
   the shards the task covers: `parts` is [(part path, its (split, seed, index) jobs)]. Returns
   each part's hidden records.
 
-  The worker writes the records itself, not the parent: a scenario is ~1.4 MB, and moving it
-  through the pool's pipe cost CPU on the cores the generators need. The demo's 3600 scenarios
-  on the 2-core AMD EPYC, alternated: the data process 26-31 s of CPU before, 5-7 s after, the
-  generators' kernel time 7-9 s before, 2-3 s after; 97-123 s of wall time before, 74-95 s after.
+  The worker writes the records itself: a scenario is ~1.4 MB, and sending it through the
+  pool's pipe to the parent cost 26-31 s of the parent's CPU for the demo's 3600 scenarios
+  (2-core AMD EPYC), on the cores the generators need.
   """
   from pnf_jax.data.synthetic import scene  # imported in the worker
   scenarios = scene.sample_scenarios(
@@ -108,6 +109,12 @@ def _chunks(jobs: list, size: int, num_workers: int) -> list[list]:
           + [jobs[i:i + small] for i in range(tail_start, len(jobs), small)])
 
 
+# What copy_file_range raises where the kernel or filesystem cannot copy between these files.
+_NO_KERNEL_COPY = frozenset(getattr(errno, name) for name in
+                            ("EXDEV", "EINVAL", "ENOSYS", "EOPNOTSUPP", "ENOTSUP", "EBADF", "EPERM")
+                            if hasattr(errno, name))
+
+
 def _append_file(dst: BinaryIO, src_path: str) -> None:
   """Appends the file `src_path` to the file `dst` (inside the kernel where it can: Linux),
   then removes it."""
@@ -120,7 +127,9 @@ def _append_file(dst: BinaryIO, src_path: str) -> None:
         if n == 0:
           break
         done += n
-    except (AttributeError, OSError):  # no copy_file_range (macOS, Windows, some filesystems)
+    except (AttributeError, OSError) as e:  # no copy_file_range: macOS, Windows, some filesystems
+      if isinstance(e, OSError) and e.errno not in _NO_KERNEL_COPY:
+        raise  # a real write error (a full disk...), not a missing kernel copy
       src.seek(done)
       shutil.copyfileobj(src, dst)
       dst.flush()

@@ -1,5 +1,6 @@
 """Sharded writing: the tool's command line, file names, resuming, and refusing bad arguments."""
 
+import errno
 import os
 import pathlib
 import runpy
@@ -57,6 +58,23 @@ def test_same_bytes_without_copy_file_range(tmp_path, monkeypatch):
   monkeypatch.delattr(os, "copy_file_range", raising=False)  # as on macOS and Windows
   got = writer.write_dataset(str(tmp_path / "python"), "train", 3, 1, seed=6, cfg=cfg)[0]
   assert pathlib.Path(got).read_bytes() == pathlib.Path(want).read_bytes()
+
+
+def test_a_disk_error_is_raised_but_a_missing_kernel_copy_falls_back(tmp_path, monkeypatch):
+  cfg = config.get_synthetic_config()
+  want = writer.write_dataset(str(tmp_path / "kernel"), "train", 2, 1, seed=6, cfg=cfg)[0]
+
+  def fails_with(code):
+    def copy_file_range(*args):
+      raise OSError(code, os.strerror(code))
+    return copy_file_range
+  monkeypatch.setattr(os, "copy_file_range", fails_with(errno.EXDEV))  # across filesystems
+  got = writer.write_dataset(str(tmp_path / "python"), "train", 2, 1, seed=6, cfg=cfg)[0]
+  assert pathlib.Path(got).read_bytes() == pathlib.Path(want).read_bytes()
+  monkeypatch.setattr(os, "copy_file_range", fails_with(errno.ENOSPC))
+  with pytest.raises(OSError, match=os.strerror(errno.ENOSPC)):
+    writer.write_dataset(str(tmp_path / "full"), "train", 2, 1, seed=6, cfg=cfg)
+  assert not (tmp_path / "full" / pathlib.Path(want).name).exists()
 
 
 def test_bad_arguments_are_refused():
