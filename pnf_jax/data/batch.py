@@ -24,8 +24,9 @@ from pnf_jax.data import womd_spec
 # Feature columns, in order. Widths below derive from these lists.
 AGENT_FEATURES = ("x", "y", "cos_heading", "sin_heading", "velocity_x", "velocity_y", "length",
                   "width") + tuple(f"type_{t}" for t in womd_spec.AGENT_TYPES)
-ROADGRAPH_FEATURES = ("x", "y", "dir_x", "dir_y") + tuple(
-    f"type_{i}" for i in range(womd_spec.NUM_ROADGRAPH_TYPES))
+# The roadgraph's type is not a feature column but its own field, `roadgraph_type` (one byte
+# per point; the model makes its one-hot: `pnf_jax.models.encoder.roadgraph_inputs`).
+ROADGRAPH_FEATURES = ("x", "y", "dir_x", "dir_y")
 TRAFFIC_LIGHT_FEATURES = ("x", "y") + tuple(
     f"state_{s}" for s in womd_spec.TRAFFIC_LIGHT_STATES)
 GT_TRAJECTORY_FEATURES = ("x", "y", "length", "width", "heading", "velocity_x", "velocity_y")
@@ -67,7 +68,8 @@ class Batch:
     agent_features: [B,T,A,H,13] float32, AGENT_FEATURES in the target frame; slot 0 = target.
     agent_valid: [B,T,A,H] bool.
     agent_slot: [B,T,A] int32, index into the scenario's 128 agent slots; -1 for padding.
-    roadgraph_features: [B,T,P,L,25] float32, ROADGRAPH_FEATURES in the target frame.
+    roadgraph_features: [B,T,P,L,4] float32, ROADGRAPH_FEATURES in the target frame.
+    roadgraph_type: [B,T,P,L] int8, WOMD roadgraph type (0..20); -1 where there is no point.
     roadgraph_valid: [B,T,P,L] bool.
     traffic_light_features: [B,T,H,S,11] float32, TRAFFIC_LIGHT_FEATURES in the target frame.
     traffic_light_valid: [B,T,H,S] bool.
@@ -95,6 +97,7 @@ class Batch:
   agent_valid: Any
   agent_slot: Any
   roadgraph_features: Any
+  roadgraph_type: Any
   roadgraph_valid: Any
   traffic_light_features: Any
   traffic_light_valid: Any
@@ -158,6 +161,7 @@ def batch_spec(layout: BatchLayout, batch_size: int,
       "agent_valid": ((b, t, a, h), bool_),
       "agent_slot": ((b, t, a), i32),
       "roadgraph_features": ((b, t, p, l, layout.roadgraph_feature_dim), f32),
+      "roadgraph_type": ((b, t, p, l), np.dtype("int8")),
       "roadgraph_valid": ((b, t, p, l), bool_),
       "traffic_light_features": ((b, t, h, s, layout.traffic_light_feature_dim), f32),
       "traffic_light_valid": ((b, t, h, s), bool_),

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from pnf_jax.data import womd_spec
 from pnf_jax.data.batch import BatchLayout
 from pnf_jax.models.attention import AttentionLayer, layer_call
 from pnf_jax.models.dense import Dense
@@ -64,6 +65,14 @@ def _pooled(tokens: jax.Array, valid: jax.Array, axis: int,
   pooled = jnp.max(masked, axis=axis, keepdims=True)
   pooled_valid = jnp.any(valid, axis=axis, keepdims=True)
   return _masked(proj(_masked(pooled, pooled_valid)), pooled_valid), pooled_valid
+
+
+def roadgraph_inputs(features: jax.Array, types: jax.Array) -> jax.Array:
+  """The roadgraph projection's input: features [..., 4] (x, y, dir x, dir y) and type ids
+  [...] (-1: no point) -> [..., 4 + 21] with the type one-hot, made here on the device because
+  the batch carries the type as one byte per point."""
+  onehot = jax.nn.one_hot(types, womd_spec.NUM_ROADGRAPH_TYPES, dtype=features.dtype)
+  return jnp.concatenate([features, onehot], axis=-1)
 
 
 def _check_choice(key: str, value: str, choices: tuple[str, ...]) -> None:
@@ -119,7 +128,7 @@ class SceneTokenizer(nnx.Module):
     zeros = lambda *s: nnx.Param(jnp.zeros(s, jnp.float32))  # noqa: E731
     self.target_proj = lin(layout.agent_feature_dim)
     self.interaction_proj = lin(layout.agent_feature_dim)
-    self.roadgraph_proj = lin(layout.roadgraph_feature_dim)
+    self.roadgraph_proj = lin(layout.roadgraph_feature_dim + womd_spec.NUM_ROADGRAPH_TYPES)
     self.agent_embedding = zeros(layout.num_agents, d_model)  # which agent slot
     self.time_embedding = zeros(layout.num_history, d_model)  # which history step
     self.point_embedding = zeros(layout.points_per_polyline, d_model)  # index along a polyline
@@ -133,13 +142,15 @@ class SceneTokenizer(nnx.Module):
       if traffic_light_tokens == "lights":
         self.light_pool_proj = lin(d_model)
 
-  def __call__(self, agent_features, agent_valid, roadgraph_features, roadgraph_valid,
-               light_features, light_valid, agent_offset=None) -> list[TokenGroup]:
+  def __call__(self, agent_features, agent_valid, roadgraph_features, roadgraph_type,
+               roadgraph_valid, light_features, light_valid,
+               agent_offset=None) -> list[TokenGroup]:
     """Returns the token groups: agents, roadgraph (and traffic lights), each on its grid.
 
     Args:
       agent_features: [E,A,H,Fa]; agent_valid [E,A,H].
-      roadgraph_features: [E,P,L,Fr]; roadgraph_valid [E,P,L].
+      roadgraph_features: [E,P,L,Fr]; roadgraph_type [E,P,L] (-1: none); roadgraph_valid
+        [E,P,L].
       light_features: [E,H,S,Fl]; light_valid [E,H,S] (ignored without traffic lights).
       agent_offset: optional [E,A,D] added to every token of each agent (the PnF agent path).
     """
@@ -155,7 +166,8 @@ class SceneTokenizer(nnx.Module):
       agent_tokens = agent_tokens + agent_offset.astype(dt)[:, :, None, :]
     if self.agent_tokens == "agents":  # [E,A,H,D] -> [E,A,1,D]
       agent_tokens, agent_valid = _pooled(agent_tokens, agent_valid, 2, self.agent_pool_proj)
-    roads = _masked(roadgraph_features, roadgraph_valid).astype(dt)
+    roads = _masked(roadgraph_inputs(roadgraph_features, roadgraph_type),
+                    roadgraph_valid).astype(dt)
     road_tokens = _selu(self.roadgraph_proj(roads)) + self.point_embedding[...].astype(dt)
     if self.roadgraph_tokens == "polylines":  # [E,P,L,D] -> [E,P,1,D]
       road_tokens, roadgraph_valid = _pooled(road_tokens, roadgraph_valid, 2, self.polyline_proj)

@@ -90,7 +90,7 @@ class Wayformer(nnx.Module):
                                            deterministic=deterministic)
     groups = self.tokenizer(
         flat(batch.agent_features), flat(batch.agent_valid), flat(batch.roadgraph_features),
-        flat(batch.roadgraph_valid), flat(batch.traffic_light_features),
+        flat(batch.roadgraph_type), flat(batch.roadgraph_valid), flat(batch.traffic_light_features),
         flat(batch.traffic_light_valid), agent_offset)
     if self.factorized is not None:
       agents = groups[0]

@@ -86,6 +86,12 @@ def test_roadgraph_segments_come_from_single_polylines(parsed_and_fields):
   rg_type = parsed["roadgraph_samples/type"][0, :, 0]
   valid = f["roadgraph_valid"][0]  # [T,P,L]
   assert valid.any(axis=-1).all()  # the real map has far more than 64 segments near each target
+  # A missing point (a short segment's tail) is all zeros with type -1, which the model's
+  # one-hot turns into zeros too.
+  assert (~valid).any()
+  assert f["roadgraph_type"].dtype == np.int8
+  assert np.all(f["roadgraph_type"][0][~valid] == -1) and np.all(f["roadgraph_type"][0][valid] >= 0)
+  assert np.all(f["roadgraph_features"][0][~valid] == 0.0)
   t = 3
   back = _to_global(f["roadgraph_features"][0, t, ..., 0:2], f["frame_origin"][0, t],
                     f["frame_heading"][0, t])
@@ -98,13 +104,13 @@ def test_roadgraph_segments_come_from_single_polylines(parsed_and_fields):
     candidates = [set(ids[row < 2e-3].tolist()) for row in d]
     common = set.intersection(*candidates)
     assert common
-    onehot = f["roadgraph_features"][0, t, p, valid[t, p], 4:]
+    types = f["roadgraph_type"][0, t, p, valid[t, p]]
     ok = False
     for polyline in common:  # some maps repeat a polyline under two ids: one must fit exactly
       members = np.flatnonzero(ids == polyline)
       match = members[np.linalg.norm(xyz[members, None, :2] - pts[None], axis=-1).argmin(0)]
       ok |= bool(np.all(np.diff(match) == 1) and
-                 np.array_equal(onehot.argmax(-1), rg_type[match]))  # consecutive, same type
+                 np.array_equal(types, rg_type[match]))  # consecutive, same type
     assert ok
   centroid = np.stack([np.where(valid[t], back[..., i], 0).sum(-1) / valid[t].sum(-1).clip(1)
                        for i in range(2)], -1)

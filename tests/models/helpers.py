@@ -56,4 +56,8 @@ def scramble_padding(batch, rng):
     garbage.flat[::7] = np.nan
     x[pad] = garbage[pad]
     setattr(out, feat, x)
+  types = np.array(batch.roadgraph_type)  # any type id at a padded point, -1 included
+  pad = ~np.asarray(batch.roadgraph_valid)
+  types[pad] = rng.integers(-1, 21, size=types.shape, dtype=np.int8)[pad]
+  out.roadgraph_type = types
   return out

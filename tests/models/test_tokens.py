@@ -37,8 +37,8 @@ def _tokens(graphdef, state, batch):
     model = nnx.merge(graphdef, state)
     flat = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731
     groups = model.tokenizer(flat(batch.agent_features), flat(batch.agent_valid),
-                             flat(batch.roadgraph_features), flat(batch.roadgraph_valid),
-                             flat(batch.traffic_light_features), flat(batch.traffic_light_valid))
+                             flat(batch.roadgraph_features), flat(batch.roadgraph_type),
+                             flat(batch.roadgraph_valid), flat(batch.traffic_light_features), flat(batch.traffic_light_valid))
     return {g.name: (g.tokens, g.valid) for g in groups}
   return {k: (np.asarray(t), np.asarray(v)) for k, (t, v) in tokens(state, batch).items()}
 
@@ -108,6 +108,11 @@ def test_pooled_tokens_hide_padding_and_read_every_valid_entry(pooled):
     getattr(changed, features)[tuple(where[0])] += 3.0
     assert not np.allclose(helpers.forward(graphdef, state, changed).gmm[b, t], base.gmm[b, t]), \
         features
+  # So does a valid point's type (an id in the batch, its one-hot made in the model).
+  b, t, p, l = np.argwhere(batch.roadgraph_valid)[0]
+  changed = dataclasses.replace(batch, roadgraph_type=np.array(batch.roadgraph_type))
+  changed.roadgraph_type[b, t, p, l] = (batch.roadgraph_type[b, t, p, l] + 5) % 21
+  assert not np.allclose(helpers.forward(graphdef, state, changed).gmm[b, t], base.gmm[b, t])
 
 
 def test_pooled_gradients_are_finite_with_empty_rows(pooled):
@@ -165,3 +170,14 @@ def test_the_token_activation_is_selu_in_value_and_gradient():
   half = encoder_lib._selu(x.astype(jax.numpy.bfloat16))
   assert half.dtype == jax.numpy.bfloat16
   np.testing.assert_allclose(np.asarray(half, np.float32), jax.nn.selu(x), rtol=2e-2, atol=2e-2)
+
+
+def test_roadgraph_inputs_append_the_type_one_hot():
+  features = np.arange(12, dtype=np.float32).reshape(3, 4)
+  types = np.array([0, 20, -1], np.int8)
+  got = np.asarray(encoder_lib.roadgraph_inputs(features, types))
+  assert got.shape == (3, 25) and got.dtype == np.float32
+  np.testing.assert_array_equal(got[:, :4], features)
+  want = np.zeros((3, 21), np.float32)
+  want[0, 0] = want[1, 20] = 1.0  # type -1 (no point): no column set
+  np.testing.assert_array_equal(got[:, 4:], want)
