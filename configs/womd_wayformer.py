@@ -54,8 +54,8 @@ def _data_config() -> config_dict.ConfigDict:
   c.parse_batch_size = 8
   c.num_parallel_calls = -1  # -1: tf.data autotune
   # Keep the transformed training scenarios in memory after their first pass (later epochs
-  # skip read, parse and transform). For small datasets only: about 0.14 MB per scenario at
-  # the demo's sizes, 1 MB at the default sizes (eval-only tracks are not kept).
+  # skip read, parse and transform). For small datasets only: about 0.10 MB per scenario at
+  # the demo's sizes, 0.9 MB at the default sizes (eval-only tracks are not kept).
   c.cache_examples = False
   return c
 

@@ -22,13 +22,13 @@ import numpy as np
 from pnf_jax.data import womd_spec
 
 # Feature columns, in order. Widths below derive from these lists.
+# Categories (agent type, roadgraph type, traffic-light state) are not feature columns but
+# fields of their own, int8 ids with -1 for none: one byte each, where their one-hots took 5,
+# 21 and 9 floats (the model makes those on the device: `pnf_jax.models.encoder.with_one_hot`).
 AGENT_FEATURES = ("x", "y", "cos_heading", "sin_heading", "velocity_x", "velocity_y", "length",
-                  "width") + tuple(f"type_{t}" for t in womd_spec.AGENT_TYPES)
-# The roadgraph's type is not a feature column but its own field, `roadgraph_type` (one byte
-# per point; the model makes its one-hot: `pnf_jax.models.encoder.roadgraph_inputs`).
+                  "width")
 ROADGRAPH_FEATURES = ("x", "y", "dir_x", "dir_y")
-TRAFFIC_LIGHT_FEATURES = ("x", "y") + tuple(
-    f"state_{s}" for s in womd_spec.TRAFFIC_LIGHT_STATES)
+TRAFFIC_LIGHT_FEATURES = ("x", "y")
 GT_TRAJECTORY_FEATURES = ("x", "y", "length", "width", "heading", "velocity_x", "velocity_y")
 SCENARIO_ID_BYTES = 32
 
@@ -65,13 +65,15 @@ class Batch:
   """B scenarios of agent-centric examples. All fields are arrays (numpy or jax).
 
   Attributes:
-    agent_features: [B,T,A,H,13] float32, AGENT_FEATURES in the target frame; slot 0 = target.
+    agent_features: [B,T,A,H,8] float32, AGENT_FEATURES in the target frame; slot 0 = target.
+    agent_type: [B,T,A] int8, WOMD state/type (0..4) of each context agent; -1 for padding.
     agent_valid: [B,T,A,H] bool.
     agent_slot: [B,T,A] int32, index into the scenario's 128 agent slots; -1 for padding.
     roadgraph_features: [B,T,P,L,4] float32, ROADGRAPH_FEATURES in the target frame.
     roadgraph_type: [B,T,P,L] int8, WOMD roadgraph type (0..20); -1 where there is no point.
     roadgraph_valid: [B,T,P,L] bool.
-    traffic_light_features: [B,T,H,S,11] float32, TRAFFIC_LIGHT_FEATURES in the target frame.
+    traffic_light_features: [B,T,H,S,2] float32, TRAFFIC_LIGHT_FEATURES in the target frame.
+    traffic_light_state: [B,T,H,S] int8, WOMD signal state (0..8); -1 where there is none.
     traffic_light_valid: [B,T,H,S] bool.
     target_future_xy: [B,T,F,2] float32, future positions in the target frame.
     target_future_heading: [B,T,F] float32, future headings relative to the frame heading.
@@ -94,12 +96,14 @@ class Batch:
     scenario_valid: [B] bool, False for the padding rows of a final eval batch.
   """
   agent_features: Any
+  agent_type: Any
   agent_valid: Any
   agent_slot: Any
   roadgraph_features: Any
   roadgraph_type: Any
   roadgraph_valid: Any
   traffic_light_features: Any
+  traffic_light_state: Any
   traffic_light_valid: Any
   target_future_xy: Any
   target_future_heading: Any
@@ -155,15 +159,17 @@ def batch_spec(layout: BatchLayout, batch_size: int,
   p, l, s = layout.num_polylines, layout.points_per_polyline, layout.num_traffic_lights
   n, g = womd_spec.NUM_AGENTS, womd_spec.NUM_STEPS
   n_eval = 0 if training else n
-  f32, i32, bool_ = np.dtype("float32"), np.dtype("int32"), np.dtype("bool")
+  f32, i32, i8, bool_ = np.dtype("float32"), np.dtype("int32"), np.dtype("int8"), np.dtype("bool")
   shapes = {
       "agent_features": ((b, t, a, h, layout.agent_feature_dim), f32),
+      "agent_type": ((b, t, a), i8),
       "agent_valid": ((b, t, a, h), bool_),
       "agent_slot": ((b, t, a), i32),
       "roadgraph_features": ((b, t, p, l, layout.roadgraph_feature_dim), f32),
-      "roadgraph_type": ((b, t, p, l), np.dtype("int8")),
+      "roadgraph_type": ((b, t, p, l), i8),
       "roadgraph_valid": ((b, t, p, l), bool_),
       "traffic_light_features": ((b, t, h, s, layout.traffic_light_feature_dim), f32),
+      "traffic_light_state": ((b, t, h, s), i8),
       "traffic_light_valid": ((b, t, h, s), bool_),
       "target_future_xy": ((b, t, f, 2), f32),
       "target_future_heading": ((b, t, f), f32),

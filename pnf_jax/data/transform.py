@@ -156,10 +156,8 @@ def transform(parsed: dict[str, tf.Tensor], layout: batch_lib.BatchLayout) -> di
   xy = _to_frame(g_traj[..., 0:2], origin[:, :, None, None], c4, s4)
   rel_heading = g_traj[..., 4] - heading[:, :, None, None]
   vel = _rotate(g_traj[..., 5:7], c4, -s4)
-  type_onehot = tf.one_hot(g_type, womd_spec.NUM_AGENT_TYPES)[:, :, :, None]
-  type_onehot = tf.broadcast_to(type_onehot, tf.concat([tf.shape(xy)[:-1], [5]], 0))
   agent_features = tf.concat([xy, tf.cos(rel_heading)[..., None], tf.sin(rel_heading)[..., None],
-                              vel, g_traj[..., 2:4], type_onehot], axis=-1)
+                              vel, g_traj[..., 2:4]], axis=-1)
   agent_features = tf.where(g_valid[..., None], agent_features, 0.0)
 
   # The target's future in its frame.
@@ -175,6 +173,10 @@ def transform(parsed: dict[str, tf.Tensor], layout: batch_lib.BatchLayout) -> di
 
   out = {
       "agent_features": agent_features,
+      # Categories travel as int8 ids (-1: none), and the model makes their one-hots on the
+      # device (`pnf_jax.models.encoder.with_one_hot`): here the agent type, below the
+      # roadgraph type and the traffic-light state.
+      "agent_type": tf.cast(tf.where(agent_slot >= 0, g_type, -1), tf.int8),
       "agent_valid": g_valid,
       "agent_slot": agent_slot,
       "target_future_xy": tf.where(mask3, fut_xy, 0.0),
@@ -298,9 +300,8 @@ def roadgraph_features(parsed: dict[str, tf.Tensor], origin: tf.Tensor, cos: tf.
   features = _stack_last([tf.math.multiply_no_nan(v, mask) for v in (
       c4 * rx - (-s4) * ry, (-s4) * rx + c4 * ry,
       c4 * gdx - (-s4) * gdy, (-s4) * gdx + c4 * gdy)])
-  # The type travels as an id (-1: no point), 1 byte per point: the model makes its one-hot
-  # on the device (`encoder.roadgraph_inputs`), so the host neither builds nor ships 21 floats
-  # per point: 78% of a training batch's bytes at WOMD's sizes (4.4 -> 1.0 MB per scenario).
+  # The type as an id, 1 byte per point: its one-hot, 21 floats per point, was 78% of a
+  # training batch's bytes at WOMD's sizes.
   g_type = tf.cast(tf.where(point_valid, tf.cast(gtype, tf.int32), -1), tf.int8)
   return {"roadgraph_features": features, "roadgraph_type": g_type,
           "roadgraph_valid": point_valid}
@@ -324,10 +325,9 @@ def traffic_light_features(parsed: dict[str, tf.Tensor], origin: tf.Tensor, cos:
   state = tf.where((state >= 0) & (state < womd_spec.NUM_TRAFFIC_LIGHT_STATES), state, 0)
   c4, s4 = cos[:, :, None, None], sin[:, :, None, None]
   local = _to_frame(xy[:, None], origin[:, :, None, None], c4, s4)  # [B,T,H,S,2]
-  onehot = tf.one_hot(state, womd_spec.NUM_TRAFFIC_LIGHT_STATES)[:, None]
-  onehot = tf.broadcast_to(onehot, tf.concat([tf.shape(local)[:-1],
-                                              [womd_spec.NUM_TRAFFIC_LIGHT_STATES]], 0))
-  valid = tf.broadcast_to(valid[:, None], tf.shape(local)[:-1])
-  features = tf.concat([local, onehot], axis=-1)
-  return {"traffic_light_features": tf.where(valid[..., None], features, 0.0),
+  shape = tf.shape(local)[:-1]
+  valid = tf.broadcast_to(valid[:, None], shape)
+  state = tf.broadcast_to(state[:, None], shape)
+  return {"traffic_light_features": tf.where(valid[..., None], local, 0.0),
+          "traffic_light_state": tf.cast(tf.where(valid, state, -1), tf.int8),
           "traffic_light_valid": valid}

@@ -67,11 +67,11 @@ def _pooled(tokens: jax.Array, valid: jax.Array, axis: int,
   return _masked(proj(_masked(pooled, pooled_valid)), pooled_valid), pooled_valid
 
 
-def roadgraph_inputs(features: jax.Array, types: jax.Array) -> jax.Array:
-  """The roadgraph projection's input: features [..., 4] (x, y, dir x, dir y) and type ids
-  [...] (-1: no point) -> [..., 4 + 21] with the type one-hot, made here on the device because
-  the batch carries the type as one byte per point."""
-  onehot = jax.nn.one_hot(types, womd_spec.NUM_ROADGRAPH_TYPES, dtype=features.dtype)
+def with_one_hot(features: jax.Array, ids: jax.Array, depth: int) -> jax.Array:
+  """features [..., F] and category ids [...] (-1: none) -> [..., F + depth], the ids' one-hot
+  appended. The batch carries categories (agent and roadgraph types, traffic-light states) as
+  one byte each, and their one-hots are made here, on the device."""
+  onehot = jax.nn.one_hot(ids, depth, dtype=features.dtype)
   return jnp.concatenate([features, onehot], axis=-1)
 
 
@@ -126,8 +126,9 @@ class SceneTokenizer(nnx.Module):
     self.modalities = ("agents", "roadgraph") + (("traffic_lights",) if use_traffic_lights else ())
     lin = lambda n: Dense(n, d_model, rngs=rngs)  # noqa: E731
     zeros = lambda *s: nnx.Param(jnp.zeros(s, jnp.float32))  # noqa: E731
-    self.target_proj = lin(layout.agent_feature_dim)
-    self.interaction_proj = lin(layout.agent_feature_dim)
+    agent_dim = layout.agent_feature_dim + womd_spec.NUM_AGENT_TYPES
+    self.target_proj = lin(agent_dim)
+    self.interaction_proj = lin(agent_dim)
     self.roadgraph_proj = lin(layout.roadgraph_feature_dim + womd_spec.NUM_ROADGRAPH_TYPES)
     self.agent_embedding = zeros(layout.num_agents, d_model)  # which agent slot
     self.time_embedding = zeros(layout.num_history, d_model)  # which history step
@@ -137,25 +138,28 @@ class SceneTokenizer(nnx.Module):
     if agent_tokens == "agents":
       self.agent_pool_proj = lin(d_model)
     if use_traffic_lights:
-      self.light_proj = lin(layout.traffic_light_feature_dim)
+      self.light_proj = lin(layout.traffic_light_feature_dim + womd_spec.NUM_TRAFFIC_LIGHT_STATES)
       self.light_time_embedding = zeros(layout.num_history, d_model)
       if traffic_light_tokens == "lights":
         self.light_pool_proj = lin(d_model)
 
-  def __call__(self, agent_features, agent_valid, roadgraph_features, roadgraph_type,
-               roadgraph_valid, light_features, light_valid,
+  def __call__(self, agent_features, agent_type, agent_valid, roadgraph_features,
+               roadgraph_type, roadgraph_valid, light_features, light_state, light_valid,
                agent_offset=None) -> list[TokenGroup]:
     """Returns the token groups: agents, roadgraph (and traffic lights), each on its grid.
 
     Args:
-      agent_features: [E,A,H,Fa]; agent_valid [E,A,H].
+      agent_features: [E,A,H,Fa]; agent_type [E,A] (-1: none); agent_valid [E,A,H].
       roadgraph_features: [E,P,L,Fr]; roadgraph_type [E,P,L] (-1: none); roadgraph_valid
         [E,P,L].
-      light_features: [E,H,S,Fl]; light_valid [E,H,S] (ignored without traffic lights).
+      light_features: [E,H,S,Fl]; light_state [E,H,S] (-1: none); light_valid [E,H,S]
+        (ignored without traffic lights).
       agent_offset: optional [E,A,D] added to every token of each agent (the PnF agent path).
     """
     dt = agent_features.dtype  # the compute dtype is the inputs' (see pnf_jax.train_step)
-    agents = _masked(agent_features, agent_valid).astype(dt)
+    agent_type = jnp.broadcast_to(agent_type[..., None], agent_valid.shape)  # every step's
+    agents = _masked(with_one_hot(agent_features, agent_type, womd_spec.NUM_AGENT_TYPES),
+                     agent_valid).astype(dt)
     agent_tokens = jnp.concatenate([
         _selu(self.target_proj(agents[:, :1])),
         _selu(self.interaction_proj(agents[:, 1:])),
@@ -166,14 +170,15 @@ class SceneTokenizer(nnx.Module):
       agent_tokens = agent_tokens + agent_offset.astype(dt)[:, :, None, :]
     if self.agent_tokens == "agents":  # [E,A,H,D] -> [E,A,1,D]
       agent_tokens, agent_valid = _pooled(agent_tokens, agent_valid, 2, self.agent_pool_proj)
-    roads = _masked(roadgraph_inputs(roadgraph_features, roadgraph_type),
-                    roadgraph_valid).astype(dt)
+    roads = _masked(with_one_hot(roadgraph_features, roadgraph_type,
+                                 womd_spec.NUM_ROADGRAPH_TYPES), roadgraph_valid).astype(dt)
     road_tokens = _selu(self.roadgraph_proj(roads)) + self.point_embedding[...].astype(dt)
     if self.roadgraph_tokens == "polylines":  # [E,P,L,D] -> [E,P,1,D]
       road_tokens, roadgraph_valid = _pooled(road_tokens, roadgraph_valid, 2, self.polyline_proj)
     parts = [(agent_tokens, agent_valid), (road_tokens, roadgraph_valid)]
     if self.use_traffic_lights:
-      lights = _masked(light_features, light_valid).astype(dt)
+      lights = _masked(with_one_hot(light_features, light_state,
+                                    womd_spec.NUM_TRAFFIC_LIGHT_STATES), light_valid).astype(dt)
       light_tokens = (_selu(self.light_proj(lights))
                       + self.light_time_embedding[...].astype(dt)[:, None])
       if self.traffic_light_tokens == "lights":  # [E,H,S,D] -> [E,1,S,D]

@@ -89,8 +89,9 @@ class Wayformer(nnx.Module):
       agent_offset = self.pnf.agent_offset(flat(batch.agent_multihot), batch.agent_features.dtype,
                                            deterministic=deterministic)
     groups = self.tokenizer(
-        flat(batch.agent_features), flat(batch.agent_valid), flat(batch.roadgraph_features),
-        flat(batch.roadgraph_type), flat(batch.roadgraph_valid), flat(batch.traffic_light_features),
+        flat(batch.agent_features), flat(batch.agent_type), flat(batch.agent_valid),
+        flat(batch.roadgraph_features), flat(batch.roadgraph_type), flat(batch.roadgraph_valid),
+        flat(batch.traffic_light_features), flat(batch.traffic_light_state),
         flat(batch.traffic_light_valid), agent_offset)
     if self.factorized is not None:
       agents = groups[0]

@@ -34,11 +34,17 @@ def test_targets_are_the_tracks_to_predict(parsed_and_fields):
   assert f["target_valid"].all() and f["scenario_valid"].all()
   np.testing.assert_array_equal(f["target_type"][0], parsed["state/type"][0, ttp].astype(int))
   assert list(f["target_type"][0]).count(1) == 7 and list(f["target_type"][0]).count(3) == 1
+  # Each context agent's type, as an int8 id (-1 for a padding slot); slot 0 is the target.
+  assert f["agent_type"].dtype == np.int8
+  np.testing.assert_array_equal(f["agent_type"][0, :, 0], f["target_type"][0])
+  slots = f["agent_slot"][0]
+  want = np.where(slots >= 0, parsed["state/type"][0][np.maximum(slots, 0)], -1)
+  np.testing.assert_array_equal(f["agent_type"][0], want)
 
 
 def test_each_target_sits_at_its_origin_heading_plus_x(parsed_and_fields):
   _, f = parsed_and_fields
-  current = f["agent_features"][0, :, 0, -1]  # [T,13]
+  current = f["agent_features"][0, :, 0, -1]  # [T,8]
   np.testing.assert_allclose(current[:, 0:2], 0.0, atol=1e-4)
   np.testing.assert_allclose(current[:, 2], 1.0, atol=1e-6)  # cos
   np.testing.assert_allclose(current[:, 3], 0.0, atol=1e-6)  # sin
@@ -125,10 +131,12 @@ def test_traffic_lights_keep_every_valid_state(parsed_and_fields):
                               parsed["traffic_light_state/current/valid"]], 1)[0] > 0
   for t in range(8):
     np.testing.assert_array_equal(f["traffic_light_valid"][0, t], raw_valid)
-  state = f["traffic_light_features"][0, 0, -1, :, 2:].argmax(-1)
+  state = f["traffic_light_state"][0, 0, -1]
   raw_state = parsed["traffic_light_state/current/state"][0, 0]
   np.testing.assert_array_equal(state[raw_valid[-1]], raw_state[raw_valid[-1]])
   assert raw_valid[-1].sum() == 11
+  assert f["traffic_light_state"].dtype == np.int8
+  assert np.all(f["traffic_light_state"][0][~f["traffic_light_valid"][0]] == -1)
 
 
 def test_ground_truth_and_ids_for_the_metrics(parsed_and_fields):

@@ -56,8 +56,10 @@ def scramble_padding(batch, rng):
     garbage.flat[::7] = np.nan
     x[pad] = garbage[pad]
     setattr(out, feat, x)
-  types = np.array(batch.roadgraph_type)  # any type id at a padded point, -1 included
-  pad = ~np.asarray(batch.roadgraph_valid)
-  types[pad] = rng.integers(-1, 21, size=types.shape, dtype=np.int8)[pad]
-  out.roadgraph_type = types
+  for ids, valid, depth in (("roadgraph_type", "roadgraph_valid", 21),
+                            ("traffic_light_state", "traffic_light_valid", 9)):
+    x = np.array(getattr(batch, ids))  # any id at a padded point or light, -1 included
+    pad = ~np.asarray(getattr(batch, valid))
+    x[pad] = rng.integers(-1, depth, size=x.shape, dtype=np.int8)[pad]
+    setattr(out, ids, x)
   return out

@@ -36,9 +36,11 @@ def _tokens(graphdef, state, batch):
   def tokens(state, batch):
     model = nnx.merge(graphdef, state)
     flat = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731
-    groups = model.tokenizer(flat(batch.agent_features), flat(batch.agent_valid),
-                             flat(batch.roadgraph_features), flat(batch.roadgraph_type),
-                             flat(batch.roadgraph_valid), flat(batch.traffic_light_features), flat(batch.traffic_light_valid))
+    groups = model.tokenizer(flat(batch.agent_features), flat(batch.agent_type),
+                             flat(batch.agent_valid), flat(batch.roadgraph_features),
+                             flat(batch.roadgraph_type), flat(batch.roadgraph_valid),
+                             flat(batch.traffic_light_features), flat(batch.traffic_light_state),
+                             flat(batch.traffic_light_valid))
     return {g.name: (g.tokens, g.valid) for g in groups}
   return {k: (np.asarray(t), np.asarray(v)) for k, (t, v) in tokens(state, batch).items()}
 
@@ -108,11 +110,19 @@ def test_pooled_tokens_hide_padding_and_read_every_valid_entry(pooled):
     getattr(changed, features)[tuple(where[0])] += 3.0
     assert not np.allclose(helpers.forward(graphdef, state, changed).gmm[b, t], base.gmm[b, t]), \
         features
-  # So does a valid point's type (an id in the batch, its one-hot made in the model).
-  b, t, p, l = np.argwhere(batch.roadgraph_valid)[0]
-  changed = dataclasses.replace(batch, roadgraph_type=np.array(batch.roadgraph_type))
-  changed.roadgraph_type[b, t, p, l] = (batch.roadgraph_type[b, t, p, l] + 5) % 21
-  assert not np.allclose(helpers.forward(graphdef, state, changed).gmm[b, t], base.gmm[b, t])
+  # So do a valid point's type, an interacting agent's type and a valid light's state (ids in
+  # the batch, their one-hots made in the model).
+  for ids, valid, depth in (("roadgraph_type", "roadgraph_valid", 21),
+                            ("agent_type", "agent_valid", 5),
+                            ("traffic_light_state", "traffic_light_valid", 9)):
+    where = np.argwhere(getattr(batch, valid))
+    if ids == "agent_type":
+      where = where[where[:, 2] > 0][:, :3]
+    b, t = where[0, :2]
+    changed = dataclasses.replace(batch, **{ids: np.array(getattr(batch, ids))})
+    getattr(changed, ids)[tuple(where[0])] = (getattr(batch, ids)[tuple(where[0])] + 2) % depth
+    assert not np.allclose(helpers.forward(graphdef, state, changed).gmm[b, t], base.gmm[b, t]), \
+        ids
 
 
 def test_pooled_gradients_are_finite_with_empty_rows(pooled):
@@ -172,12 +182,12 @@ def test_the_token_activation_is_selu_in_value_and_gradient():
   np.testing.assert_allclose(np.asarray(half, np.float32), jax.nn.selu(x), rtol=2e-2, atol=2e-2)
 
 
-def test_roadgraph_inputs_append_the_type_one_hot():
+def test_with_one_hot_appends_the_ids_one_hot():
   features = np.arange(12, dtype=np.float32).reshape(3, 4)
-  types = np.array([0, 20, -1], np.int8)
-  got = np.asarray(encoder_lib.roadgraph_inputs(features, types))
+  ids = np.array([0, 20, -1], np.int8)
+  got = np.asarray(encoder_lib.with_one_hot(features, ids, 21))
   assert got.shape == (3, 25) and got.dtype == np.float32
   np.testing.assert_array_equal(got[:, :4], features)
   want = np.zeros((3, 21), np.float32)
-  want[0, 0] = want[1, 20] = 1.0  # type -1 (no point): no column set
+  want[0, 0] = want[1, 20] = 1.0  # id -1 (none): no column set
   np.testing.assert_array_equal(got[:, 4:], want)
