@@ -60,7 +60,7 @@ def to_global(tree: Any, sharding: NamedSharding) -> Any:
   """Builds global jax arrays from this process's numpy slices of a batch (a pytree)."""
   if jax.process_count() == 1:
     # This process's slices are the whole batch: one transfer of the tree takes half the host
-    # time of building each leaf's global array (2.8 vs 5.5 ms for the demo's 25 fields).
+    # time of building each leaf's global array (2.8 vs 5.5 ms for the demo's batch).
     return jax.device_put(jax.tree.map(np.asarray, tree), sharding)
   return jax.tree.map(
       lambda x: jax.make_array_from_process_local_data(sharding, np.asarray(x)), tree)

@@ -35,7 +35,8 @@ SCENARIO_ID_BYTES = 32
 
 @dataclasses.dataclass(frozen=True)
 class BatchLayout:
-  """Sizes of a batch; every model input width derives from this and the feature lists."""
+  """Sizes of a batch; every model input width derives from these, the feature lists and the
+  category counts (womd_spec.NUM_AGENT_TYPES, ...)."""
   num_targets: int = 8  # T
   num_agents: int = 32  # A, the target included
   num_history: int = womd_spec.NUM_HISTORY  # H
@@ -90,6 +91,8 @@ class Batch:
     gt_valid: [B,N,G] bool.
       (These two are for the eval's metrics; training batches carry them empty, N = 0:
       `batch_spec(..., training=True)`.)
+    The padding rows of a final eval batch (scenario_valid False) are zeros in every field,
+    the ids included: every valid mask there is False.
     object_id: [B,N] int32, WOMD state/id (-1 padding).
     object_type: [B,N] int32, WOMD state/type (0 for empty slots).
     scenario_id: [B,32] uint8, utf-8 scenario id, zero padded (see `scenario_ids`).

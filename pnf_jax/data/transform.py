@@ -26,10 +26,15 @@ def _stack_last(values: list[tf.Tensor]) -> tf.Tensor:
   return tf.transpose(tf.stack(values, axis=0), list(range(1, rank + 1)) + [0])
 
 
+def _rotate_planes(x: tf.Tensor, y: tf.Tensor, cos: tf.Tensor,
+                   sin: tf.Tensor) -> tuple[tf.Tensor, tf.Tensor]:
+  """Rotates vectors given as x and y planes by the angle whose cos/sin broadcast against them."""
+  return cos * x - sin * y, sin * x + cos * y
+
+
 def _rotate(xy: tf.Tensor, cos: tf.Tensor, sin: tf.Tensor) -> tf.Tensor:
   """Rotates [..., 2] vectors by the angle whose cos/sin broadcast against xy[..., 0]."""
-  x, y = xy[..., 0], xy[..., 1]
-  return _stack_last([cos * x - sin * y, sin * x + cos * y])
+  return _stack_last(list(_rotate_planes(xy[..., 0], xy[..., 1], cos, sin)))
 
 
 def _to_frame(xy: tf.Tensor, origin: tf.Tensor, cos: tf.Tensor, sin: tf.Tensor) -> tf.Tensor:
@@ -173,9 +178,7 @@ def transform(parsed: dict[str, tf.Tensor], layout: batch_lib.BatchLayout) -> di
 
   out = {
       "agent_features": agent_features,
-      # Categories travel as int8 ids (-1: none), and the model makes their one-hots on the
-      # device (`pnf_jax.models.encoder.with_one_hot`): here the agent type, below the
-      # roadgraph type and the traffic-light state.
+      # Categories are int8 ids, -1 for none (batch.py says why).
       "agent_type": tf.cast(tf.where(agent_slot >= 0, g_type, -1), tf.int8),
       "agent_valid": g_valid,
       "agent_slot": agent_slot,
@@ -294,14 +297,10 @@ def roadgraph_features(parsed: dict[str, tf.Tensor], origin: tf.Tensor, cos: tf.
   c4, s4 = cos[:, :, None, None], sin[:, :, None, None]
   ox, oy = origin[:, :, None, None, 0], origin[:, :, None, None, 1]
   mask = tf.cast(point_valid, tf.float32)
-  # The target frame (`_to_frame` and `_rotate` component by component, the same arithmetic):
-  # invalid points become 0 through multiply_no_nan, not a masking pass over the result.
-  rx, ry = gx - ox, gy - oy
-  features = _stack_last([tf.math.multiply_no_nan(v, mask) for v in (
-      c4 * rx - (-s4) * ry, (-s4) * rx + c4 * ry,
-      c4 * gdx - (-s4) * gdy, (-s4) * gdx + c4 * gdy)])
-  # The type as an id, 1 byte per point: its one-hot, 21 floats per point, was 78% of a
-  # training batch's bytes at WOMD's sizes.
+  # The target frame (`_to_frame` on the planes the gather gave): invalid points become 0
+  # through multiply_no_nan, not a masking pass over the result.
+  planes = (_rotate_planes(gx - ox, gy - oy, c4, -s4) + _rotate_planes(gdx, gdy, c4, -s4))
+  features = _stack_last([tf.math.multiply_no_nan(v, mask) for v in planes])
   g_type = tf.cast(tf.where(point_valid, tf.cast(gtype, tf.int32), -1), tf.int8)
   return {"roadgraph_features": features, "roadgraph_type": g_type,
           "roadgraph_valid": point_valid}

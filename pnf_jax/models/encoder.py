@@ -157,7 +157,8 @@ class SceneTokenizer(nnx.Module):
       agent_offset: optional [E,A,D] added to every token of each agent (the PnF agent path).
     """
     dt = agent_features.dtype  # the compute dtype is the inputs' (see pnf_jax.train_step)
-    agent_type = jnp.broadcast_to(agent_type[..., None], agent_valid.shape)  # every step's
+    # An agent's type holds at each of its history steps.
+    agent_type = jnp.broadcast_to(agent_type[..., None], agent_valid.shape)
     agents = _masked(with_one_hot(agent_features, agent_type, womd_spec.NUM_AGENT_TYPES),
                      agent_valid).astype(dt)
     agent_tokens = jnp.concatenate([

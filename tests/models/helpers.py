@@ -9,6 +9,7 @@ import jax
 import numpy as np
 from flax import nnx
 
+from pnf_jax.data import womd_spec
 from pnf_jax.data.batch import Batch, BatchLayout, random_batch
 from pnf_jax.mllm import vocab
 from pnf_jax.models import presets
@@ -56,10 +57,13 @@ def scramble_padding(batch, rng):
     garbage.flat[::7] = np.nan
     x[pad] = garbage[pad]
     setattr(out, feat, x)
-  for ids, valid, depth in (("roadgraph_type", "roadgraph_valid", 21),
-                            ("traffic_light_state", "traffic_light_valid", 9)):
-    x = np.array(getattr(batch, ids))  # any id at a padded point or light, -1 included
-    pad = ~np.asarray(getattr(batch, valid))
+  agent_padding = ~np.asarray(batch.agent_valid).any(-1)  # agents with no valid step
+  for ids, pad, depth in (
+      ("roadgraph_type", ~np.asarray(batch.roadgraph_valid), womd_spec.NUM_ROADGRAPH_TYPES),
+      ("traffic_light_state", ~np.asarray(batch.traffic_light_valid),
+       womd_spec.NUM_TRAFFIC_LIGHT_STATES),
+      ("agent_type", agent_padding, womd_spec.NUM_AGENT_TYPES)):
+    x = np.array(getattr(batch, ids))  # any id where there is nothing, -1 included
     x[pad] = rng.integers(-1, depth, size=x.shape, dtype=np.int8)[pad]
     setattr(out, ids, x)
   return out

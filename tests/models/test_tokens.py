@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from pnf_jax.data import womd_spec
 from pnf_jax.models import encoder as encoder_lib
 from tests.models import helpers
 
@@ -112,9 +113,10 @@ def test_pooled_tokens_hide_padding_and_read_every_valid_entry(pooled):
         features
   # So do a valid point's type, an interacting agent's type and a valid light's state (ids in
   # the batch, their one-hots made in the model).
-  for ids, valid, depth in (("roadgraph_type", "roadgraph_valid", 21),
-                            ("agent_type", "agent_valid", 5),
-                            ("traffic_light_state", "traffic_light_valid", 9)):
+  for ids, valid, depth in (("roadgraph_type", "roadgraph_valid", womd_spec.NUM_ROADGRAPH_TYPES),
+                            ("agent_type", "agent_valid", womd_spec.NUM_AGENT_TYPES),
+                            ("traffic_light_state", "traffic_light_valid",
+                             womd_spec.NUM_TRAFFIC_LIGHT_STATES)):
     where = np.argwhere(getattr(batch, valid))
     if ids == "agent_type":
       where = where[where[:, 2] > 0][:, :3]
@@ -185,9 +187,9 @@ def test_the_token_activation_is_selu_in_value_and_gradient():
 def test_with_one_hot_appends_the_ids_one_hot():
   features = np.arange(12, dtype=np.float32).reshape(3, 4)
   ids = np.array([0, 20, -1], np.int8)
-  got = np.asarray(encoder_lib.with_one_hot(features, ids, 21))
-  assert got.shape == (3, 25) and got.dtype == np.float32
+  got = np.asarray(encoder_lib.with_one_hot(features, ids, womd_spec.NUM_ROADGRAPH_TYPES))
+  assert got.shape == (3, 4 + womd_spec.NUM_ROADGRAPH_TYPES) and got.dtype == np.float32
   np.testing.assert_array_equal(got[:, :4], features)
-  want = np.zeros((3, 21), np.float32)
+  want = np.zeros((3, womd_spec.NUM_ROADGRAPH_TYPES), np.float32)
   want[0, 0] = want[1, 20] = 1.0  # id -1 (none): no column set
   np.testing.assert_array_equal(got[:, 4:], want)
