@@ -2,13 +2,14 @@ r"""Benchmark: examples/s of the full training loop against the model-only train
 
 The full loop is `train.train_and_evaluate` itself (tf.data input, device prefetch, jitted
 step, logging, checkpoints), measured from its own `train/examples_per_sec` TensorBoard
-scalars after the first (compiling) interval, twice: with the demo's in-memory cache of
-transformed scenarios (`data.cache_examples`, what the demo runs) and without it (every batch
-read, parsed and transformed, as on real WOMD). The model-only figure times the same jitted
-step on one batch already on the devices, from the loop's initial state, timed first, while
-nothing else runs, and again after the loops (the drift of a shared machine). Goal: the
-loop loses < 10% to input and logging. Also printed: the input alone and the step's CPU time
-(on a CPU-only host both share the cores, which bounds the uncached loop).
+scalars after the first (compiling) interval, three times: with the demo's in-memory cache of
+transformed scenarios (`data.cache_examples`, what the demo runs), from the raw shards (every
+batch read, parsed and transformed), and from preprocessed shards (`data.preprocessed_dir`:
+transformed once into files, built before the loop, then read). The model-only figure times
+the same jitted step on one batch already on the devices, from the loop's initial state,
+before and after each loop, and each loop is set against the mean of the two (the drift of a
+shared machine). Goal: the loop loses < 10% to input and logging. Also printed: the input
+alone and the step's CPU time (on a CPU-only host both share the cores, which bounds the loop).
 
   python bench/train.py                      # demo sizes on the cached synthetic dataset
   python bench/train.py --config=configs/womd_wayformer.py:baseline --steps=60
@@ -73,17 +74,26 @@ def main(argv):
   # the 2-core AMD EPYC of 2026-12-20.)
   config.data.cache_examples = False
   run = train.setup_run(config)
-  batches = train.train_batches(run, 0)
-  for _ in range(3):
-    next(batches)
-  n_input = max(FLAGS.steps // 2, 10)
-  wall, cpu = time.perf_counter(), time.process_time()
-  for _ in range(n_input):
-    next(batches)
-  input_wall = (time.perf_counter() - wall) / n_input
-  input_cpu = (time.process_time() - cpu) / n_input
-  host_batch = next(batches)  # the model-only step's batch
-  batches.close()
+  preprocessed_dir = tempfile.TemporaryDirectory()
+
+  def input_alone(preprocessed: bool):
+    """(wall s, CPU s) per batch of the uncached input, and its last batch."""
+    run.config.data.preprocessed_dir = preprocessed_dir.name if preprocessed else ""
+    batches = train.train_batches(run, 0)  # builds the preprocessed files first
+    for _ in range(3):
+      next(batches)
+    n_input = max(FLAGS.steps // 2, 10)
+    wall, cpu = time.perf_counter(), time.process_time()
+    for _ in range(n_input):
+      next(batches)
+    result = ((time.perf_counter() - wall) / n_input, (time.process_time() - cpu) / n_input,
+              next(batches))
+    batches.close()
+    return result
+
+  input_wall, input_cpu, host_batch = input_alone(False)  # host_batch: the model-only step's
+  pre_wall, pre_cpu, _ = input_alone(True)
+  run.config.data.preprocessed_dir = ""
 
   # Model-only: the same jitted step, from the state the loop starts from (its intention
   # points), on one batch resident on the devices.
@@ -92,58 +102,67 @@ def main(argv):
   points = train.fit_intention_points(run)
 
   def model_only() -> tuple[float, float]:
-    """(examples/s from the median step, CPU seconds per step) over FLAGS.steps // 2 steps."""
+    """(examples/s, CPU seconds per step) of FLAGS.steps // 2 steps dispatched back to back
+    and waited for once, as the loop does between its logs."""
     leaves = jax.tree.leaves(run.create_state(points))
     leaves, metrics = step(leaves, batch)
     jax.block_until_ready(metrics)
-    times = []
-    cpu = time.process_time()
-    for _ in range(max(FLAGS.steps // 2, 5)):
-      t = time.perf_counter()
+    n = max(FLAGS.steps // 2, 5)
+    wall, cpu = time.perf_counter(), time.process_time()
+    for _ in range(n):
       leaves, metrics = step(leaves, batch)
-      jax.block_until_ready(metrics)
-      times.append(time.perf_counter() - t)
-    return (config.data.batch_size / float(np.median(times)),
-            (time.process_time() - cpu) / len(times))
+    jax.block_until_ready(metrics)
+    return (config.data.batch_size * n / (time.perf_counter() - wall),
+            (time.process_time() - cpu) / n)
 
-  step_rate, step_cpu = model_only()
-
-  # Full loop, with and without the cache of transformed scenarios.
-  loop = {}
-  for cached in (True, False):
-    config.data.cache_examples = cached
+  # The full loop from each source, with the model-only step timed before and after each: on
+  # a shared host the machine's speed drifts within minutes (the same step read 40 to 99 ms
+  # in one process on the 2-core AMD EPYC, 2026-12-20), so each loop is set against the mean
+  # of the two model-only figures beside it.
+  step_rates, step_cpus, loop = [], [], {}
+  rate, cpu = model_only()
+  step_rates.append(rate)
+  step_cpus.append(cpu)
+  for source in ("cached", "raw", "preprocessed"):
+    config.data.cache_examples = source == "cached"
+    config.data.preprocessed_dir = preprocessed_dir.name if source == "preprocessed" else ""
     with tempfile.TemporaryDirectory() as workdir:
       train.train_and_evaluate(config, workdir)
       rates = _loop_rates(os.path.join(workdir, "tensorboard"))[1:]  # drop the compile interval
-    loop[cached] = float(np.median(rates))
-  # Once more after the loops: on a shared host the machine's speed drifts within minutes
-  # (the same step read 84 to 120 ms in one process on the 2-core AMD EPYC, 2026-12-20).
-  step_rate_after, _ = model_only()
+    loop[source] = float(np.median(rates))
+    rate, cpu = model_only()
+    step_rates.append(rate)
+    step_cpus.append(cpu)
+  preprocessed_dir.cleanup()
 
   print(f"\nmachine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
         f"{jax.device_count()} {jax.devices()[0].platform} device(s); "
         f"model {'+PnF' if config.model.pnf.enabled else 'baseline'}, "
         f"batch {config.data.batch_size}, {config.train.num_steps} steps")
-  print(f"{'measure':<44}{'examples/s':>12}{'ms/step':>10}{'/ step':>8}")
-  rows = (("model-only train step", step_rate),
-          ("full loop, cached scenarios (the demo)", loop[True]),
-          ("full loop, read+parse+transform each batch", loop[False]),
-          ("model-only train step, after the loops", step_rate_after))
-  for name, rate in rows:
-    print(f"{name:<44}{rate:>12.1f}{1000 * config.data.batch_size / rate:>10.1f}"
-          f"{rate / step_rate:>8.3f}")
-  print("goal: full loop / step >= 0.90")
+  print(f"{'full loop, input from':<34}{'examples/s':>11}{'ms/step':>9}"
+        f"{'step before / after':>22}{'/ step':>8}")
+  names = {"cached": "scenarios cached in memory (demo)", "raw": "raw shards (read+parse+transf.)",
+           "preprocessed": "preprocessed shards"}
+  ratios = []
+  for k, source in enumerate(("cached", "raw", "preprocessed")):
+    before, after = step_rates[k], step_rates[k + 1]
+    ratios.append(loop[source] / ((before + after) / 2))
+    print(f"{names[source]:<34}{loop[source]:>11.1f}{1000 * config.data.batch_size / loop[source]:>9.1f}"
+          f"{f'{before:.1f} / {after:.1f}':>22}{ratios[-1]:>8.3f}")
+  print("(step before / after: the model-only step's examples/s; goal: full loop / step >= 0.90)")
+  step_rate, step_cpu = float(np.mean(step_rates)), float(np.mean(step_cpus))
   # Where the step runs on the host's CPU, the uncached loop needs the step's CPU time and the
   # input's on the same cores: it cannot beat their sum over the cores.
   cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
   step_wall = config.data.batch_size / step_rate
-  bound = max(step_wall, (step_cpu + input_cpu) / cores)
-  print(f"\ninput alone (read+parse+transform, uncached): {1000 * input_wall:.1f} ms/batch wall, "
-        f"{1000 * input_cpu:.1f} ms CPU; train step: {1000 * step_cpu:.1f} ms CPU per step")
+  print(f"\ninput alone, per batch: raw shards {1000 * input_wall:.1f} ms wall, "
+        f"{1000 * input_cpu:.1f} ms CPU; preprocessed shards {1000 * pre_wall:.1f} ms wall, "
+        f"{1000 * pre_cpu:.1f} ms CPU; train step: {1000 * step_cpu:.1f} ms CPU per step")
   if jax.devices()[0].platform == "cpu":
-    print(f"on {cores} cores the uncached loop takes at least {1000 * bound:.1f} ms/step "
-          f"(/ step <= {step_wall / bound:.3f})")
-
+    for name, cpu in (("raw", input_cpu), ("preprocessed", pre_cpu)):
+      bound = max(step_wall, (step_cpu + cpu) / cores)
+      print(f"on {cores} cores the loop from {name} shards takes at least {1000 * bound:.1f} "
+            f"ms/step (/ step <= {step_wall / bound:.3f})")
 
 if __name__ == "__main__":
   app.run(main)

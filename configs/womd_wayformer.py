@@ -57,6 +57,11 @@ def _data_config() -> config_dict.ConfigDict:
   # skip read, parse and transform). For small datasets only: about 0.10 MB per scenario at
   # the demo's sizes, 0.9 MB at the default sizes (eval-only tracks are not kept).
   c.cache_examples = False
+  # Preprocess each training shard once into this folder (its transformed scenarios, MLLM
+  # multi-hots joined; pnf_jax/data/preprocessed.py) and read those files from then on: the
+  # same batches, with no parse or transform after the first pass. "" = read the raw shards.
+  # About 0.9 MB per scenario at the default sizes (a raw WOMD record is about 1.2 MB).
+  c.preprocessed_dir = ""
   return c
 
 

@@ -8,6 +8,10 @@ Order is a pure function of (files, seed, process shard): epoch e shuffles the f
 the records with seeds derived from (seed, e), so a resumed run skips to batch k by skipping
 raw (unparsed) records of the current epoch only.
 
+`data.preprocessed_dir` (real WOMD): each training shard is read, parsed and transformed once
+into a file of its scenarios there (`preprocessed.py`), which later epochs and runs read with a
+copy per scenario; the batches, their order and resume are those of the raw shards.
+
 `data.cache_examples` (small datasets such as the synthetic demo): the training split is read,
 parsed and transformed once, in file order, kept in memory as transformed scenarios, and every
 epoch is a seeded shuffle of those; later epochs cost no reading, parsing or transform.
@@ -20,8 +24,10 @@ neither cached, batched nor sent to the devices.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
+import itertools
 import json
 import os
 import pathlib
@@ -32,6 +38,7 @@ from typing import Any, Iterator, Sequence
 import tensorflow as tf
 
 from pnf_jax.data import batch as batch_lib
+from pnf_jax.data import preprocessed as preprocessed_lib
 from pnf_jax.data import transform as transform_lib
 from pnf_jax.data import womd_spec
 
@@ -192,22 +199,25 @@ def _parse_sidecar(serialized: tf.Tensor) -> dict[str, tf.Tensor]:
 _graph_function = tf.autograph.experimental.do_not_convert
 
 
-def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayout, *,
-                  training: bool, seed: int, start_batch: int = 0, sidecar_dir: str | None = None,
-                  stats: PipelineStats | None = None, records_per_epoch: int | None = None,
-                  threadpool_size: int | None = None) -> tf.data.Dataset:
-  """The tf.data pipeline over `files` (already this process's share), yielding field dicts.
+def _scenario_reader(files: Sequence[str], data_config, layout: batch_lib.BatchLayout, *,
+                     training: bool, sidecar_dir: str | None, stats: PipelineStats,
+                     preprocessed: bool):
+  """(read_file, to_fields): file index -> its records, and a chunk of records [n] -> the
+  chunk's fields, for raw shards (parse, transform, join the sidecars) or preprocessed ones
+  (decode)."""
+  file_names = tf.constant(files)
+  if preprocessed:
+    @_graph_function
+    def read_preprocessed(index):
+      return tf.data.TFRecordDataset(tf.gather(file_names, index))
 
-  training: shuffled and repeated forever, starting at batch `start_batch`.
-  not training: one pass in file order, the last batch padded with scenario_valid=False rows.
-  """
-  stats = stats if stats is not None else PipelineStats()
-  files = list(files)
-  batch_size = data_config.batch_size if training else data_config.eval_batch_size
+    @_graph_function
+    def decode(serialized):
+      return _with_empty_eval_only_fields(preprocessed_lib.decode(serialized, layout), layout)
+    return read_preprocessed, decode
+
   reader = _RecordReader(stats, data_config.skip_corrupt)
   use_sidecar = bool(sidecar_dir)
-
-  file_names = tf.constant(files)
   sidecars = tf.constant([_sidecar_file(f, sidecar_dir) for f in files] if use_sidecar else [""])
 
   @_graph_function
@@ -223,14 +233,7 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
     # Sidecars are aligned record for record with their shard; ids are checked after parsing.
     return tf.data.Dataset.zip((records, tf.data.TFRecordDataset(tf.gather(sidecars, index))))
 
-  cycle = min(len(files), 16)
-  interleave = dict(cycle_length=cycle, block_length=1, deterministic=True,
-                    num_parallel_calls=cycle)
-
-  chunk = min(data_config.parse_batch_size, batch_size)
   spec = womd_spec.parsing_spec(data_config.num_roadgraph_samples)
-  num_calls = data_config.num_parallel_calls
-  num_calls = tf.data.AUTOTUNE if num_calls < 0 else num_calls
 
   @_graph_function
   def parse_and_transform(serialized, side=None):
@@ -250,6 +253,42 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
       out["agent_multihot"] = tf.zeros(tf.concat([n, [layout.agent_multihot_dim]], 0))
       out["scene_multihot"] = tf.zeros([n[0], layout.scene_multihot_dim])
     return _with_empty_eval_only_fields(out, layout) if training else out
+
+  return read_file, parse_and_transform
+
+
+def _interleave_options(files: Sequence[str]) -> dict[str, Any]:
+  cycle = min(len(files), 16)
+  return dict(cycle_length=cycle, block_length=1, deterministic=True, num_parallel_calls=cycle)
+
+
+def _num_calls(data_config) -> int:
+  return tf.data.AUTOTUNE if data_config.num_parallel_calls < 0 else data_config.num_parallel_calls
+
+
+def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayout, *,
+                  training: bool, seed: int, start_batch: int = 0, sidecar_dir: str | None = None,
+                  stats: PipelineStats | None = None, records_per_epoch: int | None = None,
+                  threadpool_size: int | None = None, preprocessed: bool = False
+                  ) -> tf.data.Dataset:
+  """The tf.data pipeline over `files` (already this process's share), yielding field dicts.
+
+  training: shuffled and repeated forever, starting at batch `start_batch`.
+  not training: one pass in file order, the last batch padded with scenario_valid=False rows.
+  preprocessed (training only): `files` are `preprocessed.py` files, made from raw shards whose
+  records they hold one for one, so the batches are those the raw shards give.
+  """
+  if preprocessed and not training:
+    raise ValueError("preprocessed files hold training fields only (no eval-only tracks)")
+  stats = stats if stats is not None else PipelineStats()
+  files = list(files)
+  batch_size = data_config.batch_size if training else data_config.eval_batch_size
+  read_file, parse_and_transform = _scenario_reader(
+      files, data_config, layout, training=training, sidecar_dir=sidecar_dir, stats=stats,
+      preprocessed=preprocessed)
+  interleave = _interleave_options(files)
+  chunk = min(data_config.parse_batch_size, batch_size)
+  num_calls = _num_calls(data_config)
 
   if training and data_config.cache_examples:
     # Transform once in file order, keep the scenarios in memory, shuffle them per epoch. The
@@ -365,6 +404,96 @@ def count_records(files: Sequence[str]) -> int:
   return total
 
 
+def _chunks_by_file(files: Sequence[str], data_config, layout: batch_lib.BatchLayout, *,
+                    sidecar_dir: str | None, stats: PipelineStats) -> tf.data.Dataset:
+  """(file index, training fields of a chunk of that file's scenarios): one file after another,
+  in record order, so that a file's chunks arrive together and in order."""
+  read_file, to_fields = _scenario_reader(list(files), data_config, layout, training=True,
+                                          sidecar_dir=sidecar_dir, stats=stats,
+                                          preprocessed=False)
+
+  @_graph_function
+  def file_chunks(index):
+    chunks = read_file(index).batch(data_config.parse_batch_size)
+    return chunks.map(lambda *records: (index, records))
+
+  return (tf.data.Dataset.range(len(files)).flat_map(file_chunks)
+          .map(_graph_function(lambda index, records: (index, to_fields(*records))),
+               num_parallel_calls=_num_calls(data_config), deterministic=True)
+          .with_options(_options(None)))
+
+
+def preprocess_shards(files: Sequence[str], data_config, layout: batch_lib.BatchLayout, *,
+                      sidecar_dir: str | None, stats: PipelineStats) -> tuple[list[str], int]:
+  """(the preprocessed files of training shards `files`, their record count), building each
+  one that is missing or stale (see preprocessed.py) from its shard and sidecar, all of them
+  in one tf.data pass.
+
+  The corrupt records each shard's build skipped (under skip_corrupt) are added to `stats`.
+  """
+  digest = preprocessed_lib.format_digest(layout, data_config)
+  paths, manifests, stale = [], [], []
+  for shard in files:
+    path = preprocessed_lib.shard_path(shard, data_config.preprocessed_dir, digest)
+    sidecar = file_identity(_sidecar_file(shard, sidecar_dir)) if sidecar_dir else ""
+    manifest = dict(source=file_identity(shard), sidecar=sidecar)
+    reason = preprocessed_lib.stale_reason(path, manifest["source"], sidecar)
+    if reason:
+      stale.append(len(paths))
+      tf.get_logger().info("Preprocessing training shard %s (%s) into %s", shard, reason, path)
+    paths.append(path)
+    manifests.append(manifest)
+  if stale:
+    built = PipelineStats()
+    chunks = _chunks_by_file([files[k] for k in stale], data_config, layout,
+                             sidecar_dir=sidecar_dir, stats=built).as_numpy_iterator()
+    def manifest(k):  # once shard k is read: the records it skipped are known then
+      corrupt = [m for m in built.corrupt_files if m.startswith(f"{files[k]}: ")]
+      return lambda: {**manifests[k], "corrupt": corrupt}
+
+    written = set()
+    for index, group in itertools.groupby(chunks, key=lambda item: int(item[0])):
+      k = stale[index]
+      preprocessed_lib.write(paths[k], (fields for _, fields in group), layout, manifest(k))
+      written.add(k)
+    for k in stale:  # a shard with no records (none, or a corrupt first one) still gets a file
+      if k not in written:
+        preprocessed_lib.write(paths[k], (), layout, manifest(k))
+  records = 0
+  for path in paths:
+    manifest = preprocessed_lib.read_manifest(path)
+    stats.corrupt_records += len(manifest["corrupt"])
+    stats.corrupt_files.extend(manifest["corrupt"])
+    records += manifest["records"]
+  return paths, records
+
+
+@contextlib.contextmanager
+def _errors_explained(files: Sequence[str], data_config, sidecar_dir: str | None,
+                      preprocessed: bool) -> Iterator[None]:
+  """Turns tf.data's errors from reading `files` into ones that name the file, record or fix."""
+  try:
+    yield
+  except tf.errors.UnknownError as e:  # raised inside a reader generator (skip_corrupt)
+    found = re.search(r"CorruptRecordError: (.*?)(?:\n|$)", str(e))
+    if found:
+      raise CorruptRecordError(found.group(1)) from None
+    raise
+  except tf.errors.DataLossError:  # tf.data's reader: it does not say which file
+    locate_corrupt_record(files)
+    raise
+  except tf.errors.InvalidArgumentError as e:
+    if preprocessed:
+      raise ValueError(f"a preprocessed file in {data_config.preprocessed_dir!r} does not "
+                       f"decode ({str(e).splitlines()[0]}): delete it to build it "
+                       "again") from None
+    if "sidecar" in str(e):
+      raise ValueError(f"MLLM sidecars in {sidecar_dir!r} do not match the shards: "
+                       f"{str(e).splitlines()[0]}") from None
+    diagnose_schema(files, data_config.num_roadgraph_samples)
+    raise
+
+
 def iterate_batches(files: str | Sequence[str], data_config, layout: batch_lib.BatchLayout, *,
                     training: bool, seed: int, start_batch: int = 0, process_index: int = 0,
                     process_count: int = 1, sidecar_dir: str | None = None,
@@ -374,28 +503,21 @@ def iterate_batches(files: str | Sequence[str], data_config, layout: batch_lib.B
   all_files = list_files(files) if isinstance(files, str) else list(files)
   mine = process_files(all_files, process_index, process_count)
   check_first_record(mine[0], data_config.num_roadgraph_samples)
+  preprocessed, records_per_epoch = False, None
+  if training and data_config.preprocessed_dir:
+    with _errors_explained(mine, data_config, sidecar_dir, preprocessed=False):
+      mine, records_per_epoch = preprocess_shards(mine, data_config, layout,
+                                                  sidecar_dir=sidecar_dir, stats=stats)
+    preprocessed, sidecar_dir = True, None  # the files hold the sidecars' multi-hots
   ds = build_dataset(mine, data_config, layout, training=training, seed=seed,
-                     start_batch=start_batch, sidecar_dir=sidecar_dir, stats=stats)
+                     start_batch=start_batch, sidecar_dir=sidecar_dir, stats=stats,
+                     records_per_epoch=records_per_epoch, preprocessed=preprocessed)
   iterator = ds.as_numpy_iterator()
   while True:
-    try:
-      fields = next(iterator)
-    except StopIteration:
+    with _errors_explained(mine, data_config, sidecar_dir, preprocessed):
+      fields = next(iterator, None)
+    if fields is None:
       return
-    except tf.errors.UnknownError as e:  # raised inside a reader generator (skip_corrupt)
-      found = re.search(r"CorruptRecordError: (.*?)(?:\n|$)", str(e))
-      if found:
-        raise CorruptRecordError(found.group(1)) from None
-      raise
-    except tf.errors.DataLossError:  # tf.data's reader: it does not say which file
-      locate_corrupt_record(mine)
-      raise
-    except tf.errors.InvalidArgumentError as e:
-      if "sidecar" in str(e):
-        raise ValueError(f"MLLM sidecars in {sidecar_dir!r} do not match the shards: "
-                         f"{str(e).splitlines()[0]}") from None
-      diagnose_schema(mine, data_config.num_roadgraph_samples)
-      raise
     valid_rows = fields["scenario_valid"]
     real_rows = fields["scenario_id"].any(axis=-1)  # eval padding rows have an empty id
     stats.records_read += int(real_rows.sum())

@@ -14,7 +14,8 @@ from tests.data import womd_records
 def data_config(**overrides):
   cfg = dict(num_roadgraph_samples=20000, num_targets=8, num_agents=8, num_polylines=16,
              points_per_polyline=10, batch_size=2, eval_batch_size=3, shuffle_buffer=4, seed=0,
-             skip_corrupt=False, parse_batch_size=2, num_parallel_calls=2, cache_examples=False)
+             skip_corrupt=False, parse_batch_size=2, num_parallel_calls=2, cache_examples=False,
+             preprocessed_dir="")
   cfg.update(overrides)
   return ml_collections.ConfigDict(cfg)
 

@@ -1,0 +1,153 @@
+"""Preprocessed training shards: each WOMD shard's transformed scenarios, stored once on disk.
+
+With `data.preprocessed_dir` set, training reads, parses and transforms each of its shards once
+(MLLM sidecars joined) into a file of that folder; every later epoch and run reads those files
+instead, and decoding a scenario is a copy of its bytes. This is what
+MTR and UniTraj do with their preprocessing scripts, here done by the training run itself and
+checked against its inputs on every start.
+
+Record format: one TFRecord per scenario (the raw shard's records, in its order, one for one),
+holding the little-endian bytes of every stored field (`stored_fields`) concatenated in that
+order. Every field has a fixed size for a layout, so a batch of records decodes with one
+`decode_raw`, then a slice and a bitcast per field.
+
+Files: `<preprocessed_dir>/<format digest>/<shard name>-<path digest>.tfrecord`, and a
+`.json` beside it naming what it was made from (the shard's and its sidecar's path, size and
+mtime, the record count, the corrupt records skipped). The format digest covers the layout,
+the parse settings and the source of the code that makes the scenarios, so a change to any of
+them writes a new folder instead of reading stale scenarios. A file is written under a temporary
+name and renamed, and its `.json` comes last: a build killed at any moment leaves no file that
+a later run would read, and the shards it finished are kept.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import pathlib
+from typing import Any, Callable, Iterable
+
+import numpy as np
+import tensorflow as tf
+
+from pnf_jax.data import batch as batch_lib
+
+# Stored besides the training fields of `batch_spec(training=True)` (whose eval-only tracks are
+# empty, so they cost no bytes here): the transform's count of non-finite states, for the stats.
+NONFINITE_FIELD = "stats/nonfinite_states"
+
+# The code whose output a preprocessed file holds: a change to any of these files changes the
+# format digest (the pipeline's parse_and_transform and sidecar join live in pipeline.py).
+_SOURCES = ("batch.py", "pipeline.py", "transform.py", "womd_spec.py", "preprocessed.py")
+
+
+def stored_fields(layout: batch_lib.BatchLayout) -> list[tuple[str, tuple[int, ...], np.dtype]]:
+  """(name, per-scenario shape, dtype) of every stored field, in record order."""
+  spec = batch_lib.batch_spec(layout, 1, training=True)
+  fields = [(name, tuple(s.shape[1:]), np.dtype(s.dtype)) for name, s in sorted(spec.items())
+            if name not in batch_lib.EVAL_ONLY_FIELDS]
+  return fields + [(NONFINITE_FIELD, (), np.dtype("int32"))]
+
+
+def record_bytes(layout: batch_lib.BatchLayout) -> int:
+  """The size of one stored scenario."""
+  return sum(math.prod(shape) * dtype.itemsize for _, shape, dtype in stored_fields(layout))
+
+
+def format_digest(layout: batch_lib.BatchLayout, data_config) -> str:
+  """Names the folder of one format: the layout, the parse settings and the code's source."""
+  digest = hashlib.sha256()
+  settings = dict(fields=[(n, s, str(d)) for n, s, d in stored_fields(layout)],
+                  num_roadgraph_samples=data_config.num_roadgraph_samples,
+                  skip_corrupt=data_config.skip_corrupt)
+  digest.update(json.dumps(settings, sort_keys=True).encode())
+  here = pathlib.Path(__file__).parent
+  for name in _SOURCES:
+    digest.update((here / name).read_bytes())
+  return digest.hexdigest()[:12]
+
+
+def shard_path(shard: str, preprocessed_dir: str, digest: str) -> str:
+  """Where `shard`'s preprocessed file lives (its name, plus a digest of its full path so that
+  shards of the same name in two folders do not collide)."""
+  tag = hashlib.sha256(shard.encode()).hexdigest()[:8]
+  name = os.path.basename(shard.rstrip("/"))
+  return os.path.join(os.path.expanduser(preprocessed_dir), digest, f"{name}-{tag}.tfrecord")
+
+
+def read_manifest(path: str) -> dict[str, Any] | None:
+  """The `.json` beside a preprocessed file, or None if it is missing or unreadable."""
+  try:
+    with tf.io.gfile.GFile(path + ".json") as f:
+      return json.loads(f.read())
+  except (tf.errors.NotFoundError, ValueError):
+    return None
+
+
+def write(path: str, rows: Iterable[dict[str, np.ndarray]], layout: batch_lib.BatchLayout,
+          manifest: Callable[[], dict[str, Any]]) -> int:
+  """Writes `rows` (chunks: dicts of numpy arrays [n, ...] with every stored field) to `path`
+  under a temporary name and renames it, then writes `manifest()` (called once the rows are
+  consumed) with the record count beside it; returns the count."""
+  fields = stored_fields(layout)
+  size = record_bytes(layout)
+  tf.io.gfile.makedirs(os.path.dirname(path))
+  temporary = f"{path}.tmp-{os.getpid()}"
+  count = 0
+  try:
+    with tf.io.TFRecordWriter(temporary) as writer:
+      for chunk in rows:
+        columns = [np.ascontiguousarray(chunk[name], dtype.newbyteorder("<")).reshape(
+            len(chunk[name]), -1).view(np.uint8) for name, _, dtype in fields]
+        for record in np.concatenate(columns, axis=1):
+          assert record.size == size, (record.size, size)
+          writer.write(record.tobytes())
+          count += 1
+  except BaseException:
+    tf.io.gfile.remove(temporary)  # a failed read of the shard leaves nothing behind
+    raise
+  tf.io.gfile.rename(temporary, path, overwrite=True)
+  manifest = {**manifest(), "records": count}
+  with tf.io.gfile.GFile(path + ".json.tmp", "w") as f:
+    f.write(json.dumps(manifest, indent=1))
+  tf.io.gfile.rename(path + ".json.tmp", path + ".json", overwrite=True)
+  return count
+
+
+def decode(serialized: tf.Tensor, layout: batch_lib.BatchLayout) -> dict[str, tf.Tensor]:
+  """Stored records [B] -> the fields of `stored_fields`, each [B, ...]."""
+  size = record_bytes(layout)
+  raw = tf.io.decode_raw(serialized, tf.uint8)  # [B,size]; fails unless all are one size
+  with tf.control_dependencies([tf.debugging.assert_equal(
+      tf.shape(raw)[1], size, message=f"a preprocessed record is not {size} bytes, the size "
+      "of this layout's scenario")]):
+    raw = tf.identity(raw)
+  rows = tf.shape(raw)[0]  # not -1 in the reshapes: a field may have no values
+  out, offset = {}, 0
+  for name, shape, dtype in stored_fields(layout):
+    count = math.prod(shape)
+    part = raw[:, offset:offset + count * dtype.itemsize]
+    offset += count * dtype.itemsize
+    if dtype == np.bool_:
+      value = tf.cast(part, tf.bool)
+    elif dtype.itemsize == 1:
+      value = tf.bitcast(part, tf.as_dtype(dtype))
+    else:
+      value = tf.bitcast(tf.reshape(part, [rows, count, dtype.itemsize]), tf.as_dtype(dtype))
+    out[name] = tf.reshape(value, tf.concat([[rows], tf.constant(shape, tf.int32)], 0))
+  return out
+
+
+def stale_reason(path: str, source: str, sidecar: str) -> str:
+  """Why the preprocessed file at `path` cannot be read ("" when it can): `source` and
+  `sidecar` are the identities (path|size|mtime) of the shard and sidecar it must come from."""
+  manifest = read_manifest(path)
+  if manifest is None or not tf.io.gfile.exists(path):
+    return "not built yet"
+  if manifest.get("source") != source:
+    return f"the shard changed (it was made from {manifest.get('source')})"
+  if manifest.get("sidecar") != sidecar:
+    return f"the MLLM sidecar changed (it was made from {manifest.get('sidecar') or 'none'})"
+  return ""

@@ -1,0 +1,180 @@
+"""Preprocessed training shards: the raw shards' batches, built once, rebuilt when stale."""
+
+import dataclasses
+import os
+
+import numpy as np
+import pytest
+import tensorflow as tf
+
+from pnf_jax.data import pipeline, preprocessed
+from tests.data.test_pipeline import (_corrupt_copy, _ids, _take, _write_sidecars, data_config,
+                                      shards)  # pylint: disable=unused-import
+
+
+def _arrays(batch):
+  return {f.name: getattr(batch, f.name) for f in dataclasses.fields(batch)}
+
+
+def _assert_same_batches(got, want):
+  assert len(got) == len(want)
+  for g, w in zip(got, want):
+    g, w = _arrays(g), _arrays(w)
+    assert g.keys() == w.keys()
+    for name in w:
+      assert g[name].dtype == w[name].dtype, name
+      np.testing.assert_array_equal(g[name], w[name], err_msg=name)
+
+
+def _count_transforms(monkeypatch) -> list:
+  """Makes the traced transform append each scenario id it transforms to the returned list."""
+  seen = []
+  real = pipeline.transform_lib.transform
+  def counting(parsed, layout):
+    out = real(parsed, layout)
+    tf.py_function(lambda ids: seen.extend(ids.numpy().tolist()), [parsed["scenario/id"]], [])
+    return out
+  monkeypatch.setattr(pipeline.transform_lib, "transform", counting)
+  return seen
+
+
+@pytest.mark.parametrize("mllm", [False, True])
+def test_preprocessed_batches_are_the_raw_ones_in_order_and_on_resume(shards, tmp_path,
+                                                                      monkeypatch, mllm):
+  sidecar_dir = None
+  if mllm:
+    sidecar_dir = str(tmp_path / "sidecars")
+    _write_sidecars(shards, sidecar_dir)
+  raw_cfg = data_config()
+  layout = pipeline.layout_from_config(raw_cfg, use_mllm=mllm)
+  run = lambda cfg, start=0, stats=None: pipeline.iterate_batches(
+      shards, cfg, layout, training=True, seed=0, start_batch=start, sidecar_dir=sidecar_dir,
+      stats=stats)
+  raw = _take(run(raw_cfg), 10)  # 20 of 18 records: past the second epoch
+  cfg = data_config(preprocessed_dir=str(tmp_path / "pre"))
+  seen = _count_transforms(monkeypatch)
+  stats = pipeline.PipelineStats()
+  first = _take(run(cfg, stats=stats), 10)
+  assert len(seen) == 9  # built once, in one pass over the 9 scenarios
+  _assert_same_batches(first, raw)
+  assert stats.records_read == 20 and stats.scenarios_without_target == 0
+  for batch in first:
+    batch.validate(layout, training=True)
+  if mllm:
+    assert first[0].agent_multihot.any() and first[0].scene_multihot.any()
+  # A second run, and a resumed one, read the files: no transform, the same batches.
+  _assert_same_batches(_take(run(cfg), 10), raw)
+  _assert_same_batches(_take(run(cfg, start=5), 5), raw[5:])
+  assert len(seen) == 9
+  built = sorted(os.listdir(tmp_path / "pre"))
+  assert len(built) == 1  # one format folder: three files and their manifests
+  names = sorted(os.listdir(tmp_path / "pre" / built[0]))
+  assert len(names) == 6 and all(n.endswith((".tfrecord", ".tfrecord.json")) for n in names)
+
+
+def test_stale_missing_or_half_written_files_are_built_again(shards, tmp_path, monkeypatch):
+  local = [str(tmp_path / os.path.basename(s)) for s in shards]
+  for src, dst in zip(shards, local):
+    tf.io.gfile.copy(src, dst)
+  cfg = data_config(preprocessed_dir=str(tmp_path / "pre"))
+  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  stats = pipeline.PipelineStats()
+  paths, records = pipeline.preprocess_shards(local, cfg, layout, sidecar_dir=None, stats=stats)
+  assert records == 9 and all(os.path.exists(p) for p in paths)
+  seen = _count_transforms(monkeypatch)
+  again = lambda: pipeline.preprocess_shards(local, cfg, layout, sidecar_dir=None,
+                                             stats=pipeline.PipelineStats())
+  assert again() == (paths, 9) and not seen
+  # Shard 0 rewritten with other records (size and mtime change), shard 1's file deleted, and
+  # shard 2's build killed before its manifest: each one is built again, and only those.
+  tf.io.gfile.copy(shards[1], local[0], overwrite=True)
+  os.utime(local[0], ns=(1, 1))
+  os.remove(paths[1])
+  os.remove(paths[2] + ".json")
+  with open(paths[2] + ".tmp-1234", "wb") as f:
+    f.write(b"half")
+  assert again() == (paths, 9)
+  assert sorted(seen) == sorted(f"s{s}r{r}".encode() for s in (1, 1, 2) for r in range(3))
+  ids = _ids(_take(pipeline.iterate_batches(local, cfg, layout, training=True, seed=0), 5))
+  assert sorted(ids[:9]) == sorted(f"s{s}r{r}" for s in (1, 1, 2) for r in range(3))
+
+
+def test_another_layout_or_parse_setting_gets_its_own_folder(shards):
+  cfg = data_config()
+  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  digests = {preprocessed.format_digest(layout, cfg),
+             preprocessed.format_digest(pipeline.layout_from_config(
+                 data_config(num_agents=16), use_mllm=False), cfg),
+             preprocessed.format_digest(pipeline.layout_from_config(cfg, use_mllm=True), cfg),
+             preprocessed.format_digest(layout, data_config(skip_corrupt=True))}
+  assert len(digests) == 4
+
+
+def test_a_changed_sidecar_rebuilds_the_file(shards, tmp_path):
+  sidecar_dir = str(tmp_path / "sidecars")
+  _write_sidecars(shards, sidecar_dir)
+  cfg = data_config(preprocessed_dir=str(tmp_path / "pre"))
+  layout = pipeline.layout_from_config(cfg, use_mllm=True)
+  build = lambda: pipeline.preprocess_shards(shards[:1], cfg, layout, sidecar_dir=sidecar_dir,
+                                             stats=pipeline.PipelineStats())
+  (path,), _ = build()
+  source = pipeline.file_identity(shards[0])
+  sidecar = pipeline.file_identity(pipeline._sidecar_file(shards[0], sidecar_dir))
+  assert preprocessed.stale_reason(path, source, sidecar) == ""
+  os.utime(pipeline._sidecar_file(shards[0], sidecar_dir), ns=(5, 5))
+  sidecar = pipeline.file_identity(pipeline._sidecar_file(shards[0], sidecar_dir))
+  assert "sidecar changed" in preprocessed.stale_reason(path, source, sidecar)
+  build()
+  assert preprocessed.stale_reason(path, source, sidecar) == ""
+
+
+def test_corrupt_raw_records_skipped_at_build_are_counted_on_every_run(shards, tmp_path):
+  bad = _corrupt_copy(shards[0], tmp_path / "bad.tfrecord", "crc")
+  cfg = data_config(skip_corrupt=True, preprocessed_dir=str(tmp_path / "pre"))
+  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  for _ in range(2):  # the build, then a run that reads the built files
+    stats = pipeline.PipelineStats()
+    ids = _ids(_take(pipeline.iterate_batches([bad, shards[1]], cfg, layout, training=True,
+                                              seed=0, stats=stats), 2))
+    assert sorted(ids) == sorted(["s0r0", "s1r0", "s1r1", "s1r2"])  # one epoch of 4
+    assert stats.corrupt_records == 1 and "bad.tfrecord: record 1" in stats.corrupt_files[0]
+
+
+def test_a_damaged_preprocessed_file_is_named(shards, tmp_path):
+  cfg = data_config(preprocessed_dir=str(tmp_path / "pre"))
+  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  (path,), _ = pipeline.preprocess_shards(shards[:1], cfg, layout, sidecar_dir=None,
+                                          stats=pipeline.PipelineStats())
+  data = bytearray(open(path, "rb").read())
+  data[len(data) // 2] ^= 0xFF
+  open(path, "wb").write(bytes(data))  # same size; the manifest still matches the shard
+  with pytest.raises(pipeline.CorruptRecordError, match=os.path.basename(path)):
+    next(pipeline.iterate_batches(shards[:1], cfg, layout, training=True, seed=0))
+
+
+def test_records_of_another_size_fail_with_the_reason(shards):
+  cfg = data_config()
+  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  size = preprocessed.record_bytes(layout)
+  with pytest.raises(tf.errors.InvalidArgumentError, match=f"not {size} bytes"):
+    preprocessed.decode(tf.constant([b"\0" * (size + 4)]), layout)
+  fields = preprocessed.decode(tf.constant([b"\0" * size] * 2), layout)
+  spec = {name: (shape, dtype) for name, shape, dtype in preprocessed.stored_fields(layout)}
+  assert fields.keys() == spec.keys()
+  for name, value in fields.items():
+    assert tuple(value.shape) == (2, *spec[name][0]) and value.dtype == spec[name][1], name
+
+
+def test_bad_shards_or_sidecars_at_build_time_get_the_raw_readers_errors(shards, tmp_path):
+  cfg = data_config(preprocessed_dir=str(tmp_path / "pre"))
+  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  bad = _corrupt_copy(shards[0], tmp_path / "bad.tfrecord", "crc")
+  with pytest.raises(pipeline.CorruptRecordError, match="bad.tfrecord: record 1"):
+    next(pipeline.iterate_batches([bad], cfg, layout, training=True, seed=0))
+  sidecar_dir = str(tmp_path / "sidecars")
+  _write_sidecars(shards, sidecar_dir, corrupt_order=True)
+  layout = pipeline.layout_from_config(cfg, use_mllm=True)
+  with pytest.raises(ValueError, match="do not match the shards"):
+    next(pipeline.iterate_batches(shards, cfg, layout, training=True, seed=0,
+                                  sidecar_dir=sidecar_dir))
+  assert not [n for _, _, names in os.walk(tmp_path / "pre") for n in names]  # nothing half-made
