@@ -68,16 +68,15 @@ def main(argv):
   config.checkpoint.every_steps = config.train.num_steps
   config.logging.progress_bar = False
 
-  # First, with nothing else running: the input alone, uncached (wall and CPU time of all of
-  # this process's threads per batch, after a warm-up), then the model-only step on its last
-  # batch. (Timed after the loops, the step read 196 ms, against 133 ms in a fresh process, on
-  # the 2-core AMD EPYC of 2026-12-20.)
+  # First, with nothing else running: the input alone (wall and CPU time of all of this
+  # process's threads per batch, after a warm-up), from the raw shards, then from preprocessed
+  # ones (built here, and read again by the preprocessed loop below).
   config.data.cache_examples = False
   run = train.setup_run(config)
   preprocessed_dir = tempfile.TemporaryDirectory()
 
   def input_alone(preprocessed: bool):
-    """(wall s, CPU s) per batch of the uncached input, and its last batch."""
+    """(wall s, CPU s) per batch of the input with no in-memory cache, and its last batch."""
     run.config.data.preprocessed_dir = preprocessed_dir.name if preprocessed else ""
     batches = train.train_batches(run, 0)  # builds the preprocessed files first
     for _ in range(3):
@@ -102,18 +101,21 @@ def main(argv):
   points = train.fit_intention_points(run)
 
   def model_only() -> tuple[float, float]:
-    """(examples/s, CPU seconds per step) of FLAGS.steps // 2 steps dispatched back to back
-    and waited for once, as the loop does between its logs."""
+    """(examples/s, CPU seconds per step) measured as the loop's own rate is: the median over
+    intervals of FLAGS.log_every steps dispatched back to back and waited for at the end (the
+    loop reads its metrics there), FLAGS.steps in all."""
     leaves = jax.tree.leaves(run.create_state(points))
     leaves, metrics = step(leaves, batch)
     jax.block_until_ready(metrics)
-    n = max(FLAGS.steps // 2, 5)
-    wall, cpu = time.perf_counter(), time.process_time()
-    for _ in range(n):
-      leaves, metrics = step(leaves, batch)
-    jax.block_until_ready(metrics)
-    return (config.data.batch_size * n / (time.perf_counter() - wall),
-            (time.process_time() - cpu) / n)
+    rates, cpu = [], time.process_time()
+    for _ in range(max(FLAGS.steps // FLAGS.log_every, 1)):
+      wall = time.perf_counter()
+      for _ in range(FLAGS.log_every):
+        leaves, metrics = step(leaves, batch)
+      jax.block_until_ready(metrics)
+      rates.append(config.data.batch_size * FLAGS.log_every / (time.perf_counter() - wall))
+    return (float(np.median(rates)),
+            (time.process_time() - cpu) / (len(rates) * FLAGS.log_every))
 
   # The full loop from each source, with the model-only step timed before and after each: on
   # a shared host the machine's speed drifts within minutes (the same step read 40 to 99 ms
