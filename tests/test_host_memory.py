@@ -103,5 +103,8 @@ def test_tree_memory_peak_counts_the_children_and_reads_pss_only_at_new_highs(mo
   assert steady_reads <= 2  # on entry (and one stray growth of this process at most), not 10
   assert rss - before_rss > 300
   assert peak.rss_mb >= rss - 1.0 and peak.pss_mb <= peak.rss_mb
-  assert peak.pss_mb - before_pss > 250  # read at the child's high, not only on entry and exit
+  # Read at the child's high, not only on entry and exit (both some 320 MB lower). Set against
+  # the tree's PSS while the child held its array, not against `before_pss`: this process
+  # alone (3.1 GB late in the suite) can free tens of MB in between.
+  assert peak.pss_mb >= pss - 50
   assert 0 < pss <= rss

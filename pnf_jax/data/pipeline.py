@@ -404,6 +404,32 @@ def count_records(files: Sequence[str]) -> int:
   return total
 
 
+@contextlib.contextmanager
+def _errors_explained(files: Sequence[str], data_config, sidecar_dir: str | None,
+                      preprocessed: bool) -> Iterator[None]:
+  """Turns tf.data's errors from reading `files` into ones that name the file, record or fix."""
+  try:
+    yield
+  except tf.errors.UnknownError as e:  # raised inside a reader generator (skip_corrupt)
+    found = re.search(r"CorruptRecordError: (.*?)(?:\n|$)", str(e))
+    if found:
+      raise CorruptRecordError(found.group(1)) from None
+    raise
+  except tf.errors.DataLossError:  # tf.data's reader: it does not say which file
+    locate_corrupt_record(files)
+    raise
+  except tf.errors.InvalidArgumentError as e:
+    if preprocessed:
+      raise ValueError(f"a preprocessed file in {data_config.preprocessed_dir!r} does not "
+                       f"decode ({str(e).splitlines()[0]}): delete it to build it "
+                       "again") from None
+    if "sidecar" in str(e):
+      raise ValueError(f"MLLM sidecars in {sidecar_dir!r} do not match the shards: "
+                       f"{str(e).splitlines()[0]}") from None
+    diagnose_schema(files, data_config.num_roadgraph_samples)
+    raise
+
+
 def _chunks_by_file(files: Sequence[str], data_config, layout: batch_lib.BatchLayout, *,
                     sidecar_dir: str | None, stats: PipelineStats) -> tf.data.Dataset:
   """(file index, training fields of a chunk of that file's scenarios): one file after another,
@@ -445,17 +471,19 @@ def preprocess_shards(files: Sequence[str], data_config, layout: batch_lib.Batch
     manifests.append(manifest)
   if stale:
     built = PipelineStats()
-    chunks = _chunks_by_file([files[k] for k in stale], data_config, layout,
-                             sidecar_dir=sidecar_dir, stats=built).as_numpy_iterator()
+    sources = [files[k] for k in stale]
+    chunks = _chunks_by_file(sources, data_config, layout, sidecar_dir=sidecar_dir,
+                             stats=built).as_numpy_iterator()
     def manifest(k):  # once shard k is read: the records it skipped are known then
       corrupt = [m for m in built.corrupt_files if m.startswith(f"{files[k]}: ")]
       return lambda: {**manifests[k], "corrupt": corrupt}
 
     written = set()
-    for index, group in itertools.groupby(chunks, key=lambda item: int(item[0])):
-      k = stale[index]
-      preprocessed_lib.write(paths[k], (fields for _, fields in group), layout, manifest(k))
-      written.add(k)
+    with _errors_explained(sources, data_config, sidecar_dir, preprocessed=False):
+      for index, group in itertools.groupby(chunks, key=lambda item: int(item[0])):
+        k = stale[index]
+        preprocessed_lib.write(paths[k], (fields for _, fields in group), layout, manifest(k))
+        written.add(k)
     for k in stale:  # a shard with no records (none, or a corrupt first one) still gets a file
       if k not in written:
         preprocessed_lib.write(paths[k], (), layout, manifest(k))
@@ -466,32 +494,6 @@ def preprocess_shards(files: Sequence[str], data_config, layout: batch_lib.Batch
     stats.corrupt_files.extend(manifest["corrupt"])
     records += manifest["records"]
   return paths, records
-
-
-@contextlib.contextmanager
-def _errors_explained(files: Sequence[str], data_config, sidecar_dir: str | None,
-                      preprocessed: bool) -> Iterator[None]:
-  """Turns tf.data's errors from reading `files` into ones that name the file, record or fix."""
-  try:
-    yield
-  except tf.errors.UnknownError as e:  # raised inside a reader generator (skip_corrupt)
-    found = re.search(r"CorruptRecordError: (.*?)(?:\n|$)", str(e))
-    if found:
-      raise CorruptRecordError(found.group(1)) from None
-    raise
-  except tf.errors.DataLossError:  # tf.data's reader: it does not say which file
-    locate_corrupt_record(files)
-    raise
-  except tf.errors.InvalidArgumentError as e:
-    if preprocessed:
-      raise ValueError(f"a preprocessed file in {data_config.preprocessed_dir!r} does not "
-                       f"decode ({str(e).splitlines()[0]}): delete it to build it "
-                       "again") from None
-    if "sidecar" in str(e):
-      raise ValueError(f"MLLM sidecars in {sidecar_dir!r} do not match the shards: "
-                       f"{str(e).splitlines()[0]}") from None
-    diagnose_schema(files, data_config.num_roadgraph_samples)
-    raise
 
 
 def iterate_batches(files: str | Sequence[str], data_config, layout: batch_lib.BatchLayout, *,
@@ -505,9 +507,8 @@ def iterate_batches(files: str | Sequence[str], data_config, layout: batch_lib.B
   check_first_record(mine[0], data_config.num_roadgraph_samples)
   preprocessed, records_per_epoch = False, None
   if training and data_config.preprocessed_dir:
-    with _errors_explained(mine, data_config, sidecar_dir, preprocessed=False):
-      mine, records_per_epoch = preprocess_shards(mine, data_config, layout,
-                                                  sidecar_dir=sidecar_dir, stats=stats)
+    mine, records_per_epoch = preprocess_shards(mine, data_config, layout,
+                                                sidecar_dir=sidecar_dir, stats=stats)
     preprocessed, sidecar_dir = True, None  # the files hold the sidecars' multi-hots
   ds = build_dataset(mine, data_config, layout, training=training, seed=seed,
                      start_batch=start_batch, sidecar_dir=sidecar_dir, stats=stats,

@@ -178,3 +178,27 @@ def test_bad_shards_or_sidecars_at_build_time_get_the_raw_readers_errors(shards,
     next(pipeline.iterate_batches(shards, cfg, layout, training=True, seed=0,
                                   sidecar_dir=sidecar_dir))
   assert not [n for _, _, names in os.walk(tmp_path / "pre") for n in names]  # nothing half-made
+
+
+def test_the_tool_builds_what_the_training_run_then_reads(shards, tmp_path, monkeypatch):
+  import subprocess
+  import sys
+  from configs import womd_wayformer
+  root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+  overrides = [f"--config.data.train_files={','.join(shards)}",
+               f"--config.data.preprocessed_dir={tmp_path / 'pre'}"]
+  done = subprocess.run([sys.executable, os.path.join(root, "tools", "preprocess.py"),
+                         "--config=" + os.path.join(root, "configs", "womd_wayformer.py")
+                         + ":baseline,tiny", *overrides], capture_output=True, text=True,
+                        cwd=root, check=False,
+                        env={**os.environ, "PYTHONPATH": root})  # this checkout's pnf_jax
+  assert done.returncode == 0, done.stderr[-2000:]
+  assert "3 shards, 9 scenarios ready in" in done.stdout
+  config = womd_wayformer.get_config("baseline,tiny")
+  config.data.train_files = ",".join(shards)
+  config.data.preprocessed_dir = str(tmp_path / "pre")
+  layout = pipeline.layout_from_config(config.data, use_mllm=False)
+  seen = _count_transforms(monkeypatch)
+  next(pipeline.iterate_batches(config.data.train_files, config.data, layout, training=True,
+                                seed=0))
+  assert not seen  # the run found every file built
