@@ -110,9 +110,9 @@ def write(path: str, rows: Iterable[dict[str, np.ndarray]], layout: batch_lib.Ba
     raise
   tf.io.gfile.rename(temporary, path, overwrite=True)
   manifest = {**manifest(), "records": count}
-  with tf.io.gfile.GFile(path + ".json.tmp", "w") as f:
+  with tf.io.gfile.GFile(f"{temporary}.json", "w") as f:  # runs that start at once: their own
     f.write(json.dumps(manifest, indent=1))
-  tf.io.gfile.rename(path + ".json.tmp", path + ".json", overwrite=True)
+  tf.io.gfile.rename(f"{temporary}.json", path + ".json", overwrite=True)
   return count
 
 
