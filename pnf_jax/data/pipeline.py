@@ -458,42 +458,39 @@ def preprocess_shards(files: Sequence[str], data_config, layout: batch_lib.Batch
   The corrupt records each shard's build skipped (under skip_corrupt) are added to `stats`.
   """
   digest = preprocessed_lib.format_digest(layout, data_config)
-  paths, manifests, stale = [], [], []
+  paths, manifests, stale = [], [], []  # manifests: each file's, or the identities to build it
   for shard in files:
     path = preprocessed_lib.shard_path(shard, data_config.preprocessed_dir, digest)
-    sidecar = file_identity(_sidecar_file(shard, sidecar_dir)) if sidecar_dir else ""
-    manifest = dict(source=file_identity(shard), sidecar=sidecar)
-    reason = preprocessed_lib.stale_reason(path, manifest["source"], sidecar)
+    identities = dict(source=file_identity(shard),
+                      sidecar=file_identity(_sidecar_file(shard, sidecar_dir)) if sidecar_dir
+                      else "")
+    manifest, reason = preprocessed_lib.usable_manifest(path, **identities)
     if reason:
       stale.append(len(paths))
       tf.get_logger().info("Preprocessing training shard %s (%s) into %s", shard, reason, path)
     paths.append(path)
-    manifests.append(manifest)
+    manifests.append(manifest or identities)
   if stale:
     built = PipelineStats()
     sources = [files[k] for k in stale]
     chunks = _chunks_by_file(sources, data_config, layout, sidecar_dir=sidecar_dir,
                              stats=built).as_numpy_iterator()
-    def manifest(k):  # once shard k is read: the records it skipped are known then
-      corrupt = [m for m in built.corrupt_files if m.startswith(f"{files[k]}: ")]
-      return lambda: {**manifests[k], "corrupt": corrupt}
 
-    written = set()
+    def build(k, rows):  # the manifest is made once shard k is read: its skipped records known
+      corrupt = lambda: [m for m in built.corrupt_files if m.startswith(f"{files[k]}: ")]
+      manifests[k] = preprocessed_lib.write(paths[k], rows, layout,
+                                            lambda: {**manifests[k], "corrupt": corrupt()})
+
     with _errors_explained(sources, data_config, sidecar_dir, preprocessed=False):
       for index, group in itertools.groupby(chunks, key=lambda item: int(item[0])):
-        k = stale[index]
-        preprocessed_lib.write(paths[k], (fields for _, fields in group), layout, manifest(k))
-        written.add(k)
+        build(stale[index], (fields for _, fields in group))
     for k in stale:  # a shard with no records (none, or a corrupt first one) still gets a file
-      if k not in written:
-        preprocessed_lib.write(paths[k], (), layout, manifest(k))
-  records = 0
-  for path in paths:
-    manifest = preprocessed_lib.read_manifest(path)
+      if "records" not in manifests[k]:
+        build(k, ())
+  for manifest in manifests:
     stats.corrupt_records += len(manifest["corrupt"])
     stats.corrupt_files.extend(manifest["corrupt"])
-    records += manifest["records"]
-  return paths, records
+  return paths, sum(manifest["records"] for manifest in manifests)
 
 
 def iterate_batches(files: str | Sequence[str], data_config, layout: batch_lib.BatchLayout, *,

@@ -87,10 +87,10 @@ def read_manifest(path: str) -> dict[str, Any] | None:
 
 
 def write(path: str, rows: Iterable[dict[str, np.ndarray]], layout: batch_lib.BatchLayout,
-          manifest: Callable[[], dict[str, Any]]) -> int:
+          manifest: Callable[[], dict[str, Any]]) -> dict[str, Any]:
   """Writes `rows` (chunks: dicts of numpy arrays [n, ...] with every stored field) to `path`
   under a temporary name and renames it, then writes `manifest()` (called once the rows are
-  consumed) with the record count beside it; returns the count."""
+  consumed) with the record count beside it; returns what it wrote there."""
   fields = stored_fields(layout)
   size = record_bytes(layout)
   tf.io.gfile.makedirs(os.path.dirname(path))
@@ -99,12 +99,13 @@ def write(path: str, rows: Iterable[dict[str, np.ndarray]], layout: batch_lib.Ba
   try:
     with tf.io.TFRecordWriter(temporary) as writer:
       for chunk in rows:
-        columns = [np.ascontiguousarray(chunk[name], dtype.newbyteorder("<")).reshape(
-            len(chunk[name]), -1).view(np.uint8) for name, _, dtype in fields]
-        for record in np.concatenate(columns, axis=1):
-          assert record.size == size, (record.size, size)
+        records = np.concatenate(
+            [np.ascontiguousarray(chunk[name], dtype.newbyteorder("<")).reshape(
+                len(chunk[name]), -1).view(np.uint8) for name, _, dtype in fields], axis=1)
+        assert records.shape[1] == size, (records.shape, size)  # a chunk of another layout
+        for record in records:
           writer.write(record.tobytes())
-          count += 1
+        count += len(records)
   except BaseException:
     tf.io.gfile.remove(temporary)  # a failed read of the shard leaves nothing behind
     raise
@@ -113,7 +114,7 @@ def write(path: str, rows: Iterable[dict[str, np.ndarray]], layout: batch_lib.Ba
   with tf.io.gfile.GFile(f"{temporary}.json", "w") as f:  # runs that start at once: their own
     f.write(json.dumps(manifest, indent=1))
   tf.io.gfile.rename(f"{temporary}.json", path + ".json", overwrite=True)
-  return count
+  return manifest
 
 
 def decode(serialized: tf.Tensor, layout: batch_lib.BatchLayout) -> dict[str, tf.Tensor]:
@@ -140,14 +141,16 @@ def decode(serialized: tf.Tensor, layout: batch_lib.BatchLayout) -> dict[str, tf
   return out
 
 
-def stale_reason(path: str, source: str, sidecar: str) -> str:
-  """Why the preprocessed file at `path` cannot be read ("" when it can): `source` and
-  `sidecar` are the identities (path|size|mtime) of the shard and sidecar it must come from."""
+def usable_manifest(path: str, source: str, sidecar: str) -> tuple[dict[str, Any] | None, str]:
+  """(the manifest of the preprocessed file at `path`, "") when that file can be read, else
+  (None, why not): `source` and `sidecar` are the identities (path|size|mtime) of the shard
+  and sidecar it must come from."""
   manifest = read_manifest(path)
   if manifest is None or not tf.io.gfile.exists(path):
-    return "not built yet"
+    return None, "not built yet"
   if manifest.get("source") != source:
-    return f"the shard changed (it was made from {manifest.get('source')})"
+    return None, f"the shard changed (it was made from {manifest.get('source')})"
   if manifest.get("sidecar") != sidecar:
-    return f"the MLLM sidecar changed (it was made from {manifest.get('sidecar') or 'none'})"
-  return ""
+    return None, ("the MLLM sidecar changed (it was made from "
+                  f"{manifest.get('sidecar') or 'none'})")
+  return manifest, ""

@@ -99,7 +99,7 @@ def test_stale_missing_or_half_written_files_are_built_again(shards, tmp_path, m
   assert sorted(ids[:9]) == sorted(f"s{s}r{r}" for s in (1, 1, 2) for r in range(3))
 
 
-def test_another_layout_or_parse_setting_gets_its_own_folder(shards):
+def test_another_layout_or_parse_setting_gets_its_own_folder():
   cfg = data_config()
   layout = pipeline.layout_from_config(cfg, use_mllm=False)
   digests = {preprocessed.format_digest(layout, cfg),
@@ -120,12 +120,12 @@ def test_a_changed_sidecar_rebuilds_the_file(shards, tmp_path):
   (path,), _ = build()
   source = pipeline.file_identity(shards[0])
   sidecar = pipeline.file_identity(pipeline._sidecar_file(shards[0], sidecar_dir))
-  assert preprocessed.stale_reason(path, source, sidecar) == ""
+  assert preprocessed.usable_manifest(path, source, sidecar)[1] == ""
   os.utime(pipeline._sidecar_file(shards[0], sidecar_dir), ns=(5, 5))
   sidecar = pipeline.file_identity(pipeline._sidecar_file(shards[0], sidecar_dir))
-  assert "sidecar changed" in preprocessed.stale_reason(path, source, sidecar)
+  assert "sidecar changed" in preprocessed.usable_manifest(path, source, sidecar)[1]
   build()
-  assert preprocessed.stale_reason(path, source, sidecar) == ""
+  assert preprocessed.usable_manifest(path, source, sidecar)[1] == ""
 
 
 def test_corrupt_raw_records_skipped_at_build_are_counted_on_every_run(shards, tmp_path):
@@ -152,7 +152,7 @@ def test_a_damaged_preprocessed_file_is_named(shards, tmp_path):
     next(pipeline.iterate_batches(shards[:1], cfg, layout, training=True, seed=0))
 
 
-def test_records_of_another_size_fail_with_the_reason(shards):
+def test_records_of_another_size_fail_with_the_reason():
   cfg = data_config()
   layout = pipeline.layout_from_config(cfg, use_mllm=False)
   size = preprocessed.record_bytes(layout)
