@@ -50,11 +50,11 @@ def _loop_rates(logdir: str) -> list[float]:
 
 def main(argv):
   del argv
-  from pnf_jax import host_memory  # pylint: disable=g-import-not-at-top
+  from pnf_jax.train import host_memory  # pylint: disable=g-import-not-at-top
   host_memory.retain_freed_memory_on_cpu()  # as `python -m pnf_jax.main` does, before JAX starts
   import jax  # pylint: disable=g-import-not-at-top
   import numpy as np  # pylint: disable=g-import-not-at-top
-  from pnf_jax import demo, parallel, train  # pylint: disable=g-import-not-at-top
+  from pnf_jax.train import demo, parallel, train  # pylint: disable=g-import-not-at-top
 
   base = _CONFIG.value
   train_glob, eval_glob = demo.ensure_dataset(base)

@@ -27,9 +27,9 @@ import time
 
 from absl import app, flags
 
-from pnf_jax import host_memory  # imports no JAX
+from pnf_jax.train import host_memory  # imports no JAX
 
-# The heap policy of `python -m pnf_jax.main` (pnf_jax/host_memory.py) must be set before JAX
+# The heap policy of `python -m pnf_jax.main` (pnf_jax/train/host_memory.py) must be set before JAX
 # starts its threads, so before the flags are parsed; --noretain_heap measures without it.
 _RETAINED = "--noretain_heap" not in sys.argv[1:] and host_memory.retain_freed_memory_on_cpu()
 

@@ -1,6 +1,6 @@
 r"""Wayformer + Plug-and-Forecast on the Waymo Open Motion Dataset.
 
-Run (with no data path set, this is the one-command synthetic demo; see pnf_jax/demo.py):
+Run (with no data path set, this is the one-command synthetic demo; see pnf_jax/train/demo.py):
 
   python -m pnf_jax.main --config=configs/womd_wayformer.py --workdir=/tmp/pnf
 

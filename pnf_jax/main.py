@@ -6,7 +6,7 @@ r"""Command line: train and evaluate, evaluate a checkpoint, or write prediction
   python -m pnf_jax.main --config=... --workdir=/tmp/pnf --mode=evaluate --config.eval.checkpoint=best
   python -m pnf_jax.main --config=... --workdir=/tmp/pnf --mode=predict
 
-With no `config.data.train_files`, `train_and_evaluate` runs the synthetic demo (pnf_jax/demo.py).
+With no `config.data.train_files`, `train_and_evaluate` runs the synthetic demo (pnf_jax/train/demo.py).
 On several hosts (TPU pod slices, multi-node GPU) pass --distributed on every process.
 """
 
@@ -25,7 +25,7 @@ _DISTRIBUTED = flags.DEFINE_bool("distributed", False,
 _RETAIN_HEAP = flags.DEFINE_bool(
     "retain_heap", True,
     "Where no JAX GPU/TPU plugin is installed: keep freed memory in the process heap instead "
-    "of returning it to the OS (pnf_jax/host_memory.py); saves the per-step page faults of "
+    "of returning it to the OS (pnf_jax/train/host_memory.py); saves the per-step page faults of "
     "CPU training, holds the peak memory.")
 flags.mark_flags_as_required(["config", "workdir"])
 
@@ -33,7 +33,7 @@ flags.mark_flags_as_required(["config", "workdir"])
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-  from pnf_jax import host_memory
+  from pnf_jax.train import host_memory
   if _RETAIN_HEAP.value:
     host_memory.retain_freed_memory_on_cpu()  # before JAX and TF start their threads
   import jax  # after flag parsing, so --help stays fast
@@ -43,10 +43,10 @@ def main(argv):
                jax.process_count(), jax.devices())
   config, workdir = _CONFIG.value, _WORKDIR.value
   if _MODE.value == "train_and_evaluate" and not config.data.train_files:
-    from pnf_jax import demo  # it loads the training code (and TensorFlow) only when it needs it
+    from pnf_jax.train import demo  # it loads the training code (and TensorFlow) only when it needs it
     demo.run_demo(config, workdir)
     return
-  from pnf_jax import train
+  from pnf_jax.train import train
   if _MODE.value == "evaluate":
     train.evaluate(config, workdir)
   elif _MODE.value == "predict":

@@ -156,7 +156,7 @@ class SceneTokenizer(nnx.Module):
         (ignored without traffic lights).
       agent_offset: optional [E,A,D] added to every token of each agent (the PnF agent path).
     """
-    dt = agent_features.dtype  # the compute dtype is the inputs' (see pnf_jax.train_step)
+    dt = agent_features.dtype  # the compute dtype is the inputs' (see pnf_jax.train.step)
     # An agent's type holds at each of its history steps.
     agent_type = jnp.broadcast_to(agent_type[..., None], agent_valid.shape)
     agents = _masked(with_one_hot(agent_features, agent_type, womd_spec.NUM_AGENT_TYPES),

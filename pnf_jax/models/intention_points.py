@@ -10,7 +10,7 @@ point P[c, k] (metres, the target frame, at the last future step):
     With learned queries only, the label is the mode whose current trajectory is closest, which
     keeps changing early in training, and the mode probabilities hardly train in a short run.
 
-The points are fitted once, at the start of a fresh run (`pnf_jax.train`), by k-means on the
+The points are fitted once, at the start of a fresh run (`pnf_jax.train.train`), by k-means on the
 final positions of the first targets of the training stream, and live in the model's
 non-trainable state (`IntentionPoints`), so checkpoints, evaluation and prediction carry them.
 With `decoder.intention_points_cache_dir` set, a fit is kept there (`cached`) and reused by

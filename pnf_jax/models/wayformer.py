@@ -1,7 +1,7 @@
 """Wayformer (latent-query encoder; early, late or factorized fusion) with a GMM decoder and PnF.
 
 Precision follows the inputs and parameters: the train/eval steps cast both to the compute
-dtype (`pnf_jax.train_step`); softmax, the output heads and the loss run in float32.
+dtype (`pnf_jax.train.step`); softmax, the output heads and the loss run in float32.
 
 Flow per target: tokens (+ PnF agent offsets) -> latent encoder(s) (`encoder.fusion`, see
 `pnf_jax.models.encoder`) -> (+ PnF scene offset) -> GMM decoder. B scenarios of T targets are

@@ -45,7 +45,7 @@ def test_a_flipped_byte_fails_tensorflows_check(tmp_path):
 
 def test_the_synthetic_writer_loads_no_tensorflow(tmp_path):
   """The demo's data process generates and writes its shards without TensorFlow."""
-  code = ("import sys, pnf_jax.demo\n"
+  code = ("import sys, pnf_jax.train.demo\n"
           "from pnf_jax.data.synthetic import config, writer\n"
           f"writer.write_dataset({str(tmp_path)!r}, 'train', 2, 1, 0, config.get_synthetic_config())\n"
           "assert 'tensorflow' not in sys.modules, 'tensorflow loaded'")

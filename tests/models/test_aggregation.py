@@ -59,7 +59,7 @@ def test_nms_fills_with_suppressed_modes_when_too_few_survive():
 
 def test_an_unknown_method_fails_when_the_run_is_set_up_not_at_its_first_evaluation():
   from configs import womd_wayformer  # pylint: disable=g-import-not-at-top
-  from pnf_jax import train  # pylint: disable=g-import-not-at-top
+  from pnf_jax.train import train  # pylint: disable=g-import-not-at-top
   config = womd_wayformer.get_config("tiny")
   config.model.aggregation.method = "multipth"
   with pytest.raises(ValueError, match="unknown aggregation method 'multipth'"):

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from pnf_jax import checkpoint, parallel
+from pnf_jax.train import checkpoint, parallel
 
 
 def _state(value: float):

@@ -8,9 +8,9 @@ import shutil
 import pytest
 
 from configs import womd_wayformer
-from pnf_jax import demo
-from pnf_jax import train_logging
-from pnf_jax import train_process
+from pnf_jax.train import demo
+from pnf_jax.train import logs
+from pnf_jax.train import processes
 from pnf_jax.metrics import womd
 from pnf_jax.mllm import parse
 
@@ -25,7 +25,7 @@ def test_demo_writes_the_labelled_comparison(tiny_demo_dir, tmp_path, capsys, mo
   config = womd_wayformer.get_config("tiny")
   config.demo.data_dir = tiny_demo_dir  # generated and annotated already: both are cached
   config.demo.side_by_side_min_available_gb = 0.0  # whatever memory the test machine has
-  assert config.demo.side_by_side and train_process.side_by_side_possible()
+  assert config.demo.side_by_side and processes.side_by_side_possible()
   report = demo.run_demo(config, str(tmp_path))
   out = capsys.readouterr().out
   assert "SYNTHETIC DATA" in out and "generating" not in out  # cached dataset reused
@@ -44,7 +44,7 @@ def test_demo_writes_the_labelled_comparison(tiny_demo_dir, tmp_path, capsys, mo
     assert c["delta"] == pytest.approx(saved["pnf"][k] - saved["baseline"][k])
     assert c["paired_stderr"] >= 0
   results = {run: womd.MotionMetricsAccumulator.load(
-      train_logging.records_path(str(tmp_path / run), "eval", config.demo.num_steps)).result()
+      logs.records_path(str(tmp_path / run), "eval", config.demo.num_steps)).result()
       for run in ("baseline", "pnf")}
   vehicle_ade = saved["by_type"]["VEHICLE"]["minADE"]
   assert vehicle_ade["baseline"] == pytest.approx(

@@ -4,7 +4,7 @@ import jax
 import numpy as np
 import pytest
 
-from pnf_jax import parallel
+from pnf_jax.train import parallel
 
 
 def test_mesh_sizes():

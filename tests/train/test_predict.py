@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from pnf_jax import predict
+from pnf_jax.train import predict
 from pnf_jax.data.batch import BatchLayout, random_batch
 
 LAYOUT = BatchLayout(num_targets=3, num_agents=4, num_polylines=2, points_per_polyline=2)

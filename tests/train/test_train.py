@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from configs import womd_wayformer
-from pnf_jax import predict, train
+from pnf_jax.train import predict, train
 from pnf_jax.data import womd_spec
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -249,7 +249,7 @@ def test_a_run_keeps_its_compiled_programs_in_the_configured_cache(tmp_path):
       import sys
       import jax
       from configs import womd_wayformer
-      from pnf_jax import train
+      from pnf_jax.train import train
       config = womd_wayformer.get_config("tiny")
       config.train.compilation_cache_dir = sys.argv[1]
       jax.block_until_ready(train.setup_run(config).create_state())

@@ -1,4 +1,4 @@
-"""The CPU heap policy (pnf_jax/host_memory.py), read back from glibc's malloc_info."""
+"""The CPU heap policy (pnf_jax/train/host_memory.py), read back from glibc's malloc_info."""
 
 import re
 import subprocess
@@ -7,13 +7,13 @@ import time
 
 import pytest
 
-from pnf_jax import host_memory
+from pnf_jax.train import host_memory
 
 # Four threads (like XLA's workers), one after the other, each keep a 64 MB block; glibc then reports its arenas and
 # the blocks it served with mmap (each such block is faulted in again after every free).
 _CHILD = """
 import ctypes, sys, tempfile, threading
-from pnf_jax import host_memory
+from pnf_jax.train import host_memory
 if sys.argv[1] == "retain":
   assert host_memory.retain_freed_memory()
 libc = ctypes.CDLL("libc.so.6")
@@ -53,7 +53,7 @@ def test_retained_heap_uses_one_arena_and_no_mmapped_blocks():
 
 _RELEASE_CHILD = """
 import ctypes, os
-from pnf_jax import host_memory
+from pnf_jax.train import host_memory
 assert host_memory.retain_freed_memory()
 libc = ctypes.CDLL("libc.so.6")
 libc.malloc.restype = ctypes.c_void_p

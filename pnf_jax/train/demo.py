@@ -11,7 +11,7 @@
      seed and steps (`train.train_and_evaluate` into DIR/baseline and DIR/pnf, resumable); on
      a CPU-only host with two or more cores and `config.demo.side_by_side_min_available_gb`
      of available memory the two runs train side by side, each in its own process
-     (`pnf_jax.train_process`; `config.demo.side_by_side=False` runs them in turn);
+     (`pnf_jax.train.processes`; `config.demo.side_by_side=False` runs them in turn);
   4. evaluates both on the held-out synthetic split, prints the comparison table (labelled
      SYNTHETIC) and writes DIR/demo_report.json:
        {"baseline": {"minADE": .., "minADE_stderr": .., "minFDE": .., ..., "SoftmAP_stderr": ..},
@@ -36,9 +36,9 @@ from typing import Any
 
 import ml_collections
 
-from pnf_jax import host_memory
-from pnf_jax import train_logging
-from pnf_jax import train_process
+from pnf_jax.train import host_memory
+from pnf_jax.train import logs
+from pnf_jax.train import processes
 from pnf_jax.data.synthetic import config as synthetic_config_lib
 from pnf_jax.data.synthetic import writer as synthetic_writer
 from pnf_jax.eval import stderr, tables
@@ -245,12 +245,12 @@ def _run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]
   t0 = time.perf_counter()
   os.makedirs(workdir, exist_ok=True)
   print(SYNTHETIC_LABEL, flush=True)
-  side_by_side = config.demo.side_by_side and train_process.side_by_side_possible(
+  side_by_side = config.demo.side_by_side and processes.side_by_side_possible(
       len(RUNS), config.demo.side_by_side_min_available_gb)
   if side_by_side:
     # In a child: then this process, which waits while the runs train, never loads the
     # generator's libraries (its RSS would count once more in the side-by-side peak).
-    (train_glob, eval_glob, data_s), _ = train_process.call_in_child(
+    (train_glob, eval_glob, data_s), _ = processes.call_in_child(
         "data", prepare_dataset, config.to_dict())
   else:
     train_glob, eval_glob, data_s = prepare_dataset(config.to_dict())
@@ -259,7 +259,7 @@ def _run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]
   # The +PnF run's MLLM annotation is its `prepare` work: side by side, in its own process
   # while the baseline already starts (that process loads TensorFlow to train anyway).
   annotate = functools.partial(prepare_sidecars, config.to_dict(), train_glob, eval_glob)
-  runs = [train_process.RunSpec(name, run_config(config, train_glob, eval_glob, sidecars, pnf),
+  runs = [processes.RunSpec(name, run_config(config, train_glob, eval_glob, sidecars, pnf),
                                 os.path.join(workdir, name), annotate if pnf else None)
           for name, pnf in RUNS]
   for (name, pnf), spec in zip(RUNS, runs):
@@ -268,20 +268,20 @@ def _run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]
           f"{spec.workdir}{', side by side' if side_by_side else ''}", flush=True)
   if side_by_side:
     host_memory.release_free_memory()  # this process waits while the runs train
-    results = train_process.train_side_by_side(runs)
+    results = processes.train_side_by_side(runs)
     metrics = {name: r.metrics for name, r in results.items()}
     child_rss_mb = sum(r.peak_rss_mb for r in results.values())
     mllm_s = sum(r.prepare_s for r in results.values())
   if not side_by_side:
     # The training code (and TensorFlow with it) loads in this process only to train in turn.
-    from pnf_jax import train  # pylint: disable=g-import-not-at-top
+    from pnf_jax.train import train  # pylint: disable=g-import-not-at-top
     metrics, child_rss_mb, mllm_s = {}, 0.0, 0.0
     for spec in runs:
-      mllm_s += train_process.run_prepare(spec.prepare)
+      mllm_s += processes.run_prepare(spec.prepare)
       metrics[spec.name] = train.train_and_evaluate(spec.config, spec.workdir,
                                                     progress_label=spec.name)
   accumulators = {spec.name: womd.MotionMetricsAccumulator.load(
-      train_logging.records_path(spec.workdir, "eval", config.demo.num_steps)) for spec in runs}
+      logs.records_path(spec.workdir, "eval", config.demo.num_steps)) for spec in runs}
   report = build_report(metrics, accumulators)
   report["meta"] = {
       "label": SYNTHETIC_LABEL, "data": os.path.dirname(train_glob), "sidecars": sidecars,

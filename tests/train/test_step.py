@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from pnf_jax import train_step
+from pnf_jax.train import step as step_lib
 from pnf_jax.data.batch import BatchLayout, random_batch
 from pnf_jax.models import factory, loss, presets
 
@@ -27,7 +27,7 @@ def _train_config(**overrides):
 
 
 def test_cosine_schedule_warms_up_then_decays_to_the_end_fraction():
-  schedule = train_step.make_schedule(_train_config())
+  schedule = step_lib.make_schedule(_train_config())
   assert float(schedule(0)) == 0.0
   assert float(schedule(5)) == pytest.approx(5e-4)
   assert float(schedule(10)) == pytest.approx(1e-3)
@@ -36,7 +36,7 @@ def test_cosine_schedule_warms_up_then_decays_to_the_end_fraction():
 
 
 def test_step_schedule_multiplies_at_fractions_of_the_run():
-  schedule = train_step.make_schedule(_train_config(lr_schedule="step"))
+  schedule = step_lib.make_schedule(_train_config(lr_schedule="step"))
   assert float(schedule(5)) == pytest.approx(5e-4)
   assert float(schedule(49)) == pytest.approx(1e-3)
   assert float(schedule(51)) == pytest.approx(1e-4)
@@ -45,16 +45,16 @@ def test_step_schedule_multiplies_at_fractions_of_the_run():
 
 def test_unknown_schedule_is_an_error():
   with pytest.raises(ValueError, match="lr_schedule"):
-    train_step.make_schedule(_train_config(lr_schedule="linear"))
+    step_lib.make_schedule(_train_config(lr_schedule="linear"))
 
 
 @pytest.mark.parametrize("compute_dtype", ["float32", "bfloat16"])
 def test_step_updates_params_and_ema(compute_dtype):
   model_config = presets.get_model_config("tiny")
   model = factory.create_model(model_config, LAYOUT, rngs=nnx.Rngs(0))
-  tx, schedule = train_step.make_optimizer(_train_config(warmup_steps=0))
-  graphdef, state = train_step.init_train_state(model, tx, use_ema=True)
-  step = jax.jit(train_step.make_train_step(
+  tx, schedule = step_lib.make_optimizer(_train_config(warmup_steps=0))
+  graphdef, state = step_lib.init_train_state(model, tx, use_ema=True)
+  step = jax.jit(step_lib.make_train_step(
       graphdef, tx, schedule, functools.partial(loss.compute_loss, loss_config=model_config.loss),
       ema_decay=0.5, compute_dtype=compute_dtype))
   batch = random_batch(LAYOUT, 2, seed=0)
@@ -77,9 +77,9 @@ def test_step_runs_with_dropout():
   model_config = presets.get_model_config("tiny")
   model_config.dropout = 0.1
   model = factory.create_model(model_config, LAYOUT, rngs=nnx.Rngs(0))
-  tx, schedule = train_step.make_optimizer(_train_config(warmup_steps=0))
-  graphdef, state = train_step.init_train_state(model, tx, use_ema=False)
-  step = jax.jit(train_step.make_train_step(
+  tx, schedule = step_lib.make_optimizer(_train_config(warmup_steps=0))
+  graphdef, state = step_lib.init_train_state(model, tx, use_ema=False)
+  step = jax.jit(step_lib.make_train_step(
       graphdef, tx, schedule, functools.partial(loss.compute_loss, loss_config=model_config.loss)))
   batch = random_batch(LAYOUT, 2, seed=0)
   state1, metrics1 = step(state, batch)

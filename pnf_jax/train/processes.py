@@ -29,7 +29,7 @@ import traceback
 from multiprocessing import connection
 from typing import Any, Callable, Optional, Sequence
 
-from pnf_jax import host_memory
+from pnf_jax.train import host_memory
 
 
 class RunFailed(RuntimeError):
@@ -115,7 +115,7 @@ def _train_run(config_dict: dict, workdir: str, label: str, position: int, verbo
   logging.set_verbosity(verbosity)
   prepare_s = run_prepare(prepare)
   import ml_collections  # pylint: disable=g-import-not-at-top
-  from pnf_jax import train  # pylint: disable=g-import-not-at-top
+  from pnf_jax.train import train  # pylint: disable=g-import-not-at-top
   metrics = train.train_and_evaluate(ml_collections.ConfigDict(config_dict), workdir,
                                      progress_label=label, progress_position=position)
   return metrics, prepare_s

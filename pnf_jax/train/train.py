@@ -8,7 +8,7 @@ Reads top to bottom:
   5. `evaluate` and `predict` for a saved checkpoint.
 
 Workdir layout: `config.json`, `checkpoints/<step>/`, `tensorboard/`, `eval/metrics_*.json`,
-`predictions/` (see pnf_jax/predict.py).
+`predictions/` (see pnf_jax/train/predict.py).
 """
 
 from __future__ import annotations
@@ -25,11 +25,11 @@ import ml_collections
 import numpy as np
 from flax import nnx
 
-from pnf_jax import checkpoint as ckpt_lib
-from pnf_jax import parallel
-from pnf_jax import predict as predict_lib
-from pnf_jax import train_logging
-from pnf_jax import train_step as step_lib
+from pnf_jax.train import checkpoint as ckpt_lib
+from pnf_jax.train import parallel
+from pnf_jax.train import predict as predict_lib
+from pnf_jax.train import logs
+from pnf_jax.train import step as step_lib
 from pnf_jax.data import pipeline
 from pnf_jax.data.batch import Batch, BatchLayout
 from pnf_jax.eval import stderr as stderr_lib
@@ -257,7 +257,7 @@ def evaluate_state(run: Run, eval_step, state: step_lib.TrainState, workdir: str
     add_records(accumulator, host_batch, batch, trajectories, scores)
   accumulator = _merge_over_processes(accumulator, workdir)
   if jax.process_index() == 0:
-    accumulator.save(train_logging.records_path(workdir, tag, int(state.step)))
+    accumulator.save(logs.records_path(workdir, tag, int(state.step)))
   return flatten_metrics(accumulator)
 
 
@@ -317,7 +317,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
   Resumes from the latest checkpoint in `workdir/checkpoints` if there is one, reading the
   same batches an uninterrupted run would have read. Returns the final evaluation metrics.
   `progress_label` names the progress bar; `progress_position` is its terminal line when
-  several runs share one terminal (`pnf_jax.train_process`).
+  several runs share one terminal (`pnf_jax.train.processes`).
   """
   os.makedirs(workdir, exist_ok=True)
   _write_config(config, workdir)
@@ -327,13 +327,13 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
 
   checkpointer = make_checkpointer(config, workdir)
   state, start = _restore_or_init(run, checkpointer)
-  writer = train_logging.ScalarWriter(os.path.join(workdir, "tensorboard"),
+  writer = logs.ScalarWriter(os.path.join(workdir, "tensorboard"),
                                       enabled=config.logging.tensorboard)
   num_params = step_lib.count_params(state.params)
   writer.write_scalars(start.step, {"model/param_count": num_params})
   logging.info("Model: %d parameters; starting at step %d on %d device(s).", num_params,
                start.step, run.mesh.devices.size)
-  progress = train_logging.Progress(c.num_steps, start.step, config.data.batch_size,
+  progress = logs.Progress(c.num_steps, start.step, config.data.batch_size,
                                     enabled=config.logging.progress_bar,
                                     description=progress_label, position=progress_position)
   if start.step:
@@ -365,7 +365,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
       if evaluated:
         eval_metrics = evaluate_state(run, eval_step, run.state(leaves), workdir)
         writer.write_scalars(step, {f"eval/{k}": v for k, v in eval_metrics.items()})
-        train_logging.write_metrics_json(workdir, "eval", step, eval_metrics,
+        logs.write_metrics_json(workdir, "eval", step, eval_metrics,
                                          extra={"num_params": num_params})
         progress.write(f"step {step}: " + _summary(eval_metrics))
         progress.reset_clock(step)
@@ -435,7 +435,7 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[str, float
   """Evaluates the checkpoint `config.eval.checkpoint` of `workdir` on the eval split."""
   run, state, step = _restore_for_inference(config, workdir)
   metrics = evaluate_state(run, jit_eval_step(run), state, workdir, tag="evaluate")
-  path = train_logging.write_metrics_json(workdir, "evaluate", step, metrics,
+  path = logs.write_metrics_json(workdir, "evaluate", step, metrics,
                                           extra={"eval_files": config.data.eval_files})
   print(f"checkpoint step {step}: {_summary(metrics)}\nmetrics: {path}")
   return metrics
@@ -444,7 +444,7 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[str, float
 def predict(config: ml_collections.ConfigDict, workdir: str) -> str:
   """Writes the predictions of checkpoint `config.eval.checkpoint` on the eval split.
 
-  Writes `workdir/predictions/predictions_step<N>_process<i>.npz` (format: pnf_jax/predict.py)
+  Writes `workdir/predictions/predictions_step<N>_process<i>.npz` (format: pnf_jax/train/predict.py)
   and, beside it, `....records.npz`, the metric records of those predictions for
   `python -m pnf_jax.eval.report` (hardest split, comparison tables). Returns the first path.
   """

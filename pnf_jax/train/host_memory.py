@@ -57,7 +57,7 @@ def release_free_memory() -> bool:
 
   Under the retain policy the heap keeps its high-water mark; where processes' memory adds up
   (the demo's side-by-side runs) this hands the free part back: the idle parent calls it once,
-  each run every `train_process.TRIM_INTERVAL_S`. True if memory was released.
+  each run every `processes.TRIM_INTERVAL_S`. True if memory was released.
   """
   libc = _glibc()
   return libc is not None and bool(libc.malloc_trim(0))

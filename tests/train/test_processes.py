@@ -8,8 +8,8 @@ import sys
 import pytest
 
 from configs import womd_wayformer
-from pnf_jax import demo
-from pnf_jax import train_process
+from pnf_jax.train import demo
+from pnf_jax.train import processes
 
 
 def test_a_failing_run_raises_with_its_name_and_traceback(dataset, tmp_path, monkeypatch,
@@ -21,10 +21,10 @@ def test_a_failing_run_raises_with_its_name_and_traceback(dataset, tmp_path, mon
   good = demo.run_config(config, train_glob, eval_glob, sidecar_dir, pnf=False)
   broken = demo.run_config(config, str(tmp_path / "missing-*"), eval_glob, sidecar_dir, pnf=False)
   prepared = tmp_path / "prepared"
-  with pytest.raises(train_process.RunFailed) as failure:
-    train_process.train_side_by_side([
-        train_process.RunSpec("good", good, str(tmp_path / "good")),
-        train_process.RunSpec("broken", broken, str(tmp_path / "broken"),
+  with pytest.raises(processes.RunFailed) as failure:
+    processes.train_side_by_side([
+        processes.RunSpec("good", good, str(tmp_path / "good")),
+        processes.RunSpec("broken", broken, str(tmp_path / "broken"),
                               prepare=functools.partial(os.mkdir, str(prepared)))])
   message = str(failure.value)
   assert "'broken'" in message and "missing-" in message and "Traceback" in message
@@ -32,28 +32,28 @@ def test_a_failing_run_raises_with_its_name_and_traceback(dataset, tmp_path, mon
 
 
 def test_side_by_side_needs_a_core_per_run_memory_and_no_accelerator(monkeypatch):
-  monkeypatch.setattr(train_process.host_memory, "accelerator_plugin_installed", lambda: False)
+  monkeypatch.setattr(processes.host_memory, "accelerator_plugin_installed", lambda: False)
   monkeypatch.setattr(train_process, "usable_cores", lambda: 2)
-  assert train_process.side_by_side_possible(2)
-  assert not train_process.side_by_side_possible(3)
-  monkeypatch.setattr(train_process.host_memory, "available_memory_gb", lambda: 8.0)
-  assert train_process.side_by_side_possible(2, min_available_gb=8.0)
-  assert not train_process.side_by_side_possible(2, min_available_gb=12.0)
-  monkeypatch.setattr(train_process.host_memory, "available_memory_gb", lambda: None)
-  assert not train_process.side_by_side_possible(2, min_available_gb=12.0)
-  monkeypatch.setattr(train_process.host_memory, "accelerator_plugin_installed", lambda: True)
-  assert not train_process.side_by_side_possible(2)
+  assert processes.side_by_side_possible(2)
+  assert not processes.side_by_side_possible(3)
+  monkeypatch.setattr(processes.host_memory, "available_memory_gb", lambda: 8.0)
+  assert processes.side_by_side_possible(2, min_available_gb=8.0)
+  assert not processes.side_by_side_possible(2, min_available_gb=12.0)
+  monkeypatch.setattr(processes.host_memory, "available_memory_gb", lambda: None)
+  assert not processes.side_by_side_possible(2, min_available_gb=12.0)
+  monkeypatch.setattr(processes.host_memory, "accelerator_plugin_installed", lambda: True)
+  assert not processes.side_by_side_possible(2)
 
 
 def test_call_in_child_returns_the_result_or_raises_with_the_traceback():
-  result, peak_mb = train_process.call_in_child("sum", sum, [1, 2, 3])
+  result, peak_mb = processes.call_in_child("sum", sum, [1, 2, 3])
   assert result == 6 and peak_mb > 0
-  with pytest.raises(train_process.RunFailed, match=r"(?s)'parse'.*Traceback.*ValueError"):
-    train_process.call_in_child("parse", int, "not a number")
+  with pytest.raises(processes.RunFailed, match=r"(?s)'parse'.*Traceback.*ValueError"):
+    processes.call_in_child("parse", int, "not a number")
 
 
 def test_the_demo_module_loads_no_tensorflow():
   """The demo's waiting process (side by side) keeps TensorFlow out of its memory."""
-  code = ("import sys, pnf_jax.demo, pnf_jax.main; "
+  code = ("import sys, pnf_jax.train.demo, pnf_jax.main; "
           "assert 'tensorflow' not in sys.modules, 'tensorflow loaded'")
   subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
