@@ -18,8 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pnf_jax.metrics import womd_groups, womd_inputs
-from pnf_jax.metrics.womd_accumulator import MotionMetricsAccumulator
+from pnf_jax.metrics.womd import groups as womd_groups, inputs as womd_inputs
+from pnf_jax.metrics.womd.accumulator import MotionMetricsAccumulator
 
 VAL_SCENARIOS = 44_097  # WOMD v1.1 validation
 

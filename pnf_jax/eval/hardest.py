@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from pnf_jax.metrics.womd_accumulator import MotionMetricsAccumulator
+from pnf_jax.metrics.womd.accumulator import MotionMetricsAccumulator
 
 
 def hardest_scenarios(reference: MotionMetricsAccumulator, fraction: float = 0.1,

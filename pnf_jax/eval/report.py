@@ -13,7 +13,7 @@ import argparse
 import pathlib
 
 from pnf_jax.eval import hardest, stderr, tables
-from pnf_jax.metrics.womd_accumulator import MotionMetricsAccumulator
+from pnf_jax.metrics.womd.accumulator import MotionMetricsAccumulator
 
 
 def build_report(runs: dict[str, MotionMetricsAccumulator], baseline: str, dataset: str,

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from pnf_jax.metrics.womd_accumulator import AP_METRICS, MEAN_METRICS, MotionMetricsAccumulator
+from pnf_jax.metrics.womd.accumulator import AP_METRICS, MEAN_METRICS, MotionMetricsAccumulator
 
 NUM_BLOCKS = 100
 

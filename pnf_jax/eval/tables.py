@@ -13,7 +13,7 @@ from typing import Mapping
 
 import numpy as np
 
-from pnf_jax.metrics import womd_config as cfg
+from pnf_jax.metrics.womd import config as cfg
 
 LOWER_IS_BETTER = {"minADE": True, "minFDE": True, "MissRate": True, "OverlapRate": True,
                    "mAP": False, "SoftmAP": False}

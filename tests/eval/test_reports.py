@@ -7,7 +7,7 @@ import pytest
 
 from pnf_jax.eval import hardest, report, stderr, tables
 from pnf_jax.metrics import womd
-from tests.metrics.womd_scenes import future_2hz, scene, stack_scenes, track
+from tests.metrics.womd.scenes import future_2hz, scene, stack_scenes, track
 
 DATASET = "synthetic WOMD-format data (test)"
 

@@ -16,7 +16,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from pnf_jax.metrics import womd_config as cfg
+from pnf_jax.metrics.womd import config as cfg
 
 
 @jax.tree_util.register_dataclass

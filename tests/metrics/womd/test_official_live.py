@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from pnf_jax.metrics import womd
-from tests.metrics.womd_cases import random_case
+from tests.metrics.womd.cases import random_case
 
 OFFICIAL_PYTHON = os.environ.get("PNF_WOMD_OFFICIAL_PYTHON", "")
 

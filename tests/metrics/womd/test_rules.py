@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from pnf_jax.metrics import womd_config as cfg
-from pnf_jax.metrics import womd_geometry as geo
-from tests.metrics.womd_scenes import future_2hz, metrics, scene, stack_scenes, track
+from pnf_jax.metrics.womd import config as cfg
+from pnf_jax.metrics.womd import geometry as geo
+from tests.metrics.womd.scenes import future_2hz, metrics, scene, stack_scenes, track
 
 V5, V9, V15 = "TYPE_VEHICLE_5", "TYPE_VEHICLE_9", "TYPE_VEHICLE_15"
 F32_UP = lambda x: float(np.nextafter(np.float32(x), np.float32(np.inf)))

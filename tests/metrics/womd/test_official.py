@@ -1,6 +1,6 @@
 """Agreement with the official WOMD `MotionMetrics` op on stored inputs and its outputs.
 
-The inputs (the random suite of womd_cases.py plus every scene of test_womd_rules.py) and the
+The inputs (the random suite of cases.py plus every scene of test_rules.py) and the
 op's five returned metrics were produced by make_official_golden.py with the real op
 (waymo-open-dataset-tf-2-12-0 1.6.7, TF 2.13, Python 3.10). The op does not return soft mAP.
 """

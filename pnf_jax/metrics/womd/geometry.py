@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pnf_jax.metrics import womd_config as cfg
+from pnf_jax.metrics.womd import config as cfg
 
 
 def boxes_overlap(xp, c1, h1, l1, w1, c2, h2, l2, w2):

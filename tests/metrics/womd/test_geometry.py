@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from pnf_jax.metrics import womd_config as cfg
-from pnf_jax.metrics import womd_geometry as geo
+from pnf_jax.metrics.womd import config as cfg
+from pnf_jax.metrics.womd import geometry as geo
 
 
 def corners(c, h, l, w):

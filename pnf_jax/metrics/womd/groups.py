@@ -3,7 +3,7 @@
 `group_records(inputs, config, xp)` computes everything a group contributes to the official
 metrics (shared/notes/METRICS.md A2-A6): its minADE / minFDE / miss / overlap samples for each
 step configuration and its scored mAP samples. Pooling them (and the AP integration) is the
-accumulator's job (`womd_accumulator`), so batches and devices can be merged.
+accumulator's job (`accumulator.py`), so batches and devices can be merged.
 
 With `xp=numpy` this runs in float64, as the op does; with `xp=jax.numpy` under `jax.jit` it
 runs in float32 unless jax_enable_x64 is set.
@@ -17,9 +17,9 @@ from typing import Any
 import jax
 import numpy as np
 
-from pnf_jax.metrics import womd_config as cfg
-from pnf_jax.metrics import womd_geometry as geo
-from pnf_jax.metrics.womd_inputs import MotionInputs
+from pnf_jax.metrics.womd import config as cfg
+from pnf_jax.metrics.womd import geometry as geo
+from pnf_jax.metrics.womd.inputs import MotionInputs
 
 
 @jax.tree_util.register_dataclass

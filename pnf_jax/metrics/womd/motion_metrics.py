@@ -25,10 +25,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pnf_jax.metrics import womd_config as cfg
-from pnf_jax.metrics.womd_accumulator import MotionMetricsAccumulator, leaderboard_average
-from pnf_jax.metrics.womd_groups import GroupRecords, group_records
-from pnf_jax.metrics.womd_inputs import MotionInputs, prepare_inputs, resolve_inputs
+from pnf_jax.metrics.womd import config as cfg
+from pnf_jax.metrics.womd.accumulator import MotionMetricsAccumulator, leaderboard_average
+from pnf_jax.metrics.womd.groups import GroupRecords, group_records
+from pnf_jax.metrics.womd.inputs import MotionInputs, prepare_inputs, resolve_inputs
 
 __all__ = ["motion_metrics", "motion_metrics_accumulator", "predictions_to_metric_inputs",
            "batch_group_records", "MotionMetricsAccumulator",

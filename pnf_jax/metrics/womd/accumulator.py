@@ -15,10 +15,10 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from pnf_jax.metrics import womd_config as cfg
-from pnf_jax.metrics.average_precision import (average_precision,
+from pnf_jax.metrics.womd import config as cfg
+from pnf_jax.metrics.womd.average_precision import (average_precision,
                                                leave_block_out_average_precisions)
-from pnf_jax.metrics.womd_groups import GroupRecords
+from pnf_jax.metrics.womd.groups import GroupRecords
 
 _FIELDS = tuple(f.name for f in dataclasses.fields(GroupRecords) if f.name != "valid")
 

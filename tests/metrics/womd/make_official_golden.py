@@ -1,6 +1,6 @@
-"""Regenerates tests/metrics/data/womd_official_*.{npz,json} with the official WOMD op.
+"""Regenerates tests/metrics/womd/data/womd_official_*.{npz,json} with the official WOMD op.
 
-Cases: the random suite of womd_cases.py and every hand-built scene of test_womd_rules.py.
+Cases: the random suite of cases.py and every hand-built scene of test_rules.py.
 
 Needs a Python 3.10 environment with the official wheel (see official_op_runner.py):
   python tests/metrics/make_official_golden.py /path/to/py310/bin/python
@@ -16,22 +16,22 @@ import sys
 import numpy as np
 
 HERE = pathlib.Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parents[1]))
+sys.path.insert(0, str(HERE.parents[2]))
 
-from tests.metrics.womd_cases import case_suite  # noqa: E402
+from tests.metrics.womd.cases import case_suite  # noqa: E402
 
 CASES = HERE / "data" / "womd_official_cases.npz"
 OUTPUTS = HERE / "data" / "womd_official_outputs.json"
-REAL_RECORD = HERE.parents[1].parent / "shared" / "fixtures" / "womd" / "motion_data_one_example.tfrecord"
+REAL_RECORD = HERE.parents[2].parent / "shared" / "fixtures" / "womd" / "motion_data_one_example.tfrecord"
 REAL_OUTPUTS = HERE / "data" / "womd_official_real_record.json"
 
 
 def rule_scenes() -> list[dict]:
-  """The hand-built scenes of test_womd_rules.py, with the op's default ids made explicit."""
+  """The hand-built scenes of test_rules.py, with the op's default ids made explicit."""
   import pytest  # pylint: disable=import-outside-toplevel
   from pnf_jax.metrics import womd  # pylint: disable=import-outside-toplevel
-  from tests.metrics import womd_scenes  # pylint: disable=import-outside-toplevel
-  pytest.main(["-q", "-p", "no:cacheprovider", str(HERE / "test_womd_rules.py")])
+  from tests.metrics.womd import scenes as womd_scenes  # pylint: disable=import-outside-toplevel
+  pytest.main(["-q", "-p", "no:cacheprovider", str(HERE / "test_rules.py")])
   out = []
   for case in womd_scenes.RECORDED:
     case = dict(case)
@@ -60,7 +60,7 @@ def main(official_python: str) -> None:
   if REAL_RECORD.exists():
     import json  # pylint: disable=import-outside-toplevel
     import tempfile  # pylint: disable=import-outside-toplevel
-    from tests.metrics.test_womd_real_record import real_record_inputs  # pylint: disable=import-outside-toplevel
+    from tests.metrics.womd.test_real_record import real_record_inputs  # pylint: disable=import-outside-toplevel
     with tempfile.TemporaryDirectory() as tmp:
       real = real_record_inputs(REAL_RECORD)
       flat = {"num_cases": np.array(1), **{f"0/{k}": v for k, v in real.items()}}

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from pnf_jax.metrics.average_precision import (average_precision,
+from pnf_jax.metrics.womd.average_precision import (average_precision,
                                                leave_block_out_average_precisions)
 
 

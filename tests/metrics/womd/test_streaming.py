@@ -10,9 +10,10 @@ from hypothesis import given, settings, strategies as st
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from pnf_jax.data import batch as batch_lib
-from pnf_jax.metrics import womd, womd_groups, womd_inputs
-from pnf_jax.metrics.womd_accumulator import MotionMetricsAccumulator
-from tests.metrics.womd_cases import random_case
+from pnf_jax.metrics import womd
+from pnf_jax.metrics.womd import groups as womd_groups, inputs as womd_inputs
+from pnf_jax.metrics.womd.accumulator import MotionMetricsAccumulator
+from tests.metrics.womd.cases import random_case
 
 HYP = settings(max_examples=15, deadline=None)
 
