@@ -26,7 +26,7 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 from pnf_jax.mllm import annotate, config, parse, prompts  # noqa: E402
-from pnf_jax.mllm.backends import simulated  # noqa: E402
+from pnf_jax.mllm.backends import base, simulated  # noqa: E402
 from tests.mllm import shards as shard_fixtures  # noqa: E402
 
 
@@ -38,7 +38,7 @@ def _parse_rate(n: int = 2000) -> float:
   rp = prompts.render_vsa("vehicle", ["x"] * 8)
   texts = []
   for i in range(64):
-    req = annotate.base.MLLMRequest(kind="vehicle", mode="table", prompt=rp.text, num_agents=8,
+    req = base.MLLMRequest(kind="vehicle", mode="table", prompt=rp.text, num_agents=8,
                                     scenario_id="s", agent_slots=tuple(range(8)),
                                     time_offset_s=i % 3)
     texts.append(b.answer(req).text)

@@ -21,6 +21,7 @@ import time
 import ml_collections
 import tensorflow as tf
 
+from pnf_jax.data import files as files_lib
 from pnf_jax.data import pipeline
 
 FIXTURE = (pathlib.Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "womd" /
@@ -49,7 +50,7 @@ def repeated_fixture(root: pathlib.Path, copies: int, shards: int) -> list[str]:
 
 
 def measure(files, cfg, batches: int, threads: int, preprocessed: bool) -> tuple[float, float]:
-  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  layout = pipeline.layout_from_config(cfg)
   ds = pipeline.build_dataset(files, cfg, layout, training=True, seed=0, threadpool_size=threads,
                               preprocessed=preprocessed)
   it = ds.as_numpy_iterator()
@@ -71,7 +72,7 @@ def main():
   parser.add_argument("--shuffle_buffer", type=int, default=256)
   args = parser.parse_args()
   tmp = tempfile.TemporaryDirectory()
-  files = (pipeline.list_files(args.data) if args.data
+  files = (files_lib.list_shards(args.data) if args.data
            else repeated_fixture(pathlib.Path(tmp.name), copies=64, shards=8))
   source = args.data or f"real WOMD fixture x64 in 8 shards ({FIXTURE.name})"
   print(f"machine: {platform.machine()} {platform.processor() or ''} cores={os.cpu_count()} "
@@ -79,7 +80,7 @@ def main():
   print(f"data: {source}; batch 8 scenarios; layout: 32 agents, 256 polylines x 20 points")
   # The same shards preprocessed (data.preprocessed_dir): built once, timed, then read.
   cfg = default_data_config(preprocessed_dir=os.path.join(tmp.name, "preprocessed"))
-  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  layout = pipeline.layout_from_config(cfg)
   start = time.perf_counter()
   preprocessed, count = pipeline.preprocess_shards(files, cfg, layout, sidecar_dir=None,
                                                    stats=pipeline.PipelineStats())

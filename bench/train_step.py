@@ -40,6 +40,7 @@ import optax
 from flax import nnx
 
 from pnf_jax.data.batch import random_batch
+from pnf_jax.mllm import vocab
 from pnf_jax.models import attention, presets
 from pnf_jax.models.aggregation import aggregate_modes
 from pnf_jax.models.factory import create_model
@@ -154,9 +155,10 @@ def main(argv):
   config = presets.get_model_config(preset)
   if _REMAT.value is not None:
     config.remat = _REMAT.value
-  layout = preset_layout(preset, config)
+  layout = preset_layout(preset, vocab.multihot_dims(config.pnf.enabled))
   dtype = jnp.bfloat16 if _DTYPE.value == "bfloat16" else jnp.float32
-  model = create_model(config, layout, rngs=nnx.Rngs(0))
+  model = create_model(config, layout, rngs=nnx.Rngs(0),
+                       pnf_column_masks=vocab.column_masks(config.pnf.groups))
   graphdef, params, rest = nnx.split(model, nnx.Param, ...)
   num_params = sum(x.size for x in jax.tree.leaves(params))
   tx = optax.adamw(1e-4)

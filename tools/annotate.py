@@ -26,6 +26,7 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 from absl import app, flags  # noqa: E402
 from ml_collections import config_flags  # noqa: E402
 
+from pnf_jax.data import files  # noqa: E402
 from pnf_jax.mllm import annotate as annotate_lib  # noqa: E402
 from pnf_jax.mllm import config as config_lib  # noqa: E402
 
@@ -46,7 +47,7 @@ def main(argv):
   c = _MLLM.value
   if _MAX_COST.value is not None:
     c.max_cost = _MAX_COST.value
-  shards = annotate_lib.expand_inputs(_INPUT.value)
+  shards = files.list_shards(_INPUT.value)
   report = annotate_lib.annotate(shards, _SIDECAR_DIR.value, c, dry_run=_DRY_RUN.value)
   print(report.table(), flush=True)
   if report.dry_run:

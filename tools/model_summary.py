@@ -3,7 +3,7 @@
   python tools/model_summary.py --config=configs/womd_wayformer.py
   python tools/model_summary.py --preset=unitraj_parity   # a preset with its default layout
 
-With --config the layout comes from config.data (`pnf_jax.data.pipeline.layout_from_config`).
+With --config the layout is the run's (`pnf_jax.train.train.batch_layout`).
 Nothing is initialised (jax.eval_shape), so even large models print in seconds.
 """
 
@@ -12,7 +12,9 @@ from __future__ import annotations
 from absl import app, flags
 from ml_collections import config_flags
 
+from pnf_jax.mllm import vocab
 from pnf_jax.models import presets, summary
+from pnf_jax.train import train
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Experiment config file.",
                                           lock_config=True)
@@ -27,12 +29,12 @@ def main(argv):
     raise app.UsageError("give exactly one of --config or --preset")
   if _PRESET.value is not None:
     model_config = presets.get_model_config(_PRESET.value)
-    layout = summary.preset_layout(_PRESET.value, model_config)
+    layout = summary.preset_layout(_PRESET.value,
+                                   vocab.multihot_dims(model_config.pnf.enabled))
   else:
-    from pnf_jax.data import pipeline  # pylint: disable=g-import-not-at-top
     config = _CONFIG.value
     model_config = config.model
-    layout = pipeline.layout_from_config(config.data, use_mllm=config.model.pnf.enabled)
+    layout = train.batch_layout(config)
   model = summary.abstract_model(model_config, layout)
   print(f"layout: {layout}")
   print(summary.format_table(model, _DEPTH.value))

@@ -20,6 +20,10 @@ import time
 from absl import app, flags
 from ml_collections import config_flags
 
+from pnf_jax.data import files as files_lib
+from pnf_jax.data import pipeline
+from pnf_jax.train import train
+
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Experiment config file.",
                                           lock_config=True)
 _SHARD_INDEX = flags.DEFINE_integer("shard_index", 0, "Which share of the shards to build.")
@@ -28,7 +32,6 @@ _SHARD_COUNT = flags.DEFINE_integer("shard_count", 1, "How many shares the shard
 
 def main(argv):
   del argv
-  from pnf_jax.data import pipeline  # pylint: disable=g-import-not-at-top
   config = _CONFIG.value
   if config is None or not config.data.train_files or not config.data.preprocessed_dir:
     raise app.UsageError("give --config, --config.data.train_files and "
@@ -38,8 +41,8 @@ def main(argv):
   if use_mllm and not data.sidecar_dir:
     raise app.UsageError("PnF is enabled: give --config.data.sidecar_dir (the MLLM sidecars "
                          "to join), or preprocess for the baseline (configs/...py:baseline)")
-  layout = pipeline.layout_from_config(data, use_mllm)
-  files = pipeline.process_files(pipeline.list_files(data.train_files), _SHARD_INDEX.value,
+  layout = train.batch_layout(config)
+  files = pipeline.process_files(files_lib.list_shards(data.train_files), _SHARD_INDEX.value,
                                  _SHARD_COUNT.value)
   pipeline.check_first_record(files[0], data.num_roadgraph_samples)
   stats = pipeline.PipelineStats()

@@ -17,6 +17,7 @@ from typing import Any, Sequence
 import numpy as np
 import tensorflow as tf
 
+from pnf_jax.data import files as files_lib
 from pnf_jax.data import pipeline
 from pnf_jax.data import womd_spec
 
@@ -56,7 +57,7 @@ def _count_batch(parsed: dict[str, np.ndarray], totals: dict[str, Any]) -> None:
 
 def summarise(pattern: str | Sequence[str]) -> dict[str, Any]:
   """The summary of every shard matching `pattern` (see module docstring)."""
-  files = pipeline.list_files(pattern)
+  files = files_lib.list_shards(pattern)
   totals: dict[str, Any] = {
       "files": len(files), "scenarios": 0, "format": {},
       "valid_agents_by_type": collections.Counter(), "tracks_to_predict_by_type": collections.Counter(),

@@ -38,7 +38,9 @@ from typing import Any, Iterator, Sequence
 import tensorflow as tf
 
 from pnf_jax.data import batch as batch_lib
+from pnf_jax.data import files as files_lib
 from pnf_jax.data import preprocessed as preprocessed_lib
+from pnf_jax.data import sidecar as sidecar_lib
 from pnf_jax.data import transform as transform_lib
 from pnf_jax.data import womd_spec
 
@@ -65,36 +67,15 @@ class PipelineStats:
     return dataclasses.asdict(self)
 
 
-def layout_from_config(data_config, use_mllm: bool) -> batch_lib.BatchLayout:
-  """The batch layout a data config describes; MLLM widths come from the vocabulary."""
-  agent_dim = scene_dim = 0
-  if use_mllm:
-    from pnf_jax.mllm import vocab  # pylint: disable=g-import-not-at-top
-    agent_dim, scene_dim = vocab.AGENT_MULTIHOT_DIM, vocab.SCENE_MULTIHOT_DIM
+def layout_from_config(data_config, multihot_dims: tuple[int, int] = (0, 0)
+                       ) -> batch_lib.BatchLayout:
+  """The batch layout a data config describes; `multihot_dims` are the MLLM multi-hot widths
+  (D_a, D_s) of the sidecars joined, (0, 0) without them."""
   return batch_lib.BatchLayout(
       num_targets=data_config.num_targets, num_agents=data_config.num_agents,
       num_polylines=data_config.num_polylines,
       points_per_polyline=data_config.points_per_polyline,
-      agent_multihot_dim=agent_dim, scene_multihot_dim=scene_dim)
-
-
-def list_files(pattern: str | Sequence[str]) -> list[str]:
-  """Sorted shard paths for a path, glob (local or gs://) or comma-separated list of either."""
-  patterns = pattern.split(",") if isinstance(pattern, str) else list(pattern)
-  files: list[str] = []
-  for p in (p.strip() for p in patterns):
-    if not p:
-      continue
-    if tf.io.gfile.isdir(p):
-      p = os.path.join(p, "*.tfrecord*")
-    matched = sorted(tf.io.gfile.glob(p))
-    matched = [m for m in matched if not m.endswith((".hidden.jsonl", ".json"))]
-    if not matched:
-      raise FileNotFoundError(f"no files match {p!r}")
-    files.extend(matched)
-  if not files:
-    raise FileNotFoundError(f"no input files in {pattern!r}")
-  return files
+      agent_multihot_dim=multihot_dims[0], scene_multihot_dim=multihot_dims[1])
 
 
 def process_files(files: Sequence[str], process_index: int, process_count: int) -> list[str]:
@@ -180,17 +161,11 @@ class _RecordReader:
 
 
 def _sidecar_file(shard: str, sidecar_dir: str) -> str:
-  from pnf_jax.mllm import sidecar  # pylint: disable=g-import-not-at-top
-  path = sidecar.sidecar_path(shard, sidecar_dir)
+  path = sidecar_lib.sidecar_path(shard, sidecar_dir)
   if not tf.io.gfile.exists(path):
     raise FileNotFoundError(f"no MLLM sidecar for {shard}: expected {path} "
                             "(run tools/annotate.py, or leave data.sidecar_dir empty)")
   return path
-
-
-def _parse_sidecar(serialized: tf.Tensor) -> dict[str, tf.Tensor]:
-  from pnf_jax.mllm import sidecar  # pylint: disable=g-import-not-at-top
-  return tf.io.parse_example(serialized, sidecar.sidecar_parsing_spec())
 
 
 # The pipeline's functions are plain TensorFlow ops with no Python control flow on tensors, so
@@ -234,13 +209,14 @@ def _scenario_reader(files: Sequence[str], data_config, layout: batch_lib.BatchL
     return tf.data.Dataset.zip((records, tf.data.TFRecordDataset(tf.gather(sidecars, index))))
 
   spec = womd_spec.parsing_spec(data_config.num_roadgraph_samples)
+  sidecar_spec = sidecar_lib.parsing_spec(layout.agent_multihot_dim, layout.scene_multihot_dim)
 
   @_graph_function
   def parse_and_transform(serialized, side=None):
     parsed = tf.io.parse_example(serialized, spec)
     out = transform_lib.transform(parsed, layout)
     if use_sidecar:
-      side = _parse_sidecar(side)
+      side = tf.io.parse_example(side, sidecar_spec)
       with tf.control_dependencies([tf.debugging.assert_equal(
           side["scenario/id"], parsed["scenario/id"],
           message="MLLM sidecar out of step with its shard (scenario/id differs)")]):
@@ -405,7 +381,8 @@ def count_records(files: Sequence[str]) -> int:
 
 
 @contextlib.contextmanager
-def _errors_explained(files: Sequence[str], data_config, sidecar_dir: str | None,
+def _errors_explained(files: Sequence[str], data_config, layout: batch_lib.BatchLayout,
+                      sidecar_dir: str | None,
                       preprocessed: bool) -> Iterator[None]:
   """Turns tf.data's errors from reading `files` into ones that name the file, record or fix."""
   try:
@@ -423,9 +400,11 @@ def _errors_explained(files: Sequence[str], data_config, sidecar_dir: str | None
       raise ValueError(f"a preprocessed file in {data_config.preprocessed_dir!r} does not "
                        f"decode ({str(e).splitlines()[0]}): delete it to build it "
                        "again") from None
-    if "sidecar" in str(e):
-      raise ValueError(f"MLLM sidecars in {sidecar_dir!r} do not match the shards: "
-                       f"{str(e).splitlines()[0]}") from None
+    if "sidecar" in str(e) or "mllm/" in str(e):
+      raise ValueError(f"MLLM sidecars in {sidecar_dir!r} do not match the shards (records, "
+                       f"order, or multi-hot widths, expected D_a={layout.agent_multihot_dim} "
+                       f"and D_s={layout.scene_multihot_dim}): {str(e).splitlines()[0]}"
+                       ) from None
     diagnose_schema(files, data_config.num_roadgraph_samples)
     raise
 
@@ -481,7 +460,7 @@ def preprocess_shards(files: Sequence[str], data_config, layout: batch_lib.Batch
       manifests[k] = preprocessed_lib.write(paths[k], rows, layout,
                                             lambda: {**manifests[k], "corrupt": corrupt()})
 
-    with _errors_explained(sources, data_config, sidecar_dir, preprocessed=False):
+    with _errors_explained(sources, data_config, layout, sidecar_dir, preprocessed=False):
       for index, group in itertools.groupby(chunks, key=lambda item: int(item[0])):
         build(stale[index], (fields for _, fields in group))
     for k in stale:  # a shard with no records (none, or a corrupt first one) still gets a file
@@ -499,7 +478,7 @@ def iterate_batches(files: str | Sequence[str], data_config, layout: batch_lib.B
                     stats: PipelineStats | None = None) -> Iterator[batch_lib.Batch]:
   """numpy `Batch`es for this process (see `build_dataset`); `stats` is updated as it goes."""
   stats = stats if stats is not None else PipelineStats()
-  all_files = list_files(files) if isinstance(files, str) else list(files)
+  all_files = files_lib.list_shards(files) if isinstance(files, str) else list(files)
   mine = process_files(all_files, process_index, process_count)
   check_first_record(mine[0], data_config.num_roadgraph_samples)
   preprocessed, records_per_epoch = False, None
@@ -512,7 +491,7 @@ def iterate_batches(files: str | Sequence[str], data_config, layout: batch_lib.B
                      records_per_epoch=records_per_epoch, preprocessed=preprocessed)
   iterator = ds.as_numpy_iterator()
   while True:
-    with _errors_explained(mine, data_config, sidecar_dir, preprocessed):
+    with _errors_explained(mine, data_config, layout, sidecar_dir, preprocessed):
       fields = next(iterator, None)
     if fields is None:
       return

@@ -25,7 +25,7 @@ from typing import Callable, Sequence
 
 from pnf_jax.mllm import cache as cache_lib
 from pnf_jax.mllm import parse
-from pnf_jax.mllm.backends import base
+from pnf_jax.mllm.backends import base, gemini, openai_compat
 
 RUNNING, SUCCEEDED, FAILED = "RUNNING", "SUCCEEDED", "FAILED"
 
@@ -94,7 +94,6 @@ class GeminiBatchClient(BatchClient):
         ("FAILED", "CANCELLED", "EXPIRED")) else RUNNING
 
   async def results(self, name):
-    from pnf_jax.mllm.backends import gemini  # pylint: disable=g-import-not-at-top
     job = await self.backend._aio().batches.get(name=name)
     out: dict[str, base.MLLMResponse | str] = {}
     for r in (job.dest.inlined_responses or []) if job.dest else []:
@@ -137,7 +136,6 @@ class OpenAIBatchClient(BatchClient):
         "failed", "expired", "cancelled") else RUNNING
 
   async def results(self, name):
-    from pnf_jax.mllm.backends import openai_compat  # pylint: disable=g-import-not-at-top
     import openai  # pylint: disable=g-import-not-at-top
     client = self.backend._get_client()
     b = await client.batches.retrieve(name)

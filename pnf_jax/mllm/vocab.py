@@ -218,6 +218,12 @@ AGENT_COLUMNS = _columns(AGENT_QUESTION_SETS)
 SCENE_COLUMNS = _columns((SCENE,))
 AGENT_MULTIHOT_DIM = len(AGENT_COLUMNS)  # D_a, flags included
 SCENE_MULTIHOT_DIM = len(SCENE_COLUMNS)  # D_s, flag included
+MULTIHOT_DIMS = (AGENT_MULTIHOT_DIM, SCENE_MULTIHOT_DIM)  # (D_a, D_s), as a BatchLayout takes them
+
+
+def multihot_dims(pnf_enabled: bool) -> tuple[int, int]:
+  """The (D_a, D_s) of a run's batches: the vocabulary's with PnF, none without."""
+  return MULTIHOT_DIMS if pnf_enabled else (0, 0)
 
 _AGENT_INDEX = {(c.set_name, c.question, c.answer): i for i, c in enumerate(AGENT_COLUMNS)}
 _SCENE_INDEX = {(c.set_name, c.question, c.answer): i for i, c in enumerate(SCENE_COLUMNS)}
@@ -296,3 +302,10 @@ def scene_group_mask(groups: Iterable[str]) -> np.ndarray:
   mask = np.zeros(SCENE_MULTIHOT_DIM, np.float32)
   mask[scene_columns_for_groups(groups)] = 1.0
   return mask
+
+
+def column_masks(groups: Iterable[str]) -> tuple[np.ndarray, np.ndarray]:
+  """(agent mask [D_a], scene mask [D_s]) of the columns an ablation with `groups` keeps: what
+  the model's PnF fusion multiplies the multi-hots by (it never reads this vocabulary)."""
+  groups = tuple(groups)
+  return agent_group_mask(groups), scene_group_mask(groups)

@@ -11,8 +11,9 @@ The gain g is one of (the paper's ablation):
   "learned":  tanh(MLP(z)), a 2-layer MLP to one scalar per agent / scene;
   "constant": tanh(c) with one learned scalar c per path, not conditioned on z;
   "none":     1 (plain addition).
-Reasoning groups (type, signal, intention, scene) are switched by masking the multi-hot
-columns that `pnf_jax.mllm.vocab` assigns to each group.
+Reasoning groups (type, signal, intention, scene) are switched by masking multi-hot columns:
+the caller passes the masks (`pnf_jax.mllm.vocab.column_masks`), so this module knows only
+their widths.
 Answer dropout (`answer_dropout`, training only): each agent's and each scene's answers are
 dropped whole with this probability, as if that agent or scene had not been annotated, so the
 model learns to forecast without them and leans on them less where they mislead.
@@ -30,7 +31,6 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from pnf_jax.mllm import vocab
 from pnf_jax.models.attention import hash_keep_mask
 from pnf_jax.models.dense import Dense
 
@@ -90,27 +90,24 @@ class GatedEmbedding(nnx.Module):
 
 
 class PnfFusion(nnx.Module):
-  """The agent-level and scene-level PnF paths for a model of width `dim`."""
+  """The agent-level and scene-level PnF paths for a model of width `dim`.
 
-  def __init__(self, dim: int, agent_multihot_dim: int, scene_multihot_dim: int, *,
-               gain: str = "learned", gain_hidden_dim: int = 8, initial_gain: float = 0.0,
-               groups: Sequence[str] = vocab.GROUPS,
+  agent_column_mask [D_a] / scene_column_mask [D_s]: 1 on the multi-hot columns the enabled
+  reasoning groups keep; a path whose mask has no columns is off.
+  """
+
+  def __init__(self, dim: int, agent_column_mask: np.ndarray, scene_column_mask: np.ndarray,
+               *, gain: str = "learned", gain_hidden_dim: int = 8, initial_gain: float = 0.0,
                use_agent: bool = True, use_scene: bool = True, answer_dropout: float = 0.0,
                rngs: nnx.Rngs):
     if not 0.0 <= answer_dropout < 1.0:
       raise ValueError(f"PnF answer_dropout={answer_dropout}: must lie in [0, 1)")
-    groups = tuple(groups)
-    for g in groups:
-      if g not in vocab.GROUPS:
-        raise ValueError(f"unknown PnF group {g!r}; known: {vocab.GROUPS}")
     agent = scene = None
-    if use_agent and agent_multihot_dim > 0:
-      _check_width("agent_multihot_dim", agent_multihot_dim, vocab.AGENT_MULTIHOT_DIM)
-      agent = GatedEmbedding(agent_multihot_dim, dim, vocab.agent_group_mask(groups), gain,
+    if use_agent and len(agent_column_mask) > 0:
+      agent = GatedEmbedding(len(agent_column_mask), dim, agent_column_mask, gain,
                              gain_hidden_dim, initial_gain, rngs=rngs)
-    if use_scene and scene_multihot_dim > 0:
-      _check_width("scene_multihot_dim", scene_multihot_dim, vocab.SCENE_MULTIHOT_DIM)
-      scene = GatedEmbedding(scene_multihot_dim, dim, vocab.scene_group_mask(groups), gain,
+    if use_scene and len(scene_column_mask) > 0:
+      scene = GatedEmbedding(len(scene_column_mask), dim, scene_column_mask, gain,
                              gain_hidden_dim, initial_gain, rngs=rngs)
     self.agent = nnx.data(agent)
     self.scene = nnx.data(scene)
@@ -140,8 +137,3 @@ class PnfFusion(nnx.Module):
       return None
     return self.scene(self._dropped(scene_multihot, deterministic), dtype)
 
-
-def _check_width(name: str, got: int, want: int) -> None:
-  if got != want:
-    raise ValueError(f"BatchLayout.{name}={got} but pnf_jax.mllm.vocab defines {want} columns; "
-                     "rebuild the sidecars with the current vocabulary")

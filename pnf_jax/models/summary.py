@@ -13,20 +13,20 @@ from pnf_jax.models import presets
 from pnf_jax.models.factory import create_model
 
 
-def preset_layout(preset: str, model_config: config_dict.ConfigDict | None = None) -> BatchLayout:
-  """The BatchLayout a preset is summarised/benchmarked with (see presets.default_input_sizes)."""
+def preset_layout(preset: str, multihot_dims: tuple[int, int] = (0, 0)) -> BatchLayout:
+  """The BatchLayout a preset is summarised/benchmarked with (see presets.default_input_sizes);
+  `multihot_dims` (D_a, D_s) for a model with PnF."""
   sizes = dict(presets.default_input_sizes(preset))
-  model_config = model_config or presets.get_model_config(preset)
-  if model_config.pnf.enabled:
-    from pnf_jax.mllm import vocab  # pylint: disable=g-import-not-at-top
-    sizes.update(agent_multihot_dim=vocab.AGENT_MULTIHOT_DIM,
-                 scene_multihot_dim=vocab.SCENE_MULTIHOT_DIM)
-  return BatchLayout(**sizes)
+  return BatchLayout(**sizes, agent_multihot_dim=multihot_dims[0],
+                     scene_multihot_dim=multihot_dims[1])
 
 
 def abstract_model(model_config: config_dict.ConfigDict, layout: BatchLayout) -> nnx.Module:
-  """The model with ShapeDtypeStruct parameters (nothing is initialised)."""
-  return nnx.eval_shape(lambda: create_model(model_config, layout, rngs=nnx.Rngs(0)))
+  """The model with ShapeDtypeStruct parameters (nothing is initialised). PnF keeps every
+  column here: which ones it masks does not change a parameter."""
+  masks = (np.ones(layout.agent_multihot_dim), np.ones(layout.scene_multihot_dim))
+  return nnx.eval_shape(lambda: create_model(model_config, layout, rngs=nnx.Rngs(0),
+                                             pnf_column_masks=masks))
 
 
 def parameter_counts(model: nnx.Module, depth: int = 2) -> dict[str, int]:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 from ml_collections import config_dict
 
@@ -29,9 +30,11 @@ class Wayformer(nnx.Module):
   """`model(batch, deterministic=...) -> Prediction` in each target's frame."""
 
   def __init__(self, config: config_dict.ConfigDict, layout: BatchLayout, *, rngs: nnx.Rngs,
-               intention_points=None):
+               intention_points=None, pnf_column_masks=None):
     """intention_points: [C,K,2] anchors when `config.decoder.intention_points` is not "none"
-    (None there: zeros, to be restored from a checkpoint)."""
+    (None there: zeros, to be restored from a checkpoint). pnf_column_masks: (agent [D_a],
+    scene [D_s]) columns PnF keeps (`pnf_jax.mllm.vocab.column_masks(config.pnf.groups)`);
+    needed when `config.pnf.enabled`."""
     fusion = config.encoder.fusion
     if fusion not in FUSIONS:
       raise ValueError(f"encoder.fusion={fusion!r}; expected one of {FUSIONS}")
@@ -72,10 +75,10 @@ class Wayformer(nnx.Module):
     self.offset_growth = config.decoder.offset_growth
     pnf = None
     if config.pnf.enabled:
-      pnf = PnfFusion(d, layout.agent_multihot_dim, layout.scene_multihot_dim,
+      agent_mask, scene_mask = _checked_masks(pnf_column_masks, layout)
+      pnf = PnfFusion(d, agent_mask, scene_mask,
                       gain=config.pnf.gain, gain_hidden_dim=config.pnf.gain_hidden_dim,
-                      initial_gain=config.pnf.initial_gain,
-                      groups=tuple(config.pnf.groups), use_agent=config.pnf.agent,
+                      initial_gain=config.pnf.initial_gain, use_agent=config.pnf.agent,
                       use_scene=config.pnf.scene, answer_dropout=config.pnf.answer_dropout,
                       rngs=rngs)
     self.pnf = nnx.data(pnf)
@@ -119,3 +122,20 @@ class Wayformer(nnx.Module):
                       mode_logits=logits.reshape(b, t, -1),
                       intention_points=None if points is None else points.reshape(
                           (b, t) + points.shape[1:]))
+
+
+def _checked_masks(masks, layout: BatchLayout) -> tuple[np.ndarray, np.ndarray]:
+  """The PnF column masks, checked against the batch's multi-hot widths."""
+  if masks is None and layout.agent_multihot_dim == layout.scene_multihot_dim == 0:
+    masks = (np.zeros(0), np.zeros(0))  # batches without multi-hots: nothing to mask
+  if masks is None:
+    raise ValueError("model.pnf.enabled: pass pnf_column_masks, the columns of the enabled "
+                     "reasoning groups (pnf_jax.mllm.vocab.column_masks(config.pnf.groups))")
+  agent, scene = (np.asarray(m, np.float32) for m in masks)
+  for name, mask, width in (("agent_multihot_dim", agent, layout.agent_multihot_dim),
+                            ("scene_multihot_dim", scene, layout.scene_multihot_dim)):
+    if len(mask) != width:
+      raise ValueError(f"BatchLayout.{name}={width} but the PnF column mask has {len(mask)} "
+                       "columns: the sidecars were built with another vocabulary (rebuild them "
+                       "with the current one)")
+  return agent, scene

@@ -130,11 +130,14 @@ def ensure_sidecars(config: ml_collections.ConfigDict, train_glob: str, eval_glo
   sizes and modification times, the MLLM settings, the parser, prompt and vocabulary versions);
   while that still holds, nothing runs.
   """
+  # TensorFlow loads here, in the +PnF run's process: the parent that waits on the runs never
+  # imports it (its pages would count once more in the side-by-side memory).
+  from pnf_jax.data import files  # pylint: disable=g-import-not-at-top
   from pnf_jax.mllm import annotate as annotate_lib  # pylint: disable=g-import-not-at-top
   c = config.mllm
   setting = _mllm_setting(config)
   directory = sidecar_dir(config, train_glob)
-  shards = annotate_lib.expand_inputs(f"{train_glob},{eval_glob}")
+  shards = files.list_shards(f"{train_glob},{eval_glob}")
   # What the sidecars were made from. When `COMPLETE` holds the same, the annotation is not run
   # again: a run over cached answers still reads, plans and rewrites every shard (25 s of the
   # demo on the 2-core AMD EPYC).

@@ -30,10 +30,12 @@ from pnf_jax.train import parallel
 from pnf_jax.train import predict as predict_lib
 from pnf_jax.train import logs
 from pnf_jax.train import step as step_lib
+from pnf_jax.data import files as files_lib
 from pnf_jax.data import pipeline
 from pnf_jax.data.batch import Batch, BatchLayout
 from pnf_jax.eval import stderr as stderr_lib
 from pnf_jax.metrics import womd
+from pnf_jax.mllm import manifest, vocab
 from pnf_jax.models import aggregation, factory, intention_points, loss as loss_lib
 
 
@@ -74,23 +76,32 @@ def use_compilation_cache(directory: str) -> None:
     jax.config.update("jax_compilation_cache_dir", os.path.expanduser(directory))
 
 
+def batch_layout(config: ml_collections.ConfigDict) -> BatchLayout:
+  """The run's batch layout: config.data's sizes, and the vocabulary's multi-hot widths when
+  PnF is on (the sidecars' columns)."""
+  return pipeline.layout_from_config(config.data, vocab.multihot_dims(config.model.pnf.enabled))
+
+
 def setup_run(config: ml_collections.ConfigDict) -> Run:
   """Builds the mesh, the layout and the model/optimizer constructors (no arrays yet)."""
   use_compilation_cache(config.train.compilation_cache_dir)  # before anything compiles
   aggregation.check_method(config.model.aggregation.method)
   mesh = parallel.make_mesh(config.train.num_devices)
-  layout = pipeline.layout_from_config(config.data, use_mllm=bool(config.model.pnf.enabled))
+  layout = batch_layout(config)
   tx, schedule = step_lib.make_optimizer(config.train)
   use_ema = config.train.ema_decay > 0
 
+  masks = vocab.column_masks(config.model.pnf.groups)
+
   def create_state(intention_points=None) -> step_lib.TrainState:
     model = factory.create_model(config.model, layout, rngs=nnx.Rngs(config.train.seed),
-                                 intention_points=intention_points)
+                                 intention_points=intention_points, pnf_column_masks=masks)
     return step_lib.init_train_state(model, tx, use_ema)[1]
 
   # The graph definition is static; take it from an abstract model (no parameters are made).
   abstract_model = nnx.eval_shape(
-      lambda: factory.create_model(config.model, layout, rngs=nnx.Rngs(config.train.seed)))
+      lambda: factory.create_model(config.model, layout, rngs=nnx.Rngs(config.train.seed),
+                                   pnf_column_masks=masks))
   graphdef = nnx.split(abstract_model, nnx.Param, ...)[0]
   replicated = parallel.replicated(mesh)
   abstract_state = ckpt_lib.with_sharding(jax.eval_shape(create_state), replicated)
@@ -206,7 +217,7 @@ def fit_intention_points(run: Run) -> Optional[np.ndarray]:
   if not d.intention_points_cache_dir:
     return fit()
   # Everything the fit reads: the files (path, size, mtime), the target selection and seeds.
-  settings = dict(files=[pipeline.file_identity(f) for f in pipeline.list_files(c.train_files)],
+  settings = dict(files=[pipeline.file_identity(f) for f in files_lib.list_shards(c.train_files)],
                   num_targets=c.num_targets, num_agents=c.num_agents,
                   num_roadgraph_samples=c.num_roadgraph_samples, skip_corrupt=c.skip_corrupt,
                   num_modes=d.num_modes, num_endpoints=d.intention_fit_endpoints,
@@ -220,10 +231,14 @@ def fit_intention_points(run: Run) -> Optional[np.ndarray]:
 def _sidecar_dir(run: Run) -> Optional[str]:
   if not run.uses_mllm:
     return None
-  if not run.config.data.sidecar_dir:
+  sidecar_dir = run.config.data.sidecar_dir
+  if not sidecar_dir:
     raise ValueError("PnF is enabled (config.model.pnf.enabled) but config.data.sidecar_dir is "
                      "empty: precompute the MLLM sidecars (pnf_jax.mllm) or run the baseline")
-  return run.config.data.sidecar_dir
+  made = manifest.read_manifest(sidecar_dir)
+  if made is not None:  # sidecars of another vocabulary have other columns
+    manifest.check_layout(made)
+  return sidecar_dir
 
 
 # ----------------------------------------------------------------------------------------------

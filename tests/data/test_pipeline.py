@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 from pnf_jax.data import batch as batch_lib
-from pnf_jax.data import pipeline, womd_spec
+from pnf_jax.data import files as files_lib
+from pnf_jax.data import pipeline, sidecar, womd_spec
+from pnf_jax.mllm import vocab
 from tests.data import womd_records
 
 
@@ -44,7 +46,7 @@ def _take(iterator, n):
 
 def test_eval_is_one_padded_pass_over_every_scenario(shards):
   cfg = data_config()
-  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  layout = pipeline.layout_from_config(cfg)
   stats = pipeline.PipelineStats()
   batches = list(pipeline.iterate_batches(",".join(shards), cfg, layout, training=False, seed=0,
                                           stats=stats))
@@ -57,7 +59,7 @@ def test_eval_is_one_padded_pass_over_every_scenario(shards):
 
 def test_eval_pads_the_last_batch_with_invalid_rows(shards):
   cfg = data_config(eval_batch_size=4)
-  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  layout = pipeline.layout_from_config(cfg)
   batches = list(pipeline.iterate_batches(shards, cfg, layout, training=False, seed=0))
   assert [b.batch_size for b in batches] == [4, 4, 4]
   last = batches[-1]
@@ -67,7 +69,7 @@ def test_eval_pads_the_last_batch_with_invalid_rows(shards):
 
 def test_training_order_is_deterministic_per_seed_and_resumes_exactly(shards):
   cfg = data_config(parse_batch_size=1)  # also covers re-assembling parsed chunks
-  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  layout = pipeline.layout_from_config(cfg)
   run = lambda seed, start=0: pipeline.iterate_batches(
       shards, cfg, layout, training=True, seed=seed, start_batch=start)
   first = _ids(_take(run(0), 9))  # 18 records: two epochs of 9
@@ -81,7 +83,7 @@ def test_training_order_is_deterministic_per_seed_and_resumes_exactly(shards):
 
 def test_cached_training_transforms_once_and_keeps_the_order_contract(shards, monkeypatch):
   cfg = data_config(cache_examples=True)
-  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  layout = pipeline.layout_from_config(cfg)
   transformed = []
   real_transform = pipeline.transform_lib.transform
   # Counts the scenarios the traced transform sees (a py_function runs once per call).
@@ -129,10 +131,10 @@ def test_process_shards_are_disjoint_and_cover_all_files(shards):
 
 def test_globs_and_directories(shards, tmp_path):
   directory = os.path.dirname(shards[0])
-  assert pipeline.list_files(directory) == sorted(shards)
-  assert pipeline.list_files(os.path.join(directory, "train.tfrecord-0000[01]*")) == sorted(shards)[:2]
+  assert files_lib.list_shards(directory) == sorted(shards)
+  assert files_lib.list_shards(os.path.join(directory, "train.tfrecord-0000[01]*")) == sorted(shards)[:2]
   with pytest.raises(FileNotFoundError, match="no files match"):
-    pipeline.list_files(str(tmp_path / "nothing-*"))
+    files_lib.list_shards(str(tmp_path / "nothing-*"))
 
 
 def _corrupt_copy(src, dst, mode):
@@ -152,7 +154,7 @@ def test_corrupt_record_names_file_and_record_or_is_skipped_and_counted(shards, 
                                                                         good):
   bad = _corrupt_copy(shards[0], tmp_path / "bad.tfrecord", mode)
   cfg = data_config()
-  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  layout = pipeline.layout_from_config(cfg)
   with pytest.raises(pipeline.CorruptRecordError) as err:
     list(pipeline.iterate_batches([bad, shards[1]], cfg, layout, training=False, seed=0))
   assert "bad.tfrecord" in str(err.value) and f"record {good}" in str(err.value)
@@ -171,7 +173,7 @@ def test_schema_error_names_file_record_key_and_shapes(womd_fixture, tmp_path):
   path = womd_records.write_records(tmp_path / "schema.tfrecord",
                                     [example, womd_records.variant(example, shorten)])
   cfg = data_config(eval_batch_size=2)
-  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  layout = pipeline.layout_from_config(cfg)
   with pytest.raises(womd_spec.SchemaError) as err:
     list(pipeline.iterate_batches(str(path), cfg, layout, training=False, seed=0))
   message = str(err.value)
@@ -188,7 +190,7 @@ def test_v12_record_with_v10_config_fails_fast_with_the_fix(womd_fixture, tmp_pa
       f[f"roadgraph_samples/{key}"].int64_list.value.extend([0] * 10000)
   path = womd_records.write_records(tmp_path / "v12.tfrecord", [womd_records.variant(example, grow)])
   cfg = data_config()
-  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  layout = pipeline.layout_from_config(cfg)
   with pytest.raises(womd_spec.SchemaError, match="num_roadgraph_samples=30000"):
     next(pipeline.iterate_batches(str(path), cfg, layout, training=False, seed=0))
   cfg = data_config(num_roadgraph_samples=30000)
@@ -208,7 +210,7 @@ def test_nan_states_become_invalid_and_no_target_scenarios_are_counted(womd_fixt
       womd_records.variant(example, poison, "nan"),
       womd_records.variant(example, no_targets, "empty")])
   cfg = data_config(eval_batch_size=2)
-  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  layout = pipeline.layout_from_config(cfg)
   stats = pipeline.PipelineStats()
   (batch,) = list(pipeline.iterate_batches(str(path), cfg, layout, training=False, seed=0,
                                            stats=stats))
@@ -223,7 +225,6 @@ def test_nan_states_become_invalid_and_no_target_scenarios_are_counted(womd_fixt
 
 
 def _write_sidecars(shards, directory, corrupt_order=False):
-  from pnf_jax.mllm import sidecar, vocab
   for s, shard in enumerate(shards):
     ids = [f"s{s}r{r}" for r in range(3)]
     if corrupt_order:
@@ -237,7 +238,7 @@ def _write_sidecars(shards, directory, corrupt_order=False):
 def test_sidecars_are_zipped_in_and_gathered_per_context_agent(shards, tmp_path):
   _write_sidecars(shards, tmp_path)
   cfg = data_config()
-  layout = pipeline.layout_from_config(cfg, use_mllm=True)
+  layout = pipeline.layout_from_config(cfg, multihot_dims=vocab.MULTIHOT_DIMS)
   batches = list(pipeline.iterate_batches(shards, cfg, layout, training=False, seed=0,
                                           sidecar_dir=str(tmp_path)))
   for b in batches:
@@ -254,7 +255,7 @@ def test_sidecars_are_zipped_in_and_gathered_per_context_agent(shards, tmp_path)
 
 def test_misaligned_or_missing_sidecars_are_clear_errors(shards, tmp_path):
   cfg = data_config()
-  layout = pipeline.layout_from_config(cfg, use_mllm=True)
+  layout = pipeline.layout_from_config(cfg, multihot_dims=vocab.MULTIHOT_DIMS)
   with pytest.raises(FileNotFoundError, match="no MLLM sidecar"):
     next(pipeline.iterate_batches(shards, cfg, layout, training=False, seed=0,
                                   sidecar_dir=str(tmp_path)))

@@ -8,6 +8,7 @@ import pytest
 import tensorflow as tf
 
 from pnf_jax.data import pipeline, preprocessed
+from pnf_jax.mllm import vocab
 from tests.data.test_pipeline import (_corrupt_copy, _ids, _take, _write_sidecars, data_config,
                                       shards)  # pylint: disable=unused-import
 
@@ -46,7 +47,7 @@ def test_preprocessed_batches_are_the_raw_ones_in_order_and_on_resume(shards, tm
     sidecar_dir = str(tmp_path / "sidecars")
     _write_sidecars(shards, sidecar_dir)
   raw_cfg = data_config()
-  layout = pipeline.layout_from_config(raw_cfg, use_mllm=mllm)
+  layout = pipeline.layout_from_config(raw_cfg, multihot_dims=vocab.MULTIHOT_DIMS if mllm else (0, 0))
   run = lambda cfg, start=0, stats=None: pipeline.iterate_batches(
       shards, cfg, layout, training=True, seed=0, start_batch=start, sidecar_dir=sidecar_dir,
       stats=stats)
@@ -77,7 +78,7 @@ def test_stale_missing_or_half_written_files_are_built_again(shards, tmp_path, m
   for src, dst in zip(shards, local):
     tf.io.gfile.copy(src, dst)
   cfg = data_config(preprocessed_dir=str(tmp_path / "pre"))
-  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  layout = pipeline.layout_from_config(cfg)
   stats = pipeline.PipelineStats()
   paths, records = pipeline.preprocess_shards(local, cfg, layout, sidecar_dir=None, stats=stats)
   assert records == 9 and all(os.path.exists(p) for p in paths)
@@ -101,11 +102,11 @@ def test_stale_missing_or_half_written_files_are_built_again(shards, tmp_path, m
 
 def test_another_layout_or_parse_setting_gets_its_own_folder():
   cfg = data_config()
-  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  layout = pipeline.layout_from_config(cfg)
   digests = {preprocessed.format_digest(layout, cfg),
              preprocessed.format_digest(pipeline.layout_from_config(
-                 data_config(num_agents=16), use_mllm=False), cfg),
-             preprocessed.format_digest(pipeline.layout_from_config(cfg, use_mllm=True), cfg),
+                 data_config(num_agents=16), multihot_dims=(0, 0)), cfg),
+             preprocessed.format_digest(pipeline.layout_from_config(cfg, multihot_dims=vocab.MULTIHOT_DIMS), cfg),
              preprocessed.format_digest(layout, data_config(skip_corrupt=True))}
   assert len(digests) == 4
 
@@ -114,7 +115,7 @@ def test_a_changed_sidecar_rebuilds_the_file(shards, tmp_path):
   sidecar_dir = str(tmp_path / "sidecars")
   _write_sidecars(shards, sidecar_dir)
   cfg = data_config(preprocessed_dir=str(tmp_path / "pre"))
-  layout = pipeline.layout_from_config(cfg, use_mllm=True)
+  layout = pipeline.layout_from_config(cfg, multihot_dims=vocab.MULTIHOT_DIMS)
   build = lambda: pipeline.preprocess_shards(shards[:1], cfg, layout, sidecar_dir=sidecar_dir,
                                              stats=pipeline.PipelineStats())
   (path,), _ = build()
@@ -131,7 +132,7 @@ def test_a_changed_sidecar_rebuilds_the_file(shards, tmp_path):
 def test_corrupt_raw_records_skipped_at_build_are_counted_on_every_run(shards, tmp_path):
   bad = _corrupt_copy(shards[0], tmp_path / "bad.tfrecord", "crc")
   cfg = data_config(skip_corrupt=True, preprocessed_dir=str(tmp_path / "pre"))
-  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  layout = pipeline.layout_from_config(cfg)
   for _ in range(2):  # the build, then a run that reads the built files
     stats = pipeline.PipelineStats()
     ids = _ids(_take(pipeline.iterate_batches([bad, shards[1]], cfg, layout, training=True,
@@ -142,7 +143,7 @@ def test_corrupt_raw_records_skipped_at_build_are_counted_on_every_run(shards, t
 
 def test_a_damaged_preprocessed_file_is_named(shards, tmp_path):
   cfg = data_config(preprocessed_dir=str(tmp_path / "pre"))
-  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  layout = pipeline.layout_from_config(cfg)
   (path,), _ = pipeline.preprocess_shards(shards[:1], cfg, layout, sidecar_dir=None,
                                           stats=pipeline.PipelineStats())
   data = bytearray(open(path, "rb").read())
@@ -154,7 +155,7 @@ def test_a_damaged_preprocessed_file_is_named(shards, tmp_path):
 
 def test_records_of_another_size_fail_with_the_reason():
   cfg = data_config()
-  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  layout = pipeline.layout_from_config(cfg)
   size = preprocessed.record_bytes(layout)
   with pytest.raises(tf.errors.InvalidArgumentError, match=f"not {size} bytes"):
     preprocessed.decode(tf.constant([b"\0" * (size + 4)]), layout)
@@ -167,13 +168,13 @@ def test_records_of_another_size_fail_with_the_reason():
 
 def test_bad_shards_or_sidecars_at_build_time_get_the_raw_readers_errors(shards, tmp_path):
   cfg = data_config(preprocessed_dir=str(tmp_path / "pre"))
-  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  layout = pipeline.layout_from_config(cfg)
   bad = _corrupt_copy(shards[0], tmp_path / "bad.tfrecord", "crc")
   with pytest.raises(pipeline.CorruptRecordError, match="bad.tfrecord: record 1"):
     next(pipeline.iterate_batches([bad], cfg, layout, training=True, seed=0))
   sidecar_dir = str(tmp_path / "sidecars")
   _write_sidecars(shards, sidecar_dir, corrupt_order=True)
-  layout = pipeline.layout_from_config(cfg, use_mllm=True)
+  layout = pipeline.layout_from_config(cfg, multihot_dims=vocab.MULTIHOT_DIMS)
   with pytest.raises(ValueError, match="do not match the shards"):
     next(pipeline.iterate_batches(shards, cfg, layout, training=True, seed=0,
                                   sidecar_dir=sidecar_dir))
@@ -197,7 +198,7 @@ def test_the_tool_builds_what_the_training_run_then_reads(shards, tmp_path, monk
   config = womd_wayformer.get_config("baseline,tiny")
   config.data.train_files = ",".join(shards)
   config.data.preprocessed_dir = str(tmp_path / "pre")
-  layout = pipeline.layout_from_config(config.data, use_mllm=False)
+  layout = pipeline.layout_from_config(config.data, multihot_dims=(0, 0))
   seen = _count_transforms(monkeypatch)
   next(pipeline.iterate_batches(config.data.train_files, config.data, layout, training=True,
                                 seed=0))

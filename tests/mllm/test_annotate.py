@@ -6,7 +6,8 @@ import pathlib
 import numpy as np
 import pytest
 
-from pnf_jax.mllm import annotate, cache, config, encode, sidecar, vocab
+from pnf_jax.data import sidecar
+from pnf_jax.mllm import annotate, cache, config, encode, manifest, vocab
 from pnf_jax.mllm.backends import base
 from tests.mllm import fake_llm_server as fake
 from tests.mllm import shards
@@ -56,7 +57,7 @@ def test_end_to_end_sidecars_then_a_second_run_makes_no_request(dataset, tmp_pat
   with cache.ResponseCache(os.path.join(out, "mllm_cache.sqlite")) as db:
     assert db.count() == r1.requests_planned
   for p in paths:
-    ids, agent, scene = sidecar.read_shard(sidecar.sidecar_path(p, out))
+    ids, agent, scene = sidecar.read_shard(sidecar.sidecar_path(p, out), *vocab.MULTIHOT_DIMS)
     arrays = annotate.read_shard_arrays(p)
     assert ids == arrays.scenario_ids
     sel = annotate.select_agents(arrays, 3)
@@ -67,7 +68,7 @@ def test_end_to_end_sidecars_then_a_second_run_makes_no_request(dataset, tmp_pat
         cls, ans = encode.decode_agent(agent[r, slot])
         assert cls == vocab.WOMD_TYPE_TO_CLASS[arrays.agent_type[r, slot]]
         assert set(ans) == set(vocab.question_set(cls).names)
-  m = sidecar.read_manifest(out)
+  m = manifest.read_manifest(out)
   assert m["simulated"] and "SIMULATED" in m["label"] and len(m["shards"]) == 2
   before = {p: open(sidecar.sidecar_path(p, out), "rb").read() for p in paths}
   r2 = annotate.annotate(paths, out, c)
@@ -87,9 +88,9 @@ def test_latency_offset_uses_the_earlier_step(dataset, tmp_path):
   assert not np.allclose(a0.xy[:, 1], a1.xy[:, 1])
   out = str(tmp_path / "k1")
   r = annotate.annotate(paths[:1], out, _config(time_offset_s=1, num_context_agents=20))
-  _, agent, _ = sidecar.read_shard(sidecar.sidecar_path(paths[0], out))
+  _, agent, _ = sidecar.read_shard(sidecar.sidecar_path(paths[0], out), *vocab.MULTIHOT_DIMS)
   assert r.finished and agent[:, late].sum() == 0
-  assert sidecar.read_manifest(out)["time_offset_s"] == 1
+  assert manifest.read_manifest(out)["time_offset_s"] == 1
 
 
 def test_dry_run_counts_without_sending(dataset, tmp_path):
@@ -171,7 +172,7 @@ def test_gemini_per_day_quota_stops_cleanly_and_resumes(dataset, tmp_path, monke
     assert r2.finished and r2.requests_made == unique - 4 and r2.duplicates == 0
     assert len(s.requests) == unique + 1  # the one refused attempt
     assert r2.defects == {}
-  _, agent, scene = sidecar.read_shard(sidecar.sidecar_path(paths[0], out))
+  _, agent, scene = sidecar.read_shard(sidecar.sidecar_path(paths[0], out), *vocab.MULTIHOT_DIMS)
   assert encode.decode_scene(scene[0])["road_type"] == "HIGHWAY"
   for root, _, files in os.walk(out):  # the key is never written anywhere
     for f in files:
@@ -194,7 +195,7 @@ def test_json_mode_replay_and_reparse(dataset, tmp_path):
   c = _config(mode="json")
   r1 = annotate.annotate(paths[:1], out, c)
   assert r1.finished and r1.answered == r1.requests_planned
-  before = sidecar.read_shard(sidecar.sidecar_path(paths[0], out))
+  before = sidecar.read_shard(sidecar.sidecar_path(paths[0], out), *vocab.MULTIHOT_DIMS)
   db_path = os.path.join(out, "mllm_cache.sqlite")
   import sqlite3
   with sqlite3.connect(db_path) as db:  # as if an older parser had parsed these answers
@@ -202,7 +203,7 @@ def test_json_mode_replay_and_reparse(dataset, tmp_path):
   replay = _config(mode="json", backend="replay", replay_backend="simulated")
   r2 = annotate.annotate(paths[:1], out, replay)
   assert r2.requests_made == 0 and r2.cache_hits == r1.requests_planned and r2.finished
-  after = sidecar.read_shard(sidecar.sidecar_path(paths[0], out))
+  after = sidecar.read_shard(sidecar.sidecar_path(paths[0], out), *vocab.MULTIHOT_DIMS)
   assert (before[1] == after[1]).all() and (before[2] == after[2]).all()
   with cache.ResponseCache(db_path) as db:
     assert all(a.parser_version != "old" for a in db.get_many(db.keys()).values())

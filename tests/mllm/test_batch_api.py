@@ -4,7 +4,8 @@ import json
 
 import pytest
 
-from pnf_jax.mllm import annotate, cache, config, sidecar, vocab
+from pnf_jax.data import sidecar
+from pnf_jax.mllm import annotate, cache, config, vocab
 from tests.mllm import fake_llm_server as fake
 from tests.mllm import shards
 
@@ -167,7 +168,7 @@ def test_batch_mode_end_to_end(backend, dataset, tmp_path, monkeypatch):
     assert r.defects == {}
     again = annotate.annotate(dataset, out, c)
     assert again.finished and svc.creates == r.batch["jobs_created"] and svc.online == 0
-  _, _, scene = sidecar.read_shard(sidecar.sidecar_path(dataset[0], out))
+  _, _, scene = sidecar.read_shard(sidecar.sidecar_path(dataset[0], out), *vocab.MULTIHOT_DIMS)
   assert (scene[:, vocab.scene_column("intersection", "YES")] == 1).all()
 
 

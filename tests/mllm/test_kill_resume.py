@@ -9,7 +9,8 @@ import subprocess
 import sys
 import time
 
-from pnf_jax.mllm import annotate, cache, config, sidecar
+from pnf_jax.data import sidecar
+from pnf_jax.mllm import annotate, cache, config, vocab
 from tests.mllm import shards
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
@@ -59,8 +60,8 @@ def test_kill_and_resume(tmp_path):
   assert len({ident(r) for r in second}) == len(second)
   assert len({ident(r) for r in _lines(log1) + second}) == ref.requests_planned
   for p in paths:  # nothing lost: the resumed sidecars equal an uninterrupted run's
-    a, b = sidecar.read_shard(sidecar.sidecar_path(p, out)), sidecar.read_shard(
-        sidecar.sidecar_path(p, reference))
+    a, b = sidecar.read_shard(sidecar.sidecar_path(p, out), *vocab.MULTIHOT_DIMS), sidecar.read_shard(
+        sidecar.sidecar_path(p, reference), *vocab.MULTIHOT_DIMS)
     assert a[0] == b[0] and (a[1] == b[1]).all() and (a[2] == b[2]).all()
 
   c.simulated.request_log, c.simulated.delay_s, c.concurrency = log3, 0.05, 2  # as the CLI

@@ -13,7 +13,7 @@ from pnf_jax.data import womd_spec
 from pnf_jax.data.batch import Batch, BatchLayout, random_batch
 from pnf_jax.mllm import vocab
 from pnf_jax.models import presets
-from pnf_jax.models.factory import create_model
+from pnf_jax.models import factory
 
 LAYOUT = BatchLayout(num_targets=2, num_agents=4, num_history=3, num_future=6, num_polylines=3,
                      points_per_polyline=4, num_traffic_lights=2,
@@ -27,9 +27,14 @@ def tiny_config(**pnf):
   return config
 
 
+def create_model(config, layout: BatchLayout = LAYOUT, **kw):
+  """factory.create_model with the PnF column masks of the config's groups."""
+  return factory.create_model(config, layout, pnf_column_masks=vocab.column_masks(
+      config.pnf.groups), **kw)
+
+
 def build(config, layout: BatchLayout = LAYOUT, seed: int = 0):
-  model = create_model(config, layout, rngs=nnx.Rngs(seed))
-  return nnx.split(model)
+  return nnx.split(create_model(config, layout, rngs=nnx.Rngs(seed)))
 
 
 @functools.partial(jax.jit, static_argnums=0)

@@ -98,7 +98,7 @@ def test_pnf_overhead_of_the_paper_model_is_small():
   last = dict(kv.split("=") for kv in out.strip().splitlines()[-1].split())
   total, pnf = int(last["total_params"]), int(last["pnf_params"])
   config = presets.get_model_config("paper")
-  assert (total, pnf) == total_and_pnf(abstract_model(config, preset_layout("paper", config)))
+  assert (total, pnf) == total_and_pnf(abstract_model(config, preset_layout("paper", vocab.multihot_dims(config.pnf.enabled))))
   assert pnf > 0
   assert pnf / (total - pnf) < 0.005, (total, pnf)
 
@@ -123,7 +123,7 @@ def test_initial_gain_sets_alpha_at_initialisation(gain):
 
 def test_answer_dropout_drops_whole_rows_in_training_only():
   from pnf_jax.models.pnf import PnfFusion
-  fusion = PnfFusion(16, vocab.AGENT_MULTIHOT_DIM, vocab.SCENE_MULTIHOT_DIM, gain="none",
+  fusion = PnfFusion(16, *vocab.column_masks(vocab.GROUPS), gain="none",
                      answer_dropout=0.5, rngs=nnx.Rngs(0))
   rng = np.random.default_rng(0)
   agents = jnp.asarray(rng.integers(0, 2, (4, 100, vocab.AGENT_MULTIHOT_DIM)), jnp.float32)
@@ -142,5 +142,5 @@ def test_answer_dropout_drops_whole_rows_in_training_only():
   dropped = np.asarray(fusion.scene_offset(scenes, deterministic=False))
   assert 0.4 < np.all(dropped == 0.0, axis=-1).mean() < 0.6
   with pytest.raises(ValueError, match="answer_dropout"):
-    PnfFusion(16, vocab.AGENT_MULTIHOT_DIM, vocab.SCENE_MULTIHOT_DIM, answer_dropout=1.0,
+    PnfFusion(16, *vocab.column_masks(vocab.GROUPS), answer_dropout=1.0,
               rngs=nnx.Rngs(0))

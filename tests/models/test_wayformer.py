@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from pnf_jax.mllm import vocab
 from pnf_jax.models import attention, presets
 from pnf_jax.models.loss import compute_loss
 from pnf_jax.models.summary import abstract_model, parameter_counts, preset_layout
@@ -94,7 +95,7 @@ def test_preset_sizes():
   for preset, low, high in (("paper", 7.2e6, 7.45e6), ("unitraj_parity", 15.0e6, 15.4e6)):
     config = presets.get_model_config(preset)
     config.pnf.enabled = False
-    total = sum(parameter_counts(abstract_model(config, preset_layout(preset, config))).values())
+    total = sum(parameter_counts(abstract_model(config, preset_layout(preset, vocab.multihot_dims(config.pnf.enabled)))).values())
     assert low < total < high, (preset, total)
 
 

@@ -33,7 +33,7 @@ def test_a_failing_run_raises_with_its_name_and_traceback(dataset, tmp_path, mon
 
 def test_side_by_side_needs_a_core_per_run_memory_and_no_accelerator(monkeypatch):
   monkeypatch.setattr(processes.host_memory, "accelerator_plugin_installed", lambda: False)
-  monkeypatch.setattr(train_process, "usable_cores", lambda: 2)
+  monkeypatch.setattr(processes, "usable_cores", lambda: 2)
   assert processes.side_by_side_possible(2)
   assert not processes.side_by_side_possible(3)
   monkeypatch.setattr(processes.host_memory, "available_memory_gb", lambda: 8.0)

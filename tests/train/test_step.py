@@ -11,6 +11,7 @@ from flax import nnx
 
 from pnf_jax.train import step as step_lib
 from pnf_jax.data.batch import BatchLayout, random_batch
+from pnf_jax.mllm import vocab
 from pnf_jax.models import factory, loss, presets
 
 LAYOUT = BatchLayout(num_targets=2, num_agents=4, num_polylines=4, points_per_polyline=3,
@@ -51,7 +52,8 @@ def test_unknown_schedule_is_an_error():
 @pytest.mark.parametrize("compute_dtype", ["float32", "bfloat16"])
 def test_step_updates_params_and_ema(compute_dtype):
   model_config = presets.get_model_config("tiny")
-  model = factory.create_model(model_config, LAYOUT, rngs=nnx.Rngs(0))
+  model = factory.create_model(model_config, LAYOUT, rngs=nnx.Rngs(0),
+                               pnf_column_masks=vocab.column_masks(model_config.pnf.groups))
   tx, schedule = step_lib.make_optimizer(_train_config(warmup_steps=0))
   graphdef, state = step_lib.init_train_state(model, tx, use_ema=True)
   step = jax.jit(step_lib.make_train_step(
@@ -76,7 +78,8 @@ def test_step_runs_with_dropout():
   """Dropout draws from RNG state that the step must be allowed to update (nnx.merge copy)."""
   model_config = presets.get_model_config("tiny")
   model_config.dropout = 0.1
-  model = factory.create_model(model_config, LAYOUT, rngs=nnx.Rngs(0))
+  model = factory.create_model(model_config, LAYOUT, rngs=nnx.Rngs(0),
+                               pnf_column_masks=vocab.column_masks(model_config.pnf.groups))
   tx, schedule = step_lib.make_optimizer(_train_config(warmup_steps=0))
   graphdef, state = step_lib.init_train_state(model, tx, use_ema=False)
   step = jax.jit(step_lib.make_train_step(

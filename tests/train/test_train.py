@@ -232,7 +232,7 @@ def test_intention_points_are_fitted_on_the_training_split_and_checkpointed(data
   monkeypatch.setattr(train.pipeline, "iterate_batches", no_reading)
   np.testing.assert_array_equal(train.fit_intention_points(cached_run), fitted)
   # A rewritten training file (here: a new mtime) is a new fit.
-  shard = train.pipeline.list_files(config.data.train_files)[0]
+  shard = train.files_lib.list_shards(config.data.train_files)[0]
   st = os.stat(shard)
   os.utime(shard, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
   try:

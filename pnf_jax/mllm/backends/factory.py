@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from pnf_jax.mllm.backends import base
+from pnf_jax.mllm.backends import base, gemini, openai_compat, replay, simulated
 
 BACKENDS = ("simulated", "gemini", "openai", "replay")
 
@@ -11,21 +11,17 @@ def create_backend(c, name: str | None = None) -> base.Backend:
   name = name or c.backend
   pricing = base.Pricing(c.pricing.input_per_mtok, c.pricing.output_per_mtok)
   if name == "simulated":
-    from pnf_jax.mllm.backends import simulated  # pylint: disable=g-import-not-at-top
     return simulated.SimulatedBackend.from_config(c)
   if name == "gemini":
-    from pnf_jax.mllm.backends import gemini  # pylint: disable=g-import-not-at-top
     return gemini.GeminiBackend(c.model, base_url=c.base_url, api_version=c.api_version,
                                 api_key_env=c.api_key_env, timeout_s=c.retry.timeout_s,
                                 temperature=c.temperature,
                                 max_output_tokens=c.max_output_tokens, pricing=pricing)
   if name == "openai":
-    from pnf_jax.mllm.backends import openai_compat  # pylint: disable=g-import-not-at-top
     return openai_compat.OpenAICompatBackend(
         c.model, base_url=c.base_url, api_key_env=c.api_key_env, timeout_s=c.retry.timeout_s,
         temperature=c.temperature, max_output_tokens=c.max_output_tokens, pricing=pricing)
   if name == "replay":
-    from pnf_jax.mllm.backends import replay  # pylint: disable=g-import-not-at-top
     if c.replay_backend == "replay":
       raise ValueError("config.mllm.replay_backend must name the backend that made the answers")
     return replay.ReplayBackend(create_backend(c, c.replay_backend))

@@ -37,6 +37,7 @@ import json
 import random
 from typing import Any
 
+from pnf_jax.data.synthetic import hidden
 from pnf_jax.mllm import prompts, vocab
 from pnf_jax.mllm.backends import base
 
@@ -54,7 +55,6 @@ ERROR_MODELS = ("flip", "misperceive")
 
 def read_hidden(shard_path: str) -> list[dict[str, Any]]:
   """The hidden variables of a synthetic shard, one dict per record, in record order."""
-  from pnf_jax.data.synthetic import hidden  # pylint: disable=g-import-not-at-top
   return hidden.read_hidden(shard_path)
 
 

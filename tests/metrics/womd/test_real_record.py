@@ -23,7 +23,7 @@ def real_record_inputs(path) -> dict:
       num_roadgraph_samples=20000, num_targets=8, num_agents=8, num_polylines=16,
       points_per_polyline=10, batch_size=2, eval_batch_size=2, shuffle_buffer=4, seed=0,
       skip_corrupt=False, parse_batch_size=2, num_parallel_calls=1))
-  layout = pipeline.layout_from_config(cfg, use_mllm=False)
+  layout = pipeline.layout_from_config(cfg)
   (batch,) = list(pipeline.iterate_batches(str(path), cfg, layout, training=False, seed=0))
   future = np.asarray(batch.target_future_xy)  # [B,T,80,2], target frame
   b, t = future.shape[:2]

@@ -1,4 +1,4 @@
-"""Sidecar shards: the contract the lead's pipeline reads (names, spec, order, atomic write)."""
+"""Sidecar shards: the contract the input pipeline reads (names, spec, order, atomic write)."""
 
 import os
 
@@ -6,13 +6,14 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
-from pnf_jax.mllm import sidecar, vocab
+from pnf_jax.data import sidecar
+from pnf_jax.mllm import vocab
 
 
 def test_path_and_spec():
   p = sidecar.sidecar_path("/data/womd/training.tfrecord-00001-of-01000", "/side")
   assert p == "/side/mllm-training.tfrecord-00001-of-01000"
-  spec = sidecar.sidecar_parsing_spec()
+  spec = sidecar.parsing_spec(*vocab.MULTIHOT_DIMS)
   assert spec["mllm/agent_multihot"].shape == [128, vocab.AGENT_MULTIHOT_DIM]
   assert spec["mllm/scene_multihot"].shape == [vocab.SCENE_MULTIHOT_DIM]
 
@@ -25,9 +26,9 @@ def test_write_read_parse_with_tf(tmp_path):
   sidecar.write_shard(path, ["a", "b", "c"], agent, scene)
   assert os.listdir(tmp_path) == [os.path.basename(path)]  # no temporary left behind
   parsed = tf.io.parse_example(list(tf.data.TFRecordDataset(path).as_numpy_iterator()),
-                               sidecar.sidecar_parsing_spec())
+                               sidecar.parsing_spec(*vocab.MULTIHOT_DIMS))
   np.testing.assert_array_equal(parsed["mllm/agent_multihot"].numpy(), agent)
-  ids, a, s = sidecar.read_shard(path)
+  ids, a, s = sidecar.read_shard(path, *vocab.MULTIHOT_DIMS)
   assert ids == ["a", "b", "c"]
   np.testing.assert_array_equal(s, scene)
   with pytest.raises(ValueError, match="agent_multihot"):
@@ -43,15 +44,3 @@ def test_hand_encoded_record_is_a_valid_example():
   assert f["scenario/id"].bytes_list.value == ["scén-1".encode()]
   np.testing.assert_array_equal(np.array(f["mllm/agent_multihot"].float_list.value), agent.ravel())
   np.testing.assert_array_equal(np.array(f["mllm/scene_multihot"].float_list.value), scene)
-
-
-def test_alignment_and_manifest(tmp_path):
-  sidecar.check_aligned(["a", "b"], ["a", "b"], "s")
-  with pytest.raises(sidecar.SidecarMismatch, match="record 1 is scenario 'c'"):
-    sidecar.check_aligned(["a", "b"], ["a", "c"], "s")
-  with pytest.raises(sidecar.SidecarMismatch, match="1 records, its shard has 2"):
-    sidecar.check_aligned(["a", "b"], ["a"], "s")
-  assert sidecar.read_manifest(str(tmp_path)) is None
-  sidecar.write_manifest(str(tmp_path), {"vocab_version": "old", "simulated": True})
-  with pytest.raises(sidecar.SidecarMismatch, match="vocab_version"):
-    sidecar.check_manifest_layout(sidecar.read_manifest(str(tmp_path)))

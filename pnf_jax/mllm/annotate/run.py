@@ -1,23 +1,6 @@
-"""The MLLM precompute: WOMD (or synthetic) shards -> cached MLLM answers -> sidecar shards.
+"""Run: `annotate(shards, sidecar_dir, config)`, the precompute's worker pool and its output.
 
-Per scenario: VSA requests for the agents to annotate (the `tracks_to_predict` targets and,
-per target, its `num_context_agents` nearest vehicles/pedestrians), one request per class and
-up to `max_agents_per_request` agents (nearest to the SDC first), plus one SC request. The SDC
-itself is never asked (the cameras are on it) and neither are cyclists/others (no prompt yet:
-a cyclist prompt is a change in vocab.py and WOMD_TYPE_TO_CLASS).
-
-Latency study (`time_offset_s` = k): everything is taken at step t0 - 10k of the record
-(clipped to its first step: a WOMD record holds 1 s of history, so k=2 uses step 0 as k=1
-does): which agents exist and are chosen, their positions in the prompt and the images; the
-simulated backend additionally makes time-varying answers stale (see backends/simulated.py).
-The resulting sidecar is consumed at t0, as in the paper's latency study.
-
-Execution: a producer reads shards with tf.data (one batched parse per 256 records), plans
-requests, serves cache hits and queues misses for `concurrency` workers; each worker runs
-the single retry policy under the pool-wide limiter, parses, and commits the answer before
-taking the next. A shard's sidecar is written (atomically) once all its requests are
-answered; a stopped run (cost ceiling, per-day quota, bad key/model, Ctrl-C) writes no
-partial sidecar and loses no answer: re-running the same command continues.
+See the package docstring for the flow; tools/annotate.py is a thin wrapper.
 """
 
 from __future__ import annotations
@@ -25,274 +8,25 @@ from __future__ import annotations
 import asyncio
 import collections
 import dataclasses
-import functools
 import os
 import random
 import signal
 import sys
 import threading
 import time
-from typing import Any, Protocol, Sequence
+from typing import Any, Sequence
 
 import numpy as np
-import tensorflow as tf
+from tqdm import tqdm
 
-from pnf_jax.data import womd_spec
+from pnf_jax.data import sidecar, womd_spec
+from pnf_jax.mllm import batch_api, encode, manifest, parse, prompts, retry, vocab
 from pnf_jax.mllm import cache as cache_lib
-from pnf_jax.mllm import encode, parse, prompts, retry, sidecar, vocab
-from pnf_jax.mllm.backends import base
-
-SIMULATED_LABEL = "SIMULATED MLLM answers (from synthetic hidden variables, no model called)"
-_READ_KEYS = ("scenario/id", "state/type", "state/tracks_to_predict", "state/is_sdc")
-_STEP_FIELDS = ("x", "y", "bbox_yaw", "speed", "valid")
-
-
-@dataclasses.dataclass
-class ScenarioArrays:
-  """What the precompute needs of R records, at the annotation step (t0 - 10k).
-
-  Attributes:
-    scenario_ids: R strings.
-    agent_type: [R,128] int32 WOMD state/type.
-    valid: [R,128] bool, valid at the annotation step.
-    xy: [R,128,2] float32, global position at the annotation step.
-    yaw: [R,128] float32.
-    speed: [R,128] float32.
-    is_target: [R,128] bool, tracks_to_predict.
-    is_sdc: [R,128] bool.
-    step: the annotation step index in 0..10.
-  """
-  scenario_ids: list[str]
-  agent_type: np.ndarray
-  valid: np.ndarray
-  xy: np.ndarray
-  yaw: np.ndarray
-  speed: np.ndarray
-  is_target: np.ndarray
-  is_sdc: np.ndarray
-  step: int
-
-  def __len__(self) -> int:
-    return len(self.scenario_ids)
-
-
-def annotation_step(time_offset_s: int) -> int:
-  """History index (0..10, 10 = current) of what is known k seconds before t0."""
-  if time_offset_s < 0:
-    raise ValueError(f"time_offset_s must be >= 0, got {time_offset_s}")
-  return max(0, womd_spec.CURRENT_INDEX - 10 * int(time_offset_s))
-
-
-@functools.lru_cache(maxsize=None)
-def _parse_fn():
-  """One traced batched parse of the keys the precompute needs (traced once per process)."""
-  full = womd_spec.parsing_spec()
-  keys = list(_READ_KEYS) + [f"state/{span}/{f}" for span in ("past", "current")
-                             for f in _STEP_FIELDS]
-  spec = {k: full[k] for k in keys}
-  return tf.function(lambda x: tf.io.parse_example(x, spec),
-                     input_signature=[tf.TensorSpec([None], tf.string)])
-
-
-def read_shard_arrays(path: str, time_offset_s: int = 0, parse_batch_size: int = 256
-                      ) -> ScenarioArrays:
-  """Reads one shard's agent tables with tf.data (a batched parse of the needed keys only)."""
-  parse_fn = _parse_fn()
-  parts = collections.defaultdict(list)
-  try:
-    for raw in tf.data.TFRecordDataset(path).batch(parse_batch_size).prefetch(2):
-      for k, v in parse_fn(raw).items():
-        parts[k].append(v.numpy())
-  except tf.errors.OpError as e:
-    raise IOError(f"{path}: cannot read/parse its records ({type(e).__name__}: "
-                  f"{e.message.splitlines()[0] if e.message else e})") from e
-  step = annotation_step(time_offset_s)
-  if not parts:
-    z = np.zeros((0, womd_spec.NUM_AGENTS))
-    return ScenarioArrays([], z.astype(np.int32), z.astype(bool), np.zeros((0, 128, 2)),
-                          z, z, z.astype(bool), z.astype(bool), step)
-  cat = {k: np.concatenate(v) for k, v in parts.items()}
-  hist = {f: np.concatenate([cat[f"state/past/{f}"], cat[f"state/current/{f}"]], axis=-1)[:, :, step]
-          for f in _STEP_FIELDS}
-  return ScenarioArrays(
-      scenario_ids=[s.decode() for s in cat["scenario/id"]],
-      agent_type=cat["state/type"].astype(np.int32),
-      valid=hist["valid"] > 0,
-      xy=np.stack([hist["x"], hist["y"]], axis=-1).astype(np.float32),
-      yaw=hist["bbox_yaw"].astype(np.float32), speed=hist["speed"].astype(np.float32),
-      is_target=cat["state/tracks_to_predict"] > 0, is_sdc=cat["state/is_sdc"] > 0, step=step)
-
-
-def askable(a: ScenarioArrays) -> np.ndarray:
-  """[R,128] bool: valid agents of an asked class, the SDC excluded."""
-  classes = np.isin(a.agent_type, list(vocab.WOMD_TYPE_TO_CLASS))
-  return a.valid & classes & ~a.is_sdc
-
-
-def select_agents(a: ScenarioArrays, num_context_agents: int) -> np.ndarray:
-  """[R,128] bool: the targets plus each target's nearest askable agents (vectorised)."""
-  ok = askable(a)
-  targets = a.is_target & ok
-  selected = targets.copy()
-  k = min(num_context_agents, womd_spec.NUM_AGENTS - 1)
-  if k <= 0 or len(a) == 0 or not targets.any():
-    return selected
-  # Distances from the (few) targets only: [R, T_max, 128].
-  t_max = int(targets.sum(axis=1).max())
-  t_slots = np.argsort(~targets, axis=1, kind="stable")[:, :t_max]  # targets first
-  t_ok = np.take_along_axis(targets, t_slots, axis=1)
-  t_xy = np.take_along_axis(a.xy, t_slots[..., None], axis=1)
-  d = ((t_xy[:, :, None, :] - a.xy[:, None, :, :]) ** 2).sum(-1)
-  d = np.where(ok[:, None, :], d, np.inf)
-  np.put_along_axis(d, t_slots[..., None], np.inf, axis=2)  # not oneself
-  near = np.argpartition(d, k - 1, axis=-1)[..., :k]  # [R,T_max,k]
-  near_d = np.take_along_axis(d, near, axis=-1)
-  take = t_ok[:, :, None] & np.isfinite(near_d)
-  rows = np.broadcast_to(np.arange(len(a))[:, None, None], near.shape)
-  selected[rows[take], near[take]] = True
-  return selected
-
-
-def agent_notes(a: ScenarioArrays, r: int, slots: Sequence[int]) -> list[str]:
-  """Locating descriptions in the SDC frame ("12 m ahead, 3 m to the left, 5 m/s")."""
-  sdc = np.flatnonzero(a.is_sdc[r])
-  if len(sdc) and a.valid[r, sdc[0]]:
-    origin, yaw = a.xy[r, sdc[0]], float(a.yaw[r, sdc[0]])
-  else:
-    origin, yaw = np.zeros(2, np.float32), 0.0
-  c, s = np.cos(yaw), np.sin(yaw)
-  rel = a.xy[r, list(slots)] - origin
-  fwd = rel[:, 0] * c + rel[:, 1] * s
-  left = -rel[:, 0] * s + rel[:, 1] * c
-  notes = []
-  for f, l, v in zip(fwd, left, a.speed[r, list(slots)]):
-    fb = f"{abs(f):.0f} m {'ahead' if f >= 0 else 'behind'}"
-    lr = f"{abs(l):.0f} m to the {'left' if l >= 0 else 'right'}"
-    notes.append(f"{fb}, {lr}, moving at {max(v, 0.0):.0f} m/s")
-  return notes
-
-
-class ImageSource(Protocol):
-  """Images for a request (the visual-prompts issue provides a real one)."""
-
-  def vsa_images(self, shard: str, record: int, scenario_id: str, slots: Sequence[int],
-                 step: int) -> tuple[bytes, ...]: ...
-
-  def sc_images(self, shard: str, record: int, scenario_id: str, step: int
-                ) -> tuple[bytes, ...]: ...
-
-
-class NoImages:
-  """Text-only requests (the simulated backend needs no images)."""
-
-  def vsa_images(self, shard, record, scenario_id, slots, step):
-    return ()
-
-  def sc_images(self, shard, record, scenario_id, step):
-    return ()
-
-
-@dataclasses.dataclass
-class PlannedRequest:
-  record: int
-  request: base.MLLMRequest
-  key: str = ""
-
-
-def plan_requests(shard: str, a: ScenarioArrays, c, images: ImageSource | None = None
-                  ) -> list[PlannedRequest]:
-  """The VSA and SC requests of one shard, in record order."""
-  images = images or NoImages()
-  selected = select_agents(a, c.num_context_agents)
-  # Nearest to the SDC first: the order the prompt states and the answers follow.
-  sdc_xy = np.where(a.is_sdc[..., None], a.xy, 0.0).sum(axis=1)  # [R,2]
-  dist = np.linalg.norm(a.xy - sdc_xy[:, None, :], axis=-1)
-  chunk = max(1, int(c.max_agents_per_request))
-  out = []
-  for r, sid in enumerate(a.scenario_ids):
-    for type_id, cls in vocab.WOMD_TYPE_TO_CLASS.items():
-      slots = np.flatnonzero(selected[r] & (a.agent_type[r] == type_id))
-      if not len(slots):
-        continue
-      slots = slots[np.argsort(dist[r, slots], kind="stable")]
-      for i in range(0, len(slots), chunk):
-        part = tuple(int(s) for s in slots[i:i + chunk])
-        imgs = tuple(images.vsa_images(shard, r, sid, part, a.step))
-        rp = prompts.render_vsa(cls, agent_notes(a, r, part), c.mode,
-                                num_images_per_agent=len(imgs) // max(len(part), 1))
-        out.append(PlannedRequest(r, base.MLLMRequest(
-            kind=cls, mode=c.mode, prompt=rp.text, schema=rp.schema, images=imgs,
-            num_agents=len(part), scenario_id=sid, agent_slots=part,
-            time_offset_s=int(c.time_offset_s), prompt_version=rp.version)))
-    imgs = tuple(images.sc_images(shard, r, sid, a.step))
-    rp = prompts.render_sc(c.mode, num_images=len(imgs))
-    out.append(PlannedRequest(r, base.MLLMRequest(
-        kind=prompts.KIND_SCENE, mode=c.mode, prompt=rp.text, schema=rp.schema, images=imgs,
-        scenario_id=sid, time_offset_s=int(c.time_offset_s), prompt_version=rp.version)))
-  return out
-
-
-def estimate_tokens(req: base.MLLMRequest, c) -> tuple[int, int]:
-  """(input, output) token estimate of a request not made yet (~4 characters a token)."""
-  e = c.estimate
-  inp = len(req.prompt) // 4 + e.tokens_per_image * len(req.images)
-  if req.kind == prompts.KIND_SCENE:
-    return inp, e.output_tokens_sc
-  return inp, e.output_tokens_vsa_base + e.output_tokens_vsa_per_agent * req.num_agents
-
-
-@dataclasses.dataclass
-class Report:
-  """What a run did. `requests_made` counts every attempt (each one is billed)."""
-  backend: str = ""
-  model: str = ""
-  simulated: bool = False
-  dry_run: bool = False
-  shards: int = 0
-  shards_written: int = 0
-  shards_incomplete: int = 0
-  records: int = 0
-  requests_planned: int = 0
-  cache_hits: int = 0
-  answered: int = 0  # new answers stored by this run
-  failed: int = 0  # requests that failed for good (sidecar rows stay zero)
-  duplicates: int = 0  # answers that were already stored (must stay 0)
-  requests_made: int = 0  # attempts sent to the backend (0 for a replay)
-  retries: int = 0
-  rate_limited: int = 0
-  errors: dict[str, int] = dataclasses.field(default_factory=dict)
-  cost: float = 0.0
-  input_tokens: int = 0
-  output_tokens: int = 0
-  estimated_input_tokens: int = 0
-  estimated_output_tokens: int = 0
-  estimated_cost: float = 0.0
-  responses: int = 0  # answers used for the sidecars (hits + new)
-  responses_with_defects: int = 0
-  defects: dict[str, int] = dataclasses.field(default_factory=dict)
-  batch: dict[str, Any] = dataclasses.field(default_factory=dict)  # batch-API pass, if any
-  stopped: str = ""  # why the run stopped early ("" = it finished)
-  seconds: float = 0.0
-
-  @property
-  def finished(self) -> bool:
-    return not self.stopped and self.shards_incomplete == 0
-
-  def table(self) -> str:
-    rows = [("backend", f"{self.backend} ({self.model})" + (" [SIMULATED]" if self.simulated
-                                                             else ""))]
-    rows += [(f.name, getattr(self, f.name)) for f in dataclasses.fields(self)
-             if f.name not in ("backend", "model", "simulated", "defects", "errors", "batch")]
-    if self.batch:
-      rows.append(("batch", self.batch))
-    rows += [("errors", dict(self.errors) or "-"),
-             ("defects", ", ".join(f"{k}={v}" for k, v in sorted(self.defects.items())) or "-")]
-    width = max(len(str(k)) for k, _ in rows)
-    lines = [f"{str(k).ljust(width)}  {v:.4f}" if isinstance(v, float) else
-             f"{str(k).ljust(width)}  {v}" for k, v in rows]
-    if self.simulated:
-      lines.insert(0, SIMULATED_LABEL)
-    return "\n".join(lines)
+from pnf_jax.mllm.annotate.plan import (ImageSource, NoImages, PlannedRequest, estimate_tokens,
+                                        plan_requests)
+from pnf_jax.mllm.annotate.report import SIMULATED_LABEL, Report
+from pnf_jax.mllm.annotate.select import ScenarioArrays, read_shard_arrays
+from pnf_jax.mllm.backends import base, factory, replay
 
 
 @dataclasses.dataclass
@@ -352,7 +86,7 @@ class Annotator:
     self._lock = threading.Lock()
 
   def _check_manifest(self) -> None:
-    m = sidecar.read_manifest(self.sidecar_dir)
+    m = manifest.read_manifest(self.sidecar_dir)
     if m is None:
       return
     want = _settings(self.c, self.backend)
@@ -368,7 +102,7 @@ class Annotator:
     info["shards"] = self._manifest_shards
     info["defects"] = dict(sum((collections.Counter(s.get("defects", {}))
                                 for s in self._manifest_shards.values()), collections.Counter()))
-    sidecar.write_manifest(self.sidecar_dir, info)
+    manifest.write_manifest(self.sidecar_dir, info)
 
   def _use(self, st: _Shard, i: int, a: cache_lib.CachedAnswer) -> None:
     if a.parser_version != parse.PARSER_VERSION:  # a parser change: re-parse the raw text
@@ -507,7 +241,6 @@ class Annotator:
     queue: asyncio.Queue = asyncio.Queue(maxsize=max(4 * c.concurrency, 64))
     pbar = None
     if c.progress and not dry_run:
-      from tqdm import tqdm  # pylint: disable=g-import-not-at-top
       pbar = tqdm(total=0, unit="req", desc="annotate" + (" [SIMULATED]" if
                                                             self.backend.simulated else ""))
     loop = asyncio.get_running_loop()
@@ -613,21 +346,8 @@ class Annotator:
     return report
 
 
-def expand_inputs(spec: str) -> list[str]:
-  """Shard paths from a path, a glob or a comma list (sorted, duplicates removed)."""
-  out: list[str] = []
-  for part in [p.strip() for p in spec.split(",") if p.strip()]:
-    matches = tf.io.gfile.glob(part) if any(ch in part for ch in "*?[") else [part]
-    out += sorted(m for m in matches if not m.endswith((".hidden.jsonl", ".json")) and
-                  not os.path.basename(m).startswith(sidecar.SIDECAR_PREFIX))
-  if not out:
-    raise FileNotFoundError(f"no input shards match {spec!r}")
-  return list(dict.fromkeys(out))
-
-
 async def _batch_pass(annotator: Annotator, shards: Sequence[str]):
   """Submits every cache miss to batch jobs (resuming open ones) and waits for them."""
-  from pnf_jax.mllm import batch_api  # pylint: disable=g-import-not-at-top
   backend, cache, c = annotator.backend, annotator.cache, annotator.c
   runner = batch_api.BatchRunner(backend, cache, c)
   try:
@@ -655,7 +375,6 @@ async def _batch_pass(annotator: Annotator, shards: Sequence[str]):
 def annotate(shards: Sequence[str], sidecar_dir: str, c, *, dry_run: bool = False,
              images: ImageSource | None = None, backend: base.Backend | None = None) -> Report:
   """Library entry point (tools/annotate.py is a thin wrapper)."""
-  from pnf_jax.mllm.backends import factory, replay  # pylint: disable=g-import-not-at-top
   backend = backend or factory.create_backend(c)
   path = c.cache_path or os.path.join(sidecar_dir, "mllm_cache.sqlite")
   with cache_lib.ResponseCache(path) as cache:
