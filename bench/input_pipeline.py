@@ -59,8 +59,8 @@ def measure(files, cfg, batches: int, threads: int, preprocessed: bool) -> tuple
   start = time.perf_counter()
   examples = 0
   for _ in range(batches):
-    b = next(it)
-    examples += int(b["target_valid"].sum())
+    fields, _ = next(it)
+    examples += int(fields["targets/valid"].sum())
   elapsed = time.perf_counter() - start
   return batches * cfg.batch_size / elapsed, examples / elapsed
 

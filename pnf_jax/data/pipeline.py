@@ -16,10 +16,12 @@ copy per scenario; the batches, their order and resume are those of the raw shar
 parsed and transformed once, in file order, kept in memory as transformed scenarios, and every
 epoch is a seeded shuffle of those; later epochs cost no reading, parsing or transform.
 
-Training batches (cached or not) carry `batch.EVAL_ONLY_FIELDS` (every agent's 91-step track,
-for the eval's overlap metric: half of a scenario's bytes at the demo's sizes) empty, with no
-agents (`batch_spec(..., training=True)`): the train step never reads them, so they are
-neither cached, batched nor sent to the devices.
+The graph carries a batch as its flat fields (`batch.flatten` names) and, beside them, the
+transform's counters (`PipelineStats` adds them up on the host); `iterate_batches` yields the
+typed `Batch`. Training batches (cached or not) carry the tracks (every agent's 91-step track,
+for the eval's overlap metric: half of a scenario's bytes at small layouts) with no agents
+(`batch_spec(..., training=True)`): the train step never reads them, so they are neither
+cached, batched nor sent to the devices.
 """
 
 from __future__ import annotations
@@ -178,7 +180,7 @@ def _scenario_reader(files: Sequence[str], data_config, layout: batch_lib.BatchL
                      training: bool, sidecar_dir: str | None, stats: PipelineStats,
                      preprocessed: bool):
   """(read_file, to_fields): file index -> its records, and a chunk of records [n] -> the
-  chunk's fields, for raw shards (parse, transform, join the sidecars) or preprocessed ones
+  chunk's (flat Batch fields, counters), for raw shards (parse, transform, join the sidecars) or preprocessed ones
   (decode)."""
   file_names = tf.constant(files)
   if preprocessed:
@@ -188,7 +190,8 @@ def _scenario_reader(files: Sequence[str], data_config, layout: batch_lib.BatchL
 
     @_graph_function
     def decode(serialized):
-      return _with_empty_eval_only_fields(preprocessed_lib.decode(serialized, layout), layout)
+      fields, counters = preprocessed_lib.decode(serialized, layout)
+      return _with_empty_eval_only_fields(fields, layout), counters
     return read_preprocessed, decode
 
   reader = _RecordReader(stats, data_config.skip_corrupt)
@@ -214,21 +217,22 @@ def _scenario_reader(files: Sequence[str], data_config, layout: batch_lib.BatchL
   @_graph_function
   def parse_and_transform(serialized, side=None):
     parsed = tf.io.parse_example(serialized, spec)
-    out = transform_lib.transform(parsed, layout)
+    out, counters = transform_lib.transform(parsed, layout)
     if use_sidecar:
       side = tf.io.parse_example(side, sidecar_spec)
       with tf.control_dependencies([tf.debugging.assert_equal(
           side["scenario/id"], parsed["scenario/id"],
           message="MLLM sidecar out of step with its shard (scenario/id differs)")]):
         agent_rows = tf.identity(side["mllm/agent_multihot"])  # [B,128,D_a]
-      rows = tf.gather(agent_rows, tf.maximum(out["agent_slot"], 0), batch_dims=1)
-      out["agent_multihot"] = tf.where((out["agent_slot"] >= 0)[..., None], rows, 0.0)
-      out["scene_multihot"] = side["mllm/scene_multihot"]
+      slot = out["agents/slot"]
+      rows = tf.gather(agent_rows, tf.maximum(slot, 0), batch_dims=1)
+      out["mllm/agent_multihot"] = tf.where((slot >= 0)[..., None], rows, 0.0)
+      out["mllm/scene_multihot"] = side["mllm/scene_multihot"]
     else:
-      n = tf.shape(out["agent_slot"])
-      out["agent_multihot"] = tf.zeros(tf.concat([n, [layout.agent_multihot_dim]], 0))
-      out["scene_multihot"] = tf.zeros([n[0], layout.scene_multihot_dim])
-    return _with_empty_eval_only_fields(out, layout) if training else out
+      n = tf.shape(out["agents/slot"])
+      out["mllm/agent_multihot"] = tf.zeros(tf.concat([n, [layout.agent_multihot_dim]], 0))
+      out["mllm/scene_multihot"] = tf.zeros([n[0], layout.scene_multihot_dim])
+    return (_with_empty_eval_only_fields(out, layout) if training else out), counters
 
   return read_file, parse_and_transform
 
@@ -303,16 +307,17 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
   if chunk != batch_size:
     ds = ds.rebatch(batch_size, drop_remainder=training)
   if not training:  # pad the final batch to a fixed size: one compiled eval step
-    ds = ds.map(_graph_function(lambda out: _pad_batch(out, batch_size)))
+    ds = ds.map(_graph_function(lambda out, counters: (_pad_batch(out, batch_size),
+                                                        _pad_batch(counters, batch_size))))
   return ds.with_options(_options(threadpool_size)).prefetch(2)
 
 
 def _with_empty_eval_only_fields(fields: dict[str, tf.Tensor], layout) -> dict[str, tf.Tensor]:
-  """Replaces the eval-only fields by empty ones of their training `batch_spec` shapes."""
+  """Replaces the eval-only fields (the tracks) by empty ones of their training shapes."""
   size = tf.shape(fields["scenario_valid"])[0]
-  spec = batch_lib.batch_spec(layout, 1, training=True)
-  empty = {k: tf.zeros(tf.concat([[size], spec[k].shape[1:]], 0), tf.as_dtype(spec[k].dtype))
-           for k in batch_lib.EVAL_ONLY_FIELDS}
+  spec = batch_lib.flatten(batch_lib.batch_spec(layout, 1, training=True))
+  empty = {k: tf.zeros(tf.concat([[size], s.shape[1:]], 0), tf.as_dtype(s.dtype))
+           for k, s in spec.items() if k.startswith(batch_lib.EVAL_ONLY_PART + "/")}
   return {**fields, **empty}
 
 
@@ -411,8 +416,8 @@ def _errors_explained(files: Sequence[str], data_config, layout: batch_lib.Batch
 
 def _chunks_by_file(files: Sequence[str], data_config, layout: batch_lib.BatchLayout, *,
                     sidecar_dir: str | None, stats: PipelineStats) -> tf.data.Dataset:
-  """(file index, training fields of a chunk of that file's scenarios): one file after another,
-  in record order, so that a file's chunks arrive together and in order."""
+  """(file index, (training fields, counters) of a chunk of that file's scenarios): one file
+  after another, in record order, so that a file's chunks arrive together and in order."""
   read_file, to_fields = _scenario_reader(list(files), data_config, layout, training=True,
                                           sidecar_dir=sidecar_dir, stats=stats,
                                           preprocessed=False)
@@ -436,10 +441,10 @@ def preprocess_shards(files: Sequence[str], data_config, layout: batch_lib.Batch
 
   The corrupt records each shard's build skipped (under skip_corrupt) are added to `stats`.
   """
-  digest = preprocessed_lib.format_digest(layout, data_config)
+  folder = preprocessed_lib.format_folder(layout, data_config)
   paths, manifests, stale = [], [], []  # manifests: each file's, or the identities to build it
   for shard in files:
-    path = preprocessed_lib.shard_path(shard, data_config.preprocessed_dir, digest)
+    path = preprocessed_lib.shard_path(shard, data_config.preprocessed_dir, folder)
     identities = dict(source=file_identity(shard),
                       sidecar=file_identity(_sidecar_file(shard, sidecar_dir)) if sidecar_dir
                       else "")
@@ -492,12 +497,13 @@ def iterate_batches(files: str | Sequence[str], data_config, layout: batch_lib.B
   iterator = ds.as_numpy_iterator()
   while True:
     with _errors_explained(mine, data_config, layout, sidecar_dir, preprocessed):
-      fields = next(iterator, None)
-    if fields is None:
+      element = next(iterator, None)
+    if element is None:
       return
+    fields, counters = element
     valid_rows = fields["scenario_valid"]
     real_rows = fields["scenario_id"].any(axis=-1)  # eval padding rows have an empty id
     stats.records_read += int(real_rows.sum())
     stats.scenarios_without_target += int((real_rows & ~valid_rows).sum())
-    stats.nonfinite_states += int(fields.pop("stats/nonfinite_states").sum())
-    yield batch_lib.Batch(**fields)
+    stats.nonfinite_states += int(counters["nonfinite_states"].sum())
+    yield batch_lib.unflatten(fields)

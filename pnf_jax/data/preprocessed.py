@@ -7,17 +7,21 @@ MTR and UniTraj do with their preprocessing scripts, here done by the training r
 checked against its inputs on every start.
 
 Record format: one TFRecord per scenario (the raw shard's records, in its order, one for one),
-holding the little-endian bytes of every stored field (`stored_fields`) concatenated in that
-order. Every field has a fixed size for a layout, so a batch of records decodes with one
-`decode_raw`, then a slice and a bitcast per field.
+holding the little-endian bytes of every stored field (`stored_fields`: the training batch's
+flat fields, then the transform's counters) concatenated in that order. Every field has a
+fixed size for a layout, so a batch of records decodes with one `decode_raw`, then a slice and
+a bitcast per field.
 
-Files: `<preprocessed_dir>/<format digest>/<shard name>-<path digest>.tfrecord`, and a
-`.json` beside it naming what it was made from (the shard's and its sidecar's path, size and
-mtime, the record count, the corrupt records skipped). The format digest covers the layout,
-the parse settings and the source of the code that makes the scenarios, so a change to any of
-them writes a new folder instead of reading stale scenarios. A file is written under a temporary
-name and renamed, and its `.json` comes last: a build killed at any moment leaves no file that
-a later run would read, and the shards it finished are kept.
+Files: `<preprocessed_dir>/v<FORMAT_VERSION>-<settings digest>/<shard name>-<path
+digest>.tfrecord`, and a `.json` beside it naming what it was made from (the shard's and its
+sidecar's path, size and mtime, the record count, the corrupt records skipped). The settings
+digest covers the layout and the parse settings. FORMAT_VERSION names what the code writes:
+bump it by hand whenever the bytes of a scenario change (a field, its shape or dtype, or what
+the transform or the sidecar join computes), and old folders are never read again;
+tests/data/test_preprocessed.py fails when the stored fields change and the version does not.
+A file is written under a temporary name and renamed, and its `.json` comes last: a build
+killed at any moment leaves no file that a later run would read, and the shards it finished
+are kept.
 """
 
 from __future__ import annotations
@@ -26,7 +30,6 @@ import hashlib
 import json
 import math
 import os
-import pathlib
 from typing import Any, Callable, Iterable
 
 import numpy as np
@@ -34,21 +37,20 @@ import tensorflow as tf
 
 from pnf_jax.data import batch as batch_lib
 
-# Stored besides the training fields of `batch_spec(training=True)` (whose eval-only tracks are
-# empty, so they cost no bytes here): the transform's count of non-finite states, for the stats.
-NONFINITE_FIELD = "stats/nonfinite_states"
+FORMAT_VERSION = 2
 
-# The code whose output a preprocessed file holds: a change to any of these files changes the
-# format digest (the pipeline's parse_and_transform and sidecar join live in pipeline.py).
-_SOURCES = ("batch.py", "pipeline.py", "transform.py", "womd_spec.py", "preprocessed.py")
+# Stored after the training fields of `batch_spec(training=True)` (whose tracks are empty, so
+# they cost no bytes here): the transform's counters, for the pipeline's stats.
+_COUNTERS = (("nonfinite_states", (), np.dtype("int32")),)
+_COUNTER_PREFIX = "counters/"
 
 
 def stored_fields(layout: batch_lib.BatchLayout) -> list[tuple[str, tuple[int, ...], np.dtype]]:
   """(name, per-scenario shape, dtype) of every stored field, in record order."""
-  spec = batch_lib.batch_spec(layout, 1, training=True)
+  spec = batch_lib.flatten(batch_lib.batch_spec(layout, 1, training=True))
   fields = [(name, tuple(s.shape[1:]), np.dtype(s.dtype)) for name, s in sorted(spec.items())
-            if name not in batch_lib.EVAL_ONLY_FIELDS]
-  return fields + [(NONFINITE_FIELD, (), np.dtype("int32"))]
+            if not name.startswith(batch_lib.EVAL_ONLY_PART + "/")]
+  return fields + [(_COUNTER_PREFIX + name, shape, dtype) for name, shape, dtype in _COUNTERS]
 
 
 def record_bytes(layout: batch_lib.BatchLayout) -> int:
@@ -56,25 +58,22 @@ def record_bytes(layout: batch_lib.BatchLayout) -> int:
   return sum(math.prod(shape) * dtype.itemsize for _, shape, dtype in stored_fields(layout))
 
 
-def format_digest(layout: batch_lib.BatchLayout, data_config) -> str:
-  """Names the folder of one format: the layout, the parse settings and the code's source."""
-  digest = hashlib.sha256()
+def format_folder(layout: batch_lib.BatchLayout, data_config) -> str:
+  """Names the folder of one format: the code's FORMAT_VERSION, then a digest of the stored
+  fields (the layout's) and the parse settings."""
   settings = dict(fields=[(n, s, str(d)) for n, s, d in stored_fields(layout)],
                   num_roadgraph_samples=data_config.num_roadgraph_samples,
                   skip_corrupt=data_config.skip_corrupt)
-  digest.update(json.dumps(settings, sort_keys=True).encode())
-  here = pathlib.Path(__file__).parent
-  for name in _SOURCES:
-    digest.update((here / name).read_bytes())
-  return digest.hexdigest()[:12]
+  digest = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:12]
+  return f"v{FORMAT_VERSION}-{digest}"
 
 
-def shard_path(shard: str, preprocessed_dir: str, digest: str) -> str:
+def shard_path(shard: str, preprocessed_dir: str, folder: str) -> str:
   """Where `shard`'s preprocessed file lives (its name, plus a digest of its full path so that
   shards of the same name in two folders do not collide)."""
   tag = hashlib.sha256(shard.encode()).hexdigest()[:8]
   name = os.path.basename(shard.rstrip("/"))
-  return os.path.join(os.path.expanduser(preprocessed_dir), digest, f"{name}-{tag}.tfrecord")
+  return os.path.join(os.path.expanduser(preprocessed_dir), folder, f"{name}-{tag}.tfrecord")
 
 
 def read_manifest(path: str) -> dict[str, Any] | None:
@@ -86,11 +85,11 @@ def read_manifest(path: str) -> dict[str, Any] | None:
     return None
 
 
-def write(path: str, rows: Iterable[dict[str, np.ndarray]], layout: batch_lib.BatchLayout,
-          manifest: Callable[[], dict[str, Any]]) -> dict[str, Any]:
-  """Writes `rows` (chunks: dicts of numpy arrays [n, ...] with every stored field) to `path`
-  under a temporary name and renames it, then writes `manifest()` (called once the rows are
-  consumed) with the record count beside it; returns what it wrote there."""
+def write(path: str, rows: Iterable[tuple[dict[str, np.ndarray], dict[str, np.ndarray]]],
+          layout: batch_lib.BatchLayout, manifest: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+  """Writes `rows` (chunks: (training fields, counters), dicts of numpy arrays [n, ...]) to
+  `path` under a temporary name and renames it, then writes `manifest()` (called once the rows
+  are consumed) with the record count beside it; returns what it wrote there."""
   fields = stored_fields(layout)
   size = record_bytes(layout)
   tf.io.gfile.makedirs(os.path.dirname(path))
@@ -98,7 +97,8 @@ def write(path: str, rows: Iterable[dict[str, np.ndarray]], layout: batch_lib.Ba
   count = 0
   try:
     with tf.io.TFRecordWriter(temporary) as writer:
-      for chunk in rows:
+      for values, counters in rows:
+        chunk = {**values, **{_COUNTER_PREFIX + k: v for k, v in counters.items()}}
         records = np.concatenate(
             [np.ascontiguousarray(chunk[name], dtype.newbyteorder("<")).reshape(
                 len(chunk[name]), -1).view(np.uint8) for name, _, dtype in fields], axis=1)
@@ -117,8 +117,9 @@ def write(path: str, rows: Iterable[dict[str, np.ndarray]], layout: batch_lib.Ba
   return manifest
 
 
-def decode(serialized: tf.Tensor, layout: batch_lib.BatchLayout) -> dict[str, tf.Tensor]:
-  """Stored records [B] -> the fields of `stored_fields`, each [B, ...]."""
+def decode(serialized: tf.Tensor, layout: batch_lib.BatchLayout
+           ) -> tuple[dict[str, tf.Tensor], dict[str, tf.Tensor]]:
+  """Stored records [B] -> (training fields, counters) of `stored_fields`, each [B, ...]."""
   size = record_bytes(layout)
   raw = tf.io.decode_raw(serialized, tf.uint8)  # [B,size]; fails unless all are one size
   with tf.control_dependencies([tf.debugging.assert_equal(
@@ -138,7 +139,9 @@ def decode(serialized: tf.Tensor, layout: batch_lib.BatchLayout) -> dict[str, tf
     else:
       value = tf.bitcast(tf.reshape(part, [rows, count, dtype.itemsize]), tf.as_dtype(dtype))
     out[name] = tf.reshape(value, tf.concat([[rows], tf.constant(shape, tf.int32)], 0))
-  return out
+  counters = {k[len(_COUNTER_PREFIX):]: out.pop(k) for k in list(out)
+              if k.startswith(_COUNTER_PREFIX)}
+  return out, counters
 
 
 def usable_manifest(path: str, source: str, sidecar: str) -> tuple[dict[str, Any] | None, str]:

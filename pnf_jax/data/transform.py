@@ -13,6 +13,7 @@ import math
 import tensorflow as tf
 
 from pnf_jax.data import batch as batch_lib
+from pnf_jax.data import frames
 from pnf_jax.data import womd_spec
 
 _FAR = 1e9  # distance given to absent agents/segments so top-k never prefers them
@@ -26,15 +27,9 @@ def _stack_last(values: list[tf.Tensor]) -> tf.Tensor:
   return tf.transpose(tf.stack(values, axis=0), list(range(1, rank + 1)) + [0])
 
 
-def _rotate_planes(x: tf.Tensor, y: tf.Tensor, cos: tf.Tensor,
-                   sin: tf.Tensor) -> tuple[tf.Tensor, tf.Tensor]:
-  """Rotates vectors given as x and y planes by the angle whose cos/sin broadcast against them."""
-  return cos * x - sin * y, sin * x + cos * y
-
-
 def _rotate(xy: tf.Tensor, cos: tf.Tensor, sin: tf.Tensor) -> tf.Tensor:
   """Rotates [..., 2] vectors by the angle whose cos/sin broadcast against xy[..., 0]."""
-  return _stack_last(list(_rotate_planes(xy[..., 0], xy[..., 1], cos, sin)))
+  return _stack_last(list(frames.rotate(xy[..., 0], xy[..., 1], cos, sin)))
 
 
 def _to_frame(xy: tf.Tensor, origin: tf.Tensor, cos: tf.Tensor, sin: tf.Tensor) -> tf.Tensor:
@@ -119,8 +114,12 @@ def _gather_slots(values: tf.Tensor, slots: tf.Tensor) -> tf.Tensor:
   return tf.gather(values, tf.maximum(slots, 0), batch_dims=1)
 
 
-def transform(parsed: dict[str, tf.Tensor], layout: batch_lib.BatchLayout) -> dict[str, tf.Tensor]:
-  """All Batch fields (but the MLLM multi-hots) from a batched parse, plus `stats/*` counters."""
+def transform(parsed: dict[str, tf.Tensor], layout: batch_lib.BatchLayout
+              ) -> tuple[dict[str, tf.Tensor], dict[str, tf.Tensor]]:
+  """(every flat Batch field but the MLLM multi-hots, counters) from a batched parse.
+
+  Counters: `nonfinite_states` [B], the states claimed valid that held NaN/inf.
+  """
   t, a = layout.num_targets, layout.num_agents
   cur = womd_spec.CURRENT_INDEX
   hist = layout.num_history
@@ -177,33 +176,32 @@ def transform(parsed: dict[str, tf.Tensor], layout: batch_lib.BatchLayout) -> di
   mask3 = fut_valid[..., None]
 
   out = {
-      "agent_features": agent_features,
+      "agents/features": agent_features,
       # Categories are int8 ids, -1 for none (batch.py says why).
-      "agent_type": tf.cast(tf.where(agent_slot >= 0, g_type, -1), tf.int8),
-      "agent_valid": g_valid,
-      "agent_slot": agent_slot,
-      "target_future_xy": tf.where(mask3, fut_xy, 0.0),
-      "target_future_heading": tf.where(fut_valid, fut_heading, 0.0),
-      "target_future_velocity": tf.where(mask3, fut_vel, 0.0),
-      "target_future_valid": fut_valid,
-      "target_valid": target_valid,
-      "target_slot": target_slot,
-      "target_type": tf.where(target_valid, _gather_slots(agent_type, target_slot), 0),
-      "frame_origin": origin,
-      "frame_heading": heading,
-      "gt_trajectory": states.trajectory(),  # [B,128,91,7]; evaluation only
-      "gt_valid": states.valid(),
-      "object_id": tf.where(agent_type > 0, tf.cast(_finite_or(parsed["state/id"], -1.0),
+      "agents/type": tf.cast(tf.where(agent_slot >= 0, g_type, -1), tf.int8),
+      "agents/valid": g_valid,
+      "agents/slot": agent_slot,
+      "targets/future_xy": tf.where(mask3, fut_xy, 0.0),
+      "targets/future_heading": tf.where(fut_valid, fut_heading, 0.0),
+      "targets/future_velocity": tf.where(mask3, fut_vel, 0.0),
+      "targets/future_valid": fut_valid,
+      "targets/valid": target_valid,
+      "targets/slot": target_slot,
+      "targets/type": tf.where(target_valid, _gather_slots(agent_type, target_slot), 0),
+      "targets/frame_origin": origin,
+      "targets/frame_heading": heading,
+      "tracks/trajectory": states.trajectory(),  # [B,128,91,7]; evaluation only
+      "tracks/valid": states.valid(),
+      "tracks/object_id": tf.where(agent_type > 0, tf.cast(_finite_or(parsed["state/id"], -1.0),
                                                      tf.int32), -1),
-      "object_type": tf.where(states.any_valid, agent_type, 0),
+      "tracks/object_type": tf.where(states.any_valid, agent_type, 0),
       "scenario_id": tf.io.decode_raw(parsed["scenario/id"], tf.uint8,
                                       fixed_length=batch_lib.SCENARIO_ID_BYTES),
       "scenario_valid": tf.reduce_any(target_valid, axis=-1),
-      "stats/nonfinite_states": states.nonfinite,
   }
   out.update(roadgraph_features(parsed, origin, cos, sin, target_valid, layout))
   out.update(traffic_light_features(parsed, origin, cos, sin, layout))
-  return out
+  return out, {"nonfinite_states": states.nonfinite}
 
 
 def roadgraph_features(parsed: dict[str, tf.Tensor], origin: tf.Tensor, cos: tf.Tensor,
@@ -299,11 +297,11 @@ def roadgraph_features(parsed: dict[str, tf.Tensor], origin: tf.Tensor, cos: tf.
   mask = tf.cast(point_valid, tf.float32)
   # The target frame (`_to_frame` on the planes the gather gave): invalid points become 0
   # through multiply_no_nan, not a masking pass over the result.
-  planes = (_rotate_planes(gx - ox, gy - oy, c4, -s4) + _rotate_planes(gdx, gdy, c4, -s4))
+  planes = frames.rotate(gx - ox, gy - oy, c4, -s4) + frames.rotate(gdx, gdy, c4, -s4)
   features = _stack_last([tf.math.multiply_no_nan(v, mask) for v in planes])
   g_type = tf.cast(tf.where(point_valid, tf.cast(gtype, tf.int32), -1), tf.int8)
-  return {"roadgraph_features": features, "roadgraph_type": g_type,
-          "roadgraph_valid": point_valid}
+  return {"roadgraph/features": features, "roadgraph/type": g_type,
+          "roadgraph/valid": point_valid}
 
 
 def traffic_light_features(parsed: dict[str, tf.Tensor], origin: tf.Tensor, cos: tf.Tensor,
@@ -327,6 +325,6 @@ def traffic_light_features(parsed: dict[str, tf.Tensor], origin: tf.Tensor, cos:
   shape = tf.shape(local)[:-1]
   valid = tf.broadcast_to(valid[:, None], shape)
   state = tf.broadcast_to(state[:, None], shape)
-  return {"traffic_light_features": tf.where(valid[..., None], local, 0.0),
-          "traffic_light_state": tf.cast(tf.where(valid, state, -1), tf.int8),
-          "traffic_light_valid": valid}
+  return {"traffic_lights/features": tf.where(valid[..., None], local, 0.0),
+          "traffic_lights/state": tf.cast(tf.where(valid, state, -1), tf.int8),
+          "traffic_lights/valid": valid}

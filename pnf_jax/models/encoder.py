@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from pnf_jax.data import womd_spec
-from pnf_jax.data.batch import BatchLayout
+from pnf_jax.data.batch import AgentHistory, BatchLayout, Roadgraph, TrafficLights
 from pnf_jax.models.attention import AttentionLayer, layer_call
 from pnf_jax.models.dense import Dense
 
@@ -143,27 +143,26 @@ class SceneTokenizer(nnx.Module):
       if traffic_light_tokens == "lights":
         self.light_pool_proj = lin(d_model)
 
-  def __call__(self, agent_features, agent_type, agent_valid, roadgraph_features,
-               roadgraph_type, roadgraph_valid, light_features, light_state, light_valid,
-               agent_offset=None) -> list[TokenGroup]:
+  def __call__(self, agents: AgentHistory, roadgraph: Roadgraph, lights: TrafficLights,
+               agent_offset: jax.Array | None = None) -> list[TokenGroup]:
     """Returns the token groups: agents, roadgraph (and traffic lights), each on its grid.
 
     Args:
-      agent_features: [E,A,H,Fa]; agent_type [E,A] (-1: none); agent_valid [E,A,H].
-      roadgraph_features: [E,P,L,Fr]; roadgraph_type [E,P,L] (-1: none); roadgraph_valid
-        [E,P,L].
-      light_features: [E,H,S,Fl]; light_state [E,H,S] (-1: none); light_valid [E,H,S]
-        (ignored without traffic lights).
+      agents: AgentHistory of [E,...] arrays (features [E,A,H,Fa], type [E,A], valid [E,A,H]).
+      roadgraph: Roadgraph of [E,...] arrays (features [E,P,L,Fr], type and valid [E,P,L]).
+      lights: TrafficLights of [E,...] arrays (features [E,H,S,Fl], state and valid [E,H,S]);
+        ignored without traffic lights.
       agent_offset: optional [E,A,D] added to every token of each agent (the PnF agent path).
     """
-    dt = agent_features.dtype  # the compute dtype is the inputs' (see pnf_jax.train.step)
+    agent_valid, roadgraph_valid, light_valid = agents.valid, roadgraph.valid, lights.valid
+    dt = agents.features.dtype  # the compute dtype is the inputs' (see pnf_jax.train.step)
     # An agent's type holds at each of its history steps.
-    agent_type = jnp.broadcast_to(agent_type[..., None], agent_valid.shape)
-    agents = _masked(with_one_hot(agent_features, agent_type, womd_spec.NUM_AGENT_TYPES),
-                     agent_valid).astype(dt)
+    agent_type = jnp.broadcast_to(agents.type[..., None], agent_valid.shape)
+    agent_inputs = _masked(with_one_hot(agents.features, agent_type, womd_spec.NUM_AGENT_TYPES),
+                           agent_valid).astype(dt)
     agent_tokens = jnp.concatenate([
-        _selu(self.target_proj(agents[:, :1])),
-        _selu(self.interaction_proj(agents[:, 1:])),
+        _selu(self.target_proj(agent_inputs[:, :1])),
+        _selu(self.interaction_proj(agent_inputs[:, 1:])),
     ], axis=1)
     agent_tokens = (agent_tokens + self.agent_embedding[...].astype(dt)[:, None]
                     + self.time_embedding[...].astype(dt))
@@ -171,16 +170,17 @@ class SceneTokenizer(nnx.Module):
       agent_tokens = agent_tokens + agent_offset.astype(dt)[:, :, None, :]
     if self.agent_tokens == "agents":  # [E,A,H,D] -> [E,A,1,D]
       agent_tokens, agent_valid = _pooled(agent_tokens, agent_valid, 2, self.agent_pool_proj)
-    roads = _masked(with_one_hot(roadgraph_features, roadgraph_type,
+    roads = _masked(with_one_hot(roadgraph.features, roadgraph.type,
                                  womd_spec.NUM_ROADGRAPH_TYPES), roadgraph_valid).astype(dt)
     road_tokens = _selu(self.roadgraph_proj(roads)) + self.point_embedding[...].astype(dt)
     if self.roadgraph_tokens == "polylines":  # [E,P,L,D] -> [E,P,1,D]
       road_tokens, roadgraph_valid = _pooled(road_tokens, roadgraph_valid, 2, self.polyline_proj)
     parts = [(agent_tokens, agent_valid), (road_tokens, roadgraph_valid)]
     if self.use_traffic_lights:
-      lights = _masked(with_one_hot(light_features, light_state,
-                                    womd_spec.NUM_TRAFFIC_LIGHT_STATES), light_valid).astype(dt)
-      light_tokens = (_selu(self.light_proj(lights))
+      light_inputs = _masked(with_one_hot(lights.features, lights.state,
+                                          womd_spec.NUM_TRAFFIC_LIGHT_STATES),
+                             light_valid).astype(dt)
+      light_tokens = (_selu(self.light_proj(light_inputs))
                       + self.light_time_embedding[...].astype(dt)[:, None])
       if self.traffic_light_tokens == "lights":  # [E,H,S,D] -> [E,1,S,D]
         light_tokens, light_valid = _pooled(light_tokens, light_valid, 1, self.light_pool_proj)

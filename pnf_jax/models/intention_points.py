@@ -48,10 +48,11 @@ def check_kind(kind: str) -> None:
 
 def final_positions(batch: Batch) -> tuple[np.ndarray, np.ndarray]:
   """(endpoints [N,2], types [N]) of the batch's real targets whose last future step is valid."""
-  valid = np.asarray(batch.target_future_valid)[..., -1] & np.asarray(batch.target_valid)
+  targets = batch.targets
+  valid = np.asarray(targets.future_valid)[..., -1] & np.asarray(targets.valid)
   valid &= np.asarray(batch.scenario_valid)[:, None]
-  xy = np.asarray(batch.target_future_xy)[..., -1, :][valid]
-  return xy.astype(np.float64), np.asarray(batch.target_type)[valid].astype(np.int64)
+  xy = np.asarray(targets.future_xy)[..., -1, :][valid]
+  return xy.astype(np.float64), np.asarray(targets.type)[valid].astype(np.int64)
 
 
 def kmeans(points: np.ndarray, k: int, *, seed: int, iterations: int = 50) -> np.ndarray:

@@ -21,8 +21,8 @@ from pnf_jax.models.outputs import Prediction
 
 def step_weights(batch: Batch) -> jax.Array:
   """[B,T,F] float32: 1 on the future steps that are supervised."""
-  valid = (batch.target_future_valid & batch.target_valid[..., None]
-           & batch.scenario_valid[:, None, None])
+  targets = batch.targets
+  valid = (targets.future_valid & targets.valid[..., None] & batch.scenario_valid[:, None, None])
   return valid.astype(jnp.float32)
 
 
@@ -110,7 +110,7 @@ def compute_loss(prediction: Prediction, batch: Batch,
   num_targets.
   """
   weights = step_weights(batch)  # [B,T,F]
-  future_xy = jnp.where(weights[..., None] > 0, batch.target_future_xy, 0.0)
+  future_xy = jnp.where(weights[..., None] > 0, batch.targets.future_xy, 0.0)
   target_weight = (jnp.sum(weights, axis=-1) > 0).astype(jnp.float32)  # [B,T]
   num_targets = jnp.sum(target_weight)
   denom = jnp.maximum(num_targets, 1.0)
@@ -139,7 +139,7 @@ def compute_loss(prediction: Prediction, batch: Batch,
                      "expected 'winner' or 'soft'")
 
   per_target = loss_config.regression_weight * nll + loss_config.classification_weight * ce
-  weighted = target_weight * type_weight(batch.target_type, loss_config.type_weights)
+  weighted = target_weight * type_weight(batch.targets.type, loss_config.type_weights)
   loss = jnp.sum(per_target * weighted) / jnp.maximum(jnp.sum(weighted), 1e-6)
 
   err = jnp.sqrt(jnp.sum(jnp.square(jax.lax.stop_gradient(best[..., :2]) - future_xy), -1)

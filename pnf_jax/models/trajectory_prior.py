@@ -22,12 +22,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from pnf_jax.data import batch as batch_lib
 from pnf_jax.data import womd_spec
 
 PRIORS = ("none", "constant_velocity")
 GROWTHS = ("constant", "linear")
-_VX = batch_lib.AGENT_FEATURES.index("velocity_x")
 
 
 def check_prior(kind: str) -> None:
@@ -40,10 +38,10 @@ def check_growth(growth: str) -> None:
     raise ValueError(f"unknown decoder.offset_growth {growth!r}; expected one of {GROWTHS}")
 
 
-def apply_prior(gmm: jax.Array, agent_features: jax.Array, kind: str,
+def apply_prior(gmm: jax.Array, velocity: jax.Array, kind: str,
                 offset_scale_m: float, growth: str = "constant") -> jax.Array:
-  """gmm [E,K,F,5] (raw decoder output), agent_features [E,A,H,C] (slot 0 = the target, last
-  step = the current one) -> gmm [E,K,F,5] with means in metres in the target frame."""
+  """gmm [E,K,F,5] (raw decoder output), velocity [E,2] (the target's at the current step, in
+  its frame) -> gmm [E,K,F,5] with means in metres in the target frame."""
   check_prior(kind)
   check_growth(growth)
   seconds = womd_spec.STEP_SECONDS * jnp.arange(1, gmm.shape[2] + 1, dtype=gmm.dtype)  # [F]
@@ -51,6 +49,6 @@ def apply_prior(gmm: jax.Array, agent_features: jax.Array, kind: str,
   if growth == "linear":
     mean = mean * seconds[None, None, :, None]
   if kind == "constant_velocity":
-    velocity = agent_features[:, 0, -1, _VX:_VX + 2].astype(gmm.dtype)  # [E,2]
+    velocity = velocity.astype(gmm.dtype)
     mean = mean + velocity[:, None, None, :] * seconds[None, None, :, None]
   return jnp.concatenate([mean, gmm[..., 2:]], axis=-1)

@@ -16,7 +16,7 @@ import numpy as np
 from flax import nnx
 from ml_collections import config_dict
 
-from pnf_jax.data.batch import Batch, BatchLayout
+from pnf_jax.data.batch import Batch, BatchLayout, flatten_targets
 from pnf_jax.data.womd_spec import NUM_AGENT_TYPES
 from pnf_jax.models.decoder import GmmDecoder
 from pnf_jax.models.intention_points import check_kind
@@ -85,39 +85,38 @@ class Wayformer(nnx.Module):
 
   def encode(self, batch: Batch, *, deterministic: bool) -> jax.Array:
     """The scene encoding [B*T, M, D] that the decoder reads (PnF scene offset included)."""
-    b, t = batch.target_valid.shape
-    flat = lambda x: x.reshape((b * t,) + x.shape[2:])  # noqa: E731
+    t = batch.targets.valid.shape[1]
+    agents = flatten_targets(batch.agents)
     agent_offset = None
     if self.pnf is not None:
-      agent_offset = self.pnf.agent_offset(flat(batch.agent_multihot), batch.agent_features.dtype,
-                                           deterministic=deterministic)
-    groups = self.tokenizer(
-        flat(batch.agent_features), flat(batch.agent_type), flat(batch.agent_valid),
-        flat(batch.roadgraph_features), flat(batch.roadgraph_type), flat(batch.roadgraph_valid),
-        flat(batch.traffic_light_features), flat(batch.traffic_light_state),
-        flat(batch.traffic_light_valid), agent_offset)
+      agent_offset = self.pnf.agent_offset(flatten_targets(batch.mllm).agent_multihot,
+                                           agents.features.dtype, deterministic=deterministic)
+    groups = self.tokenizer(agents, flatten_targets(batch.roadgraph),
+                            flatten_targets(batch.traffic_lights), agent_offset)
     if self.factorized is not None:
-      agents = groups[0]
-      groups[0] = agents._replace(tokens=self.factorized(agents.tokens, agents.valid,
-                                                         deterministic=deterministic))
+      agent_group = groups[0]
+      groups[0] = agent_group._replace(tokens=self.factorized(
+          agent_group.tokens, agent_group.valid, deterministic=deterministic))
     if self.late_fusion:
       encoding = self.encoder(groups, deterministic=deterministic)
     else:
       encoding = self.encoder(*concatenated(groups), deterministic=deterministic)
     if self.pnf is not None:
-      scene = self.pnf.scene_offset(batch.scene_multihot, encoding.dtype,
+      scene = self.pnf.scene_offset(batch.mllm.scene_multihot, encoding.dtype,
                                     deterministic=deterministic)  # [B, D]
       if scene is not None:
         encoding = encoding + jnp.repeat(scene, t, axis=0)[:, None, :]
     return encoding
 
   def __call__(self, batch: Batch, *, deterministic: bool) -> Prediction:
-    b, t = batch.target_valid.shape
+    b, t = batch.targets.valid.shape
     gmm, logits, points = self.decoder(self.encode(batch, deterministic=deterministic),
-                                       batch.target_type.reshape(b * t),
+                                       batch.targets.type.reshape(b * t),
                                        deterministic=deterministic)
-    gmm = apply_prior(gmm, batch.agent_features.reshape((b * t,) + batch.agent_features.shape[2:]),
-                      self.trajectory_prior, self.offset_scale_m, self.offset_growth)
+    # The target's velocity at the current step: slot 0, last history step.
+    velocity = flatten_targets(batch.agents).velocity[:, 0, -1]  # [E,2]
+    gmm = apply_prior(gmm, velocity, self.trajectory_prior, self.offset_scale_m,
+                      self.offset_growth)
     return Prediction(gmm=gmm.reshape((b, t) + gmm.shape[1:]),
                       mode_logits=logits.reshape(b, t, -1),
                       intention_points=None if points is None else points.reshape(

@@ -30,26 +30,10 @@ from typing import Any, Mapping, Optional
 
 import numpy as np
 
+from pnf_jax.data import frames
 from pnf_jax.data.batch import Batch
 
 FORMAT_VERSION = "pnf-predictions-1"
-
-
-def target_frame_to_global(xy: np.ndarray, origin: np.ndarray, heading: np.ndarray
-                           ) -> np.ndarray:
-  """Maps target-frame points [..., 2] to the global frame.
-
-  Args:
-    xy: [B,T,...,2] points in each target's frame.
-    origin: [B,T,2] global position of each frame's origin.
-    heading: [B,T] global heading of each frame's +x axis.
-  """
-  extra = xy.ndim - 3
-  cos = np.cos(heading).reshape(heading.shape + (1,) * extra)
-  sin = np.sin(heading).reshape(heading.shape + (1,) * extra)
-  x, y = xy[..., 0], xy[..., 1]
-  out = np.stack([cos * x - sin * y, sin * x + cos * y], axis=-1)
-  return (out + origin.reshape(origin.shape[:2] + (1,) * extra + (2,))).astype(np.float32)
 
 
 @dataclasses.dataclass
@@ -80,21 +64,22 @@ class PredictionWriter:
 
   def add(self, batch: Batch, trajectories: np.ndarray, scores: np.ndarray) -> None:
     """Adds one batch: `trajectories` [B,T,6,80,2] and `scores` [B,T,6] in the target frame."""
-    keep = np.asarray(batch.target_valid) & np.asarray(batch.scenario_valid)[:, None]
+    targets, tracks = batch.targets, batch.tracks
+    keep = np.asarray(targets.valid) & np.asarray(batch.scenario_valid)[:, None]
     b, t = np.nonzero(keep)
-    slot = np.asarray(batch.target_slot)[b, t]
-    global_xy = target_frame_to_global(np.asarray(trajectories, np.float32),
-                                       np.asarray(batch.frame_origin),
-                                       np.asarray(batch.frame_heading))
+    slot = np.asarray(targets.slot)[b, t]
+    global_xy = frames.to_global(np.asarray(trajectories, np.float32),
+                                 np.asarray(targets.frame_origin),
+                                 np.asarray(targets.frame_heading), np)
     ids = np.array(batch.scenario_ids(), dtype=object)
     self._rows["scenario_id"].append(ids[b].astype(str))
-    self._rows["object_id"].append(np.asarray(batch.object_id)[b, slot].astype(np.int32))
-    self._rows["object_type"].append(np.asarray(batch.object_type)[b, slot].astype(np.int32))
+    self._rows["object_id"].append(np.asarray(tracks.object_id)[b, slot].astype(np.int32))
+    self._rows["object_type"].append(np.asarray(tracks.object_type)[b, slot].astype(np.int32))
     self._rows["target_slot"].append(slot.astype(np.int32))
     self._rows["trajectory"].append(global_xy[b, t])
     self._rows["score"].append(np.asarray(scores, np.float32)[b, t])
-    self._rows["gt_trajectory"].append(np.asarray(batch.gt_trajectory)[b, slot])
-    self._rows["gt_valid"].append(np.asarray(batch.gt_valid)[b, slot])
+    self._rows["gt_trajectory"].append(np.asarray(tracks.trajectory)[b, slot])
+    self._rows["gt_valid"].append(np.asarray(tracks.valid)[b, slot])
 
   def close(self) -> None:
     os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)

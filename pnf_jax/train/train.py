@@ -28,6 +28,7 @@ from flax import nnx
 from pnf_jax.train import checkpoint as ckpt_lib
 from pnf_jax.train import parallel
 from pnf_jax.train import predict as predict_lib
+from pnf_jax.train import scoring
 from pnf_jax.train import logs
 from pnf_jax.train import step as step_lib
 from pnf_jax.data import files as files_lib
@@ -279,7 +280,7 @@ def evaluate_state(run: Run, eval_step, state: step_lib.TrainState, workdir: str
 def add_records(accumulator, host_batch: Batch, batch: Batch, trajectories, scores) -> None:
   """Adds one batch's per-group metric records; they are computed on the devices."""
   # Records are computed on the devices; each process keeps the rows of its own scenarios.
-  records = womd.batch_group_records(batch, trajectories, scores, config=accumulator.config)
+  records = scoring.group_records(batch, trajectories, scores, config=accumulator.config)
   accumulator.add(jax.tree.map(parallel.to_local, records), host_batch.scenario_ids(),
                   host_batch.scenario_valid)
 

@@ -64,7 +64,7 @@ def test_eval_pads_the_last_batch_with_invalid_rows(shards):
   assert [b.batch_size for b in batches] == [4, 4, 4]
   last = batches[-1]
   np.testing.assert_array_equal(last.scenario_valid, [True, False, False, False])
-  assert not last.target_valid[1:].any() and not last.gt_valid[1:].any()
+  assert not last.targets.valid[1:].any() and not last.tracks.valid[1:].any()
 
 
 def test_training_order_is_deterministic_per_seed_and_resumes_exactly(shards):
@@ -109,16 +109,17 @@ def test_cached_training_transforms_once_and_keeps_the_order_contract(shards, mo
   batch.validate(layout, training=True)
   uncached = next(pipeline.iterate_batches(shards, data_config(), layout, training=False, seed=0))
   row = {i: k for k, i in enumerate(uncached.scenario_ids())}[batch.scenario_ids()[0]]
-  for name in ("agent_features", "roadgraph_features", "target_future_xy", "object_id"):
-    np.testing.assert_array_equal(getattr(batch, name)[0], getattr(uncached, name)[row])
+  cached, full = batch_lib.flatten(batch), batch_lib.flatten(uncached)
+  for name in ("agents/features", "roadgraph/features", "targets/future_xy", "mllm/agent_multihot"):
+    np.testing.assert_array_equal(cached[name][0], full[name][row])
   # Training batches carry no eval-only tracks (cached or not): those fields have no agents.
-  assert uncached.gt_valid[row].any()
+  assert uncached.tracks.valid[row].any()
   streamed = next(pipeline.iterate_batches(shards, data_config(), layout, training=True, seed=0))
   streamed.validate(layout, training=True)
-  for name in batch_lib.EVAL_ONLY_FIELDS:
-    assert getattr(batch, name).shape[:2] == (batch.batch_size, 0)
-    assert getattr(streamed, name).shape[:2] == (streamed.batch_size, 0)
-  with pytest.raises(ValueError, match="gt_trajectory"):
+  for tracks in (batch.tracks, streamed.tracks):
+    for value in vars(tracks).values():
+      assert value.shape[:2] == (batch.batch_size, 0)
+  with pytest.raises(ValueError, match="tracks.trajectory"):
     batch.validate(layout)  # an eval batch has every agent's track
 
 
@@ -195,7 +196,7 @@ def test_v12_record_with_v10_config_fails_fast_with_the_fix(womd_fixture, tmp_pa
     next(pipeline.iterate_batches(str(path), cfg, layout, training=False, seed=0))
   cfg = data_config(num_roadgraph_samples=30000)
   (batch,) = list(pipeline.iterate_batches(str(path), cfg, layout, training=False, seed=0))
-  assert batch.scenario_valid[0] and batch.roadgraph_valid[0].any()
+  assert batch.scenario_valid[0] and batch.roadgraph.valid[0].any()
 
 
 def test_nan_states_become_invalid_and_no_target_scenarios_are_counted(womd_fixture, tmp_path):
@@ -217,11 +218,12 @@ def test_nan_states_become_invalid_and_no_target_scenarios_are_counted(womd_fixt
   assert stats.nonfinite_states == 2 and stats.scenarios_without_target == 1
   np.testing.assert_array_equal(batch.scenario_valid, [True, False])
   # The NaN target is no longer valid at the current step, so it is not a target any more.
-  assert int(ttp[0]) not in batch.target_slot[0] and int(ttp[1]) in batch.target_slot[0]
-  assert not batch.gt_valid[0, ttp[0], 10] and not batch.gt_valid[0, ttp[1], 3]
-  for field in ("agent_features", "roadgraph_features", "gt_trajectory", "target_future_xy"):
-    assert np.isfinite(getattr(batch, field)).all()
-  assert not batch.target_valid[1].any()
+  assert int(ttp[0]) not in batch.targets.slot[0] and int(ttp[1]) in batch.targets.slot[0]
+  assert not batch.tracks.valid[0, ttp[0], 10] and not batch.tracks.valid[0, ttp[1], 3]
+  for value in (batch.agents.features, batch.roadgraph.features, batch.tracks.trajectory,
+                batch.targets.future_xy):
+    assert np.isfinite(value).all()
+  assert not batch.targets.valid[1].any()
 
 
 def _write_sidecars(shards, directory, corrupt_order=False):
@@ -247,10 +249,10 @@ def test_sidecars_are_zipped_in_and_gathered_per_context_agent(shards, tmp_path)
       if not sid:
         continue
       record = int(sid[-1])
-      slots = b.agent_slot[row]
+      slots = b.agents.slot[row]
       expected = np.where(slots >= 0, slots + 1000 * record, 0)
-      np.testing.assert_array_equal(b.agent_multihot[row, ..., 0], expected)
-      assert (b.scene_multihot[row] == int(sid[1])).all()
+      np.testing.assert_array_equal(b.mllm.agent_multihot[row, ..., 0], expected)
+      assert (b.mllm.scene_multihot[row] == int(sid[1])).all()
 
 
 def test_misaligned_or_missing_sidecars_are_clear_errors(shards, tmp_path):

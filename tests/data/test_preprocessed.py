@@ -1,12 +1,14 @@
 """Preprocessed training shards: the raw shards' batches, built once, rebuilt when stale."""
 
-import dataclasses
+import hashlib
+import json
 import os
 
 import numpy as np
 import pytest
 import tensorflow as tf
 
+from pnf_jax.data import batch as batch_lib
 from pnf_jax.data import pipeline, preprocessed
 from pnf_jax.mllm import vocab
 from tests.data.test_pipeline import (_corrupt_copy, _ids, _take, _write_sidecars, data_config,
@@ -14,7 +16,7 @@ from tests.data.test_pipeline import (_corrupt_copy, _ids, _take, _write_sidecar
 
 
 def _arrays(batch):
-  return {f.name: getattr(batch, f.name) for f in dataclasses.fields(batch)}
+  return batch_lib.flatten(batch)
 
 
 def _assert_same_batches(got, want):
@@ -62,7 +64,7 @@ def test_preprocessed_batches_are_the_raw_ones_in_order_and_on_resume(shards, tm
   for batch in first:
     batch.validate(layout, training=True)
   if mllm:
-    assert first[0].agent_multihot.any() and first[0].scene_multihot.any()
+    assert first[0].mllm.agent_multihot.any() and first[0].mllm.scene_multihot.any()
   # A second run, and a resumed one, read the files: no transform, the same batches.
   _assert_same_batches(_take(run(cfg), 10), raw)
   _assert_same_batches(_take(run(cfg, start=5), 5), raw[5:])
@@ -100,14 +102,33 @@ def test_stale_missing_or_half_written_files_are_built_again(shards, tmp_path, m
   assert sorted(ids[:9]) == sorted(f"s{s}r{r}" for s in (1, 1, 2) for r in range(3))
 
 
+# The stored fields of each FORMAT_VERSION at one fixed layout (a digest of their names, shapes
+# and dtypes in record order). Changing what a record holds needs a new FORMAT_VERSION and its
+# row here; a changed field under the same version fails below.
+STORED_FIELDS_BY_VERSION = {2: "a982fba908132d23"}
+
+
+def test_the_format_version_changes_with_the_stored_fields():
+  layout = batch_lib.BatchLayout(num_targets=2, num_agents=3, num_polylines=4,
+                                 points_per_polyline=5, agent_multihot_dim=6, scene_multihot_dim=7)
+  fields = [(name, list(shape), str(dtype)) for name, shape, dtype in
+            preprocessed.stored_fields(layout)]
+  digest = hashlib.sha256(json.dumps(fields).encode()).hexdigest()[:16]
+  assert STORED_FIELDS_BY_VERSION.get(preprocessed.FORMAT_VERSION) == digest, (
+      f"the stored fields are now {digest} under FORMAT_VERSION {preprocessed.FORMAT_VERSION}: "
+      "bump pnf_jax.data.preprocessed.FORMAT_VERSION and record the new digest here")
+  assert preprocessed.format_folder(layout, data_config()).startswith(
+      f"v{preprocessed.FORMAT_VERSION}-")
+
+
 def test_another_layout_or_parse_setting_gets_its_own_folder():
   cfg = data_config()
   layout = pipeline.layout_from_config(cfg)
-  digests = {preprocessed.format_digest(layout, cfg),
-             preprocessed.format_digest(pipeline.layout_from_config(
+  digests = {preprocessed.format_folder(layout, cfg),
+             preprocessed.format_folder(pipeline.layout_from_config(
                  data_config(num_agents=16), multihot_dims=(0, 0)), cfg),
-             preprocessed.format_digest(pipeline.layout_from_config(cfg, multihot_dims=vocab.MULTIHOT_DIMS), cfg),
-             preprocessed.format_digest(layout, data_config(skip_corrupt=True))}
+             preprocessed.format_folder(pipeline.layout_from_config(cfg, multihot_dims=vocab.MULTIHOT_DIMS), cfg),
+             preprocessed.format_folder(layout, data_config(skip_corrupt=True))}
   assert len(digests) == 4
 
 
@@ -159,7 +180,8 @@ def test_records_of_another_size_fail_with_the_reason():
   size = preprocessed.record_bytes(layout)
   with pytest.raises(tf.errors.InvalidArgumentError, match=f"not {size} bytes"):
     preprocessed.decode(tf.constant([b"\0" * (size + 4)]), layout)
-  fields = preprocessed.decode(tf.constant([b"\0" * size] * 2), layout)
+  fields, counters = preprocessed.decode(tf.constant([b"\0" * size] * 2), layout)
+  fields.update({f"counters/{k}": v for k, v in counters.items()})
   spec = {name: (shape, dtype) for name, shape, dtype in preprocessed.stored_fields(layout)}
   assert fields.keys() == spec.keys()
   for name, value in fields.items():

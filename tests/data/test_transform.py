@@ -16,8 +16,13 @@ def parsed_and_fields(womd_fixture):
   path = womd_fixture
   raw = next(iter(tf.data.TFRecordDataset(str(path))))
   parsed = tf.io.parse_example(tf.stack([raw]), womd_spec.parsing_spec(20000))
-  fields = {k: v.numpy() for k, v in transform.transform(parsed, LAYOUT).items()}
-  return {k: v.numpy() for k, v in parsed.items()}, fields
+  return {k: v.numpy() for k, v in parsed.items()}, _numpy(*transform.transform(parsed, LAYOUT))
+
+
+def _numpy(fields, counters):
+  """The transform's fields and its counters (as "counters/<name>") in one numpy dict."""
+  counters = {f"counters/{k}": v for k, v in counters.items()}
+  return {k: v.numpy() for k, v in {**fields, **counters}.items()}
 
 
 def _to_global(xy, origin, heading):
@@ -30,59 +35,59 @@ def test_targets_are_the_tracks_to_predict(parsed_and_fields):
   parsed, f = parsed_and_fields
   ttp = np.flatnonzero(parsed["state/tracks_to_predict"][0] > 0)
   assert len(ttp) == 8
-  np.testing.assert_array_equal(f["target_slot"][0], ttp)
-  assert f["target_valid"].all() and f["scenario_valid"].all()
-  np.testing.assert_array_equal(f["target_type"][0], parsed["state/type"][0, ttp].astype(int))
-  assert list(f["target_type"][0]).count(1) == 7 and list(f["target_type"][0]).count(3) == 1
+  np.testing.assert_array_equal(f["targets/slot"][0], ttp)
+  assert f["targets/valid"].all() and f["scenario_valid"].all()
+  np.testing.assert_array_equal(f["targets/type"][0], parsed["state/type"][0, ttp].astype(int))
+  assert list(f["targets/type"][0]).count(1) == 7 and list(f["targets/type"][0]).count(3) == 1
   # Each context agent's type, as an int8 id (-1 for a padding slot); slot 0 is the target.
-  assert f["agent_type"].dtype == np.int8
-  np.testing.assert_array_equal(f["agent_type"][0, :, 0], f["target_type"][0])
-  slots = f["agent_slot"][0]
+  assert f["agents/type"].dtype == np.int8
+  np.testing.assert_array_equal(f["agents/type"][0, :, 0], f["targets/type"][0])
+  slots = f["agents/slot"][0]
   want = np.where(slots >= 0, parsed["state/type"][0][np.maximum(slots, 0)], -1)
-  np.testing.assert_array_equal(f["agent_type"][0], want)
+  np.testing.assert_array_equal(f["agents/type"][0], want)
 
 
 def test_each_target_sits_at_its_origin_heading_plus_x(parsed_and_fields):
   _, f = parsed_and_fields
-  current = f["agent_features"][0, :, 0, -1]  # [T,8]
+  current = f["agents/features"][0, :, 0, -1]  # [T,8]
   np.testing.assert_allclose(current[:, 0:2], 0.0, atol=1e-4)
   np.testing.assert_allclose(current[:, 2], 1.0, atol=1e-6)  # cos
   np.testing.assert_allclose(current[:, 3], 0.0, atol=1e-6)  # sin
-  assert f["agent_valid"][0, :, 0, -1].all()
-  np.testing.assert_array_equal(f["agent_slot"][0, :, 0], f["target_slot"][0])
+  assert f["agents/valid"][0, :, 0, -1].all()
+  np.testing.assert_array_equal(f["agents/slot"][0, :, 0], f["targets/slot"][0])
 
 
 def test_future_goes_back_to_the_raw_record(parsed_and_fields):
   parsed, f = parsed_and_fields
-  slots = f["target_slot"][0]
+  slots = f["targets/slot"][0]
   raw_xy = np.stack([parsed["state/future/x"][0, slots], parsed["state/future/y"][0, slots]], -1)
   raw_valid = parsed["state/future/valid"][0, slots] > 0
-  np.testing.assert_array_equal(f["target_future_valid"][0], raw_valid)
-  back = _to_global(f["target_future_xy"][0], f["frame_origin"][0][:, None],
-                    f["frame_heading"][0][:, None])
+  np.testing.assert_array_equal(f["targets/future_valid"][0], raw_valid)
+  back = _to_global(f["targets/future_xy"][0], f["targets/frame_origin"][0][:, None],
+                    f["targets/frame_heading"][0][:, None])
   np.testing.assert_allclose(back[raw_valid], raw_xy[raw_valid], atol=2e-3)
   raw_heading = parsed["state/future/bbox_yaw"][0, slots]
-  delta = np.angle(np.exp(1j * (f["target_future_heading"][0] + f["frame_heading"][0][:, None]
+  delta = np.angle(np.exp(1j * (f["targets/future_heading"][0] + f["targets/frame_heading"][0][:, None]
                                 - raw_heading)))
   assert np.abs(delta[raw_valid]).max() < 1e-4
-  np.testing.assert_allclose(f["frame_origin"][0, :, 0], parsed["state/current/x"][0, slots, 0])
+  np.testing.assert_allclose(f["targets/frame_origin"][0, :, 0], parsed["state/current/x"][0, slots, 0])
 
 
 def test_context_agents_are_the_nearest_distinct_ones(parsed_and_fields):
   parsed, f = parsed_and_fields
-  slots = f["agent_slot"][0]  # [T,A]
+  slots = f["agents/slot"][0]  # [T,A]
   hist_valid = np.concatenate([parsed["state/past/valid"], parsed["state/current/valid"]], -1)[0] > 0
   for t in range(slots.shape[0]):
     row = slots[t][slots[t] >= 0]
     assert len(set(row.tolist())) == len(row)
     assert hist_valid[row].any(axis=-1).all()
     # Distances (in the target frame, at each agent's last valid step) never decrease.
-    feats, valid = f["agent_features"][0, t], f["agent_valid"][0, t]
+    feats, valid = f["agents/features"][0, t], f["agents/valid"][0, t]
     last = valid.shape[1] - 1 - np.argmax(valid[:, ::-1], axis=1)
     d = np.hypot(feats[np.arange(len(last)), last, 0], feats[np.arange(len(last)), last, 1])
     real = slots[t] >= 0
     assert np.all(np.diff(d[real][1:]) >= -1e-3)
-  assert (f["agent_features"][~f["agent_valid"]] == 0).all()
+  assert (f["agents/features"][~f["agents/valid"]] == 0).all()
 
 
 def test_roadgraph_segments_come_from_single_polylines(parsed_and_fields):
@@ -90,17 +95,17 @@ def test_roadgraph_segments_come_from_single_polylines(parsed_and_fields):
   xyz = parsed["roadgraph_samples/xyz"][0]
   ids = parsed["roadgraph_samples/id"][0, :, 0]
   rg_type = parsed["roadgraph_samples/type"][0, :, 0]
-  valid = f["roadgraph_valid"][0]  # [T,P,L]
+  valid = f["roadgraph/valid"][0]  # [T,P,L]
   assert valid.any(axis=-1).all()  # the real map has far more than 64 segments near each target
   # A missing point (a short segment's tail) is all zeros with type -1, which the model's
   # one-hot turns into zeros too.
   assert (~valid).any()
-  assert f["roadgraph_type"].dtype == np.int8
-  assert np.all(f["roadgraph_type"][0][~valid] == -1) and np.all(f["roadgraph_type"][0][valid] >= 0)
-  assert np.all(f["roadgraph_features"][0][~valid] == 0.0)
+  assert f["roadgraph/type"].dtype == np.int8
+  assert np.all(f["roadgraph/type"][0][~valid] == -1) and np.all(f["roadgraph/type"][0][valid] >= 0)
+  assert np.all(f["roadgraph/features"][0][~valid] == 0.0)
   t = 3
-  back = _to_global(f["roadgraph_features"][0, t, ..., 0:2], f["frame_origin"][0, t],
-                    f["frame_heading"][0, t])
+  back = _to_global(f["roadgraph/features"][0, t, ..., 0:2], f["targets/frame_origin"][0, t],
+                    f["targets/frame_heading"][0, t])
   # Each point matches a raw sample; within a segment all samples share one id and type.
   for p in range(valid.shape[1]):
     pts = back[p][valid[t, p]]
@@ -110,7 +115,7 @@ def test_roadgraph_segments_come_from_single_polylines(parsed_and_fields):
     candidates = [set(ids[row < 2e-3].tolist()) for row in d]
     common = set.intersection(*candidates)
     assert common
-    types = f["roadgraph_type"][0, t, p, valid[t, p]]
+    types = f["roadgraph/type"][0, t, p, valid[t, p]]
     ok = False
     for polyline in common:  # some maps repeat a polyline under two ids: one must fit exactly
       members = np.flatnonzero(ids == polyline)
@@ -120,7 +125,7 @@ def test_roadgraph_segments_come_from_single_polylines(parsed_and_fields):
     assert ok
   centroid = np.stack([np.where(valid[t], back[..., i], 0).sum(-1) / valid[t].sum(-1).clip(1)
                        for i in range(2)], -1)
-  d = np.linalg.norm(centroid - f["frame_origin"][0, t], axis=-1)
+  d = np.linalg.norm(centroid - f["targets/frame_origin"][0, t], axis=-1)
   assert np.all(np.diff(d) >= -1e-3)
   assert valid.sum(-1).max() <= LAYOUT.points_per_polyline
 
@@ -130,24 +135,24 @@ def test_traffic_lights_keep_every_valid_state(parsed_and_fields):
   raw_valid = np.concatenate([parsed["traffic_light_state/past/valid"],
                               parsed["traffic_light_state/current/valid"]], 1)[0] > 0
   for t in range(8):
-    np.testing.assert_array_equal(f["traffic_light_valid"][0, t], raw_valid)
-  state = f["traffic_light_state"][0, 0, -1]
+    np.testing.assert_array_equal(f["traffic_lights/valid"][0, t], raw_valid)
+  state = f["traffic_lights/state"][0, 0, -1]
   raw_state = parsed["traffic_light_state/current/state"][0, 0]
   np.testing.assert_array_equal(state[raw_valid[-1]], raw_state[raw_valid[-1]])
   assert raw_valid[-1].sum() == 11
-  assert f["traffic_light_state"].dtype == np.int8
-  assert np.all(f["traffic_light_state"][0][~f["traffic_light_valid"][0]] == -1)
+  assert f["traffic_lights/state"].dtype == np.int8
+  assert np.all(f["traffic_lights/state"][0][~f["traffic_lights/valid"][0]] == -1)
 
 
 def test_ground_truth_and_ids_for_the_metrics(parsed_and_fields):
   parsed, f = parsed_and_fields
-  assert f["gt_trajectory"].shape == (1, 128, 91, 7)
-  np.testing.assert_allclose(f["gt_trajectory"][0, :, 10, 0], parsed["state/current/x"][0, :, 0])
+  assert f["tracks/trajectory"].shape == (1, 128, 91, 7)
+  np.testing.assert_allclose(f["tracks/trajectory"][0, :, 10, 0], parsed["state/current/x"][0, :, 0])
   present = parsed["state/type"][0] > 0
-  np.testing.assert_array_equal(f["object_id"][0][present], parsed["state/id"][0][present])
-  assert (f["object_id"][0][~present] == -1).all()
+  np.testing.assert_array_equal(f["tracks/object_id"][0][present], parsed["state/id"][0][present])
+  assert (f["tracks/object_id"][0][~present] == -1).all()
   assert bytes(f["scenario_id"][0]).rstrip(b"\0") == parsed["scenario/id"][0]
-  assert f["stats/nonfinite_states"][0] == 0
+  assert f["counters/nonfinite_states"][0] == 0
 
 
 def test_every_row_of_a_batch_is_transformed_as_if_alone(womd_fixture):
@@ -181,20 +186,20 @@ def test_every_row_of_a_batch_is_transformed_as_if_alone(womd_fixture):
           empty.SerializeToString(), gaps.SerializeToString()]
   def run(records):
     parsed = tf.io.parse_example(tf.constant(records), spec)
-    return {k: v.numpy() for k, v in transform.transform(parsed, LAYOUT).items()}
+    return _numpy(*transform.transform(parsed, LAYOUT))
   together = run(raws + raws[:1])
   for row, raw in enumerate(raws + raws[:1]):
     alone = run([raw])
     for key, value in alone.items():
       np.testing.assert_array_equal(together[key][row], value[0], err_msg=f"row {row}: {key}")
-  assert not np.array_equal(together["roadgraph_features"][0], together["roadgraph_features"][1])
+  assert not np.array_equal(together["roadgraph/features"][0], together["roadgraph/features"][1])
   # The small map has fewer segments than a target's 64 slots: every sample reaches each target.
-  small_targets = together["target_valid"][2]
+  small_targets = together["targets/valid"][2]
   assert small_targets.any()
-  np.testing.assert_array_equal(together["roadgraph_valid"][2][small_targets].sum((1, 2)), 200)
-  assert not together["roadgraph_valid"][3].any()
+  np.testing.assert_array_equal(together["roadgraph/valid"][2][small_targets].sum((1, 2)), 200)
+  assert not together["roadgraph/valid"][3].any()
   # The gaps cut polylines into other segments.
-  assert not np.array_equal(together["roadgraph_features"][4], together["roadgraph_features"][1])
+  assert not np.array_equal(together["roadgraph/features"][4], together["roadgraph/features"][1])
   # Small maps alone or together, cut at their own last valid sample: the same rows.
   small_rows = run(raws[2:4])
   for key, value in small_rows.items():

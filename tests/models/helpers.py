@@ -2,18 +2,17 @@
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 
 import jax
 import numpy as np
 from flax import nnx
 
+from pnf_jax.data import batch as batch_lib
 from pnf_jax.data import womd_spec
 from pnf_jax.data.batch import Batch, BatchLayout, random_batch
 from pnf_jax.mllm import vocab
-from pnf_jax.models import presets
-from pnf_jax.models import factory
+from pnf_jax.models import factory, presets
 
 LAYOUT = BatchLayout(num_targets=2, num_agents=4, num_history=3, num_future=6, num_polylines=3,
                      points_per_polyline=4, num_traffic_lights=2,
@@ -46,29 +45,27 @@ def batch(seed: int = 0, layout: BatchLayout = LAYOUT, batch_size: int = 2) -> B
   b = random_batch(layout, batch_size, seed=seed, valid_fraction=0.7)
   rng = np.random.default_rng(seed)
   # Sparse multi-hots like real answers (random_batch fills floats with normals).
-  b.agent_multihot = (rng.random(b.agent_multihot.shape) < 0.2).astype(np.float32)
-  b.scene_multihot = (rng.random(b.scene_multihot.shape) < 0.2).astype(np.float32)
+  b.mllm.agent_multihot = (rng.random(b.mllm.agent_multihot.shape) < 0.2).astype(np.float32)
+  b.mllm.scene_multihot = (rng.random(b.mllm.scene_multihot.shape) < 0.2).astype(np.float32)
   return b
 
 
 def scramble_padding(batch, rng):
   """Writes garbage (huge values and NaN) into every padded agent step, point and light."""
-  out = dataclasses.replace(batch)
-  for feat, valid in (("agent_features", "agent_valid"), ("roadgraph_features", "roadgraph_valid"),
-                      ("traffic_light_features", "traffic_light_valid")):
-    x = np.array(getattr(batch, feat))
-    pad = ~np.asarray(getattr(batch, valid))
+  fields = {k: np.array(v) for k, v in batch_lib.flatten(batch).items()}
+  for feat, valid in (("agents/features", "agents/valid"), ("roadgraph/features", "roadgraph/valid"),
+                      ("traffic_lights/features", "traffic_lights/valid")):
+    x = fields[feat]
+    pad = ~fields[valid]
     garbage = rng.normal(size=x.shape).astype(np.float32) * 1e4
     garbage.flat[::7] = np.nan
     x[pad] = garbage[pad]
-    setattr(out, feat, x)
-  agent_padding = ~np.asarray(batch.agent_valid).any(-1)  # agents with no valid step
+  agent_padding = ~fields["agents/valid"].any(-1)  # agents with no valid step
   for ids, pad, depth in (
-      ("roadgraph_type", ~np.asarray(batch.roadgraph_valid), womd_spec.NUM_ROADGRAPH_TYPES),
-      ("traffic_light_state", ~np.asarray(batch.traffic_light_valid),
+      ("roadgraph/type", ~fields["roadgraph/valid"], womd_spec.NUM_ROADGRAPH_TYPES),
+      ("traffic_lights/state", ~fields["traffic_lights/valid"],
        womd_spec.NUM_TRAFFIC_LIGHT_STATES),
-      ("agent_type", agent_padding, womd_spec.NUM_AGENT_TYPES)):
-    x = np.array(getattr(batch, ids))  # any id where there is nothing, -1 included
+      ("agents/type", agent_padding, womd_spec.NUM_AGENT_TYPES)):
+    x = fields[ids]  # any id where there is nothing, -1 included
     x[pad] = rng.integers(-1, depth, size=x.shape, dtype=np.int8)[pad]
-    setattr(out, ids, x)
-  return out
+  return batch_lib.unflatten(fields)

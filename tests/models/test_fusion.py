@@ -1,6 +1,5 @@
 """The encoder's late and factorized fusion options (tiny preset): shapes, masks, structure."""
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -8,6 +7,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from pnf_jax.data import batch as batch_lib
 from pnf_jax.models import presets
 from pnf_jax.models.encoder import FactorizedAgentAttention
 from pnf_jax.models.summary import abstract_model, parameter_counts
@@ -30,7 +30,7 @@ def fused(request):
 def test_shapes_and_padding(fused):
   _, (graphdef, state) = fused
   batch = helpers.batch(seed=4)
-  batch.agent_valid[1, 0, 2] = False  # an agent with no valid step at all
+  batch.agents.valid[1, 0, 2] = False  # an agent with no valid step at all
   base = helpers.forward(graphdef, state, batch)
   k = presets.get_model_config("tiny").decoder.num_modes
   assert base.gmm.shape == (2, helpers.LAYOUT.num_targets, k, helpers.LAYOUT.num_future, 5)
@@ -51,9 +51,9 @@ def test_late_fusion_keeps_each_modality_in_its_own_latents():
 
   base = encode(state, batch)  # [B*T, 6, D]: agents' 2 latents, roadgraph's 2, lights' 2
   assert base.shape[:2] == (2 * helpers.LAYOUT.num_targets, 6)
-  changed = dataclasses.replace(batch, roadgraph_features=np.array(batch.roadgraph_features))
-  p, l = np.argwhere(batch.roadgraph_valid[0, 0])[0]
-  changed.roadgraph_features[0, 0, p, l, :2] += 5.0
+  changed = batch_lib.replace_fields(batch, {"roadgraph/features": np.array(batch.roadgraph.features)})
+  p, l = np.argwhere(batch.roadgraph.valid[0, 0])[0]
+  changed.roadgraph.features[0, 0, p, l, :2] += 5.0
   moved = np.asarray(encode(state, changed))[0]
   np.testing.assert_allclose(moved[:2], base[0, :2], rtol=1e-6, atol=1e-6)  # agents' latents
   np.testing.assert_allclose(moved[4:], base[0, 4:], rtol=1e-6, atol=1e-6)  # lights' latents

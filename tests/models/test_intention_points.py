@@ -57,9 +57,9 @@ def _fake_batch(xy_last, final_valid, target_valid, kinds, scenario_valid):
   future[:, :, -1] = xy_last
   valid = np.ones((b, t, 3), bool)
   valid[:, :, -1] = final_valid
-  return types.SimpleNamespace(target_future_xy=future, target_future_valid=valid,
-                               target_valid=target_valid, target_type=kinds,
-                               scenario_valid=scenario_valid)
+  targets = types.SimpleNamespace(future_xy=future, future_valid=valid, valid=target_valid,
+                                  type=kinds)
+  return types.SimpleNamespace(targets=targets, scenario_valid=scenario_valid)
 
 
 def test_fit_from_batches_uses_only_supervised_final_positions():
@@ -111,7 +111,7 @@ def test_anchored_model_keeps_points_out_of_the_params_and_reports_them():
   assert not any(leaf.shape == points.shape for leaf in jax.tree.leaves(params))
   batch = helpers.batch(3)
   prediction = helpers.forward(*nnx.split(model), batch)
-  np.testing.assert_array_equal(prediction.intention_points, points[batch.target_type])
+  np.testing.assert_array_equal(prediction.intention_points, points[batch.targets.type])
   # The points change the queries, so the forecasts.
   moved = helpers.create_model(config, helpers.LAYOUT, rngs=nnx.Rngs(0),
                                intention_points=points + 5.0)
@@ -125,15 +125,15 @@ def test_anchored_model_keeps_points_out_of_the_params_and_reports_them():
 def test_the_mode_trained_is_the_one_whose_point_is_nearest_the_end():
   config = _anchored_config()
   batch = helpers.batch(4)
-  batch.target_future_valid[:] = True
-  batch.target_valid[:] = True
+  batch.targets.future_valid[:] = True
+  batch.targets.valid[:] = True
   batch.scenario_valid[:] = True
   points = np.zeros((womd_spec.NUM_AGENT_TYPES, K, 2), np.float32)
   points[:, :, 0] = np.arange(K) * 100.0  # mode 0's point is at the origin, the rest far away
   graphdef, state = nnx.split(helpers.create_model(config, helpers.LAYOUT, rngs=nnx.Rngs(0),
                                                    intention_points=points))
   prediction = helpers.forward(graphdef, state, batch)
-  batch.target_future_xy[:] = 0.5  # ends near mode 0's point
+  batch.targets.future_xy[:] = 0.5  # ends near mode 0's point
   _, metrics = compute_loss(prediction, batch, config.loss)
   ce = -jax.nn.log_softmax(prediction.mode_logits, -1)[..., 0]
   np.testing.assert_allclose(metrics["classification"], jnp.mean(ce), rtol=1e-5)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from jax.scipy.stats import multivariate_normal
 
+from pnf_jax.data import batch as batch_lib
 from pnf_jax.data.batch import BatchLayout, random_batch, zeros_batch
 from pnf_jax.models import presets
 from pnf_jax.models.loss import compute_loss, gaussian_nll
@@ -28,8 +29,8 @@ def _prediction(rng, b=2, k=3):
 def _fully_valid_batch(seed):
   """Every target real, every future step valid."""
   batch = random_batch(LAYOUT, 2, seed=seed)
-  batch.target_future_valid[:] = True
-  batch.target_valid[:] = True
+  batch.targets.future_valid[:] = True
+  batch.targets.valid[:] = True
   batch.scenario_valid[:] = True
   return batch
 
@@ -50,10 +51,10 @@ def test_winner_is_the_closest_mode_and_loss_averages_valid_targets():
   batch = _fully_valid_batch(seed=1)
   pred = _prediction(rng)
   gmm = np.array(pred.gmm)
-  gmm[:, :, 1, :, :2] = batch.target_future_xy + 0.01  # mode 1 sits on the ground truth
+  gmm[:, :, 1, :, :2] = batch.targets.future_xy + 0.01  # mode 1 sits on the ground truth
   pred = Prediction(gmm=jnp.asarray(gmm), mode_logits=pred.mode_logits)
   loss, metrics = compute_loss(pred, batch, CONFIG)
-  nll = gaussian_nll(jnp.asarray(gmm[:, :, 1]), jnp.asarray(batch.target_future_xy), CONFIG)
+  nll = gaussian_nll(jnp.asarray(gmm[:, :, 1]), jnp.asarray(batch.targets.future_xy), CONFIG)
   ce = -jax.nn.log_softmax(pred.mode_logits, -1)[..., 1]
   assert CONFIG.nll_reduction == "mean"  # the default: per valid step
   np.testing.assert_allclose(loss, jnp.mean(nll.mean(-1) + ce), rtol=1e-5)
@@ -63,8 +64,8 @@ def test_winner_is_the_closest_mode_and_loss_averages_valid_targets():
   np.testing.assert_allclose(compute_loss(pred, batch, summed)[0], jnp.mean(nll.sum(-1) + ce),
                              rtol=1e-5)
   # A target with fewer valid steps: the mean is over its own valid steps only.
-  batch.target_future_valid[0, 0, 2:] = False
-  weights = batch.target_future_valid.astype(np.float32)
+  batch.targets.future_valid[0, 0, 2:] = False
+  weights = batch.targets.future_valid.astype(np.float32)
   want = (nll * weights).sum(-1) / weights.sum(-1)
   np.testing.assert_allclose(compute_loss(pred, batch, CONFIG)[0], jnp.mean(want + ce), rtol=1e-5)
   summed.nll_reduction = "median"
@@ -75,9 +76,9 @@ def test_winner_is_the_closest_mode_and_loss_averages_valid_targets():
 def test_edge_case_batches_give_finite_loss_and_gradients():
   rng = np.random.default_rng(2)
   one_step = random_batch(LAYOUT, 2, seed=2)
-  one_step.target_future_valid[:] = False
-  one_step.target_future_valid[0, 0, 3] = True  # a single valid future step overall
-  one_step.target_future_xy[~one_step.target_future_valid] = np.nan  # padding may be garbage
+  one_step.targets.future_valid[:] = False
+  one_step.targets.future_valid[0, 0, 3] = True  # a single valid future step overall
+  one_step.targets.future_xy[~one_step.targets.future_valid] = np.nan  # padding may be garbage
   padding = zeros_batch(LAYOUT, 2)  # all-invalid rows (a padded final eval batch)
   pred = _prediction(rng)
   big = dataclasses.replace(pred, gmm=pred.gmm.at[..., 2:4].set(-50.0))  # sigma beyond the clip
@@ -96,9 +97,9 @@ def test_soft_classification_target_spreads_the_label_over_near_modes():
   batch = _fully_valid_batch(seed=3)
   pred = _prediction(rng)
   gmm = np.array(pred.gmm)
-  gmm[:, :, 0, :, :2] = batch.target_future_xy  # mode 0 on the ground truth
-  gmm[:, :, 1, :, :2] = batch.target_future_xy + np.array([0.6, 0.8])  # 1 m away
-  gmm[:, :, 2, :, :2] = batch.target_future_xy + 50.0  # far
+  gmm[:, :, 0, :, :2] = batch.targets.future_xy  # mode 0 on the ground truth
+  gmm[:, :, 1, :, :2] = batch.targets.future_xy + np.array([0.6, 0.8])  # 1 m away
+  gmm[:, :, 2, :, :2] = batch.targets.future_xy + 50.0  # far
   pred = Prediction(gmm=jnp.asarray(gmm), mode_logits=pred.mode_logits)
   soft = CONFIG.copy_and_resolve_references()
   soft.classification_target, soft.soft_target_temperature_m = "soft", 1.0
@@ -118,19 +119,19 @@ def test_soft_classification_target_spreads_the_label_over_near_modes():
 def test_type_weights_give_the_weighted_mean_of_the_targets_losses():
   rng = np.random.default_rng(7)
   batch = _fully_valid_batch(seed=7)
-  batch.target_type[:] = [[1, 2], [3, 1]]
+  batch.targets.type[:] = [[1, 2], [3, 1]]
   pred = _prediction(rng)
 
   def alone(b, t):  # the loss of one target on its own
-    single = dataclasses.replace(batch, target_valid=np.zeros_like(batch.target_valid))
-    single.target_valid[b, t] = True
+    single = batch_lib.replace_fields(batch, {"targets/valid": np.zeros_like(batch.targets.valid)})
+    single.targets.valid[b, t] = True
     return float(compute_loss(pred, single, CONFIG)[0])
 
   per_target = np.array([[alone(b, t) for t in range(2)] for b in range(2)])
   weights = {1: 1.0, 2: 3.0, 3: 0.5}
   config = CONFIG.copy_and_resolve_references()
   config.type_weights = (weights[1], weights[2], weights[3])
-  w = np.vectorize(weights.get)(batch.target_type)
+  w = np.vectorize(weights.get)(batch.targets.type)
   loss, metrics = compute_loss(pred, batch, config)
   np.testing.assert_allclose(loss, (w * per_target).sum() / w.sum(), rtol=1e-5)
   # Equal weights are the plain mean; the reported metrics are never weighted.

@@ -18,9 +18,9 @@ def test_tiny_model_overfits_one_batch():
   config = presets.get_model_config("tiny")
   config.pnf.enabled = False
   batch = helpers.batch(seed=5, layout=layout, batch_size=1)
-  batch.target_valid[:] = True
+  batch.targets.valid[:] = True
   batch.scenario_valid[:] = True
-  batch.target_future_valid[:] = True
+  batch.targets.future_valid[:] = True
   graphdef, params, rest = nnx.split(create_model(config, layout, rngs=nnx.Rngs(0)),
                                      nnx.Param, ...)
   tx = optax.adam(3e-3)

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from pnf_jax.data import batch as batch_lib
 from pnf_jax.mllm import vocab
 from pnf_jax.models import presets
 from pnf_jax.models.summary import abstract_model, preset_layout, total_and_pnf
@@ -65,8 +66,9 @@ def test_zero_multihots_equal_the_model_without_pnf(gain):
   state = _opened_gates(state)
   base_graphdef, base_state = _baseline_with_same_weights(graphdef, state)
   batch = helpers.batch(seed=3)
-  zero = dataclasses.replace(batch, agent_multihot=np.zeros_like(batch.agent_multihot),
-                             scene_multihot=np.zeros_like(batch.scene_multihot))
+  zero = batch_lib.replace_fields(batch, {
+      "mllm/agent_multihot": np.zeros_like(batch.mllm.agent_multihot),
+      "mllm/scene_multihot": np.zeros_like(batch.mllm.scene_multihot)})
   with_pnf = helpers.forward(graphdef, state, zero)
   without = helpers.forward(base_graphdef, base_state, zero)
   np.testing.assert_allclose(with_pnf.gmm, without.gmm, rtol=1e-5, atol=1e-5)
@@ -82,11 +84,13 @@ def test_disabled_groups_are_masked_out():
   state = _opened_gates(state)
   batch = helpers.batch(seed=4)
   base = helpers.forward(graphdef, state, batch)
-  signal = dataclasses.replace(batch, agent_multihot=np.array(batch.agent_multihot))
-  signal.agent_multihot[..., vocab.agent_group_columns("signal")] = 1.0
+  signal = batch_lib.replace_fields(batch, {"mllm/agent_multihot":
+                                            np.array(batch.mllm.agent_multihot)})
+  signal.mllm.agent_multihot[..., vocab.agent_group_columns("signal")] = 1.0
   np.testing.assert_allclose(helpers.forward(graphdef, state, signal).gmm, base.gmm, atol=1e-6)
-  typed = dataclasses.replace(batch, agent_multihot=np.array(batch.agent_multihot))
-  typed.agent_multihot[..., vocab.agent_group_columns("type")] = 1.0
+  typed = batch_lib.replace_fields(batch, {"mllm/agent_multihot":
+                                           np.array(batch.mllm.agent_multihot)})
+  typed.mllm.agent_multihot[..., vocab.agent_group_columns("type")] = 1.0
   assert not np.allclose(helpers.forward(graphdef, state, typed).gmm, base.gmm, atol=1e-4)
 
 

@@ -1,13 +1,13 @@
 """The encoder's tokens: per point / step (Wayformer), or pooled per polyline, agent and light
 slot (`encoder.roadgraph_tokens`, `agent_tokens`, `traffic_light_tokens`)."""
 
-import dataclasses
 
 import jax
 import numpy as np
 import pytest
 from flax import nnx
 
+from pnf_jax.data import batch as batch_lib
 from pnf_jax.data import womd_spec
 from pnf_jax.models import encoder as encoder_lib
 from tests.models import helpers
@@ -36,12 +36,9 @@ def _tokens(graphdef, state, batch):
   @jax.jit
   def tokens(state, batch):
     model = nnx.merge(graphdef, state)
-    flat = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731
-    groups = model.tokenizer(flat(batch.agent_features), flat(batch.agent_type),
-                             flat(batch.agent_valid), flat(batch.roadgraph_features),
-                             flat(batch.roadgraph_type), flat(batch.roadgraph_valid),
-                             flat(batch.traffic_light_features), flat(batch.traffic_light_state),
-                             flat(batch.traffic_light_valid))
+    groups = model.tokenizer(batch_lib.flatten_targets(batch.agents),
+                             batch_lib.flatten_targets(batch.roadgraph),
+                             batch_lib.flatten_targets(batch.traffic_lights))
     return {g.name: (g.tokens, g.valid) for g in groups}
   return {k: (np.asarray(t), np.asarray(v)) for k, (t, v) in tokens(state, batch).items()}
 
@@ -50,22 +47,22 @@ def test_pooled_tokens_give_one_token_per_polyline_agent_and_light(pooled):
   graphdef, state = pooled
   layout = helpers.LAYOUT
   batch = helpers.batch(seed=1)
-  batch.roadgraph_valid[0, 0, 1] = False  # polyline 1 of the first example: no valid point
-  batch.agent_valid[0, 0, 2] = False  # agent 2 of the first example: no valid step
-  batch.traffic_light_valid[0, 0, :, 1] = False  # light slot 1 of the first example: empty
+  batch.roadgraph.valid[0, 0, 1] = False  # polyline 1 of the first example: no valid point
+  batch.agents.valid[0, 0, 2] = False  # agent 2 of the first example: no valid step
+  batch.traffic_lights.valid[0, 0, :, 1] = False  # light slot 1 of the first example: empty
   e, d = 2 * layout.num_targets, helpers.tiny_config().d_model
   flat_valid = lambda x: np.asarray(x).reshape((e,) + x.shape[2:])  # noqa: E731
   groups = _tokens(graphdef, state, batch)
 
   road_tokens, road_valid = groups["roadgraph"]
   assert road_tokens.shape == (e, layout.num_polylines, 1, d)
-  np.testing.assert_array_equal(road_valid[..., 0], flat_valid(batch.roadgraph_valid).any(-1))
+  np.testing.assert_array_equal(road_valid[..., 0], flat_valid(batch.roadgraph.valid).any(-1))
   agent_tokens, agent_valid = groups["agents"]
   assert agent_tokens.shape == (e, layout.num_agents, 1, d)
-  np.testing.assert_array_equal(agent_valid[..., 0], flat_valid(batch.agent_valid).any(-1))
+  np.testing.assert_array_equal(agent_valid[..., 0], flat_valid(batch.agents.valid).any(-1))
   light_tokens, light_valid = groups["traffic_lights"]
   assert light_tokens.shape == (e, 1, layout.num_traffic_lights, d)
-  np.testing.assert_array_equal(light_valid[:, 0], flat_valid(batch.traffic_light_valid).any(1))
+  np.testing.assert_array_equal(light_valid[:, 0], flat_valid(batch.traffic_lights.valid).any(1))
 
   # An empty polyline, agent or light slot is a zero, invalid token.
   for tokens, valid, index in ((road_tokens, road_valid, (0, 1, 0)),
@@ -90,8 +87,8 @@ def test_unpooled_tokens_keep_one_token_per_point_and_step():
 def test_pooled_tokens_hide_padding_and_read_every_valid_entry(pooled):
   graphdef, state = pooled
   batch = helpers.batch(seed=4)
-  batch.roadgraph_valid[1, 0, 2] = False  # a polyline with no valid point
-  batch.agent_valid[1, 0, 3] = False  # an agent with no valid step
+  batch.roadgraph.valid[1, 0, 2] = False  # a polyline with no valid point
+  batch.agents.valid[1, 0, 3] = False  # an agent with no valid step
   base = helpers.forward(graphdef, state, batch)
   assert np.all(np.isfinite(base.gmm)) and np.all(np.isfinite(base.mode_logits))
   scrambled = helpers.scramble_padding(batch, np.random.default_rng(3))
@@ -100,29 +97,32 @@ def test_pooled_tokens_hide_padding_and_read_every_valid_entry(pooled):
   np.testing.assert_allclose(moved.mode_logits, base.mode_logits, rtol=1e-5, atol=1e-5)
   # A valid point, an interacting agent's valid step and a valid light state each still reach
   # the output through the pooling.
-  for features, valid, first_index in (("roadgraph_features", "roadgraph_valid", 2),
-                                       ("agent_features", "agent_valid", 3),
-                                       ("traffic_light_features", "traffic_light_valid", 2)):
-    where = np.argwhere(getattr(batch, valid))
-    if features == "agent_features":
+  fields = batch_lib.flatten(batch)
+  for features, valid, first_index in (("roadgraph/features", "roadgraph/valid", 2),
+                                       ("agents/features", "agents/valid", 3),
+                                       ("traffic_lights/features", "traffic_lights/valid", 2)):
+    where = np.argwhere(fields[valid])
+    if features == "agents/features":
       where = where[where[:, 2] > 0]  # not the target itself (its prior moves every mode)
     b, t = where[0, :2]
-    changed = dataclasses.replace(batch, **{features: np.array(getattr(batch, features))})
-    getattr(changed, features)[tuple(where[0])] += 3.0
+    value = np.array(fields[features])
+    value[tuple(where[0])] += 3.0
+    changed = batch_lib.replace_fields(batch, {features: value})
     assert not np.allclose(helpers.forward(graphdef, state, changed).gmm[b, t], base.gmm[b, t]), \
         features
   # So do a valid point's type, an interacting agent's type and a valid light's state (ids in
   # the batch, their one-hots made in the model).
-  for ids, valid, depth in (("roadgraph_type", "roadgraph_valid", womd_spec.NUM_ROADGRAPH_TYPES),
-                            ("agent_type", "agent_valid", womd_spec.NUM_AGENT_TYPES),
-                            ("traffic_light_state", "traffic_light_valid",
+  for ids, valid, depth in (("roadgraph/type", "roadgraph/valid", womd_spec.NUM_ROADGRAPH_TYPES),
+                            ("agents/type", "agents/valid", womd_spec.NUM_AGENT_TYPES),
+                            ("traffic_lights/state", "traffic_lights/valid",
                              womd_spec.NUM_TRAFFIC_LIGHT_STATES)):
-    where = np.argwhere(getattr(batch, valid))
-    if ids == "agent_type":
+    where = np.argwhere(fields[valid])
+    if ids == "agents/type":
       where = where[where[:, 2] > 0][:, :3]
     b, t = where[0, :2]
-    changed = dataclasses.replace(batch, **{ids: np.array(getattr(batch, ids))})
-    getattr(changed, ids)[tuple(where[0])] = (getattr(batch, ids)[tuple(where[0])] + 2) % depth
+    value = np.array(fields[ids])
+    value[tuple(where[0])] = (fields[ids][tuple(where[0])] + 2) % depth
+    changed = batch_lib.replace_fields(batch, {ids: value})
     assert not np.allclose(helpers.forward(graphdef, state, changed).gmm[b, t], base.gmm[b, t]), \
         ids
 
@@ -130,9 +130,9 @@ def test_pooled_tokens_hide_padding_and_read_every_valid_entry(pooled):
 def test_pooled_gradients_are_finite_with_empty_rows(pooled):
   graphdef, state = pooled
   batch = helpers.batch(seed=6)
-  batch.roadgraph_valid[:, :, 0] = False  # every example's first polyline is empty
-  batch.agent_valid[:, :, -1] = False  # and its last agent
-  batch.traffic_light_valid[:, :, :, 0] = False  # and its first light slot
+  batch.roadgraph.valid[:, :, 0] = False  # every example's first polyline is empty
+  batch.agents.valid[:, :, -1] = False  # and its last agent
+  batch.traffic_lights.valid[:, :, :, 0] = False  # and its first light slot
 
   graphdef, params, rest = nnx.split(nnx.merge(graphdef, state), nnx.Param, ...)
 

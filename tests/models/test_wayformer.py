@@ -1,12 +1,12 @@
 """Shapes, masks, config depth and gradients of the Wayformer model (tiny preset)."""
 
-import dataclasses
 
 import jax
 import numpy as np
 import pytest
 from flax import nnx
 
+from pnf_jax.data import batch as batch_lib
 from pnf_jax.mllm import vocab
 from pnf_jax.models import attention, presets
 from pnf_jax.models.loss import compute_loss
@@ -32,19 +32,19 @@ def test_output_shapes_and_range(tiny):
 def test_padded_values_do_not_move_the_output(tiny):
   graphdef, state = tiny
   batch = helpers.batch(seed=1)
-  batch.agent_valid[1, 1] = False  # a target with no context at all ...
-  batch.roadgraph_valid[1, 1] = False  # ... and no roadgraph
-  batch.traffic_light_valid[1, 1] = False
-  batch.agent_valid[1, 1, 0, -1] = True  # (it still has its current step)
+  batch.agents.valid[1, 1] = False  # a target with no context at all ...
+  batch.roadgraph.valid[1, 1] = False  # ... and no roadgraph
+  batch.traffic_lights.valid[1, 1] = False
+  batch.agents.valid[1, 1, 0, -1] = True  # (it still has its current step)
   base = helpers.forward(graphdef, state, batch)
   scrambled = helpers.scramble_padding(batch, np.random.default_rng(0))
   moved = helpers.forward(graphdef, state, scrambled)
   np.testing.assert_allclose(moved.gmm, base.gmm, rtol=1e-5, atol=1e-5)
   np.testing.assert_allclose(moved.mode_logits, base.mode_logits, rtol=1e-5, atol=1e-5)
   # The masks are what hides them: changing a valid point does move the output.
-  changed = dataclasses.replace(batch, roadgraph_features=np.array(batch.roadgraph_features))
-  p, l = np.argwhere(batch.roadgraph_valid[0, 0])[0]
-  changed.roadgraph_features[0, 0, p, l, :2] += 5.0
+  changed = batch_lib.replace_fields(batch, {"roadgraph/features": np.array(batch.roadgraph.features)})
+  p, l = np.argwhere(batch.roadgraph.valid[0, 0])[0]
+  changed.roadgraph.features[0, 0, p, l, :2] += 5.0
   assert not np.allclose(helpers.forward(graphdef, state, changed).gmm[0, 0], base.gmm[0, 0])
 
 
@@ -52,7 +52,7 @@ def test_the_per_head_attention_layout_gives_the_same_model_and_hides_padding(ti
   """Long key sequences (the real encoder's 12,213 tokens) take the per-head layout; force it."""
   graphdef, state = tiny
   batch = helpers.batch(seed=3)
-  batch.roadgraph_valid[0, 1] = False
+  batch.roadgraph.valid[0, 1] = False
   base = helpers.forward(graphdef, state, batch)
   monkeypatch.setattr(attention, "PER_HEAD_MIN_KEYS", 1)
   forward = jax.jit(lambda s, b: nnx.merge(graphdef, s)(b, deterministic=True))

@@ -11,21 +11,15 @@ from pnf_jax.data.batch import BatchLayout, random_batch
 LAYOUT = BatchLayout(num_targets=3, num_agents=4, num_polylines=2, points_per_polyline=2)
 
 
-def test_target_frame_to_global_rotates_then_shifts():
-  xy = np.array([[[[1.0, 0.0], [0.0, 2.0]]]], np.float32)  # [B=1,T=1,2 points,2]
-  out = predict.target_frame_to_global(xy, np.array([[[10.0, 20.0]]]), np.array([[np.pi / 2]]))
-  np.testing.assert_allclose(out[0, 0], [[10.0, 21.0], [8.0, 20.0]], atol=1e-5)
-
-
 def test_write_read_round_trip_keeps_only_real_targets(tmp_path):
   batch = random_batch(LAYOUT, 2, seed=3)
   batch.scenario_id[:] = 0
   batch.scenario_id[0, :2] = list(b"s0")
   batch.scenario_id[1, :2] = list(b"s1")
-  batch.target_valid[:] = [[True, False, True], [True, True, True]]
+  batch.targets.valid[:] = [[True, False, True], [True, True, True]]
   batch.scenario_valid[:] = [True, False]  # row 1 is eval padding
-  batch.target_slot[:] = [[5, 0, 7], [1, 2, 3]]
-  batch.frame_heading[:] = 0.0
+  batch.targets.slot[:] = [[5, 0, 7], [1, 2, 3]]
+  batch.targets.frame_heading[:] = 0.0
   traj = np.random.default_rng(0).normal(size=(2, 3, 6, 80, 2)).astype(np.float32)
   scores = np.random.default_rng(1).random((2, 3, 6)).astype(np.float32)
   path = str(tmp_path / "p.npz")
@@ -35,10 +29,11 @@ def test_write_read_round_trip_keeps_only_real_targets(tmp_path):
   assert len(got) == 2
   assert got.scenario_id.tolist() == ["s0", "s0"]
   assert got.target_slot.tolist() == [5, 7]
-  np.testing.assert_array_equal(got.object_id, batch.object_id[0, [5, 7]])
-  np.testing.assert_allclose(got.trajectory[1], traj[0, 2] + batch.frame_origin[0, 2], rtol=1e-6)
+  np.testing.assert_array_equal(got.object_id, batch.tracks.object_id[0, [5, 7]])
+  np.testing.assert_allclose(got.trajectory[1], traj[0, 2] + batch.targets.frame_origin[0, 2],
+                             rtol=1e-6)
   np.testing.assert_array_equal(got.score, scores[0, [0, 2]])
-  np.testing.assert_array_equal(got.gt_trajectory[0], batch.gt_trajectory[0, 5])
+  np.testing.assert_array_equal(got.gt_trajectory[0], batch.tracks.trajectory[0, 5])
   assert got.gt_valid.shape == (2, 91)
   assert got.metadata == {"format": predict.FORMAT_VERSION, "checkpoint_step": 12}
 

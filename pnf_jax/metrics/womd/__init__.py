@@ -12,6 +12,4 @@
 from pnf_jax.metrics.womd.accumulator import MotionMetricsAccumulator, leaderboard_average
 from pnf_jax.metrics.womd.groups import GroupRecords, group_records
 from pnf_jax.metrics.womd.inputs import MotionInputs, prepare_inputs, resolve_inputs
-from pnf_jax.metrics.womd.motion_metrics import (FUTURE_INDICES_2HZ, batch_group_records,
-                                                 motion_metrics, motion_metrics_accumulator,
-                                                 predictions_to_metric_inputs)
+from pnf_jax.metrics.womd.motion_metrics import motion_metrics, motion_metrics_accumulator

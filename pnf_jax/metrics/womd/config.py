@@ -27,6 +27,10 @@ TRAJECTORY_TYPE_PRIORITY = np.array([0, 1, 3, 2, 6, 5, 7, 4], np.int32)
 
 METRIC_NAMES = ("minADE", "minFDE", "MissRate", "OverlapRate", "mAP", "SoftmAP")
 
+# The op's predictions are 2 Hz (0.5 s, 1.0 s, ..., 8.0 s): these indices of the 80 future
+# steps at 10 Hz.
+FUTURE_INDICES_2HZ = np.arange(4, 80, 5)
+
 
 @dataclasses.dataclass(frozen=True)
 class StepConfig:

@@ -13,6 +13,7 @@ import pytest
 
 from pnf_jax.data import pipeline
 from pnf_jax.metrics import womd
+from pnf_jax.train import scoring
 
 GOLDEN = pathlib.Path(__file__).resolve().parent / "data" / "womd_official_real_record.json"
 
@@ -25,7 +26,7 @@ def real_record_inputs(path) -> dict:
       skip_corrupt=False, parse_batch_size=2, num_parallel_calls=1))
   layout = pipeline.layout_from_config(cfg)
   (batch,) = list(pipeline.iterate_batches(str(path), cfg, layout, training=False, seed=0))
-  future = np.asarray(batch.target_future_xy)  # [B,T,80,2], target frame
+  future = np.asarray(batch.targets.future_xy)  # [B,T,80,2], target frame
   b, t = future.shape[:2]
   k = np.arange(6)[:, None, None]
   step = np.arange(80)[None, :, None] / 79.0
@@ -33,7 +34,7 @@ def real_record_inputs(path) -> dict:
   drift = np.concatenate([0.6 * k * step, (0.8 * k - 1.5) * step ** 2], axis=-1)
   trajectories = (future[:, :, None] + drift[None, None]).astype(np.float32)
   scores = np.tile(np.array([0.05, 0.3, 0.25, 0.2, 0.15, 0.05], np.float32), (b, t, 1))
-  op = womd.predictions_to_metric_inputs(batch, trajectories, scores, xp=np)
+  op = scoring.metric_inputs(batch, trajectories, scores, xp=np)
   op["scenario_id"] = np.array(batch.scenario_ids())
   return {k: np.asarray(v) for k, v in op.items()}
 
