@@ -41,7 +41,7 @@ from flax import nnx
 
 from pnf_jax.data.batch import random_batch
 from pnf_jax.mllm import vocab
-from pnf_jax.models import attention, presets
+from pnf_jax.models import cpu_kernels, presets
 from pnf_jax.models.aggregation import aggregate_modes
 from pnf_jax.models.factory import create_model
 from pnf_jax.models.loss import compute_loss
@@ -61,6 +61,8 @@ _REFERENCE_NAME = flags.DEFINE_string("reference_name", "reference",
 _DTYPE = flags.DEFINE_enum("compute_dtype", "float32", ["float32", "bfloat16"],
                            "Precision of params and inputs inside the step.")
 _REMAT = flags.DEFINE_bool("remat", None, "Override the preset's model.remat.")
+_CPU_KERNELS = flags.DEFINE_enum("cpu_kernels", None, list(cpu_kernels.SETTINGS),
+                                 "Override model.cpu_kernels (pnf_jax/models/cpu_kernels.py).")
 flags.DEFINE_bool(
     "retain_heap", True,
     "Where no GPU/TPU plugin is installed: keep freed memory in the process heap (as the main "
@@ -87,20 +89,20 @@ def _compile(fn, *args):
 
 
 def _flops_without_query_chunks(fn, *args) -> float:
-  """FLOPs of fn with the attention's query chunks off (`pnf_jax.models.attention.QUERY_CHUNK`).
+  """FLOPs of fn with the attention's query chunks off (`pnf_jax.models.cpu_kernels.QUERY_CHUNK`).
 
   XLA's cost analysis counts a while loop's body once, so the chunked program would be
   credited with a fraction of its attention products; the unchunked program does the same
   products in one pass (the chunked backward recomputes the logits once more, not counted) and
   is counted in full. It is only lowered here, never timed.
   """
-  saved = attention.QUERY_CHUNK
-  attention.QUERY_CHUNK = 1 << 30  # no query count is a multiple of this: one pass
+  saved = cpu_kernels.QUERY_CHUNK
+  cpu_kernels.QUERY_CHUNK = 1 << 30  # no query count is a multiple of this: one pass
   try:
     # A new function object: jax.jit would otherwise reuse the trace made with the chunks.
     cost = jax.jit(lambda *a: fn(*a)).lower(*args).cost_analysis()
   finally:
-    attention.QUERY_CHUNK = saved
+    cpu_kernels.QUERY_CHUNK = saved
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
   return float(cost.get("flops", float("nan")))
 
@@ -155,6 +157,8 @@ def main(argv):
   config = presets.get_model_config(preset)
   if _REMAT.value is not None:
     config.remat = _REMAT.value
+  if _CPU_KERNELS.value is not None:
+    config.cpu_kernels = _CPU_KERNELS.value
   layout = preset_layout(preset, vocab.multihot_dims(config.pnf.enabled))
   dtype = jnp.bfloat16 if _DTYPE.value == "bfloat16" else jnp.float32
   model = create_model(config, layout, rngs=nnx.Rngs(0),
@@ -218,7 +222,9 @@ def main(argv):
   load_after = os.getloadavg()
   device = jax.devices()[0]
   print(f"\nbench/train_step.py --preset={preset}  ({num_params:,} params, {_DTYPE.value}, "
-        f"remat={config.remat}, retain_heap={retained}, random inputs: {tokens:,} encoder "
+        f"remat={config.remat}, cpu_kernels={config.cpu_kernels} "
+        f"({'on' if cpu_kernels.enabled(config.cpu_kernels) else 'off'}), "
+        f"retain_heap={retained}, random inputs: {tokens:,} encoder "
         f"tokens/example, "
         f"{layout.num_targets} target(s)/scenario, {layout.num_future} future steps)")
   print(f"machine: {platform.processor() or platform.machine()}, os.cpu_count()={os.cpu_count()}, "

@@ -13,8 +13,8 @@ import jax.numpy as jnp
 from flax import nnx
 
 from pnf_jax.models import intention_points as points_lib
+from pnf_jax.models import cpu_kernels as cpu
 from pnf_jax.models.attention import AttentionLayer, layer_call
-from pnf_jax.models.dense import Dense
 
 # Intention points are metres; the embedding reads them in units of this many metres.
 _POINT_SCALE_M = 20.0
@@ -25,13 +25,14 @@ class GmmDecoder(nnx.Module):
 
   def __init__(self, d_model: int, num_heads: int, ffn_dim: int, num_modes: int, num_layers: int,
                num_future: int, *, dropout: float, attention_dropout: float, remat: bool,
-               rngs: nnx.Rngs, intention_points=None):
+               rngs: nnx.Rngs, intention_points=None, cpu_kernels: bool = False):
     """intention_points: None (learned queries only) or [C,K,2] anchors (their values may be
     placeholders when a checkpoint will be restored over them)."""
     if num_layers < 1:
       raise ValueError("the decoder needs at least one layer")
     self.remat = remat
     self.num_future = num_future
+    lin = lambda n, m: cpu.linear(n, m, cpu_kernels=cpu_kernels, rngs=rngs)  # noqa: E731
     self.queries = nnx.Param(0.1 * jax.random.normal(rngs.params(), (num_modes, d_model)))
     points, point_embed = None, None
     if intention_points is not None:
@@ -39,19 +40,19 @@ class GmmDecoder(nnx.Module):
         raise ValueError(f"intention points {tuple(intention_points.shape)}: expected "
                          f"[types, {num_modes}, 2] (one point per mode)")
       points = points_lib.IntentionPoints(jnp.asarray(intention_points, jnp.float32))
-      point_embed = nnx.Sequential(Dense(2, d_model, rngs=rngs), jax.nn.relu,
-                                   Dense(d_model, d_model, rngs=rngs))
+      point_embed = nnx.Sequential(lin(2, d_model), jax.nn.relu, lin(d_model, d_model))
     self.intention_points = nnx.data(points)
     self.point_embed = nnx.data(point_embed)
-    kw = dict(dropout=dropout, attention_dropout=attention_dropout, rngs=rngs)
+    kw = dict(dropout=dropout, attention_dropout=attention_dropout, rngs=rngs,
+              cpu_kernels=cpu_kernels)
     self.cross_layers = nnx.List([AttentionLayer(d_model, num_heads, ffn_dim, cross=True, **kw)
                                   for _ in range(num_layers)])
     self.self_layers = nnx.List([AttentionLayer(d_model, num_heads, ffn_dim, cross=False, **kw)
                                  for _ in range(num_layers)])
     self.norm = nnx.LayerNorm(d_model, rngs=rngs)
     # Heads in float32: their outputs are metres and log-scales.
-    self.trajectory_head = Dense(d_model, num_future * 5, rngs=rngs)
-    self.logit_head = Dense(d_model, 1, rngs=rngs)
+    self.trajectory_head = lin(d_model, num_future * 5)
+    self.logit_head = lin(d_model, 1)
 
   def __call__(self, encoding: jax.Array, target_type: jax.Array, *, deterministic: bool):
     """encoding [E,M,D], target_type [E] (WOMD types; picks the intention points) ->

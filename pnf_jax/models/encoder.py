@@ -24,8 +24,8 @@ from flax import nnx
 
 from pnf_jax.data import womd_spec
 from pnf_jax.data.batch import AgentHistory, BatchLayout, Roadgraph, TrafficLights
+from pnf_jax.models import cpu_kernels as cpu
 from pnf_jax.models.attention import AttentionLayer, layer_call
-from pnf_jax.models.dense import Dense
 
 FUSIONS = ("early", "late", "factorized")
 # One token per roadgraph point (Wayformer, UniTraj) or per polyline (its points' projections
@@ -40,25 +40,13 @@ AGENT_TOKENS = ("steps", "agents")
 TRAFFIC_LIGHT_TOKENS = ("steps", "lights")
 
 
-_SELU_ALPHA = 1.6732632423543772848170429916717
-_SELU_SCALE = 1.0507009873554804934193349852946
-
-
-def _selu(x: jax.Array) -> jax.Array:
-  """jax.nn.selu through exp, not expm1 (within 3e-7 of it in float32): XLA:CPU's expm1 is
-  twice as slow, and the demo's map tokens ([E,P,L,D], 2.6M values) pass through it each step:
-  8.3 -> 4.8 ms forward and 9.6 -> 4.8 ms backward on one core of the 2-core AMD EPYC."""
-  negative = _SELU_ALPHA * (jnp.exp(jnp.where(x > 0, 0.0, x)) - 1.0)
-  return _SELU_SCALE * jnp.where(x > 0, x, negative.astype(x.dtype))
-
-
 def _masked(x: jax.Array, valid: jax.Array) -> jax.Array:
   """Zeroes padded rows, so nothing downstream can depend on (or be NaN from) padded values."""
   return jnp.where(valid[..., None], x, 0.0)
 
 
 def _pooled(tokens: jax.Array, valid: jax.Array, axis: int,
-            proj: Dense) -> tuple[jax.Array, jax.Array]:
+            proj: nnx.Linear) -> tuple[jax.Array, jax.Array]:
   """PointNet-style pooling: tokens [E,U,V,D], valid [E,U,V] -> the max over the valid
   entries along `axis` (1 or 2, kept with size 1), projected again; an empty row is zero."""
   masked = jnp.where(valid[..., None], tokens, jnp.finfo(tokens.dtype).min)
@@ -114,7 +102,7 @@ class SceneTokenizer(nnx.Module):
 
   def __init__(self, layout: BatchLayout, d_model: int, *, use_traffic_lights: bool,
                rngs: nnx.Rngs, roadgraph_tokens: str = "points", agent_tokens: str = "steps",
-               traffic_light_tokens: str = "steps"):
+               traffic_light_tokens: str = "steps", cpu_kernels: bool = False):
     _check_choice("roadgraph_tokens", roadgraph_tokens, ROADGRAPH_TOKENS)
     _check_choice("agent_tokens", agent_tokens, AGENT_TOKENS)
     _check_choice("traffic_light_tokens", traffic_light_tokens, TRAFFIC_LIGHT_TOKENS)
@@ -122,9 +110,10 @@ class SceneTokenizer(nnx.Module):
     self.roadgraph_tokens = roadgraph_tokens
     self.agent_tokens = agent_tokens
     self.traffic_light_tokens = traffic_light_tokens
+    self.cpu_kernels = cpu_kernels
     # The names of the token groups `__call__` returns, in order.
     self.modalities = ("agents", "roadgraph") + (("traffic_lights",) if use_traffic_lights else ())
-    lin = lambda n: Dense(n, d_model, rngs=rngs)  # noqa: E731
+    lin = lambda n: cpu.linear(n, d_model, cpu_kernels=cpu_kernels, rngs=rngs)  # noqa: E731
     zeros = lambda *s: nnx.Param(jnp.zeros(s, jnp.float32))  # noqa: E731
     agent_dim = layout.agent_feature_dim + womd_spec.NUM_AGENT_TYPES
     self.target_proj = lin(agent_dim)
@@ -160,9 +149,10 @@ class SceneTokenizer(nnx.Module):
     agent_type = jnp.broadcast_to(agents.type[..., None], agent_valid.shape)
     agent_inputs = _masked(with_one_hot(agents.features, agent_type, womd_spec.NUM_AGENT_TYPES),
                            agent_valid).astype(dt)
+    selu = lambda x: cpu.selu(x, self.cpu_kernels)  # noqa: E731
     agent_tokens = jnp.concatenate([
-        _selu(self.target_proj(agent_inputs[:, :1])),
-        _selu(self.interaction_proj(agent_inputs[:, 1:])),
+        selu(self.target_proj(agent_inputs[:, :1])),
+        selu(self.interaction_proj(agent_inputs[:, 1:])),
     ], axis=1)
     agent_tokens = (agent_tokens + self.agent_embedding[...].astype(dt)[:, None]
                     + self.time_embedding[...].astype(dt))
@@ -172,7 +162,7 @@ class SceneTokenizer(nnx.Module):
       agent_tokens, agent_valid = _pooled(agent_tokens, agent_valid, 2, self.agent_pool_proj)
     roads = _masked(with_one_hot(roadgraph.features, roadgraph.type,
                                  womd_spec.NUM_ROADGRAPH_TYPES), roadgraph_valid).astype(dt)
-    road_tokens = _selu(self.roadgraph_proj(roads)) + self.point_embedding[...].astype(dt)
+    road_tokens = selu(self.roadgraph_proj(roads)) + self.point_embedding[...].astype(dt)
     if self.roadgraph_tokens == "polylines":  # [E,P,L,D] -> [E,P,1,D]
       road_tokens, roadgraph_valid = _pooled(road_tokens, roadgraph_valid, 2, self.polyline_proj)
     parts = [(agent_tokens, agent_valid), (road_tokens, roadgraph_valid)]
@@ -180,7 +170,7 @@ class SceneTokenizer(nnx.Module):
       light_inputs = _masked(with_one_hot(lights.features, lights.state,
                                           womd_spec.NUM_TRAFFIC_LIGHT_STATES),
                              light_valid).astype(dt)
-      light_tokens = (_selu(self.light_proj(light_inputs))
+      light_tokens = (selu(self.light_proj(light_inputs))
                       + self.light_time_embedding[...].astype(dt)[:, None])
       if self.traffic_light_tokens == "lights":  # [E,H,S,D] -> [E,1,S,D]
         light_tokens, light_valid = _pooled(light_tokens, light_valid, 1, self.light_pool_proj)
@@ -197,14 +187,16 @@ class LatentEncoder(nnx.Module):
 
   def __init__(self, d_model: int, num_heads: int, ffn_dim: int, num_latents: int,
                num_cross_attention_layers: int, num_self_attention_layers: int, *,
-               dropout: float, attention_dropout: float, remat: bool, rngs: nnx.Rngs):
+               dropout: float, attention_dropout: float, remat: bool, rngs: nnx.Rngs,
+               cpu_kernels: bool = False):
     if num_cross_attention_layers < 1:
       raise ValueError("the encoder needs at least one cross-attention layer")
     if num_cross_attention_layers > max(num_self_attention_layers, 1):
       raise ValueError("num_cross_attention_layers must not exceed num_self_attention_layers")
     self.remat = remat
     self.latents = nnx.Param(0.02 * jax.random.normal(rngs.params(), (num_latents, d_model)))
-    kw = dict(dropout=dropout, attention_dropout=attention_dropout, rngs=rngs)
+    kw = dict(dropout=dropout, attention_dropout=attention_dropout, rngs=rngs,
+              cpu_kernels=cpu_kernels)
     self.cross_layers = nnx.List([
         AttentionLayer(d_model, num_heads, ffn_dim, cross=True, **kw)
         for _ in range(num_cross_attention_layers)])
@@ -234,8 +226,9 @@ class FactorizedAgentAttention(nnx.Module):
   """
 
   def __init__(self, d_model: int, num_heads: int, ffn_dim: int, *, dropout: float,
-               attention_dropout: float, remat: bool, rngs: nnx.Rngs):
-    kw = dict(cross=False, dropout=dropout, attention_dropout=attention_dropout, rngs=rngs)
+               attention_dropout: float, remat: bool, rngs: nnx.Rngs, cpu_kernels: bool = False):
+    kw = dict(cross=False, dropout=dropout, attention_dropout=attention_dropout, rngs=rngs,
+              cpu_kernels=cpu_kernels)
     self.remat = remat
     self.time_layer = AttentionLayer(d_model, num_heads, ffn_dim, **kw)
     self.space_layer = AttentionLayer(d_model, num_heads, ffn_dim, **kw)

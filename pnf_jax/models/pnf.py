@@ -24,15 +24,12 @@ that has per-agent tokens and a scene encoding (the MotionLM model reuses it).
 
 from __future__ import annotations
 
-from typing import Sequence
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from pnf_jax.models.attention import hash_keep_mask
-from pnf_jax.models.dense import Dense
+from pnf_jax.models import cpu_kernels as cpu
 
 GAINS = ("none", "constant", "learned")
 
@@ -41,7 +38,7 @@ class Gain(nnx.Module):
   """Scalar gain in (-1, 1) per embedding row: z [..., D] -> [..., 1]."""
 
   def __init__(self, kind: str, dim: int, hidden_dim: int, initial_gain: float = 0.0, *,
-               rngs: nnx.Rngs):
+               rngs: nnx.Rngs, cpu_kernels: bool = False):
     if kind not in GAINS:
       raise ValueError(f"unknown PnF gain {kind!r}; expected one of {GAINS}")
     if not -1.0 < initial_gain < 1.0:
@@ -53,9 +50,10 @@ class Gain(nnx.Module):
     # `initial_gain` starts every row's alpha at that value instead.
     logit = float(np.arctanh(initial_gain))
     if kind == "learned":
-      self.fc1 = Dense(dim, hidden_dim, rngs=rngs)
-      self.fc2 = Dense(hidden_dim, 1, kernel_init=nnx.initializers.zeros_init(),
-                            bias_init=nnx.initializers.constant(logit), rngs=rngs)
+      self.fc1 = cpu.linear(dim, hidden_dim, cpu_kernels=cpu_kernels, rngs=rngs)
+      self.fc2 = cpu.linear(hidden_dim, 1, kernel_init=nnx.initializers.zeros_init(),
+                            bias_init=nnx.initializers.constant(logit), cpu_kernels=cpu_kernels,
+                            rngs=rngs)
     elif kind == "constant":
       self.logit = nnx.Param(jnp.full((), logit, jnp.float32))
 
@@ -71,9 +69,11 @@ class GatedEmbedding(nnx.Module):
   """x [..., in_dim] -> alpha * emb(mask * x) [..., dim], zero where x is zero."""
 
   def __init__(self, in_dim: int, dim: int, column_mask: np.ndarray, gain: str,
-               gain_hidden_dim: int, initial_gain: float = 0.0, *, rngs: nnx.Rngs):
-    self.embed = Dense(in_dim, dim, use_bias=False, rngs=rngs)
-    self.gain = Gain(gain, dim, gain_hidden_dim, initial_gain, rngs=rngs)
+               gain_hidden_dim: int, initial_gain: float = 0.0, *, rngs: nnx.Rngs,
+               cpu_kernels: bool = False):
+    self.embed = cpu.linear(in_dim, dim, use_bias=False, cpu_kernels=cpu_kernels, rngs=rngs)
+    self.gain = Gain(gain, dim, gain_hidden_dim, initial_gain, rngs=rngs,
+                     cpu_kernels=cpu_kernels)
     # Static (hashable) column indices kept by the enabled groups; None keeps every column.
     kept = tuple(int(i) for i in np.flatnonzero(column_mask))
     self.kept_columns = None if len(kept) == in_dim else kept
@@ -99,28 +99,29 @@ class PnfFusion(nnx.Module):
   def __init__(self, dim: int, agent_column_mask: np.ndarray, scene_column_mask: np.ndarray,
                *, gain: str = "learned", gain_hidden_dim: int = 8, initial_gain: float = 0.0,
                use_agent: bool = True, use_scene: bool = True, answer_dropout: float = 0.0,
-               rngs: nnx.Rngs):
+               rngs: nnx.Rngs, cpu_kernels: bool = False):
     if not 0.0 <= answer_dropout < 1.0:
       raise ValueError(f"PnF answer_dropout={answer_dropout}: must lie in [0, 1)")
     agent = scene = None
     if use_agent and len(agent_column_mask) > 0:
       agent = GatedEmbedding(len(agent_column_mask), dim, agent_column_mask, gain,
-                             gain_hidden_dim, initial_gain, rngs=rngs)
+                             gain_hidden_dim, initial_gain, rngs=rngs, cpu_kernels=cpu_kernels)
     if use_scene and len(scene_column_mask) > 0:
       scene = GatedEmbedding(len(scene_column_mask), dim, scene_column_mask, gain,
-                             gain_hidden_dim, initial_gain, rngs=rngs)
+                             gain_hidden_dim, initial_gain, rngs=rngs, cpu_kernels=cpu_kernels)
     self.agent = nnx.data(agent)
     self.scene = nnx.data(scene)
     # Only its RNG stream is used (rows are dropped whole and not rescaled: a kept row must
     # look exactly as at evaluation). Made only when on, so other streams stay as they were.
     self.answer_drop = nnx.data(nnx.Dropout(answer_dropout, rngs=rngs)
                                 if answer_dropout > 0.0 else None)
+    self.cpu_kernels = cpu_kernels
 
   def _dropped(self, multihot: jax.Array, deterministic: bool) -> jax.Array:
     if self.answer_drop is None or deterministic:
       return multihot
-    keep = hash_keep_mask(self.answer_drop.rngs(), multihot.shape[:-1] + (1,),
-                          float(self.answer_drop.rate))
+    keep = cpu.keep_mask(self.answer_drop.rngs(), multihot.shape[:-1] + (1,),
+                         float(self.answer_drop.rate), self.cpu_kernels)
     return jnp.where(keep, multihot, jnp.zeros_like(multihot))
 
   def agent_offset(self, agent_multihot: jax.Array, dtype=jnp.float32, *,

@@ -32,6 +32,9 @@ def _base_config() -> config_dict.ConfigDict:
   c.dropout = 0.1  # residual dropout in every attention layer and MLP
   c.attention_dropout = 0.0  # dropout on attention probabilities
   c.remat = False  # rematerialise each transformer layer in the backward pass
+  # The XLA:CPU kernels (pnf_jax/models/cpu_kernels.py): "auto" uses them with the CPU backend
+  # and the standard ops (nnx.Linear, jax.nn.dot_product_attention, ...) elsewhere; "on", "off".
+  c.cpu_kernels = "auto"
 
   c.encoder = config_dict.ConfigDict()
   c.encoder.num_latents = 192

@@ -18,6 +18,7 @@ from ml_collections import config_dict
 
 from pnf_jax.data.batch import Batch, BatchLayout, flatten_targets
 from pnf_jax.data.womd_spec import NUM_AGENT_TYPES
+from pnf_jax.models import cpu_kernels as cpu
 from pnf_jax.models.decoder import GmmDecoder
 from pnf_jax.models.intention_points import check_kind
 from pnf_jax.models.encoder import (FUSIONS, FactorizedAgentAttention, LatentEncoder,
@@ -39,8 +40,9 @@ class Wayformer(nnx.Module):
     if fusion not in FUSIONS:
       raise ValueError(f"encoder.fusion={fusion!r}; expected one of {FUSIONS}")
     d = config.d_model
+    cpu_kernels = cpu.enabled(config.cpu_kernels)
     common = dict(dropout=config.dropout, attention_dropout=config.attention_dropout,
-                  remat=config.remat, rngs=rngs)
+                  remat=config.remat, rngs=rngs, cpu_kernels=cpu_kernels)
     if fusion == "factorized" and config.encoder.agent_tokens != "steps":
       raise ValueError("encoder.fusion='factorized' attends over each agent's history steps: "
                        f"it needs encoder.agent_tokens='steps', not {config.encoder.agent_tokens!r}")
@@ -48,7 +50,7 @@ class Wayformer(nnx.Module):
                                     roadgraph_tokens=config.encoder.roadgraph_tokens,
                                     agent_tokens=config.encoder.agent_tokens,
                                     traffic_light_tokens=config.encoder.traffic_light_tokens,
-                                    rngs=rngs)
+                                    rngs=rngs, cpu_kernels=cpu_kernels)
     sizes = (d, config.num_heads, config.ffn_dim, config.encoder.num_latents,
              config.encoder.num_cross_attention_layers, config.encoder.num_self_attention_layers)
     self.late_fusion = fusion == "late"
@@ -80,7 +82,7 @@ class Wayformer(nnx.Module):
                       gain=config.pnf.gain, gain_hidden_dim=config.pnf.gain_hidden_dim,
                       initial_gain=config.pnf.initial_gain, use_agent=config.pnf.agent,
                       use_scene=config.pnf.scene, answer_dropout=config.pnf.answer_dropout,
-                      rngs=rngs)
+                      rngs=rngs, cpu_kernels=cpu_kernels)
     self.pnf = nnx.data(pnf)
 
   def encode(self, batch: Batch, *, deterministic: bool) -> jax.Array:

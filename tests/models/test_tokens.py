@@ -174,16 +174,6 @@ def test_unknown_token_kinds_fail_clearly(key, bad):
     helpers.build(_config(pooled=False, **{key: bad}))
 
 
-def test_the_token_activation_is_selu_in_value_and_gradient():
-  x = np.concatenate([np.linspace(-30, 30, 601), [-1e-6, 0.0, 1e-6]]).astype(np.float32)
-  np.testing.assert_allclose(encoder_lib._selu(x), jax.nn.selu(x), rtol=1e-6, atol=4e-7)
-  grad = lambda f: jax.vmap(jax.grad(f))(x)  # noqa: E731
-  np.testing.assert_allclose(grad(encoder_lib._selu), grad(jax.nn.selu), rtol=1e-6, atol=4e-7)
-  half = encoder_lib._selu(x.astype(jax.numpy.bfloat16))
-  assert half.dtype == jax.numpy.bfloat16
-  np.testing.assert_allclose(np.asarray(half, np.float32), jax.nn.selu(x), rtol=2e-2, atol=2e-2)
-
-
 def test_with_one_hot_appends_the_ids_one_hot():
   features = np.arange(12, dtype=np.float32).reshape(3, 4)
   ids = np.array([0, 20, -1], np.int8)

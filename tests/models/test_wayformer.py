@@ -8,7 +8,7 @@ from flax import nnx
 
 from pnf_jax.data import batch as batch_lib
 from pnf_jax.mllm import vocab
-from pnf_jax.models import attention, presets
+from pnf_jax.models import cpu_kernels, presets
 from pnf_jax.models.loss import compute_loss
 from pnf_jax.models.summary import abstract_model, parameter_counts, preset_layout
 from tests.models import helpers
@@ -54,7 +54,7 @@ def test_the_per_head_attention_layout_gives_the_same_model_and_hides_padding(ti
   batch = helpers.batch(seed=3)
   batch.roadgraph.valid[0, 1] = False
   base = helpers.forward(graphdef, state, batch)
-  monkeypatch.setattr(attention, "PER_HEAD_MIN_KEYS", 1)
+  monkeypatch.setattr(cpu_kernels, "PER_HEAD_MIN_KEYS", 1)
   forward = jax.jit(lambda s, b: nnx.merge(graphdef, s)(b, deterministic=True))
   per_head = forward(state, batch)
   np.testing.assert_allclose(per_head.gmm, base.gmm, rtol=1e-5, atol=1e-5)
@@ -70,7 +70,7 @@ def test_the_per_head_attention_layout_gives_the_same_model_and_hides_padding(ti
       return compute_loss(pred, batch, config.loss)[0]
     return jax.tree.leaves(jax.jit(jax.grad(loss))(params))
   per_head_grads = grads()
-  monkeypatch.setattr(attention, "PER_HEAD_MIN_KEYS", 10**9)
+  monkeypatch.setattr(cpu_kernels, "PER_HEAD_MIN_KEYS", 10**9)
   head_major_grads = grads()
   # Absolute tolerance on the gradients' scale: some (the key bias) are zero up to rounding.
   scale = max(float(np.abs(g).max()) for g in head_major_grads)
@@ -145,3 +145,37 @@ def test_training_mode_dropout_and_remat_under_a_functional_step():
     results.append([np.asarray(g) for g in jax.tree.leaves(grads)])
   for a, b in zip(*results):
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("fusion", ["early", "factorized"])
+def test_cpu_kernels_and_standard_ops_are_one_model(fusion):
+  """model.cpu_kernels switches kernels, not the model: the same parameters, forecasts and
+  gradients with the XLA:CPU kernels and with the standard ops."""
+  models = {}
+  for setting in ("on", "off"):
+    config = helpers.tiny_config(enabled=True)
+    config.cpu_kernels, config.encoder.fusion = setting, fusion
+    config.pnf.gain = "learned"
+    models[setting] = (config, *helpers.build(config))
+  (config, graph_on, state_on), (_, graph_off, state_off) = models["on"], models["off"]
+  assert jax.tree.structure(state_on) == jax.tree.structure(state_off)
+  for a, b in zip(jax.tree.leaves(state_on), jax.tree.leaves(state_off)):
+    if jax.dtypes.issubdtype(a.dtype, jax.dtypes.prng_key):  # the dropout streams' keys
+      a, b = jax.random.key_data(a), jax.random.key_data(b)
+    np.testing.assert_array_equal(a, b)
+  batch = helpers.batch(seed=2)
+  on, off = helpers.forward(graph_on, state_on, batch), helpers.forward(graph_off, state_off, batch)
+  np.testing.assert_allclose(on.gmm, off.gmm, rtol=1e-4, atol=1e-4)
+  np.testing.assert_allclose(on.mode_logits, off.mode_logits, rtol=1e-4, atol=1e-4)
+
+  def grads(graphdef, state):
+    graph, params, rest = nnx.split(nnx.merge(graphdef, state), nnx.Param, ...)
+    def loss(p):
+      pred = nnx.merge(graph, p, rest)(batch, deterministic=True)
+      return compute_loss(pred, batch, config.loss)[0]
+    return jax.tree.leaves(jax.jit(jax.grad(loss))(params))
+
+  with_kernels, standard = grads(graph_on, state_on), grads(graph_off, state_off)
+  scale = max(float(np.abs(g).max()) for g in standard)
+  for a, b in zip(with_kernels, standard):
+    np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5 * scale)
