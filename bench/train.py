@@ -11,9 +11,9 @@ before and after each loop, and each loop is set against the mean of the two (th
 shared machine). Goal: the loop loses < 10% to input and logging. Also printed: the input
 alone and the step's CPU time (on a CPU-only host both share the cores, which bounds the loop).
 
-  python bench/train.py                      # demo sizes on the cached synthetic dataset
-  python bench/train.py --config=configs/womd_wayformer.py:baseline --steps=60
-  python bench/train.py --config.demo.batch_size=32
+  python bench/train.py                      # the demo's sizes on its synthetic dataset
+  python bench/train.py --config=configs/womd_wayformer.py:demo,baseline --steps=60
+  python bench/train.py --config.data.batch_size=32
 
 Numbers on a shared machine are noisy; the table names the machine.
 """
@@ -31,7 +31,8 @@ from ml_collections import config_flags
 
 _REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 _CONFIG = config_flags.DEFINE_config_file(
-    "config", os.path.join(_REPO, "configs", "womd_wayformer.py"), "Config (demo sizes used).")
+    "config", os.path.join(_REPO, "configs", "womd_wayformer.py:demo"),
+    "Config: its sizes, on the demo's synthetic dataset.")
 flags.DEFINE_integer("steps", 60, "Measured steps of the full loop (after warm-up).")
 flags.DEFINE_integer("log_every", 10, "Logging interval of the loop (its rate samples).")
 FLAGS = flags.FLAGS
@@ -118,9 +119,8 @@ def main(argv):
             (time.process_time() - cpu) / (len(rates) * FLAGS.log_every))
 
   # The full loop from each source, with the model-only step timed before and after each: on
-  # a shared host the machine's speed drifts within minutes (the same step read 40 to 99 ms
-  # in one process on the 2-core AMD EPYC, 2026-12-20), so each loop is set against the mean
-  # of the two model-only figures beside it.
+  # a shared host the machine's speed drifts within minutes, so each loop is set against the
+  # mean of the two model-only figures beside it.
   step_rates, step_cpus, loop = [], [], {}
   rate, cpu = model_only()
   step_rates.append(rate)

@@ -1,19 +1,26 @@
 r"""Command line: train and evaluate, evaluate a checkpoint, or write predictions.
 
-  python -m pnf_jax.main --config=configs/womd_wayformer.py --workdir=/tmp/pnf
-  python -m pnf_jax.main --config=configs/womd_wayformer.py:baseline --workdir=/tmp/base \
-    --config.train.num_steps=1000
+  python -m pnf_jax.main --config=configs/womd_wayformer.py --workdir=/tmp/pnf \
+    --config.data.train_files=... --config.data.eval_files=... --config.data.sidecar_dir=...
+  python -m pnf_jax.main --config=configs/womd_wayformer.py:baseline --workdir=/tmp/base ...
   python -m pnf_jax.main --config=... --workdir=/tmp/pnf --mode=evaluate --config.eval.checkpoint=best
   python -m pnf_jax.main --config=... --workdir=/tmp/pnf --mode=predict
 
-With no `config.data.train_files`, `train_and_evaluate` runs the synthetic demo (pnf_jax/train/demo.py).
+With no `config.data.train_files`, training runs the synthetic demo (pnf_jax/train/demo.py):
+the config file's `demo` variant, with the command line's overrides applied to it.
 On several hosts (TPU pod slices, multi-node GPU) pass --distributed on every process.
 """
+
+import importlib.util
 
 from absl import app
 from absl import flags
 from absl import logging
 from ml_collections import config_flags
+from ml_collections.config_flags import config_path
+
+# Imports no JAX: the heap policy must be set before JAX starts its threads.
+from pnf_jax.train import host_memory
 
 _CONFIG = config_flags.DEFINE_config_file(
     "config", None, "Config file, e.g. configs/womd_wayformer.py[:variant].", lock_config=True)
@@ -25,28 +32,44 @@ _DISTRIBUTED = flags.DEFINE_bool("distributed", False,
 _RETAIN_HEAP = flags.DEFINE_bool(
     "retain_heap", True,
     "Where no JAX GPU/TPU plugin is installed: keep freed memory in the process heap instead "
-    "of returning it to the OS (pnf_jax/train/host_memory.py); saves the per-step page faults of "
-    "CPU training, holds the peak memory.")
+    "of returning it to the OS (pnf_jax/train/host_memory.py); saves the per-step page faults "
+    "of CPU training, holds the peak memory.")
 flags.mark_flags_as_required(["config", "workdir"])
+
+
+def demo_config():
+  """The config file again with its `demo` variant, and the command line's overrides."""
+  path, _, arg = flags.FLAGS["config"].config_filename.partition(":")
+  tokens = [t for t in arg.split(",") if t.strip()]
+  if "demo" not in tokens:
+    tokens.append("demo")
+  spec = importlib.util.spec_from_file_location("demo_config_file", path)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  config = module.get_config(",".join(tokens))
+  for key, value in config_flags.get_override_values(flags.FLAGS["config"]).items():
+    config_path.set_value(key, config, value)
+  return config
 
 
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-  from pnf_jax.train import host_memory
   if _RETAIN_HEAP.value:
-    host_memory.retain_freed_memory_on_cpu()  # before JAX and TF start their threads
-  import jax  # after flag parsing, so --help stays fast
+    host_memory.retain_freed_memory_on_cpu()
+  # JAX, TensorFlow and the training code load only now: after the heap policy, and not at
+  # all for --help. The demo's parent process never loads TensorFlow (pnf_jax.train.demo).
+  import jax  # pylint: disable=g-import-not-at-top
   if _DISTRIBUTED.value:
     jax.distributed.initialize()
   logging.info("JAX %s: process %d of %d, devices %s", jax.__version__, jax.process_index(),
                jax.process_count(), jax.devices())
   config, workdir = _CONFIG.value, _WORKDIR.value
   if _MODE.value == "train_and_evaluate" and not config.data.train_files:
-    from pnf_jax.train import demo  # it loads the training code (and TensorFlow) only when it needs it
-    demo.run_demo(config, workdir)
+    from pnf_jax.train import demo  # pylint: disable=g-import-not-at-top
+    demo.run_demo(demo_config(), workdir)
     return
-  from pnf_jax.train import train
+  from pnf_jax.train import train  # pylint: disable=g-import-not-at-top
   if _MODE.value == "evaluate":
     train.evaluate(config, workdir)
   elif _MODE.value == "predict":

@@ -1,14 +1,15 @@
 """The one-command demo: synthetic WOMD data -> simulated MLLM answers -> baseline vs +PnF.
 
 `python -m pnf_jax.main --config=configs/womd_wayformer.py --workdir=DIR` with no
-`config.data.train_files` runs `run_demo`:
+`config.data.train_files` runs `run_demo` on the config's `demo` variant (its data, model and
+run sizes; `config.demo` says what to generate and how to schedule the two runs):
   1. generates a synthetic WOMD-format dataset once (cached under `config.demo.data_dir`, by
      default $PNF_JAX_CACHE or ~/.cache/pnf_jax, keyed by the generator settings);
   2. annotates it with the simulated MLLM backend through the real prompt/parse/sidecar path
      (`pnf_jax.mllm.annotate`; cached answers make a re-run free); side by side (3.), this
      runs in the +PnF run's process while the baseline already starts;
-  3. trains a baseline and a +PnF model of the demo size (`config.demo`) with the same data,
-     seed and steps (`train.train_and_evaluate` into DIR/baseline and DIR/pnf, resumable); on
+  3. trains a baseline and a +PnF model of the config's sizes with the same data, seed and
+     steps (`train.train_and_evaluate` into DIR/baseline and DIR/pnf, resumable); on
      a CPU-only host with two or more cores and `config.demo.side_by_side_min_available_gb`
      of available memory the two runs train side by side, each in its own process
      (`pnf_jax.train.processes`; `config.demo.side_by_side=False` runs them in turn);
@@ -18,10 +19,9 @@
         "pnf": {...}, "synthetic": true, "comparison": {...}, "by_type": {"VEHICLE": {"minADE":
         {"baseline", "pnf", "improvement", "paired_stderr"}, ..}, ..}, "meta": {...}}
      and DIR/demo_report.md (per type and horizon, `pnf_jax.eval.tables` format).
-Every PnF option of the config (groups, MLLM time offset), the decoder's trajectory prior, the
-loss and the mode aggregation carry over; the PnF gain is `config.demo.pnf_gain` (plain
-addition by default, see the config), which `--config=configs/womd_wayformer.py:gain=constant`
-also sets, so that variant demos the ablation.
+The two runs' configs are the given one with PnF off and on (`run_config`), so every option
+of the config carries over: `--config=configs/womd_wayformer.py:gain=constant` demos that
+ablation.
 """
 
 from __future__ import annotations
@@ -44,7 +44,6 @@ from pnf_jax.data.synthetic import writer as synthetic_writer
 from pnf_jax.eval import stderr, tables
 from pnf_jax.metrics import womd
 from pnf_jax.mllm import parse, prompts, vocab
-from pnf_jax.models import presets
 
 SYNTHETIC_LABEL = ("SYNTHETIC DATA: generated WOMD-format scenes with SIMULATED MLLM answers; "
                    "these numbers are not WOMD results")
@@ -74,7 +73,7 @@ def dataset_dir(config: ml_collections.ConfigDict) -> str:
   if config.demo.data_dir:
     return config.demo.data_dir
   key = json.dumps({"generator": synthetic_config_lib.GENERATOR_VERSION,
-                    "synthetic": config.synthetic.to_dict(),
+                    "synthetic": config.demo.synthetic.to_dict(),
                     "train": config.demo.num_train_scenarios,
                     "eval": config.demo.num_eval_scenarios,
                     "seed": config.demo.seed}, sort_keys=True, default=str)
@@ -97,7 +96,7 @@ def ensure_dataset(config: ml_collections.ConfigDict) -> tuple[str, str]:
               (("train", d.num_train_scenarios), ("validation", d.num_eval_scenarios))]
     print(f"[demo] generating {d.num_train_scenarios} synthetic train and "
           f"{d.num_eval_scenarios} validation scenarios into {directory}", flush=True)
-    synthetic_writer.write_splits(directory, splits, d.seed, config.synthetic,
+    synthetic_writer.write_splits(directory, splits, d.seed, d.synthetic,
                                   num_workers=workers)
     with open(os.path.join(directory, "COMPLETE"), "w") as f:
       f.write(f"generated in {time.perf_counter() - t0:.1f} s\n")
@@ -160,52 +159,18 @@ def ensure_sidecars(config: ml_collections.ConfigDict, train_glob: str, eval_glo
   return directory
 
 
-def pnf_gain(config: ml_collections.ConfigDict) -> str:
-  """The +PnF run's gain: `config.demo.pnf_gain`, or the model's where that is empty."""
-  return config.demo.pnf_gain or config.model.pnf.gain
-
-
 def run_config(config: ml_collections.ConfigDict, train_glob: str, eval_glob: str,
                sidecar_dir: str, pnf: bool) -> ml_collections.ConfigDict:
-  """The config of one demo run: the user's config at the demo's sizes, PnF on or off."""
+  """The config of one demo run: the given config on the generated data, PnF on or off."""
   c = ml_collections.ConfigDict(config.to_dict())
-  d = config.demo
   c.data.train_files, c.data.eval_files = train_glob, eval_glob
   c.data.sidecar_dir = sidecar_dir if pnf else ""
-  c.data.num_targets, c.data.num_agents = d.num_targets, d.num_agents
-  c.data.num_polylines, c.data.points_per_polyline = d.num_polylines, d.points_per_polyline
-  c.data.batch_size, c.data.eval_batch_size = d.batch_size, d.eval_batch_size
-  c.data.num_roadgraph_samples = config.synthetic.num_roadgraph_samples
-  c.data.cache_examples = d.cache_examples
-  pnf_options = config.model.pnf.to_dict()
-  c.model = presets.get_model_config(d.model_preset)
-  c.model.pnf.update(pnf_options)
   c.model.pnf.enabled = pnf
-  c.model.pnf.gain = pnf_gain(config)
-  # The decoder's kinematic prior and intention points, and the encoder's tokens, carry over
-  # (demo.intention_points and demo.<kind>_tokens, where set, choose instead of the model's).
-  for key in ("trajectory_prior", "offset_scale_m", "offset_growth", "intention_points",
-              "intention_fit_endpoints"):
-    c.model.decoder[key] = config.model.decoder[key]
-  for key in ("roadgraph_tokens", "agent_tokens", "traffic_light_tokens"):
-    c.model.encoder[key] = d[key] or config.model.encoder[key]
-  if d.intention_points:
-    c.model.decoder.intention_points = d.intention_points
-  # Both runs fit the same points (same files and seed): fitted once, kept with the dataset.
+  # Both runs fit the same intention points (same files and seed): fitted once, kept with the
+  # dataset.
   c.model.decoder.intention_points_cache_dir = (config.model.decoder.intention_points_cache_dir
                                                 or os.path.dirname(train_glob))
-  # So do the loss and the mode aggregation (the demo preset differs only in its sizes).
-  c.model.loss = ml_collections.ConfigDict(config.model.loss.to_dict())
-  c.model.aggregation = ml_collections.ConfigDict(config.model.aggregation.to_dict())
-  if d.aggregation:  # demo.aggregation, where set, chooses the method
-    c.model.aggregation.method = d.aggregation
-  c.model.d_model, c.model.ffn_dim = d.d_model, 2 * d.d_model
-  c.model.encoder.num_latents, c.model.decoder.num_modes = d.num_latents, d.num_modes
-  c.train.num_steps, c.train.learning_rate = d.num_steps, d.learning_rate
-  c.train.warmup_steps, c.train.eval_every_steps = d.warmup_steps, d.eval_every_steps
-  c.train.log_every_steps = min(c.train.log_every_steps, d.eval_every_steps)
-  c.checkpoint.every_steps = d.checkpoint_every_steps
-  if d.compilation_cache and not c.train.compilation_cache_dir:
+  if config.demo.compilation_cache and not c.train.compilation_cache_dir:
     c.train.compilation_cache_dir = os.path.join(_cache_root(), "jax_compilation")
   return c
 
@@ -267,7 +232,7 @@ def _run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]
           for name, pnf in RUNS]
   for (name, pnf), spec in zip(RUNS, runs):
     print(f"[demo] training {name} "
-          f"({f'+PnF, gain {pnf_gain(config)}' if pnf else 'no MLLM features'}) in "
+          f"({f'+PnF, gain {config.model.pnf.gain}' if pnf else 'no MLLM features'}) in "
           f"{spec.workdir}{', side by side' if side_by_side else ''}", flush=True)
   if side_by_side:
     host_memory.release_free_memory()  # this process waits while the runs train
@@ -284,15 +249,15 @@ def _run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]
       metrics[spec.name] = train.train_and_evaluate(spec.config, spec.workdir,
                                                     progress_label=spec.name)
   accumulators = {spec.name: womd.MotionMetricsAccumulator.load(
-      logs.records_path(spec.workdir, "eval", config.demo.num_steps)) for spec in runs}
+      logs.records_path(spec.workdir, "eval", config.train.num_steps)) for spec in runs}
   report = build_report(metrics, accumulators)
   report["meta"] = {
       "label": SYNTHETIC_LABEL, "data": os.path.dirname(train_glob), "sidecars": sidecars,
       "mllm_backend": config.mllm.backend,
-      "pnf_gain": pnf_gain(config),
+      "pnf_gain": config.model.pnf.gain,
       "num_eval_scenarios": len(accumulators["pnf"].scenario_ids),
       "num_train_scenarios": config.demo.num_train_scenarios,
-      "train_steps": config.demo.num_steps,
+      "train_steps": config.train.num_steps,
       "side_by_side": side_by_side,
       # Side by side, "mllm" is spent in the +PnF run's process, within "train_and_eval".
       "seconds": {"data": data_s, "mllm": mllm_s,

@@ -14,7 +14,8 @@ DEFINITIONS = {"pnf_jax/models/presets.py", "pnf_jax/mllm/config.py",
                "pnf_jax/data/synthetic/config.py"}
 VARIANTS = ["", "baseline", "gain=none", "gain=constant", "gain=learned", "groups=signal",
             "groups=type+scene", "no_intention", "delay=0", "delay=1", "delay=2",
-            "preset=unitraj_parity", "tiny", "baseline,tiny", "gain=constant,no_scene,tiny"]
+            "preset=unitraj_parity", "tiny", "baseline,tiny", "gain=constant,no_scene,tiny",
+            "demo", "demo,tiny", "demo,baseline"]
 
 
 def _leaves(config, prefix=""):
@@ -76,7 +77,8 @@ def test_tiny_keeps_the_pnf_options_and_shrinks_everything():
   assert tiny.train.num_steps < 100 and tiny.data.batch_size <= 8
 
 
-@pytest.mark.parametrize("bad", ["gain=big", "groups=weather", "delay=3", "baselin", "preset=x"])
+@pytest.mark.parametrize("bad", ["gain=big", "groups=weather", "delay=3", "baselin", "preset=x",
+                                 "delay=soon", "gain", "tiny=maybe"])
 def test_unknown_variants_are_errors(bad):
   with pytest.raises(ValueError):
     womd_wayformer.get_config(bad)
@@ -86,4 +88,4 @@ def test_batch_sizes_split_over_the_test_devices():
   for variant in VARIANTS:
     config = womd_wayformer.get_config(variant)
     assert config.data.batch_size % 8 == 0 and config.data.eval_batch_size % 8 == 0, variant
-    assert config.demo.batch_size % 8 == 0 and config.demo.eval_batch_size % 8 == 0, variant
+

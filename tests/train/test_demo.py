@@ -3,7 +3,10 @@
 import glob
 import json
 import os
+import pathlib
 import shutil
+import subprocess
+import sys
 
 import pytest
 
@@ -14,6 +17,7 @@ from pnf_jax.train import processes
 from pnf_jax.metrics import womd
 from pnf_jax.mllm import parse
 
+REPO = pathlib.Path(__file__).resolve().parents[2]
 METRICS = ("minADE", "minFDE", "MissRate", "mAP", "SoftmAP")
 
 
@@ -22,7 +26,7 @@ def test_demo_writes_the_labelled_comparison(tiny_demo_dir, tmp_path, capsys, mo
   # The children of the side-by-side runs get this session's devices and compilation cache.
   for k, v in compilation_cache_env.items():
     monkeypatch.setenv(k, v)
-  config = womd_wayformer.get_config("tiny")
+  config = womd_wayformer.get_config("demo,tiny")
   config.demo.data_dir = tiny_demo_dir  # generated and annotated already: both are cached
   config.demo.side_by_side_min_available_gb = 0.0  # whatever memory the test machine has
   assert config.demo.side_by_side and processes.side_by_side_possible()
@@ -44,7 +48,7 @@ def test_demo_writes_the_labelled_comparison(tiny_demo_dir, tmp_path, capsys, mo
     assert c["delta"] == pytest.approx(saved["pnf"][k] - saved["baseline"][k])
     assert c["paired_stderr"] >= 0
   results = {run: womd.MotionMetricsAccumulator.load(
-      logs.records_path(str(tmp_path / run), "eval", config.demo.num_steps)).result()
+      logs.records_path(str(tmp_path / run), "eval", config.train.num_steps)).result()
       for run in ("baseline", "pnf")}
   vehicle_ade = saved["by_type"]["VEHICLE"]["minADE"]
   assert vehicle_ade["baseline"] == pytest.approx(
@@ -66,7 +70,7 @@ def test_demo_writes_the_labelled_comparison(tiny_demo_dir, tmp_path, capsys, mo
 
 
 def test_run_config_keeps_the_pnf_options_and_switches_only_pnf():
-  config = womd_wayformer.get_config("gain=constant,no_scene")
+  config = womd_wayformer.get_config("demo,gain=constant,no_scene")
   base = demo.run_config(config, "tr*", "va*", "side", pnf=False)
   pnf = demo.run_config(config, "tr*", "va*", "side", pnf=True)
   assert (base.model.pnf.enabled, pnf.model.pnf.enabled) == (False, True)
@@ -75,12 +79,19 @@ def test_run_config_keeps_the_pnf_options_and_switches_only_pnf():
   base.model.pnf.enabled = True
   base.data.sidecar_dir = "side"
   assert base.to_dict() == pnf.to_dict()  # same data, seed, steps and model otherwise
-  assert pnf.train.num_steps == config.demo.num_steps
+  assert pnf.train.num_steps == config.train.num_steps
+  # Both runs keep their (identical) fit with the dataset, so the second one reuses it.
+  fits = [demo.run_config(config, "/cache/data/tr*", "/cache/data/va*", "side", pnf)
+          .model.decoder.intention_points_cache_dir for pnf in (False, True)]
+  assert fits == ["/cache/data", "/cache/data"]
+  config.model.decoder.intention_points_cache_dir = "/mine"
+  assert demo.run_config(config, "/cache/data/tr*", "va*", "", False
+                         ).model.decoder.intention_points_cache_dir == "/mine"
 
 
 def test_the_demo_runs_share_a_compilation_cache_unless_told_otherwise(monkeypatch, tmp_path):
   monkeypatch.setenv("PNF_JAX_CACHE", str(tmp_path))
-  config = womd_wayformer.get_config("")
+  config = womd_wayformer.get_config("demo")
   runs = [demo.run_config(config, "tr*", "va*", "side", pnf=p) for p in (False, True)]
   assert {r.train.compilation_cache_dir for r in runs} == {str(tmp_path / "jax_compilation")}
   def cache_dir():
@@ -92,74 +103,45 @@ def test_the_demo_runs_share_a_compilation_cache_unless_told_otherwise(monkeypat
   assert cache_dir() == ""
 
 
-def test_the_demo_gain_is_plain_addition_unless_a_gain_variant_is_chosen():
-  default = womd_wayformer.get_config("")
-  assert default.model.pnf.gain == "learned"  # the product's default stays the paper's
-  assert demo.run_config(default, "tr*", "va*", "side", pnf=True).model.pnf.gain == "none"
-  learned = womd_wayformer.get_config("gain=learned")
-  assert demo.run_config(learned, "tr*", "va*", "side", pnf=True).model.pnf.gain == "learned"
-  default.demo.pnf_gain = ""
-  assert demo.run_config(default, "tr*", "va*", "side", pnf=True).model.pnf.gain == "learned"
+def test_the_demo_variant_sets_the_demo_sizes_over_the_paper_config():
+  paper, small = womd_wayformer.get_config(""), womd_wayformer.get_config("demo")
+  assert paper.model.pnf.gain == "learned"  # the product's default stays the paper's
+  assert small.model.pnf.gain == "none"  # the demo's: plain addition
+  assert womd_wayformer.get_config("demo,gain=learned").model.pnf.gain == "learned"
+  assert (paper.model.encoder.roadgraph_tokens, small.model.encoder.roadgraph_tokens) == (
+      "points", "polylines")
+  assert (paper.model.decoder.intention_points, small.model.decoder.intention_points) == (
+      "none", "kmeans")
+  assert (paper.model.aggregation.method, small.model.aggregation.method) == ("nms", "multipath")
+  assert small.data.cache_examples and not paper.data.cache_examples
+  assert small.train.num_steps < paper.train.num_steps and small.model.d_model < paper.model.d_model
+  # Only sizes and choices: the loss, the prior and every training rule are the paper config's.
+  assert small.model.loss.to_dict() == paper.model.loss.to_dict()
+  assert small.model.decoder.trajectory_prior == paper.model.decoder.trajectory_prior
+  assert small.demo.to_dict() == paper.demo.to_dict()
 
 
-def test_run_config_carries_the_loss_aggregation_prior_intention_points_and_tokens_over():
-  config = womd_wayformer.get_config("")
-  config.model.loss.classification_weight = 3.0
-  config.model.aggregation.nms_threshold = 4.0
-  config.model.decoder.trajectory_prior = "none"
-  config.model.decoder.offset_growth = "linear"
-  config.model.decoder.intention_points = "kmeans"
-  config.model.loss.mode_assignment = "intention_point"
-  c = demo.run_config(config, "tr*", "va*", "side", pnf=True)
-  assert c.model.loss.classification_weight == 3.0
-  assert c.model.aggregation.nms_threshold == 4.0
-  assert c.model.decoder.trajectory_prior == "none"
-  assert c.model.decoder.offset_growth == "linear"
-  assert c.model.decoder.intention_points == "kmeans"
-  assert c.model.loss.mode_assignment == "intention_point"
-  assert c.model.d_model == config.demo.d_model  # the sizes are still the demo's
-  # demo.intention_points chooses the demo's queries; "" leaves the model's.
-  def queries():
-    return demo.run_config(config, "tr*", "va*", "", False).model.decoder.intention_points
-  config.demo.intention_points = "none"
-  assert queries() == "none"
-  config.demo.intention_points = ""
-  assert queries() == "kmeans"
-  assert womd_wayformer.get_config("").demo.intention_points == "kmeans"  # the demo's default
-  # demo.<kind>_tokens likewise choose the demo's encoder tokens over the model's.
-  for key, wayformer, pooled in (("roadgraph_tokens", "points", "polylines"),
-                                 ("agent_tokens", "steps", "agents"),
-                                 ("traffic_light_tokens", "steps", "lights")):
-    tokens = lambda: demo.run_config(config, "tr*", "va*", "", False).model.encoder[key]  # noqa
-    config.model.encoder[key] = pooled
-    config.demo[key] = ""
-    assert tokens() == pooled, key
-    config.demo[key] = wayformer
-    assert tokens() == wayformer, key
-    assert womd_wayformer.get_config("").model.encoder[key] == wayformer  # Wayformer's
-  assert womd_wayformer.get_config("").demo.roadgraph_tokens == "polylines"  # the demo's default
-  # demo.aggregation likewise chooses the method and keeps the other aggregation settings.
-  config.demo.aggregation = ""
-  assert demo.run_config(config, "tr*", "va*", "", False).model.aggregation.method == "nms"
-  config.demo.aggregation = "multipath"
-  agg = demo.run_config(config, "tr*", "va*", "", False).model.aggregation
-  assert agg.method == "multipath" and agg.nms_threshold == 4.0
-  assert womd_wayformer.get_config("").demo.aggregation == "multipath"  # the demo's default
-  assert womd_wayformer.get_config("").model.aggregation.method == "nms"
-  # Both runs keep their (identical) fit with the dataset, so the second one reuses it.
-  fits = [demo.run_config(config, "/cache/data/tr*", "/cache/data/va*", "side", pnf)
-          .model.decoder.intention_points_cache_dir for pnf in (False, True)]
-  assert fits == ["/cache/data", "/cache/data"]
-  config.model.decoder.intention_points_cache_dir = "/mine"
-  assert demo.run_config(config, "/cache/data/tr*", "va*", "", False
-                         ).model.decoder.intention_points_cache_dir == "/mine"
+def test_main_without_data_runs_the_demo_variant_with_the_overrides(tmp_path):
+  code = ("import json, sys; from absl import flags; from pnf_jax import main; "
+          "flags.FLAGS(sys.argv); print(json.dumps(main.demo_config().to_dict(), default=str))")
+  args = ["--config=configs/womd_wayformer.py:gain=constant", f"--workdir={tmp_path}",
+          "--config.train.num_steps=7", "--config.demo.seed=3", "--config.data.batch_size=24"]
+  out = subprocess.run([sys.executable, "-c", code, *args], check=True, capture_output=True,
+                       text=True, cwd=REPO).stdout
+  config = json.loads(out.strip().splitlines()[-1])
+  want = womd_wayformer.get_config("gain=constant,demo")
+  assert config["data"]["num_targets"] == want.data.num_targets  # the demo's sizes
+  assert config["model"]["encoder"]["roadgraph_tokens"] == "polylines"
+  assert config["model"]["pnf"]["gain"] == "constant"  # the file's variant
+  assert (config["train"]["num_steps"], config["demo"]["seed"], config["data"]["batch_size"]) == (
+      7, 3, 24)  # and the command line's overrides, over the demo's
 
 
 def test_finished_sidecars_are_not_annotated_again(tiny_demo, tmp_path, monkeypatch):
   from pnf_jax.mllm import annotate as annotate_lib  # pylint: disable=g-import-not-at-top
   data_dir, sidecar_dir = tiny_demo
   copy = shutil.copytree(data_dir, tmp_path / "data")  # the session's dataset stays untouched
-  config = womd_wayformer.get_config("tiny")
+  config = womd_wayformer.get_config("demo,tiny")
   config.demo.data_dir = str(copy)
   train_glob, eval_glob = demo.ensure_dataset(config)
   calls = []
@@ -186,7 +168,7 @@ def test_finished_sidecars_are_not_annotated_again(tiny_demo, tmp_path, monkeypa
 def test_dataset_cache_key_follows_the_generator_settings():
   a = womd_wayformer.get_config()
   b = womd_wayformer.get_config()
-  b.synthetic.cyclist_probability = 0.9
+  b.demo.synthetic.cyclist_probability = 0.9
   assert demo.dataset_dir(a) != demo.dataset_dir(b)
   assert demo.dataset_dir(a) == demo.dataset_dir(womd_wayformer.get_config())
   a.demo.data_dir = "/x"

@@ -17,7 +17,7 @@ def test_a_failing_run_raises_with_its_name_and_traceback(dataset, tmp_path, mon
   for k, v in compilation_cache_env.items():
     monkeypatch.setenv(k, v)
   train_glob, eval_glob, sidecar_dir = dataset
-  config = womd_wayformer.get_config("tiny")
+  config = womd_wayformer.get_config("demo,tiny")
   good = demo.run_config(config, train_glob, eval_glob, sidecar_dir, pnf=False)
   broken = demo.run_config(config, str(tmp_path / "missing-*"), eval_glob, sidecar_dir, pnf=False)
   prepared = tmp_path / "prepared"
