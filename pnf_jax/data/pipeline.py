@@ -128,8 +128,8 @@ class _RecordReader:
 
   The TFRecord reader cannot resynchronise after a bad CRC or a truncation, so under
   `skip_corrupt` the rest of that file is skipped, and counted, and reading goes on with the
-  next file. Through Python each record costs about 4 ms more than tf.data's own reader (1.2 MB
-  WOMD-format records, 2-core x86_64), so the pipeline uses this reader only under
+  next file. Through Python each record costs milliseconds more than tf.data's own reader, so
+  the pipeline uses this reader only under
   `skip_corrupt`; otherwise a corrupt record stops tf.data's reader and
   `locate_corrupt_record` names it.
   """

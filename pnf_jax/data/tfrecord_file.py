@@ -1,8 +1,7 @@
 """TFRecord files written without TensorFlow: the record framing and its masked CRC-32C.
 
 The synthetic generator writes its shards with this, so that the demo's data process never
-imports TensorFlow (8 s of CPU on the 2-core AMD EPYC, before the generator processes could
-start). The bytes are those of `tf.io.TFRecordWriter` without compression
+imports TensorFlow (seconds of CPU before the generator processes could start). The bytes are those of `tf.io.TFRecordWriter` without compression
 (tests/data/test_tfrecord_file.py compares them); tf.data reads them.
 
 A record on disk: uint64 length, uint32 masked CRC-32C of those 8 bytes, the data, uint32 masked

@@ -21,8 +21,8 @@ _FAR = 1e9  # distance given to absent agents/segments so top-k never prefers th
 
 def _stack_last(values: list[tf.Tensor]) -> tf.Tensor:
   """tf.stack(values, axis=-1), as a stack on a new first axis moved last: TF's stack along
-  the innermost axis copies value by value, 3.5x slower for the roadgraph's [B,T,P,L] planes
-  (one thread, 2-core AMD EPYC); the values are the same."""
+  the innermost axis copies value by value, several times slower for the roadgraph's [B,T,P,L]
+  planes; the values are the same."""
   rank = len(values[0].shape)
   return tf.transpose(tf.stack(values, axis=0), list(range(1, rank + 1)) + [0])
 
@@ -240,9 +240,9 @@ def roadgraph_features(parsed: dict[str, tf.Tensor], origin: tf.Tensor, cos: tf.
   run_start = valid & (~prev_valid | tf.not_equal(rg_id, prev_id))
   # A sample's id counts the starts up to it, so ids ascend along a row (an invalid sample
   # joins the segment before it with weight 0; id 0 holds what precedes the first start), and
-  # row r adds r * span: a row needs as many ids as the batch's largest count (~1-2k segments
-  # per scene, not n samples), and the flat ids are sorted, which the sorted segment ops take
-  # in one pass (0.6 of their 1.6 ms of CPU per scenario at the demo's sizes, 2-core AMD EPYC).
+  # row r adds r * span: a row needs as many ids as the batch's largest count (segments per
+  # scene, far fewer than n samples), and the flat ids are sorted, which the sorted segment ops
+  # take in one pass.
   def flat_ids(starts):
     local = tf.cumsum(tf.cast(starts, tf.int32), axis=1)
     span = tf.reduce_max(local) + 1

@@ -11,10 +11,9 @@ mean(theta))^2), where theta_j is the metric recomputed without the j-th part:
   are drawn over the sorted scenario ids, so the same scenarios give the same SE in any
   evaluation order.
 
-The SE estimate is itself noisy, by about 1/sqrt(2(J - 1)) relative: on the demo's 1200
-held-out scenarios, 20 blocks gave minADE SEs from 0.019 to 0.027 over five block draws (the
-delete-one value: 0.025), 100 blocks 0.023-0.027. Hence the closed form where it exists, and
-100 blocks for AP.
+The SE estimate is itself noisy, by about 1/sqrt(2(J - 1)) relative: a few dozen blocks move
+it by a fifth from one block draw to the next. Hence the closed form where it exists, and 100
+blocks for AP.
 """
 
 from __future__ import annotations

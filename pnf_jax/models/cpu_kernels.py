@@ -178,8 +178,7 @@ def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array, key_mask: ja
                           per_head: bool | None = None) -> jax.Array:
   """Softmax attention. q [B,Q,H,Dh], k/v [B,K,H,Dh], key_mask [B,K] or None -> [B,Q,H,Dh].
 
-  Written for CPU speed (measured against jax.nn.dot_product_attention's XLA path, which was
-  about 2x slower forward and backward on the encoder's 192 x 12,213 cross-attention): the
+  Written for XLA:CPU (`jax.nn.dot_product_attention` is the same function, slower there): the
   mask is an additive [B,K] bias and the softmax is normalised after the value product (so the
   probabilities are never divided). The softmax runs in float32 whatever the compute dtype.
   Dropout, when active, drops attention probabilities with a hash mask (see `hash_keep_mask`).
@@ -238,7 +237,7 @@ def per_head_attention(qs: Sequence[jax.Array], ks: Sequence[jax.Array], vs: Seq
   return heads
 
 
-# Queries per chunk of `_chunked_head`: 64 x 12,213 float32 logits (3 MB) stay near the cache.
+# Queries per chunk of `_chunked_head`: a chunk's logits over a long key sequence stay in cache.
 QUERY_CHUNK = 64
 
 
@@ -282,8 +281,7 @@ def _chunked_head(q: jax.Array, k: jax.Array, v: jax.Array, bias: jax.Array, see
   multiplied by V (and, backward, recomputed and differentiated) while still in cache, instead
   of streaming [B,Q,K] arrays through memory several times; no [B,Q,K] array is kept for the
   backward either. Dropout uses the same hash mask as `_head` (flat [B,Q,K] element indices).
-  Measured on the encoder's cross-attention (192 x 12,213, one core): about 25% less time
-  forward, 17% less forward + backward. bias is [B,1,K]; seed is the head's uint32 mask seed.
+  bias is [B,1,K]; seed is the head's uint32 mask seed.
   """
   return _chunked_head_fwd(q, k, v, bias, seed, rate)[0]
 

@@ -30,8 +30,9 @@ import numpy as np
 from flax import nnx
 
 from pnf_jax.models import cpu_kernels as cpu
+from pnf_jax.models import presets
 
-GAINS = ("none", "constant", "learned")
+GAINS = presets.PNF_GAINS
 
 
 class Gain(nnx.Module):

@@ -18,8 +18,10 @@ from __future__ import annotations
 from ml_collections import config_dict
 
 PRESETS = ("paper", "unitraj_parity", "tiny")
-PNF_GAINS = ("none", "constant", "learned")
-# Reasoning-type groups of the MLLM vocabulary (`pnf_jax.mllm.vocab`) that PnF can switch.
+PNF_GAINS = ("none", "constant", "learned")  # pnf_jax/models/pnf.py says what each does
+# The reasoning groups PnF uses by default: every group of the MLLM vocabulary
+# (`pnf_jax.mllm.vocab.GROUPS`, checked by tests/models/test_pnf.py); the config's variants
+# select among them.
 PNF_GROUPS = ("type", "signal", "intention", "scene")
 
 
@@ -50,8 +52,7 @@ def _base_config() -> config_dict.ConfigDict:
   # max-pooled, as MTR's agent encoder), num_history times fewer agent tokens.
   c.encoder.agent_tokens = "steps"
   # "steps": a token per traffic-light slot and step (Wayformer); "lights": one per slot (its
-  # steps max-pooled). WOMD has 16 slots, mostly empty: on the synthetic demo 11% of the
-  # per-step tokens are valid, and they were 176 of the encoder's 416 input tokens.
+  # steps max-pooled). WOMD has 16 slots, mostly empty, so per-step tokens are mostly padding.
   c.encoder.traffic_light_tokens = "steps"
   c.encoder.fusion = "early"  # one of pnf_jax.models.encoder.FUSIONS: "early", "late", "factorized"
 
@@ -65,11 +66,7 @@ def _base_config() -> config_dict.ConfigDict:
   c.decoder.trajectory_prior = "constant_velocity"
   c.decoder.offset_scale_m = 1.0
   # "constant": offsets in offset_scale_m at every step; "linear": times the step's time in
-  # seconds (a velocity-like offset; see pnf_jax/models/trajectory_prior.py). On the demo
-  # (pinned, seeds 0/1/2, 1600 held out) "linear" made the baseline better, minADE by
-  # 0.010/0.096/0.081 and minFDE by 0.14/1.18/0.35 (no 8-s vehicle failure: 6.3 m vs 13.9 m
-  # minFDE in seed 1), but the +PnF runs unsteady (minADE vs their baseline -0.119/+0.028/
-  # -0.047), so the demo keeps "constant".
+  # seconds (a velocity-like offset; see pnf_jax/models/trajectory_prior.py).
   c.decoder.offset_growth = "constant"
   # "none": learned mode queries only; "kmeans": each mode is also anchored on an endpoint
   # cluster of its target's type, fitted on the training split at the start of a fresh run
@@ -87,17 +84,16 @@ def _base_config() -> config_dict.ConfigDict:
   c.pnf.initial_gain = 0.0  # alpha at initialisation ("learned", "constant"); 0: a closed gate
   c.pnf.agent = True  # the agent-level (VSA) path
   c.pnf.scene = True  # the scene-level (SC) path
-  # Training only: drop each agent's / scene's answers whole with this probability. On the demo
-  # (intention points, seeds 0/1) 0.3 cut +PnF's minADE lead from 0.054/0.028 to 0.025/-0.098.
+  # Training only: drop each agent's / scene's answers whole with this probability, as if that
+  # agent or scene had not been annotated.
   c.pnf.answer_dropout = 0.0
   c.pnf.groups = list(PNF_GROUPS)  # enabled reasoning groups; other columns are masked out
 
   c.loss = config_dict.ConfigDict()
   c.loss.regression_weight = 1.0
   # "mean": the winner's NLL averaged over its valid future steps; "sum": summed over them. The
-  # sum is ~80x the mode cross-entropy at WOMD's horizon and dominates the clipped gradient;
-  # the mean keeps both terms on one scale whatever the horizon. Demo baseline, same data and
-  # seed (before the map fix of 5f40595): minADE 1.126 -> 0.936, mAP 0.167 -> 0.275.
+  # sum grows with the horizon and swamps the mode cross-entropy in the clipped gradient; the
+  # mean keeps both terms on one scale whatever the horizon.
   c.loss.nll_reduction = "mean"
   c.loss.classification_weight = 1.0
   # Which mode a target trains (regression and classification label): "closest_trajectory"
@@ -114,10 +110,7 @@ def _base_config() -> config_dict.ConfigDict:
   # Each target's weight in the loss by its type (vehicle, pedestrian, cyclist); the loss is
   # the weighted mean over the batch's targets. The leaderboard averages the three types with
   # equal weight while vehicles are most of the targets: weights above 1 for the rarer types
-  # move training towards that average. On the demo (2-core AMD EPYC, seed 0), (1, 1.5, 4.5),
-  # about the square root of the inverse type frequencies: +PnF's lead minADE -0.002, minFDE
-  # +0.012, mAP -0.000 (equal weights: +0.009, -0.002, +0.006); +PnF's pedestrians stayed 0.05
-  # minADE behind the baseline's (paired se 0.003).
+  # move training towards that average.
   c.loss.type_weights = (1.0, 1.0, 1.0)
 
   c.aggregation = config_dict.ConfigDict()

@@ -70,8 +70,8 @@ def _save_replicated_arrays_whole() -> None:
 
   orbax's default (replica-parallel saving, meant for many hosts writing one array together)
   slices every replicated array into one piece per device with an eagerly dispatched (and
-  compiled) slice op each. On one process that buys nothing: with 8 devices it made each save
-  of the tiny model 3 s on 2 cores instead of 0.7 s. The files written are the same.
+  compiled) slice op each. On one process that buys nothing and makes every save of a small
+  model several times slower. The files written are the same.
   """
   if jax.process_count() == 1:
     ocp.type_handlers.register_type_handler(

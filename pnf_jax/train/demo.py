@@ -138,8 +138,7 @@ def ensure_sidecars(config: ml_collections.ConfigDict, train_glob: str, eval_glo
   directory = sidecar_dir(config, train_glob)
   shards = files.list_shards(f"{train_glob},{eval_glob}")
   # What the sidecars were made from. When `COMPLETE` holds the same, the annotation is not run
-  # again: a run over cached answers still reads, plans and rewrites every shard (25 s of the
-  # demo on the 2-core AMD EPYC).
+  # again: a run over cached answers still reads, plans and rewrites every shard.
   stats = [(os.path.basename(s), os.stat(s)) for s in shards]
   made_from = json.dumps({"shards": [(name, st.st_size, st.st_mtime_ns) for name, st in stats],
                           "settings": setting, "parser": parse.PARSER_VERSION,
@@ -189,8 +188,8 @@ def run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   print(format_table(report), flush=True)
   memory_note = ""
   if memory.rss_mb is not None:
-    memory_note = (f", peak memory {memory.pss_mb / 1024:.1f} GiB (PSS; RSS summed over the "
-                   f"processes {memory.rss_mb / 1024:.1f} GiB)")
+    memory_note = (f", peak memory {memory.pss_mb:,.0f} MB (PSS; RSS summed over the "
+                   f"processes {memory.rss_mb:,.0f} MB)")
   print(f"[demo] report: {path} (+ demo_report.md), "
         f"{report['meta']['seconds']['total']:.0f} s{memory_note}", flush=True)
   return report

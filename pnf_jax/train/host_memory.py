@@ -3,10 +3,9 @@
 XLA on CPU allocates and frees its large per-call buffers on every step, from its worker
 threads. glibc gives each thread its own arena, grown and shrunk with mprotect/munmap, and
 serves blocks of 128 KB and more with mmap, unmapped on free: every step page-faults and zeroes
-them again. Measured on the demo's train step (2-core x86_64): about 51,000 minor faults and
-0.07 s of kernel time per step (a quarter of its CPU time); with one arena (M_ARENA_MAX = 1),
-no mmap'd blocks (M_MMAP_MAX = 0) and no trimming (M_TRIM_THRESHOLD) 5,100 faults and 0.008 s.
-The process then stays at its memory high-water mark. glibc assigns arenas when a thread first
+them again, a large share of a small step's CPU time in the kernel. With one arena
+(M_ARENA_MAX = 1), no mmap'd blocks (M_MMAP_MAX = 0) and no trimming (M_TRIM_THRESHOLD) the
+pages stay mapped and are reused; the process then stays at its memory high-water mark. glibc assigns arenas when a thread first
 allocates, so this must run before JAX (or TensorFlow) starts its threads: before importing them.
 """
 
@@ -69,7 +68,7 @@ def available_memory_gb() -> float | None:
     with open("/proc/meminfo") as f:
       for line in f:
         if line.startswith("MemAvailable:"):
-          return int(line.split()[1]) / 2**20  # kB -> GiB
+          return int(line.split()[1]) / 2**20  # kB -> 2**30 bytes
   except OSError:
     pass
   return None
@@ -109,7 +108,7 @@ _PAGE_KB = os.sysconf("SC_PAGE_SIZE") // 1024 if hasattr(os, "sysconf") else 4
 
 def _rss_kb(pid: int) -> int:
   """RSS from /proc/<pid>/statm: a counter the kernel keeps, so O(1) (smaps_rollup walks the
-  page tables: 64 ms of kernel time per sample of the demo's three processes)."""
+  page tables, which costs kernel time per read)."""
   try:
     with open(f"/proc/{pid}/statm") as f:
       return int(f.read().split()[1]) * _PAGE_KB
@@ -132,7 +131,7 @@ def process_tree_memory_mb(pid: int | None = None) -> tuple[float, float] | None
   """(RSS, PSS) in MB summed over `pid` (default: this process) and all its descendants, or
   None where /proc/<pid>/smaps_rollup is missing (not Linux 4.14+).
 
-  RSS counts the pages of shared libraries (TensorFlow's and XLA's, ~0.5 GB) once per process;
+  RSS counts the pages of shared libraries (TensorFlow's and XLA's) once per process;
   PSS splits each shared page between the processes that map it, so the PSS sum is the tree's
   share of physical memory.
   """
@@ -153,8 +152,8 @@ class TreeMemoryPeak:
 
   RSS comes from the kernel's counters (cheap); PSS from smaps_rollup, read only when the RSS
   sum passes its last reading's high by `pss_margin` (and on entry and exit), so the PSS peak
-  is the PSS at the RSS peaks, within that margin. Reading smaps_rollup every 0.5 s took 6% of
-  the demo's CPU on a 2-core host (kernel time, contended with the training runs).
+  is the PSS at the RSS peaks, within that margin: reading smaps_rollup at every sample would
+  take kernel time from the runs being measured.
   """
 
   def __init__(self, interval_s: float = 0.5, pss_margin: float = 0.01):

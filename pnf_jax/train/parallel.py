@@ -59,8 +59,8 @@ def process_local_batch_size(global_batch_size: int, mesh: Mesh) -> int:
 def to_global(tree: Any, sharding: NamedSharding) -> Any:
   """Builds global jax arrays from this process's numpy slices of a batch (a pytree)."""
   if jax.process_count() == 1:
-    # This process's slices are the whole batch: one transfer of the tree takes half the host
-    # time of building each leaf's global array (2.8 vs 5.5 ms for the demo's batch).
+    # This process's slices are the whole batch: one transfer of the tree costs less host time
+    # than building each leaf's global array.
     return jax.device_put(jax.tree.map(np.asarray, tree), sharding)
   return jax.tree.map(
       lambda x: jax.make_array_from_process_local_data(sharding, np.asarray(x)), tree)

@@ -2,10 +2,8 @@
 
 XLA on CPU runs the demo's small train step on about one core (its ops are too small to split
 over threads), so on a host with two or more cores two runs in two processes take little longer
-than one: on a 2-core x86_64 the demo's two runs took 289 s side by side against 410 s in turn,
-with the same report bit for bit. Side by side their memory adds up: each child hands its
-retained heap's free pages back every TRIM_INTERVAL_S, which brought the demo's peak (both
-children and the parent) from 6.7 to 6.0-6.4 GB.
+than one, with the same report bit for bit (docs/benchmarks.md). Side by side their memory
+adds up: each child hands its retained heap's free pages back every TRIM_INTERVAL_S.
 
 Each child is a fresh interpreter (multiprocessing "spawn": nothing of the parent's JAX or
 TensorFlow state, no forked threads); it applies the process-heap policy before JAX starts

@@ -122,8 +122,7 @@ def jit_train_step(run: Run):
   """The whole optimizer step as one jitted function over the mesh, on the TrainState's leaves:
   `(leaves, batch) -> (leaves, metrics)`, leaves donated (`jax.tree.leaves(state)`; `run.state`
   rebuilds the TrainState). Jitted on the TrainState itself, every call would flatten and
-  rebuild its ~280 nnx Variables in Python: 14.6 against 7.2 ms of CPU per call at the demo's
-  sizes on the 2-core AMD EPYC, of a step of ~175 ms."""
+  rebuild its hundreds of nnx Variables in Python, host time each step."""
   loss_fn = functools.partial(_loss, loss_config=run.config.model.loss)
   step = step_lib.make_train_step(run.graphdef, run.tx, run.schedule, loss_fn,
                                   ema_decay=run.config.train.ema_decay,

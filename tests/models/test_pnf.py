@@ -148,3 +148,7 @@ def test_answer_dropout_drops_whole_rows_in_training_only():
   with pytest.raises(ValueError, match="answer_dropout"):
     PnfFusion(16, *vocab.column_masks(vocab.GROUPS), answer_dropout=1.0,
               rngs=nnx.Rngs(0))
+
+
+def test_the_default_groups_are_the_vocabularys():
+  assert sorted(presets.PNF_GROUPS) == sorted(vocab.GROUPS)

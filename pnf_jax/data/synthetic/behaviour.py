@@ -136,7 +136,7 @@ def _gather(table: np.ndarray, first_row: np.ndarray, last: np.ndarray,
   i0 = idx.astype(np.int64)
   f = (idx - i0)[..., None]
   i0 += first_row.reshape(col)
-  a = np.take(table, i0, axis=0)  # (4x faster than table[i0] here)
+  a = np.take(table, i0, axis=0)  # np.take: faster than fancy indexing table[i0]
   return a + (np.take(table, i0 + 1, axis=0) - a) * f
 
 

@@ -116,7 +116,7 @@ def measure_history_leakage(paths) -> dict:
   return out
 
 
-DEMO_TARGETS = 4  # the demo's config.demo.num_targets: the first 4 tracks_to_predict by slot
+DEMO_TARGETS = 4  # the demo's data.num_targets: the first 4 tracks_to_predict by slot
 HORIZONS_S = (3, 5, 8)
 # Answers that make up an agent's hidden plan (signals and the 3 s intentions).
 PLAN_QUESTIONS = {"vehicle": ("signal", "keep_forward", "slow_down", "turn", "u_turn", "stop"),

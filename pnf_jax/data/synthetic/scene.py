@@ -17,8 +17,8 @@ from pnf_jax.data import womd_spec
 from pnf_jax.data.synthetic import agents as agents_lib
 from pnf_jax.data.synthetic import behaviour, hidden, maps, roadgraph, sensor
 
-# Scenes simulated together by sample_scenarios (16 were no faster than 8 on the 2-core AMD
-# EPYC: the pair tests, which grow with the scenes, then dominate).
+# Scenes simulated together by sample_scenarios: more share each pass's fixed cost, but the
+# pair tests grow with the scenes and dominate beyond this (bench/synthetic.py).
 SCENES_PER_PASS = 8
 CLASS_TO_TYPE = {"vehicle": womd_spec.TYPE_VEHICLE, "pedestrian": womd_spec.TYPE_PEDESTRIAN,
                  "cyclist": womd_spec.TYPE_CYCLIST}
@@ -89,9 +89,8 @@ def sample_scenarios(jobs: Iterable[tuple[np.random.SeedSequence, str]], cfg,
   `sample_scenario` gives (bit for bit), made `scenes_per_pass` at a time.
 
   Each scenario is a coroutine that draws its own random numbers and stops at every simulation
-  it needs; the waiting simulations run as one `behaviour.simulate_scenes` pass. That halves
-  the simulation's cost per scene (8 per pass: 29 against 56 ms of CPU on the 2-core AMD EPYC,
-  bench/synthetic.py): numpy's per-call overhead dominates a scene of a few dozen agents.
+  it needs; the waiting simulations run as one `behaviour.simulate_scenes` pass, because
+  numpy's per-call overhead dominates a scene of a few dozen agents (bench/synthetic.py).
   """
   jobs = iter(jobs)
   waiting: dict[int, tuple[Generator, tuple]] = {}  # job index -> (coroutine, its request)

@@ -69,9 +69,8 @@ def _init_worker(cfg_dict: dict) -> None:
 
 
 # Scenarios per pool task: several simulation passes of `scene.sample_scenarios` each (its last
-# passes, as its scenarios finish, hold fewer scenes: 16 per task cost 68 ms of CPU per scenario,
-# 32 cost 65 ms, 64 cost 63 ms on the 2-core AMD EPYC). The last tasks are smaller, so that no
-# worker idles long while another finishes.
+# passes, as its scenarios finish, hold fewer scenes, so larger tasks waste less). The last
+# tasks are smaller, so that no worker idles long while another finishes.
 SCENARIOS_PER_TASK = 32
 
 
@@ -81,9 +80,8 @@ def _generate_parts(parts: Sequence[tuple[str, Sequence[tuple[str, int, int]]]]
   the shards the task covers: `parts` is [(part path, its (split, seed, index) jobs)]. Returns
   each part's hidden records.
 
-  The worker writes the records itself: a scenario is ~1.4 MB, and sending it through the
-  pool's pipe to the parent cost 26-31 s of the parent's CPU for the demo's 3600 scenarios
-  (2-core AMD EPYC), on the cores the generators need.
+  The worker writes the records itself: a scenario is over a megabyte, and sending it through
+  the pool's pipe would cost the parent CPU time on the cores the generators need.
   """
   from pnf_jax.data.synthetic import scene  # imported in the worker
   scenarios = scene.sample_scenarios(
