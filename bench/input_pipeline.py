@@ -23,6 +23,7 @@ import tensorflow as tf
 
 from pnf_jax.data import files as files_lib
 from pnf_jax.data import pipeline
+from pnf_jax.data import records as records_lib
 
 FIXTURE = (pathlib.Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "womd" /
            "motion_data_one_example.tfrecord")
@@ -83,7 +84,7 @@ def main():
   layout = pipeline.layout_from_config(cfg)
   start = time.perf_counter()
   preprocessed, count = pipeline.preprocess_shards(files, cfg, layout, sidecar_dir=None,
-                                                   stats=pipeline.PipelineStats())
+                                                   stats=records_lib.PipelineStats())
   build = time.perf_counter() - start
   print(f"preprocessing {count} scenarios: {build:.1f} s ({count / build:.1f} scenarios/s), "
         f"{sum(os.path.getsize(p) for p in preprocessed) / count / 1e6:.2f} MB per scenario")

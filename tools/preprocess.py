@@ -22,6 +22,7 @@ from ml_collections import config_flags
 
 from pnf_jax.data import files as files_lib
 from pnf_jax.data import pipeline
+from pnf_jax.data import records as records_lib
 from pnf_jax.train import train
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Experiment config file.",
@@ -44,8 +45,8 @@ def main(argv):
   layout = train.batch_layout(config)
   files = pipeline.process_files(files_lib.list_shards(data.train_files), _SHARD_INDEX.value,
                                  _SHARD_COUNT.value)
-  pipeline.check_first_record(files[0], data.num_roadgraph_samples)
-  stats = pipeline.PipelineStats()
+  records_lib.check_first_record(files[0], data.num_roadgraph_samples)
+  stats = records_lib.PipelineStats()
   start = time.perf_counter()
   paths, records = pipeline.preprocess_shards(
       files, data, layout, sidecar_dir=data.sidecar_dir if use_mllm else None, stats=stats)

@@ -18,7 +18,7 @@ import numpy as np
 import tensorflow as tf
 
 from pnf_jax.data import files as files_lib
-from pnf_jax.data import pipeline
+from pnf_jax.data import records as records_lib
 from pnf_jax.data import womd_spec
 
 _BATCH = 16
@@ -65,8 +65,8 @@ def summarise(pattern: str | Sequence[str]) -> dict[str, Any]:
       "roadgraph_polylines": 0, "traffic_lights_current": 0,
       "traffic_light_states_current": collections.Counter(), "bad_records": [],
   }
-  stats = pipeline.PipelineStats()
-  reader = pipeline._RecordReader(stats, skip_corrupt=True)  # pylint: disable=protected-access
+  stats = records_lib.PipelineStats()
+  reader = records_lib.RecordReader(stats, skip_corrupt=True)
   for path in files:
     records = reader(path)
     start, spec, num_samples = 0, None, 0

@@ -17,8 +17,8 @@ parsed and transformed once, in file order, kept in memory as transformed scenar
 epoch is a seeded shuffle of those; later epochs cost no reading, parsing or transform.
 
 The graph carries a batch as its flat fields (`batch.flatten` names) and, beside them, the
-transform's counters (`PipelineStats` adds them up on the host); `iterate_batches` yields the
-typed `Batch`. Training batches (cached or not) carry the tracks (every agent's 91-step track,
+transform's counters (`records.PipelineStats` adds them up on the host); `iterate_batches`
+yields the typed `Batch`. Training batches (cached or not) carry the tracks (every agent's 91-step track,
 for the eval's overlap metric: half of a scenario's bytes at small layouts) with no agents
 (`batch_spec(..., training=True)`): the train step never reads them, so they are neither
 cached, batched nor sent to the devices.
@@ -27,14 +27,10 @@ cached, batched nor sent to the devices.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import hashlib
 import itertools
-import json
 import os
-import pathlib
 import re
-import threading
 from typing import Any, Iterator, Sequence
 
 import tensorflow as tf
@@ -42,6 +38,7 @@ import tensorflow as tf
 from pnf_jax.data import batch as batch_lib
 from pnf_jax.data import files as files_lib
 from pnf_jax.data import preprocessed as preprocessed_lib
+from pnf_jax.data import records as records_lib
 from pnf_jax.data import sidecar as sidecar_lib
 from pnf_jax.data import transform as transform_lib
 from pnf_jax.data import womd_spec
@@ -50,23 +47,6 @@ from pnf_jax.data import womd_spec
 for _kind in ("GPU", "TPU"):
   if tf.config.list_physical_devices(_kind):
     tf.config.set_visible_devices([], _kind)
-
-
-class CorruptRecordError(IOError):
-  """A TFRecord failed its CRC or was truncated; names the file and the record index."""
-
-
-@dataclasses.dataclass
-class PipelineStats:
-  """Counters of everything the pipeline repaired or dropped (host side, cumulative)."""
-  records_read: int = 0
-  corrupt_records: int = 0  # records (and file tails) skipped under skip_corrupt
-  corrupt_files: list[str] = dataclasses.field(default_factory=list)
-  nonfinite_states: int = 0  # agent states marked invalid for NaN/inf values
-  scenarios_without_target: int = 0  # scenarios kept as scenario_valid=False rows
-
-  def as_dict(self) -> dict[str, Any]:
-    return dataclasses.asdict(self)
 
 
 def layout_from_config(data_config, multihot_dims: tuple[int, int] = (0, 0)
@@ -94,74 +74,6 @@ def _seed(seed: int, *salt: int) -> int:
   return int.from_bytes(digest[:7], "little")
 
 
-def check_first_record(path: str, num_roadgraph_samples: int) -> None:
-  """Fails fast, with file/key/shapes, when the first record of a shard has the wrong schema."""
-  for raw in tf.data.TFRecordDataset(path).take(1):
-    example = tf.train.Example.FromString(raw.numpy())
-    womd_spec.check_example_schema(example, num_roadgraph_samples, path, 0)
-
-
-def diagnose_schema(files: Sequence[str], num_roadgraph_samples: int) -> None:
-  """Scans records one by one (slow, error path only) and raises on the first bad one."""
-  for path in files:
-    for index, raw in enumerate(tf.data.TFRecordDataset(path)):
-      example = tf.train.Example.FromString(raw.numpy())
-      womd_spec.check_example_schema(example, num_roadgraph_samples, path, index)
-
-
-def locate_corrupt_record(files: Sequence[str]) -> None:
-  """Raises CorruptRecordError on the first record that fails its CRC or is truncated, naming
-  file and record (error path only). Each file is read by tf.data first, in large batches; only
-  a file that fails is read again record by record, to count where."""
-  reader = _RecordReader(PipelineStats(), skip_corrupt=False)
-  for path in files:
-    try:
-      for _ in tf.data.TFRecordDataset(path).batch(256):
-        pass
-    except tf.errors.DataLossError:
-      for _ in reader(path):
-        pass
-
-
-class _RecordReader:
-  """Reads one shard record by record in Python, naming file and record on corruption.
-
-  The TFRecord reader cannot resynchronise after a bad CRC or a truncation, so under
-  `skip_corrupt` the rest of that file is skipped, and counted, and reading goes on with the
-  next file. Through Python each record costs milliseconds more than tf.data's own reader, so
-  the pipeline uses this reader only under
-  `skip_corrupt`; otherwise a corrupt record stops tf.data's reader and
-  `locate_corrupt_record` names it.
-  """
-
-  def __init__(self, stats: PipelineStats, skip_corrupt: bool):
-    self._stats = stats
-    self._skip = skip_corrupt
-    self._lock = threading.Lock()
-
-  def __call__(self, path: bytes) -> Iterator[bytes]:
-    path = path.decode() if isinstance(path, bytes) else path
-    index = 0
-    iterator = iter(tf.data.TFRecordDataset(path))
-    while True:
-      try:
-        record = next(iterator)
-      except StopIteration:
-        return
-      except tf.errors.DataLossError as e:
-        reason = re.sub(r"\{\{.*?\}\}|\[Op:.*", "", e.message.splitlines()[0]).strip()
-        message = f"{path}: record {index}: {reason}"
-        if not self._skip:
-          raise CorruptRecordError(message + " (set data.skip_corrupt=True to skip it)") from None
-        with self._lock:
-          self._stats.corrupt_records += 1
-          self._stats.corrupt_files.append(message)
-        tf.get_logger().warning("skipping the rest of a corrupt file: %s", message)
-        return
-      index += 1
-      yield record.numpy()
-
-
 def _sidecar_file(shard: str, sidecar_dir: str) -> str:
   path = sidecar_lib.sidecar_path(shard, sidecar_dir)
   if not tf.io.gfile.exists(path):
@@ -177,7 +89,7 @@ _graph_function = tf.autograph.experimental.do_not_convert
 
 
 def _scenario_reader(files: Sequence[str], data_config, layout: batch_lib.BatchLayout, *,
-                     training: bool, sidecar_dir: str | None, stats: PipelineStats,
+                     training: bool, sidecar_dir: str | None, stats: records_lib.PipelineStats,
                      preprocessed: bool):
   """(read_file, to_fields): file index -> its records, and a chunk of records [n] -> the
   chunk's (flat Batch fields, counters), for raw shards (parse, transform, join the sidecars) or preprocessed ones
@@ -194,7 +106,7 @@ def _scenario_reader(files: Sequence[str], data_config, layout: batch_lib.BatchL
       return _with_empty_eval_only_fields(fields, layout), counters
     return read_preprocessed, decode
 
-  reader = _RecordReader(stats, data_config.skip_corrupt)
+  reader = records_lib.RecordReader(stats, data_config.skip_corrupt)
   use_sidecar = bool(sidecar_dir)
   sidecars = tf.constant([_sidecar_file(f, sidecar_dir) for f in files] if use_sidecar else [""])
 
@@ -248,7 +160,7 @@ def _num_calls(data_config) -> int:
 
 def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayout, *,
                   training: bool, seed: int, start_batch: int = 0, sidecar_dir: str | None = None,
-                  stats: PipelineStats | None = None, records_per_epoch: int | None = None,
+                  stats: records_lib.PipelineStats | None = None, records_per_epoch: int | None = None,
                   threadpool_size: int | None = None, preprocessed: bool = False
                   ) -> tf.data.Dataset:
   """The tf.data pipeline over `files` (already this process's share), yielding field dicts.
@@ -260,7 +172,7 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
   """
   if preprocessed and not training:
     raise ValueError("preprocessed files hold training fields only (no eval-only tracks)")
-  stats = stats if stats is not None else PipelineStats()
+  stats = stats if stats is not None else records_lib.PipelineStats()
   files = list(files)
   batch_size = data_config.batch_size if training else data_config.eval_batch_size
   read_file, parse_and_transform = _scenario_reader(
@@ -278,7 +190,7 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
                  .batch(chunk).map(parse_and_transform, num_parallel_calls=num_calls,
                                    deterministic=True)
                  .unbatch().cache())
-    count = records_per_epoch or count_records(files)
+    count = records_per_epoch or records_lib.count_records(files)
     ds = (scenarios.shuffle(count, seed=_seed(seed, 2), reshuffle_each_iteration=True)
           .repeat().skip(start_batch * batch_size).batch(batch_size, drop_remainder=True))
     return ds.with_options(_options(threadpool_size)).prefetch(2)
@@ -295,7 +207,7 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
 
     first_epoch, skip = 0, start_batch * batch_size
     if skip:
-      per_epoch = records_per_epoch or count_records(files)
+      per_epoch = records_per_epoch or records_lib.count_records(files)
       first_epoch, skip = divmod(skip, per_epoch)
     ds = tf.data.Dataset.range(first_epoch, 2**62).flat_map(epoch).skip(skip)
   else:
@@ -342,49 +254,6 @@ def _pad_batch(fields: dict[str, tf.Tensor], size: int) -> dict[str, tf.Tensor]:
   return out
 
 
-def _count_by_headers(path: str, size: int) -> int:
-  """Counts TFRecords by hopping over their length headers: 12 bytes read per record."""
-  count, offset = 0, 0
-  with tf.io.gfile.GFile(path, "rb") as f:
-    while offset < size:
-      f.seek(offset)
-      header = f.read(8)
-      if len(header) < 8:
-        break
-      # Record framing: uint64 length, uint32 length CRC, data, uint32 data CRC.
-      offset += 8 + 4 + int.from_bytes(header, "little") + 4
-      count += offset <= size
-  return count
-
-
-def file_identity(path: str) -> str:
-  """"path|size|mtime" (local or gs://): names a file's version in the caches built on it."""
-  st = tf.io.gfile.stat(path)
-  return f"{path}|{st.length}|{st.mtime_nsec}"
-
-
-def count_records(files: Sequence[str]) -> int:
-  """Records in `files` (raw reads, no parse), cached per file by path, size and mtime."""
-  cache_path = pathlib.Path(os.environ.get("PNF_JAX_CACHE", "~/.cache/pnf_jax")).expanduser()
-  cache_file = cache_path / "record_counts.json"
-  try:
-    cache = json.loads(cache_file.read_text())
-  except (OSError, ValueError):
-    cache = {}
-  total = 0
-  for f in files:
-    key = file_identity(f)
-    if key not in cache:
-      cache[key] = _count_by_headers(f, tf.io.gfile.stat(f).length)
-    total += cache[key]
-  try:
-    cache_path.mkdir(parents=True, exist_ok=True)
-    cache_file.write_text(json.dumps(cache))
-  except OSError:
-    pass  # a read-only home only costs a recount
-  return total
-
-
 @contextlib.contextmanager
 def _errors_explained(files: Sequence[str], data_config, layout: batch_lib.BatchLayout,
                       sidecar_dir: str | None,
@@ -393,12 +262,12 @@ def _errors_explained(files: Sequence[str], data_config, layout: batch_lib.Batch
   try:
     yield
   except tf.errors.UnknownError as e:  # raised inside a reader generator (skip_corrupt)
-    found = re.search(r"CorruptRecordError: (.*?)(?:\n|$)", str(e))
+    found = re.search(r"records_lib.CorruptRecordError: (.*?)(?:\n|$)", str(e))
     if found:
-      raise CorruptRecordError(found.group(1)) from None
+      raise records_lib.CorruptRecordError(found.group(1)) from None
     raise
   except tf.errors.DataLossError:  # tf.data's reader: it does not say which file
-    locate_corrupt_record(files)
+    records_lib.locate_corrupt_record(files)
     raise
   except tf.errors.InvalidArgumentError as e:
     if preprocessed:
@@ -410,12 +279,12 @@ def _errors_explained(files: Sequence[str], data_config, layout: batch_lib.Batch
                        f"order, or multi-hot widths, expected D_a={layout.agent_multihot_dim} "
                        f"and D_s={layout.scene_multihot_dim}): {str(e).splitlines()[0]}"
                        ) from None
-    diagnose_schema(files, data_config.num_roadgraph_samples)
+    records_lib.diagnose_schema(files, data_config.num_roadgraph_samples)
     raise
 
 
 def _chunks_by_file(files: Sequence[str], data_config, layout: batch_lib.BatchLayout, *,
-                    sidecar_dir: str | None, stats: PipelineStats) -> tf.data.Dataset:
+                    sidecar_dir: str | None, stats: records_lib.PipelineStats) -> tf.data.Dataset:
   """(file index, (training fields, counters) of a chunk of that file's scenarios): one file
   after another, in record order, so that a file's chunks arrive together and in order."""
   read_file, to_fields = _scenario_reader(list(files), data_config, layout, training=True,
@@ -434,7 +303,7 @@ def _chunks_by_file(files: Sequence[str], data_config, layout: batch_lib.BatchLa
 
 
 def preprocess_shards(files: Sequence[str], data_config, layout: batch_lib.BatchLayout, *,
-                      sidecar_dir: str | None, stats: PipelineStats) -> tuple[list[str], int]:
+                      sidecar_dir: str | None, stats: records_lib.PipelineStats) -> tuple[list[str], int]:
   """(the preprocessed files of training shards `files`, their record count), building each
   one that is missing or stale (see preprocessed.py) from its shard and sidecar, all of them
   in one tf.data pass.
@@ -445,8 +314,8 @@ def preprocess_shards(files: Sequence[str], data_config, layout: batch_lib.Batch
   paths, manifests, stale = [], [], []  # manifests: each file's, or the identities to build it
   for shard in files:
     path = preprocessed_lib.shard_path(shard, data_config.preprocessed_dir, folder)
-    identities = dict(source=file_identity(shard),
-                      sidecar=file_identity(_sidecar_file(shard, sidecar_dir)) if sidecar_dir
+    identities = dict(source=records_lib.file_identity(shard),
+                      sidecar=records_lib.file_identity(_sidecar_file(shard, sidecar_dir)) if sidecar_dir
                       else "")
     manifest, reason = preprocessed_lib.usable_manifest(path, **identities)
     if reason:
@@ -455,7 +324,7 @@ def preprocess_shards(files: Sequence[str], data_config, layout: batch_lib.Batch
     paths.append(path)
     manifests.append(manifest or identities)
   if stale:
-    built = PipelineStats()
+    built = records_lib.PipelineStats()
     sources = [files[k] for k in stale]
     chunks = _chunks_by_file(sources, data_config, layout, sidecar_dir=sidecar_dir,
                              stats=built).as_numpy_iterator()
@@ -480,12 +349,12 @@ def preprocess_shards(files: Sequence[str], data_config, layout: batch_lib.Batch
 def iterate_batches(files: str | Sequence[str], data_config, layout: batch_lib.BatchLayout, *,
                     training: bool, seed: int, start_batch: int = 0, process_index: int = 0,
                     process_count: int = 1, sidecar_dir: str | None = None,
-                    stats: PipelineStats | None = None) -> Iterator[batch_lib.Batch]:
+                    stats: records_lib.PipelineStats | None = None) -> Iterator[batch_lib.Batch]:
   """numpy `Batch`es for this process (see `build_dataset`); `stats` is updated as it goes."""
-  stats = stats if stats is not None else PipelineStats()
+  stats = stats if stats is not None else records_lib.PipelineStats()
   all_files = files_lib.list_shards(files) if isinstance(files, str) else list(files)
   mine = process_files(all_files, process_index, process_count)
-  check_first_record(mine[0], data_config.num_roadgraph_samples)
+  records_lib.check_first_record(mine[0], data_config.num_roadgraph_samples)
   preprocessed, records_per_epoch = False, None
   if training and data_config.preprocessed_dir:
     mine, records_per_epoch = preprocess_shards(mine, data_config, layout,

@@ -33,6 +33,7 @@ from pnf_jax.train import logs
 from pnf_jax.train import step as step_lib
 from pnf_jax.data import files as files_lib
 from pnf_jax.data import pipeline
+from pnf_jax.data import records as records_lib
 from pnf_jax.data.batch import Batch, BatchLayout
 from pnf_jax.eval import stderr as stderr_lib
 from pnf_jax.metrics import womd
@@ -217,7 +218,7 @@ def fit_intention_points(run: Run) -> Optional[np.ndarray]:
   if not d.intention_points_cache_dir:
     return fit()
   # Everything the fit reads: the files (path, size, mtime), the target selection and seeds.
-  settings = dict(files=[pipeline.file_identity(f) for f in files_lib.list_shards(c.train_files)],
+  settings = dict(files=[records_lib.file_identity(f) for f in files_lib.list_shards(c.train_files)],
                   num_targets=c.num_targets, num_agents=c.num_agents,
                   num_roadgraph_samples=c.num_roadgraph_samples, skip_corrupt=c.skip_corrupt,
                   num_modes=d.num_modes, num_endpoints=d.intention_fit_endpoints,

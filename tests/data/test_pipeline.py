@@ -8,7 +8,9 @@ import pytest
 
 from pnf_jax.data import batch as batch_lib
 from pnf_jax.data import files as files_lib
-from pnf_jax.data import pipeline, sidecar, womd_spec
+from pnf_jax.data import pipeline
+from pnf_jax.data import records as records_lib
+from pnf_jax.data import sidecar, womd_spec
 from pnf_jax.mllm import vocab
 from tests.data import womd_records
 
@@ -47,7 +49,7 @@ def _take(iterator, n):
 def test_eval_is_one_padded_pass_over_every_scenario(shards):
   cfg = data_config()
   layout = pipeline.layout_from_config(cfg)
-  stats = pipeline.PipelineStats()
+  stats = records_lib.PipelineStats()
   batches = list(pipeline.iterate_batches(",".join(shards), cfg, layout, training=False, seed=0,
                                           stats=stats))
   assert len(batches) == 3  # 9 scenarios in batches of 3
@@ -156,11 +158,11 @@ def test_corrupt_record_names_file_and_record_or_is_skipped_and_counted(shards, 
   bad = _corrupt_copy(shards[0], tmp_path / "bad.tfrecord", mode)
   cfg = data_config()
   layout = pipeline.layout_from_config(cfg)
-  with pytest.raises(pipeline.CorruptRecordError) as err:
+  with pytest.raises(records_lib.CorruptRecordError) as err:
     list(pipeline.iterate_batches([bad, shards[1]], cfg, layout, training=False, seed=0))
   assert "bad.tfrecord" in str(err.value) and f"record {good}" in str(err.value)
   cfg = data_config(skip_corrupt=True)
-  stats = pipeline.PipelineStats()
+  stats = records_lib.PipelineStats()
   batches = list(pipeline.iterate_batches([bad, shards[1]], cfg, layout, training=False, seed=0,
                                           stats=stats))
   assert len(_ids(batches)) == good + 3
@@ -212,7 +214,7 @@ def test_nan_states_become_invalid_and_no_target_scenarios_are_counted(womd_fixt
       womd_records.variant(example, no_targets, "empty")])
   cfg = data_config(eval_batch_size=2)
   layout = pipeline.layout_from_config(cfg)
-  stats = pipeline.PipelineStats()
+  stats = records_lib.PipelineStats()
   (batch,) = list(pipeline.iterate_batches(str(path), cfg, layout, training=False, seed=0,
                                            stats=stats))
   assert stats.nonfinite_states == 2 and stats.scenarios_without_target == 1

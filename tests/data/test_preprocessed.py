@@ -9,7 +9,9 @@ import pytest
 import tensorflow as tf
 
 from pnf_jax.data import batch as batch_lib
-from pnf_jax.data import pipeline, preprocessed
+from pnf_jax.data import pipeline
+from pnf_jax.data import preprocessed
+from pnf_jax.data import records as records_lib
 from pnf_jax.mllm import vocab
 from tests.data.test_pipeline import (_corrupt_copy, _ids, _take, _write_sidecars, data_config,
                                       shards)  # pylint: disable=unused-import
@@ -56,7 +58,7 @@ def test_preprocessed_batches_are_the_raw_ones_in_order_and_on_resume(shards, tm
   raw = _take(run(raw_cfg), 10)  # 20 of 18 records: past the second epoch
   cfg = data_config(preprocessed_dir=str(tmp_path / "pre"))
   seen = _count_transforms(monkeypatch)
-  stats = pipeline.PipelineStats()
+  stats = records_lib.PipelineStats()
   first = _take(run(cfg, stats=stats), 10)
   assert len(seen) == 9  # built once, in one pass over the 9 scenarios
   _assert_same_batches(first, raw)
@@ -81,12 +83,12 @@ def test_stale_missing_or_half_written_files_are_built_again(shards, tmp_path, m
     tf.io.gfile.copy(src, dst)
   cfg = data_config(preprocessed_dir=str(tmp_path / "pre"))
   layout = pipeline.layout_from_config(cfg)
-  stats = pipeline.PipelineStats()
+  stats = records_lib.PipelineStats()
   paths, records = pipeline.preprocess_shards(local, cfg, layout, sidecar_dir=None, stats=stats)
   assert records == 9 and all(os.path.exists(p) for p in paths)
   seen = _count_transforms(monkeypatch)
   again = lambda: pipeline.preprocess_shards(local, cfg, layout, sidecar_dir=None,
-                                             stats=pipeline.PipelineStats())
+                                             stats=records_lib.PipelineStats())
   assert again() == (paths, 9) and not seen
   # Shard 0 rewritten with other records (size and mtime change), shard 1's file deleted, and
   # shard 2's build killed before its manifest: each one is built again, and only those.
@@ -138,13 +140,13 @@ def test_a_changed_sidecar_rebuilds_the_file(shards, tmp_path):
   cfg = data_config(preprocessed_dir=str(tmp_path / "pre"))
   layout = pipeline.layout_from_config(cfg, multihot_dims=vocab.MULTIHOT_DIMS)
   build = lambda: pipeline.preprocess_shards(shards[:1], cfg, layout, sidecar_dir=sidecar_dir,
-                                             stats=pipeline.PipelineStats())
+                                             stats=records_lib.PipelineStats())
   (path,), _ = build()
-  source = pipeline.file_identity(shards[0])
-  sidecar = pipeline.file_identity(pipeline._sidecar_file(shards[0], sidecar_dir))
+  source = records_lib.file_identity(shards[0])
+  sidecar = records_lib.file_identity(pipeline._sidecar_file(shards[0], sidecar_dir))
   assert preprocessed.usable_manifest(path, source, sidecar)[1] == ""
   os.utime(pipeline._sidecar_file(shards[0], sidecar_dir), ns=(5, 5))
-  sidecar = pipeline.file_identity(pipeline._sidecar_file(shards[0], sidecar_dir))
+  sidecar = records_lib.file_identity(pipeline._sidecar_file(shards[0], sidecar_dir))
   assert "sidecar changed" in preprocessed.usable_manifest(path, source, sidecar)[1]
   build()
   assert preprocessed.usable_manifest(path, source, sidecar)[1] == ""
@@ -155,7 +157,7 @@ def test_corrupt_raw_records_skipped_at_build_are_counted_on_every_run(shards, t
   cfg = data_config(skip_corrupt=True, preprocessed_dir=str(tmp_path / "pre"))
   layout = pipeline.layout_from_config(cfg)
   for _ in range(2):  # the build, then a run that reads the built files
-    stats = pipeline.PipelineStats()
+    stats = records_lib.PipelineStats()
     ids = _ids(_take(pipeline.iterate_batches([bad, shards[1]], cfg, layout, training=True,
                                               seed=0, stats=stats), 2))
     assert sorted(ids) == sorted(["s0r0", "s1r0", "s1r1", "s1r2"])  # one epoch of 4
@@ -166,11 +168,11 @@ def test_a_damaged_preprocessed_file_is_named(shards, tmp_path):
   cfg = data_config(preprocessed_dir=str(tmp_path / "pre"))
   layout = pipeline.layout_from_config(cfg)
   (path,), _ = pipeline.preprocess_shards(shards[:1], cfg, layout, sidecar_dir=None,
-                                          stats=pipeline.PipelineStats())
+                                          stats=records_lib.PipelineStats())
   data = bytearray(open(path, "rb").read())
   data[len(data) // 2] ^= 0xFF
   open(path, "wb").write(bytes(data))  # same size; the manifest still matches the shard
-  with pytest.raises(pipeline.CorruptRecordError, match=os.path.basename(path)):
+  with pytest.raises(records_lib.CorruptRecordError, match=os.path.basename(path)):
     next(pipeline.iterate_batches(shards[:1], cfg, layout, training=True, seed=0))
 
 
@@ -192,7 +194,7 @@ def test_bad_shards_or_sidecars_at_build_time_get_the_raw_readers_errors(shards,
   cfg = data_config(preprocessed_dir=str(tmp_path / "pre"))
   layout = pipeline.layout_from_config(cfg)
   bad = _corrupt_copy(shards[0], tmp_path / "bad.tfrecord", "crc")
-  with pytest.raises(pipeline.CorruptRecordError, match="bad.tfrecord: record 1"):
+  with pytest.raises(records_lib.CorruptRecordError, match="bad.tfrecord: record 1"):
     next(pipeline.iterate_batches([bad], cfg, layout, training=True, seed=0))
   sidecar_dir = str(tmp_path / "sidecars")
   _write_sidecars(shards, sidecar_dir, corrupt_order=True)

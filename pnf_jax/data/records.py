@@ -1,0 +1,149 @@
+"""Reading shards' records: corruption named by file and record, record counts, schema checks.
+
+tf.data's record reader stops at a bad CRC or a truncation without naming the file; the
+functions here name it (and the record), count the records of a shard without parsing them
+(cached per file version, for resuming mid-epoch), and diagnose a schema fault record by
+record. All of them are for the error path or run once per file, never per batch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+import re
+import threading
+from typing import Any, Iterator, Sequence
+
+import tensorflow as tf
+
+from pnf_jax.data import womd_spec
+
+
+class CorruptRecordError(IOError):
+  """A TFRecord failed its CRC or was truncated; names the file and the record index."""
+
+
+@dataclasses.dataclass
+class PipelineStats:
+  """Counters of everything the pipeline repaired or dropped (host side, cumulative)."""
+  records_read: int = 0
+  corrupt_records: int = 0  # records (and file tails) skipped under skip_corrupt
+  corrupt_files: list[str] = dataclasses.field(default_factory=list)
+  nonfinite_states: int = 0  # agent states marked invalid for NaN/inf values
+  scenarios_without_target: int = 0  # scenarios kept as scenario_valid=False rows
+
+  def as_dict(self) -> dict[str, Any]:
+    return dataclasses.asdict(self)
+
+
+def check_first_record(path: str, num_roadgraph_samples: int) -> None:
+  """Fails fast, with file/key/shapes, when the first record of a shard has the wrong schema."""
+  for raw in tf.data.TFRecordDataset(path).take(1):
+    example = tf.train.Example.FromString(raw.numpy())
+    womd_spec.check_example_schema(example, num_roadgraph_samples, path, 0)
+
+
+def diagnose_schema(files: Sequence[str], num_roadgraph_samples: int) -> None:
+  """Scans records one by one (slow, error path only) and raises on the first bad one."""
+  for path in files:
+    for index, raw in enumerate(tf.data.TFRecordDataset(path)):
+      example = tf.train.Example.FromString(raw.numpy())
+      womd_spec.check_example_schema(example, num_roadgraph_samples, path, index)
+
+
+def locate_corrupt_record(files: Sequence[str]) -> None:
+  """Raises CorruptRecordError on the first record that fails its CRC or is truncated, naming
+  file and record (error path only). Each file is read by tf.data first, in large batches; only
+  a file that fails is read again record by record, to count where."""
+  reader = RecordReader(PipelineStats(), skip_corrupt=False)
+  for path in files:
+    try:
+      for _ in tf.data.TFRecordDataset(path).batch(256):
+        pass
+    except tf.errors.DataLossError:
+      for _ in reader(path):
+        pass
+
+
+class RecordReader:
+  """Reads one shard record by record in Python, naming file and record on corruption.
+
+  The TFRecord reader cannot resynchronise after a bad CRC or a truncation, so under
+  `skip_corrupt` the rest of that file is skipped, and counted, and reading goes on with the
+  next file. Through Python each record costs milliseconds more than tf.data's own reader, so
+  the pipeline uses this reader only under
+  `skip_corrupt`; otherwise a corrupt record stops tf.data's reader and
+  `locate_corrupt_record` names it.
+  """
+
+  def __init__(self, stats: PipelineStats, skip_corrupt: bool):
+    self._stats = stats
+    self._skip = skip_corrupt
+    self._lock = threading.Lock()
+
+  def __call__(self, path: bytes) -> Iterator[bytes]:
+    path = path.decode() if isinstance(path, bytes) else path
+    index = 0
+    iterator = iter(tf.data.TFRecordDataset(path))
+    while True:
+      try:
+        record = next(iterator)
+      except StopIteration:
+        return
+      except tf.errors.DataLossError as e:
+        reason = re.sub(r"\{\{.*?\}\}|\[Op:.*", "", e.message.splitlines()[0]).strip()
+        message = f"{path}: record {index}: {reason}"
+        if not self._skip:
+          raise CorruptRecordError(message + " (set data.skip_corrupt=True to skip it)") from None
+        with self._lock:
+          self._stats.corrupt_records += 1
+          self._stats.corrupt_files.append(message)
+        tf.get_logger().warning("skipping the rest of a corrupt file: %s", message)
+        return
+      index += 1
+      yield record.numpy()
+
+
+def _count_by_headers(path: str, size: int) -> int:
+  """Counts TFRecords by hopping over their length headers: 12 bytes read per record."""
+  count, offset = 0, 0
+  with tf.io.gfile.GFile(path, "rb") as f:
+    while offset < size:
+      f.seek(offset)
+      header = f.read(8)
+      if len(header) < 8:
+        break
+      # Record framing: uint64 length, uint32 length CRC, data, uint32 data CRC.
+      offset += 8 + 4 + int.from_bytes(header, "little") + 4
+      count += offset <= size
+  return count
+
+
+def file_identity(path: str) -> str:
+  """"path|size|mtime" (local or gs://): names a file's version in the caches built on it."""
+  st = tf.io.gfile.stat(path)
+  return f"{path}|{st.length}|{st.mtime_nsec}"
+
+
+def count_records(files: Sequence[str]) -> int:
+  """Records in `files` (raw reads, no parse), cached per file by path, size and mtime."""
+  cache_path = pathlib.Path(os.environ.get("PNF_JAX_CACHE", "~/.cache/pnf_jax")).expanduser()
+  cache_file = cache_path / "record_counts.json"
+  try:
+    cache = json.loads(cache_file.read_text())
+  except (OSError, ValueError):
+    cache = {}
+  total = 0
+  for f in files:
+    key = file_identity(f)
+    if key not in cache:
+      cache[key] = _count_by_headers(f, tf.io.gfile.stat(f).length)
+    total += cache[key]
+  try:
+    cache_path.mkdir(parents=True, exist_ok=True)
+    cache_file.write_text(json.dumps(cache))
+  except OSError:
+    pass  # a read-only home only costs a recount
+  return total
