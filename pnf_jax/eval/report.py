@@ -10,6 +10,7 @@ Each .npz is a `MotionMetricsAccumulator.save` of one run on the same scenarios.
 from __future__ import annotations
 
 import argparse
+import json
 import pathlib
 
 from pnf_jax.eval import hardest, stderr, tables
@@ -62,7 +63,6 @@ def main(argv=None) -> None:
   out.with_suffix(".md").write_text(report_markdown(report))
   tables_json = {"overall": report["overall"], "hardest": report["hardest"],
                  "hardest_scenarios": report["hardest_scenarios"]}
-  import json  # pylint: disable=import-outside-toplevel
   out.with_suffix(".json").write_text(json.dumps(
       json.loads(tables.to_json(tables_json)), indent=2))
   print(report_markdown(report))

@@ -27,6 +27,9 @@ import traceback
 from multiprocessing import connection
 from typing import Any, Callable, Optional, Sequence
 
+import ml_collections
+from absl import logging
+
 from pnf_jax.train import host_memory
 
 
@@ -109,10 +112,9 @@ def _train_run(config_dict: dict, workdir: str, label: str, position: int, verbo
   # the first epoch's parsing) back now and then instead of keeping its high-water mark.
   threading.Thread(target=_release_free_memory_every, args=(TRIM_INTERVAL_S,),
                    daemon=True).start()
-  from absl import logging  # pylint: disable=g-import-not-at-top
   logging.set_verbosity(verbosity)
   prepare_s = run_prepare(prepare)
-  import ml_collections  # pylint: disable=g-import-not-at-top
+  # The training code (JAX, TensorFlow) loads only now, after the heap policy above.
   from pnf_jax.train import train  # pylint: disable=g-import-not-at-top
   metrics = train.train_and_evaluate(ml_collections.ConfigDict(config_dict), workdir,
                                      progress_label=label, progress_position=position)
@@ -149,7 +151,6 @@ def train_side_by_side(specs: Sequence[RunSpec]) -> dict[str, RunResult]:
   Blocks until all finish. The children write their progress bars one line each (tqdm
   positions 0, 1, ...) and their logs to this process's stdout/stderr.
   """
-  from absl import logging  # pylint: disable=g-import-not-at-top
   ctx = multiprocessing.get_context("spawn")
   running: dict[Any, tuple[str, Any]] = {}  # receiving end -> (name, process)
   try:

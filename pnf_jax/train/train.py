@@ -22,6 +22,7 @@ from typing import Any, Iterator, Optional
 
 import jax
 import ml_collections
+from jax.experimental import multihost_utils
 import numpy as np
 from flax import nnx
 
@@ -310,7 +311,6 @@ def _merge_over_processes(accumulator, workdir: str):
   """On several hosts, process 0 pools every process's records (exchanged through workdir)."""
   if jax.process_count() == 1:
     return accumulator
-  from jax.experimental import multihost_utils  # pylint: disable=g-import-not-at-top
   directory = os.path.join(workdir, "eval", "records")
   os.makedirs(directory, exist_ok=True)
   accumulator.save(os.path.join(directory, f"process{jax.process_index()}.npz"))

@@ -23,9 +23,15 @@ heading changes over 1 s), is compared with the same regression given the hidden
 
 from __future__ import annotations
 
+import argparse
+import glob
+
 import numpy as np
+import tensorflow as tf
 
 from pnf_jax.data import womd_spec
+from pnf_jax.data.synthetic import agents, behaviour, maps, scene, writer
+from pnf_jax.data.synthetic import config as config_lib
 from pnf_jax.data.synthetic import hidden as hidden_lib
 
 HISTORY_TURN_DEG = 10.0  # heading change over the 1 s history that reveals a turn under way
@@ -33,8 +39,6 @@ HISTORY_DECEL = 1.0  # m/s^2 mean deceleration over the history that reveals a s
 
 
 def _read(paths):
-  import tensorflow as tf
-
   spec = womd_spec.parsing_spec()
   keep = ["scenario/id", "state/type", "state/tracks_to_predict"] + [
       f"state/{span}/{k}" for span in ("past", "current", "future")
@@ -260,8 +264,6 @@ def counterfactual_effect(num_scenarios: int = 100, seed: int = 0, cfg=None) -> 
   "slow_down", "kerb": cross or wait, "pull_out"), the count, the largest history difference
   (90th percentile, m; 0 when the plan is hidden from the 1 s history) and the mean displacement between the two
   futures at 3, 5 and 8 s. In-process; no sensor model (all agents)."""
-  from pnf_jax.data.synthetic import agents, behaviour, config as config_lib, maps, scene
-
   cfg = cfg or config_lib.get_synthetic_config()
   c = womd_spec.CURRENT_INDEX
   gaps = {}
@@ -290,8 +292,6 @@ def counterfactual_effect(num_scenarios: int = 100, seed: int = 0, cfg=None) -> 
 def target_plan_mix(num_scenarios: int = 100, seed: int = 0, cfg=None) -> dict:
   """Share of each hidden-plan kind ("" none) among all tracks_to_predict and among the first
   DEMO_TARGETS by slot, over generated scenarios (in-process)."""
-  from pnf_jax.data.synthetic import config as config_lib, scene, writer
-
   cfg = cfg or config_lib.get_synthetic_config()
   counts = {"all targets": {}, "demo targets": {}}
   for i in range(num_scenarios):
@@ -361,8 +361,6 @@ def trajectory_mix(examples, targets_only: bool = True) -> dict:
 
 def _examples(paths):
   """(features, hidden) pairs with every WOMD key, for trajectory_mix."""
-  import tensorflow as tf
-
   for path in paths:
     records = iter(hidden_lib.read_hidden(path))
     ds = tf.data.TFRecordDataset(path).batch(32).map(
@@ -375,9 +373,6 @@ def _examples(paths):
 
 def main(argv=None) -> None:
   """python -m pnf_jax.data.synthetic.measure 'DIR/validation.tfrecord-?????-of-?????' [--counterfactual N]"""
-  import argparse
-  import glob
-
   p = argparse.ArgumentParser(description="History leakage and trajectory mix of synthetic shards.")
   p.add_argument("pattern", help="shard glob (quote it)")
   p.add_argument("--counterfactual", type=int, default=0, metavar="N",
