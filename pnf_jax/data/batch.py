@@ -315,6 +315,18 @@ class Batch:
     for part in (self.agents, self.roadgraph, self.traffic_lights, self.targets, self.mllm,
                  self.tracks):
       part.validate()
+    b, t = self.targets.valid.shape
+    for name, value, lead in (
+        ("agents.features", self.agents.features, (b, t)),
+        ("roadgraph.features", self.roadgraph.features, (b, t)),
+        ("traffic_lights.features", self.traffic_lights.features, (b, t)),
+        ("mllm.agent_multihot", self.mllm.agent_multihot, (b, t)),
+        ("mllm.scene_multihot", self.mllm.scene_multihot, (b,)),
+        ("tracks.trajectory", self.tracks.trajectory, (b,)),
+        ("scenario_id", self.scenario_id, (b,)), ("scenario_valid", self.scenario_valid, (b,))):
+      if tuple(value.shape[:len(lead)]) != lead:
+        raise ValueError(f"{name}: leading dims {tuple(value.shape[:len(lead)])}, the "
+                         f"targets' are {lead}")
     if layout is None:
       return
     want = flatten(batch_spec(layout, self.batch_size, training))

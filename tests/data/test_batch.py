@@ -49,5 +49,8 @@ def test_validate_names_the_wrong_field():
   with pytest.raises(ValueError, match="mllm.agent_multihot"):
     batch.validate(batch_lib.BatchLayout(num_targets=2, num_agents=3, num_polylines=4,
                                          points_per_polyline=5))  # a layout without multi-hots
+  fewer = batch_lib.replace_fields(batch, {"mllm/scene_multihot": batch.mllm.scene_multihot[:1]})
+  with pytest.raises(ValueError, match="mllm.scene_multihot: leading dims"):
+    fewer.validate()
   with pytest.raises(KeyError, match="no batch fields"):
     batch_lib.replace_fields(batch, {"agents/feature": batch.agents.features})

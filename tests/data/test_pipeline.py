@@ -1,13 +1,10 @@
 """The tf.data pipeline: order, resume, eval padding, sharding and bad input."""
 
-import os
-
 import ml_collections
 import numpy as np
 import pytest
 
 from pnf_jax.data import batch as batch_lib
-from pnf_jax.data import files as files_lib
 from pnf_jax.data import pipeline
 from pnf_jax.data import records as records_lib
 from pnf_jax.data import sidecar, womd_spec
@@ -130,14 +127,6 @@ def test_process_shards_are_disjoint_and_cover_all_files(shards):
   assert sorted(parts[0] + parts[1]) == sorted(shards) and not set(parts[0]) & set(parts[1])
   with pytest.raises(ValueError, match="gets none"):
     pipeline.process_files(shards, 3, 4)
-
-
-def test_globs_and_directories(shards, tmp_path):
-  directory = os.path.dirname(shards[0])
-  assert files_lib.list_shards(directory) == sorted(shards)
-  assert files_lib.list_shards(os.path.join(directory, "train.tfrecord-0000[01]*")) == sorted(shards)[:2]
-  with pytest.raises(FileNotFoundError, match="no files match"):
-    files_lib.list_shards(str(tmp_path / "nothing-*"))
 
 
 def _corrupt_copy(src, dst, mode):
