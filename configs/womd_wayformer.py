@@ -171,7 +171,6 @@ def _demo(config: config_dict.ConfigDict) -> None:
   d = config.data
   d.num_targets, d.num_agents, d.num_polylines, d.points_per_polyline = 4, 16, 64, 10
   d.batch_size, d.eval_batch_size = 16, 40
-  d.num_roadgraph_samples = config.demo.synthetic.num_roadgraph_samples
   d.cache_examples = True  # many epochs over a small split
   m = config.model
   m.d_model, m.ffn_dim, m.num_heads, m.dropout = 64, 128, 2, 0.0

@@ -355,6 +355,9 @@ def flatten(batch: Batch) -> dict[str, Any]:
 
 def unflatten(fields: dict[str, Any]) -> Batch:
   """The Batch of a `flatten` dict (every key, no other)."""
+  missing = [name for name in FIELD_NAMES if name not in fields]
+  if missing:
+    raise ValueError(f"batch fields missing: {missing}")
   parts = {}
   for field in dataclasses.fields(Batch):
     cls = _PARTS.get(field.name)

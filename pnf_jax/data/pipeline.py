@@ -18,9 +18,9 @@ epoch is a seeded shuffle of those; later epochs cost no reading, parsing or tra
 
 The graph carries a batch as its flat fields (`batch.flatten` names) and, beside them, the
 transform's counters (`records.PipelineStats` adds them up on the host); `iterate_batches`
-yields the typed `Batch`. Training batches (cached or not) carry the tracks (every agent's 91-step track,
-for the eval's overlap metric: half of a scenario's bytes at small layouts) with no agents
-(`batch_spec(..., training=True)`): the train step never reads them, so they are neither
+yields the typed `Batch`. Training batches (cached or not) carry the tracks (every agent's
+91-step track, for the eval's overlap metric: half of a scenario's bytes at small layouts) with
+no agents (`batch_spec(..., training=True)`): the train step never reads them, so they are neither
 cached, batched nor sent to the devices.
 """
 
@@ -83,8 +83,8 @@ def _sidecar_file(shard: str, sidecar_dir: str) -> str:
 
 
 # The pipeline's functions are plain TensorFlow ops with no Python control flow on tensors, so
-# tf.data traces them as they are: AutoGraph's source conversion of the transform cost about
-# 3.5 s at each process's first pipeline on a 2-core machine (the demo's runs, every test).
+# tf.data traces them as they are: AutoGraph's source conversion of the transform costs
+# seconds at each process's first pipeline (the demo's runs, every test).
 _graph_function = tf.autograph.experimental.do_not_convert
 
 
@@ -159,11 +159,13 @@ def _num_calls(data_config) -> int:
 
 
 def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayout, *,
-                  training: bool, seed: int, start_batch: int = 0, sidecar_dir: str | None = None,
-                  stats: records_lib.PipelineStats | None = None, records_per_epoch: int | None = None,
-                  threadpool_size: int | None = None, preprocessed: bool = False
-                  ) -> tf.data.Dataset:
-  """The tf.data pipeline over `files` (already this process's share), yielding field dicts.
+                  training: bool, seed: int, start_batch: int = 0,
+                  sidecar_dir: str | None = None,
+                  stats: records_lib.PipelineStats | None = None,
+                  records_per_epoch: int | None = None, threadpool_size: int | None = None,
+                  preprocessed: bool = False) -> tf.data.Dataset:
+  """The tf.data pipeline over `files` (already this process's share), yielding flat
+  "part/field" dicts of tensors (`batch.unflatten` makes the Batch).
 
   training: shuffled and repeated forever, starting at batch `start_batch`.
   not training: one pass in file order, the last batch padded with scenario_valid=False rows.
@@ -262,7 +264,7 @@ def _errors_explained(files: Sequence[str], data_config, layout: batch_lib.Batch
   try:
     yield
   except tf.errors.UnknownError as e:  # raised inside a reader generator (skip_corrupt)
-    found = re.search(r"records_lib.CorruptRecordError: (.*?)(?:\n|$)", str(e))
+    found = re.search(r"CorruptRecordError: (.*?)(?:\n|$)", str(e))
     if found:
       raise records_lib.CorruptRecordError(found.group(1)) from None
     raise

@@ -18,7 +18,8 @@ sidecar's path, size and mtime, the record count, the corrupt records skipped). 
 digest covers the layout and the parse settings. FORMAT_VERSION names what the code writes:
 bump it by hand whenever the bytes of a scenario change (a field, its shape or dtype, or what
 the transform or the sidecar join computes), and old folders are never read again;
-tests/data/test_preprocessed.py fails when the stored fields change and the version does not.
+tests/data/test_preprocessed.py fails when the stored fields' names, shapes or dtypes change and
+the version does not; a change of values only is the author's to notice.
 A file is written under a temporary name and renamed, and its `.json` comes last: a build
 killed at any moment leaves no file that a later run would read, and the shards it finished
 are kept.

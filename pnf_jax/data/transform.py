@@ -27,6 +27,11 @@ def _stack_last(values: list[tf.Tensor]) -> tf.Tensor:
   return tf.transpose(tf.stack(values, axis=0), list(range(1, rank + 1)) + [0])
 
 
+def _track(trajectory: tf.Tensor, first: str, last: str | None = None) -> tf.Tensor:
+  """trajectory[..., first:last] (inclusive) of [..., 7] TRACK_FEATURES columns, by name."""
+  return batch_lib.columns(trajectory, batch_lib.TRACK_FEATURES, first, last or first)
+
+
 def _rotate(xy: tf.Tensor, cos: tf.Tensor, sin: tf.Tensor) -> tf.Tensor:
   """Rotates [..., 2] vectors by the angle whose cos/sin broadcast against xy[..., 0]."""
   return _stack_last(list(frames.rotate(xy[..., 0], xy[..., 1], cos, sin)))
@@ -57,8 +62,8 @@ class AgentStates:
   to be valid but held NaN/inf in a coordinate, heading, velocity or size.
   `trajectory(start, stop, select)` stacks what `select` picks (a gather) of each field over
   those steps to [..., 7]. Only the steps and agents picked are concatenated and stacked, not
-  all 128 x 91 states, and those only where they are an output (evaluation's gt_trajectory):
-  stacking them all took a third of training's transform CPU at the demo's sizes.
+  all 128 x 91 states, and those only where they are an output (evaluation's tracks): stacking
+  every state is a large share of a training transform's work.
   """
 
   def __init__(self, parsed: dict[str, tf.Tensor]):
@@ -133,8 +138,8 @@ def transform(parsed: dict[str, tf.Tensor], layout: batch_lib.BatchLayout
   # Target frames at the current step.
   target_state = states.trajectory(cur, cur + 1,
                                    lambda x: _gather_slots(x[:, :, 0], target_slot))  # [B,T,7]
-  origin = target_state[..., 0:2]
-  heading = tf.where(target_valid, target_state[..., 4], 0.0)
+  origin = _track(target_state, "x", "y")
+  heading = tf.where(target_valid, _track(target_state, "heading")[..., 0], 0.0)
   origin = tf.where(target_valid[..., None], origin, 0.0)
   cos, sin = tf.cos(heading), tf.sin(heading)
 
@@ -143,7 +148,7 @@ def transform(parsed: dict[str, tf.Tensor], layout: batch_lib.BatchLayout
   hist_traj = states.trajectory(cur - hist + 1, cur + 1)  # [B,128,H,7]
   last = tf.argmax(tf.cast(hist_valid, tf.int32) * tf.range(1, hist + 1)[None, None], axis=-1,
                    output_type=tf.int32)  # index of the last valid history step
-  ref_xy = tf.gather(hist_traj[..., 0:2], last, batch_dims=2)  # [B,128,2]
+  ref_xy = tf.gather(_track(hist_traj, "x", "y"), last, batch_dims=2)  # [B,128,2]
   any_hist = tf.reduce_any(hist_valid, axis=-1)  # [B,128]
   dist = tf.norm(ref_xy[:, None] - origin[:, :, None], axis=-1)  # [B,T,128]
   is_self = tf.equal(tf.range(womd_spec.NUM_AGENTS)[None, None], target_slot[..., None])
@@ -157,11 +162,11 @@ def transform(parsed: dict[str, tf.Tensor], layout: batch_lib.BatchLayout
   g_valid = _gather_slots(hist_valid, agent_slot) & (agent_slot >= 0)[..., None]
   g_type = _gather_slots(agent_type, agent_slot)  # [B,T,A]
   c4, s4 = cos[:, :, None, None], sin[:, :, None, None]
-  xy = _to_frame(g_traj[..., 0:2], origin[:, :, None, None], c4, s4)
-  rel_heading = g_traj[..., 4] - heading[:, :, None, None]
-  vel = _rotate(g_traj[..., 5:7], c4, -s4)
+  xy = _to_frame(_track(g_traj, "x", "y"), origin[:, :, None, None], c4, s4)
+  rel_heading = _track(g_traj, "heading")[..., 0] - heading[:, :, None, None]
+  vel = _rotate(_track(g_traj, "velocity_x", "velocity_y"), c4, -s4)
   agent_features = tf.concat([xy, tf.cos(rel_heading)[..., None], tf.sin(rel_heading)[..., None],
-                              vel, g_traj[..., 2:4]], axis=-1)
+                              vel, _track(g_traj, "length", "width")], axis=-1)
   agent_features = tf.where(g_valid[..., None], agent_features, 0.0)
 
   # The target's future in its frame.
@@ -170,9 +175,9 @@ def transform(parsed: dict[str, tf.Tensor], layout: batch_lib.BatchLayout
   fut_valid = _gather_slots(states.valid(*future), target_slot)
   fut_valid &= target_valid[..., None]
   c3, s3 = cos[:, :, None], sin[:, :, None]
-  fut_xy = _to_frame(fut[..., 0:2], origin[:, :, None], c3, s3)
-  fut_heading = _wrap_angle(fut[..., 4] - heading[..., None])
-  fut_vel = _rotate(fut[..., 5:7], c3, -s3)
+  fut_xy = _to_frame(_track(fut, "x", "y"), origin[:, :, None], c3, s3)
+  fut_heading = _wrap_angle(_track(fut, "heading")[..., 0] - heading[..., None])
+  fut_vel = _rotate(_track(fut, "velocity_x", "velocity_y"), c3, -s3)
   mask3 = fut_valid[..., None]
 
   out = {

@@ -135,7 +135,7 @@ def hash_keep_mask(key: jax.Array, shape: tuple[int, ...], rate: float) -> jax.A
   encoder's cross-attention (4 x 192 x 12,213 per example) that costs more than the matrix
   products on CPU. Here one 32-bit seed is drawn from `key` and each element's bits are
   fmix32(fmix32(index) ^ seed): a fused integer loop, statistically fine for dropout (keep rate
-  and correlations are checked in tests/models/test_attention.py).
+  and correlations are checked in tests/models/test_cpu_kernels.py).
   """
   index = jnp.zeros(shape, jnp.uint32)
   stride = 1

@@ -91,7 +91,7 @@ class Wayformer(nnx.Module):
     agents = flatten_targets(batch.agents)
     agent_offset = None
     if self.pnf is not None:
-      agent_offset = self.pnf.agent_offset(flatten_targets(batch.mllm).agent_multihot,
+      agent_offset = self.pnf.agent_offset(flatten_targets(batch.mllm.agent_multihot),
                                            agents.features.dtype, deterministic=deterministic)
     groups = self.tokenizer(agents, flatten_targets(batch.roadgraph),
                             flatten_targets(batch.traffic_lights), agent_offset)

@@ -163,6 +163,8 @@ def run_config(config: ml_collections.ConfigDict, train_glob: str, eval_glob: st
   """The config of one demo run: the given config on the generated data, PnF on or off."""
   c = ml_collections.ConfigDict(config.to_dict())
   c.data.train_files, c.data.eval_files = train_glob, eval_glob
+  # The generated records hold the generator's sample count, whatever the overrides said.
+  c.data.num_roadgraph_samples = config.demo.synthetic.num_roadgraph_samples
   c.data.sidecar_dir = sidecar_dir if pnf else ""
   c.model.pnf.enabled = pnf
   # Both runs fit the same intention points (same files and seed): fitted once, kept with the

@@ -20,6 +20,8 @@ def test_random_batch_matches_its_spec_and_round_trips_through_flat_names():
     assert value is flat[name], name
   with pytest.raises(ValueError, match="unexpected batch fields"):
     batch_lib.unflatten({**flat, "agents/extra": flat["agents/slot"]})
+  with pytest.raises(ValueError, match="missing.*mllm/scene_multihot"):
+    batch_lib.unflatten({k: v for k, v in flat.items() if k != "mllm/scene_multihot"})
 
 
 def test_training_batches_have_no_track_slots():

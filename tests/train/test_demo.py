@@ -87,6 +87,9 @@ def test_run_config_keeps_the_pnf_options_and_switches_only_pnf():
   config.model.decoder.intention_points_cache_dir = "/mine"
   assert demo.run_config(config, "/cache/data/tr*", "va*", "", False
                          ).model.decoder.intention_points_cache_dir == "/mine"
+  # The generated records' roadgraph size follows the generator, also when overridden late.
+  config.demo.synthetic.num_roadgraph_samples = 30000
+  assert demo.run_config(config, "tr*", "va*", "", False).data.num_roadgraph_samples == 30000
 
 
 def test_the_demo_runs_share_a_compilation_cache_unless_told_otherwise(monkeypatch, tmp_path):

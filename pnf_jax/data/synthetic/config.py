@@ -1,4 +1,4 @@
-"""Knobs of the synthetic WOMD-format scene generator (`config.synthetic`)."""
+"""Knobs of the synthetic WOMD-format scene generator (`config.demo.synthetic`)."""
 
 from __future__ import annotations
 

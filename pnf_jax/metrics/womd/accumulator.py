@@ -52,7 +52,7 @@ class MotionMetricsAccumulator:
     """Adds one batch of records ([B,M,...], numpy or jax arrays; pulled to the host).
 
     Args:
-      records: output of `womd_groups.group_records` for B scenario rows.
+      records: output of `groups.group_records` for B scenario rows.
       scenario_ids: B scenario ids (strings), one per row.
       scenario_valid: optional [B] bool; False rows (eval padding) are ignored.
     """

@@ -4,7 +4,7 @@ The op turns its tensors into scenarios with a few rules that are not array arit
 (shared/notes/METRICS.md A1): rows sharing a scenario id become one scenario, predicted
 slots are resolved to tracks through object ids, and a slot whose agent has no valid state
 silently falls back to the scenario's first valid track. `prepare_inputs` applies them once
-on the host, so the per-batch arithmetic (`womd_groups.group_records`) is plain gathers that
+on the host, so the per-batch arithmetic (`groups.group_records`) is plain gathers that
 `jax.jit` can compile.
 """
 

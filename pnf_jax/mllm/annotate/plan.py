@@ -7,6 +7,7 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
+from pnf_jax.data import frames
 from pnf_jax.mllm import prompts, vocab
 from pnf_jax.mllm.annotate.select import ScenarioArrays, select_agents
 from pnf_jax.mllm.backends import base
@@ -21,8 +22,7 @@ def agent_notes(a: ScenarioArrays, r: int, slots: Sequence[int]) -> list[str]:
     origin, yaw = np.zeros(2, np.float32), 0.0
   c, s = np.cos(yaw), np.sin(yaw)
   rel = a.xy[r, list(slots)] - origin
-  fwd = rel[:, 0] * c + rel[:, 1] * s
-  left = -rel[:, 0] * s + rel[:, 1] * c
+  fwd, left = frames.rotate(rel[:, 0], rel[:, 1], c, -s)  # into the SDC's frame
   notes = []
   for f, l, v in zip(fwd, left, a.speed[r, list(slots)]):
     fb = f"{abs(f):.0f} m {'ahead' if f >= 0 else 'behind'}"

@@ -9,7 +9,6 @@ import json
 import pathlib
 
 import numpy as np
-import pytest
 
 from pnf_jax.metrics import womd
 
