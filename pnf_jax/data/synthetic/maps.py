@@ -192,14 +192,18 @@ def _intersection(rng, kind: str, cfg) -> MapData:
       for sgn in (1, -1):
         polylines.append((BROKEN_WHITE, _line(u[i] * stop_r + sgn * left[i] * k * w,
                                               u[i] * leg_len + sgn * left[i] * k * w, 1.0), ids()))
+    # Road edges run with the road on their left (the WOMD convention): outward on the
+    # - side of the leg, inward on its + side.
     for sgn in (1, -1):
-      polylines.append((EDGE_BOUNDARY, _line(u[i] * box + sgn * left[i] * hw[i],
-                                             u[i] * leg_len + sgn * left[i] * hw[i], 1.0), ids()))
+      exy = _line(u[i] * box + sgn * left[i] * hw[i], u[i] * leg_len + sgn * left[i] * hw[i], 1.0)
+      polylines.append((EDGE_BOUNDARY, exy[::-1].copy() if sgn == 1 else exy, ids()))
     if has_crosswalk:
       polylines.append((CROSSWALK, geo.rectangle(u[i] * (box + 1.75), u[i], 1.75, hw[i]), ids()))
     if not signal:
       polylines.append((STOP_SIGN, (u[i] * stop_r + left[i] * (hw[i] + 0.8))[None], ids()))
-  # Corners: edge arcs between neighbouring legs, a straight edge across a T's missing leg.
+  # Corners: edge arcs between neighbouring legs, a straight edge across a T's missing leg;
+  # each runs from leg a's + side edge (inbound) to leg b's - side edge (outbound), the
+  # junction on its left, so the edges of a map chain head to tail round the road.
   order = list(range(len(angles)))
   for a, b in zip(order, order[1:] + order[:1]):
     diff = np.mod(angles[b] - angles[a], 2 * np.pi)
@@ -370,9 +374,12 @@ def _road(rng, kind: str, cfg) -> MapData:
   for d in (1, -1):
     for k in range(1, n):
       polylines.append((BROKEN_WHITE, geo.resample(geo.offset(center, -d * (median / 2 + k * w)), 1.0), ids()))
+    # Road edges and medians run with the road on their left (the WOMD convention): the
+    # centreline's direction on the right (d=1) boundary and the left (d=-1) median edge.
     if highway:
       polylines.append((SOLID_YELLOW, geo.resample(geo.offset(center, -d * median / 2), 1.0), ids()))
-      polylines.append((EDGE_MEDIAN, geo.resample(geo.offset(center, -d * (median / 2 - 0.3)), 1.0), ids()))
+      mxy = geo.resample(geo.offset(center, -d * (median / 2 - 0.3)), 1.0)
+      polylines.append((EDGE_MEDIAN, mxy[::-1].copy() if d == 1 else mxy, ids()))
       polylines.append((SOLID_WHITE, geo.resample(geo.offset(center, -d * (median / 2 + n * w)), 1.0), ids()))
     if bike:
       bxy = geo.offset(center, -d * (median / 2 + n * w + bike_w / 2))
@@ -381,7 +388,8 @@ def _road(rng, kind: str, cfg) -> MapData:
       polylines.append((LANE_BIKE, geo.resample(bxy, 1.0), bid))
       polylines.append((SOLID_WHITE, geo.resample(geo.offset(center, -d * (median / 2 + n * w)), 1.0), ids()))
       routes[bid] = [Route(geo.extend(bxy, EXTENSION_M, PATH_SPACING), start_lane=bid)]
-    polylines.append((EDGE_BOUNDARY, geo.resample(geo.offset(center, -d * edge), 1.0), ids()))
+    exy = geo.resample(geo.offset(center, -d * edge), 1.0)
+    polylines.append((EDGE_BOUNDARY, exy if d == 1 else exy[::-1].copy(), ids()))
   if not highway:
     polylines.append((rng.choice([DOUBLE_YELLOW, BROKEN_YELLOW, PASSING_YELLOW], p=[0.6, 0.2, 0.2]),
                       geo.resample(center, 1.0), ids()))
