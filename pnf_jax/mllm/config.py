@@ -49,8 +49,11 @@ def get_mllm_config() -> ml_collections.ConfigDict:
   # The simulated backend (synthetic data only). error_model: "misperceive" (a misread agent
   # is answered as another agent of its class in the scene, so rare events stay rare) or
   # "flip" (each question independently; most rare-event YES answers are then false alarms).
-  # See pnf_jax/mllm/backends/simulated.py.
+  # knowledge: "present" (what a camera shows at the annotated step; the honest setting) or
+  # "future_oracle" (intentions measured on the simulated future: an upper bound, labelled
+  # ORACLE wherever printed). See pnf_jax/mllm/backends/simulated.py.
   c.simulated = ml_collections.ConfigDict(dict(
+      knowledge="present",
       accuracy=0.85, unsure_rate=0.1, hallucination_rate=0.02, format_defect_rate=0.1,
       stale_per_second=1.0 / 3.0, seed=0, delay_s=0.0, transient_error_rate=0.0,
       request_log="", error_model="misperceive"))

@@ -46,11 +46,37 @@ def test_perfect_model_returns_the_truth_through_the_real_parser(mode):
   b.add_truth([truth])
   slots = [1, 3, 5, 7]
   answers, defects, resp = _ask(b, _request("vehicle", slots, mode))
-  assert defects == {} and resp.model_version == "simulated-v1"
+  assert defects == {} and resp.model_version == "simulated-v2"
   for slot, a in zip(slots, answers):
     assert a == {k: v for k, v in truth["agents"][str(slot)].items() if k != "class"}
   (scene,), _, _ = _ask(b, _request("scene", [], mode))
   assert scene == truth["scene"]
+
+
+def test_the_future_oracle_answers_from_its_own_records_and_says_so():
+  truth = {**_truth(0), "agents_future_oracle": _truth(1)["agents"],
+           "scene_future_oracle": {"weather": "RAINY", "time_of_day": "NIGHT",
+                                   "road_type": "HIGHWAY", "intersection": "NO"}}
+  slots = [1, 2, 3, 4]
+  got = {}
+  for knowledge in simulated.KNOWLEDGE:
+    b = simulated.SimulatedBackend(accuracy=1.0, unsure_rate=0.0, hallucination_rate=0.0,
+                                   format_defect_rate=0.0, knowledge=knowledge)
+    b.add_truth([truth])
+    answers, _, resp = _ask(b, _request("vehicle", slots[::2]))
+    (scene,), _, _ = _ask(b, _request("scene", []))
+    got[knowledge] = (answers, scene, resp.model_version, b.identity())
+  present, oracle = got["present"], got["future_oracle"]
+  key = simulated.KNOWLEDGE["future_oracle"][0]
+  assert oracle[0] == [{k: v for k, v in truth[key][str(s)].items() if k != "class"}
+                       for s in slots[::2]]
+  assert present[0] == [{k: v for k, v in truth["agents"][str(s)].items() if k != "class"}
+                        for s in slots[::2]]
+  assert (present[1]["intersection"], oracle[1]["intersection"]) == ("YES", "NO")
+  # Named apart everywhere an answer is kept or printed: model version, cache identity.
+  assert "ORACLE" in oracle[2] and "ORACLE" not in present[2] and present[3] != oracle[3]
+  with pytest.raises(ValueError, match="knowledge"):
+    simulated.SimulatedBackend(knowledge="tomorrow")
 
 
 def test_noise_rates_and_defects_are_as_configured():

@@ -35,6 +35,8 @@ class AgentMeta:
     signal_t: [N,2] time span with the turn signal on (pull-outs; nan none).
     hazard: [N] hazard lights on; micromobility: [N].
     crossing_s: [N,2] arc-length span of a pedestrian's road crossing (nan none).
+    looking: [N] a pedestrian at a kerb (or on its way there) faces the road at the current
+      step, as most who are about to step off do (`cfg.kerb_look_share`): a camera sees it.
     priority: [N] higher survives an overlap (interesting agents).
     decision: [N] the near future is decided by a hidden plan that takes effect after the
       current step (turn or go straight, planned slow-down, cross or wait, pull out or stay);
@@ -51,6 +53,7 @@ class AgentMeta:
   hazard: np.ndarray
   micromobility: np.ndarray
   crossing_s: np.ndarray
+  looking: np.ndarray
   priority: np.ndarray
   decision: np.ndarray
   plan: np.ndarray
@@ -117,6 +120,7 @@ class _Builder:
         signal_t=np.stack([r.get("signal_t", (np.nan, np.nan)) for r in self.rows]).astype(float),
         hazard=col("hazard", False).astype(bool), micromobility=col("micromobility", False).astype(bool),
         crossing_s=np.stack([r.get("crossing_s", (np.nan, np.nan)) for r in self.rows]).astype(float),
+        looking=col("looking", False).astype(bool),
         priority=col("priority", 0.0), decision=col("decision", False).astype(bool),
         plan=col("plan", "").astype(object))
     return spec, meta
@@ -397,12 +401,16 @@ def _decision_vehicle(rng, m: maps.MapData, routes, cfg, warm_t: float, t_now: f
 
 def _slowdown_plan(rng, v_des: float, t_now: float, cfg, highway: bool) -> dict:
   """A hidden brake-then-slow plan: the deceleration is commanded `cfg.slowdown_delay_s` after
-  the current step, to a stop (not on highways) or to a fraction of the desired speed; the
-  brake lights come on at or shortly before the command."""
+  the current step, to a stop (not on highways) or to a fraction of the desired speed. For
+  `cfg.slowdown_brake_cue_share` of the drivers the brake lights are on already before the
+  current step (the foot on the pedal before the deceleration shows: the cue a camera sees);
+  for the others they come on at or shortly before the command, after the current step."""
   slow_t = t_now + rng.uniform(*cfg.slowdown_delay_s)
   stop = rng.random() < cfg.slowdown_stop_share and not highway
   frac = 0.0 if stop else rng.uniform(*cfg.slowdown_speed_fraction)
-  return dict(slow_t=slow_t, slow_v=v_des * frac, brake_t=slow_t - rng.uniform(0.0, 0.6),
+  cue = rng.random() < cfg.slowdown_brake_cue_share
+  brake_t = t_now - rng.uniform(0.1, 0.5) if cue else slow_t - rng.uniform(0.0, 0.6)
+  return dict(slow_t=slow_t, slow_v=v_des * frac, brake_t=brake_t,
               jerk=rng.uniform(1.0, 2.5), plan="slow_down", alt=dict(slow_t=np.inf, brake_t=np.inf))
 
 
@@ -461,6 +469,9 @@ def _add_pedestrian(rng, b: _Builder, m: maps.MapData, p: maps.PedPath, cfg, wf,
       t_go, alt_t = np.inf, soon_t
     kerb = dict(t_go=t_go, gate=p.crossing, priority=1.5, decision=True, plan="kerb",
                 alt=dict(t_go=alt_t))
+    # The visible cue of the decision: who is about to step off mostly looks at the traffic.
+    go_soon, wait = cfg.kerb_look_share
+    kerb["looking"] = rng.random() < (go_soon if t_go == soon_t else wait)
     if mode == "waiting":
       row.update(s=p.curb_s, v=0.0, hold_s=p.curb_s, **kerb)
     elif mode == "approaching":
@@ -468,7 +479,7 @@ def _add_pedestrian(rng, b: _Builder, m: maps.MapData, p: maps.PedPath, cfg, wf,
       lead = max(2.0 + rng.uniform(-2.0, 2.0), 0.0) * v_des
       row.update(s=max(p.curb_s - lead, 0.0), v=v_des, hold_s=p.curb_s, **kerb)
     else:
-      row.update(s=p.curb_s + rng.uniform(0.0, 0.6) * cross_len, v=v_des)
+      row.update(s=p.curb_s + rng.uniform(0.0, 0.6) * cross_len, v=v_des, looking=True)
     b.add(xy, **row)
     return
   if p.kind == "turn":

@@ -6,7 +6,7 @@ import ml_collections
 
 from pnf_jax.data import womd_spec
 
-GENERATOR_VERSION = "pnf_jax-synthetic-4"  # bump when the output for a seed changes
+GENERATOR_VERSION = "pnf_jax-synthetic-5"  # bump when the output for a seed changes
 
 
 def get_synthetic_config() -> ml_collections.ConfigDict:
@@ -44,6 +44,7 @@ def get_synthetic_config() -> ml_collections.ConfigDict:
   c.stop_sign_wait_s = (0.8, 2.0)  # standing time at a stop sign (other vehicles)
   c.planned_slowdown_probability = 0.2  # per moving vehicle: hidden brake-then-slow plan
   c.slowdown_delay_s = (0.0, 2.0)  # the deceleration is commanded this long after the current step
+  c.slowdown_brake_cue_share = 0.85  # ... with the brake lights on already at the current step
   c.slowdown_stop_share = 0.3  # planned slow-downs that end in a stop
   c.slowdown_speed_fraction = (0.2, 0.55)  # else the target speed, a fraction of the desired one
   c.lane_change_probability = 0.25  # per highway vehicle
@@ -55,6 +56,9 @@ def get_synthetic_config() -> ml_collections.ConfigDict:
   c.hazard_probability = 0.12  # per parked vehicle
   c.pedestrian_cross_probability = 0.6  # a pedestrian at a kerb crosses soon after the current step
   c.pedestrian_cross_delay_s = (0.3, 2.0)  # ... stepping off this long after the current step
+  # Share of kerb pedestrians who face the road at the current step: of those who step off
+  # soon, and of the others (the cue a camera sees; the decision itself stays hidden).
+  c.kerb_look_share = (0.85, 0.15)
   c.micromobility_probability = 0.12
   # Sensor model (the SDC's view): range, occlusion dropout and random track dropouts.
   c.sensor_range_m = 75.0

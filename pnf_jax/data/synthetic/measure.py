@@ -85,7 +85,7 @@ def measure_history_leakage(paths) -> dict:
   speeds = {}
   for f, rec in _read(paths):
     cue = history_cues(f)
-    for slot_str, lab in rec["agents"].items():
+    for slot_str, lab in rec["agents_future_oracle"].items():
       a = int(slot_str)
       if not cue["full"][a]:
         continue
@@ -178,7 +178,7 @@ def measure_hidden_effect(examples) -> dict:
     valid = cat("valid").astype(bool)
     slots = [a for a in np.flatnonzero(f["state/tracks_to_predict"] == 1) if valid[a, c]]
     for rank, a in enumerate(slots):
-      lab = rec["agents"].get(str(int(a)))
+      lab = rec["agents_future_oracle"].get(str(int(a)))
       if lab is None or not valid[a, :c + 1].all():
         continue
       dh = float(np.degrees(np.angle(np.exp(1j * (yaw[a, c] - yaw[a, 0])))))
@@ -359,6 +359,39 @@ def trajectory_mix(examples, targets_only: bool = True) -> dict:
   return {k: v / total for k, v in counts.items()} | {"count": total}
 
 
+def cue_precedes_behaviour(records) -> dict:
+  """How often each present answer (the cue a camera shows) precedes its behaviour (the
+  future oracle's answer), per (class, question) over the hidden records' answered agents:
+  {key: {"said_yes", "happened", "p_happens_if_yes", "p_happens_if_no", "recall"}}."""
+  pairs = {}
+  for rec in records:
+    for slot, said in rec["agents"].items():
+      truth = rec["agents_future_oracle"][slot]
+      for q, answer in said.items():
+        if q != "class" and truth.get(q) in ("YES", "NO") and answer in ("YES", "NO"):
+          pairs.setdefault(f"{said['class']} {q}", []).append((answer == "YES",
+                                                               truth[q] == "YES"))
+  out = {}
+  for key, values in sorted(pairs.items()):
+    said, happened = np.array(values, bool).T
+    if not happened.any() and not said.any():
+      continue
+    out[key] = {"said_yes": int(said.sum()), "happened": int(happened.sum()),
+                "p_happens_if_yes": float(happened[said].mean()) if said.any() else float("nan"),
+                "p_happens_if_no": float(happened[~said].mean()) if (~said).any() else float("nan"),
+                "recall": float(said[happened].mean()) if happened.any() else float("nan")}
+  return out
+
+
+def format_cue_table(result: dict) -> str:
+  lines = [f"{'present answer -> behaviour within 3 s (synthetic)':36s} {'said YES':>8s} "
+           f"{'happened':>8s} {'P(b|YES)':>8s} {'P(b|NO)':>8s} {'recall':>7s}"]
+  for k, v in result.items():
+    lines.append(f"{k:36s} {v['said_yes']:8d} {v['happened']:8d} {v['p_happens_if_yes']:8.2f} "
+                 f"{v['p_happens_if_no']:8.2f} {v['recall']:7.2f}")
+  return "\n".join(lines)
+
+
 def _examples(paths):
   """(features, hidden) pairs with every WOMD key, for trajectory_mix."""
   for path in paths:
@@ -383,6 +416,8 @@ def main(argv=None) -> None:
   if not paths:
     raise SystemExit(f"no shards match {args.pattern!r}")
   print(format_table(measure_history_leakage(paths)))
+  print(format_cue_table(cue_precedes_behaviour(
+      r for path in paths for r in hidden_lib.read_hidden(path))))
   print(format_effect_table(measure_hidden_effect(_read(paths))))
   if args.counterfactual:
     print(f"\nhidden plans re-simulated both ways ({args.counterfactual} generated scenes)")

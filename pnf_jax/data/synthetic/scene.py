@@ -31,7 +31,9 @@ class Scenario:
   Attributes:
     scenario_id: str, at most 32 utf-8 bytes, prefixed "syn".
     features: WOMD key -> numpy array (shapes of womd_spec.feature_shapes, flattened on write).
-    hidden: the hidden-variable record (scenario_id, scene, agents by slot, generator facts).
+    hidden: the hidden-variable record (scenario_id; the present answers `scene` and `agents`
+      by slot; the future oracle's `scene_future_oracle` and `agents_future_oracle`; generator
+      facts).
     target_plans: the hidden-plan kind of each tracks_to_predict in slot order ("" none; see
       agents.AgentMeta.plan); not written to the records, for measurements.
   """
@@ -171,12 +173,17 @@ def _scenario_steps(seed: np.random.SeedSequence, scenario_id: str,
   features.update(roadgraph.roadgraph_features(m, pose, ro.xy[sdc, c], cfg))
   features.update(roadgraph.traffic_light_features(m, ro.light_states, pose))
   features["scenario/id"] = np.array([scenario_id.encode("utf-8")], dtype=object)
-  scene = hidden.scene_labels(ro, spec, m, sdc, weather, time_of_day)
+  view = hidden.present_view(ro, spec, meta, m, sdc, occluded_fraction, weather=weather,
+                             time_of_day=time_of_day)
+  present = hidden.present_agent_answers(view)
+  answered = [(str(int(slot)), int(a)) for slot, a in enumerate(agent_at_slot)
+              if a >= 0 and visible[a, c]]
   record = {
       "scenario_id": scenario_id,
-      "scene": scene,
-      "agents": {str(int(slot)): labels[int(a)] for slot, a in enumerate(agent_at_slot)
-                 if a >= 0 and visible[a, c]},
+      "scene": hidden.present_scene_answers(view),
+      "agents": {slot: present[a] for slot, a in answered},
+      "scene_future_oracle": hidden.scene_labels(ro, spec, m, sdc, weather, time_of_day),
+      "agents_future_oracle": {slot: labels[a] for slot, a in answered},
       "generator": "pnf_jax.data.synthetic (synthetic, not real WOMD)",
       "map_kind": kind,
   }

@@ -1,7 +1,11 @@
 """SIMULATED MLLM for the synthetic dataset: answers rendered requests from hidden variables.
 
 No model is called. The "truth" is the synthetic generator's hidden variables
-(`<shard>.hidden.jsonl`, one line per record); the answer is written in the same text formats a
+(`<shard>.hidden.jsonl`, one line per record): with `knowledge="present"` (the default) its
+present answers, what a camera shows at the annotated step and the intentions reasoned from
+those cues (`pnf_jax.data.synthetic.hidden`); with `knowledge="future_oracle"` the intentions
+measured on the simulated future, an upper bound no real MLLM reaches (the backend's name and
+manifest say ORACLE). The answer is written in the same text formats a
 real model uses (explanations + <ANSWER> table, `Final answer:` line, or JSON), so the real
 parser always runs. Knobs (config.mllm.simulated): accuracy, unsure_rate (per question),
 hallucination_rate (per agent, a rare event the truth lacks: an emergency vehicle, hazard
@@ -51,6 +55,11 @@ SC_DEFECTS = ("missing_token", "extra_token", "plain_words", "bold_header", "key
 JSON_DEFECTS = ("code_fence", "prose_after", "truncated", "lowercase", "top_level_list")
 _CASINGS = ("{a}", "{l}", "<{a}>", "{t}.", "{u}")
 ERROR_MODELS = ("flip", "misperceive")
+KNOWLEDGE = {"present": ("agents", "scene"),
+             "future_oracle": ("agents_future_oracle", "scene_future_oracle")}
+ORACLE_LABEL = "ORACLE"
+MODEL = "simulated-v2"
+MODEL_ORACLE = f"simulated-v2-future-{ORACLE_LABEL}"
 
 
 def read_hidden(shard_path: str) -> list[dict[str, Any]]:
@@ -66,13 +75,20 @@ class SimulatedBackend(base.Backend):
                hallucination_rate: float = 0.02, format_defect_rate: float = 0.1,
                stale_per_second: float = 1.0 / 3.0, seed: int = 0, delay_s: float = 0.0,
                transient_error_rate: float = 0.0, request_log: str = "",
-               error_model: str = "misperceive"):
+               error_model: str = "misperceive", knowledge: str = "present"):
     if error_model not in ERROR_MODELS:
       raise ValueError(f"simulated error_model={error_model!r}; expected one of {ERROR_MODELS}")
+    if knowledge not in KNOWLEDGE:
+      raise ValueError(f"simulated knowledge={knowledge!r}; expected one of {tuple(KNOWLEDGE)}")
     params = {"accuracy": accuracy, "unsure_rate": unsure_rate,
               "hallucination_rate": hallucination_rate, "format_defect_rate": format_defect_rate,
-              "stale_per_second": stale_per_second, "seed": seed, "error_model": error_model}
-    super().__init__("simulated-v1", params, base.Pricing())
+              "stale_per_second": stale_per_second, "seed": seed, "error_model": error_model,
+              "knowledge": knowledge}
+    self._agents_key, self._scene_key = KNOWLEDGE[knowledge]
+    self.oracle = knowledge == "future_oracle"
+    # v2: answers from the present (v1 read the future); the model names the knowledge so that
+    # no cache or manifest confuses the two.
+    super().__init__(MODEL_ORACLE if self.oracle else MODEL, params, base.Pricing())
     self.delay_s = delay_s  # per request, to mimic a slow endpoint (tests, demos)
     self.transient_error_rate = transient_error_rate  # fraction of attempts failing with 503
     self.request_log = request_log
@@ -89,7 +105,7 @@ class SimulatedBackend(base.Backend):
                hallucination_rate=s.hallucination_rate, format_defect_rate=s.format_defect_rate,
                stale_per_second=s.stale_per_second, seed=s.seed, delay_s=s.delay_s,
                transient_error_rate=s.transient_error_rate, request_log=s.request_log,
-               error_model=s.error_model)
+               error_model=s.error_model, knowledge=s.get("knowledge", "present"))
 
   def request_identity(self, request: base.MLLMRequest) -> dict[str, Any]:
     # The prompt does not carry the truth, so the answer also depends on which agents it is.
@@ -150,10 +166,10 @@ class SimulatedBackend(base.Backend):
           f"simulated backend: no hidden variables for scenario {request.scenario_id!r} "
           "(was prepare_shard called for its shard?)", status=400)
     if request.kind == prompts.KIND_SCENE:
-      answers = [self._noisy(vocab.SCENE, truth.get("scene", {}), request, rng)]
+      answers = [self._noisy(vocab.SCENE, truth.get(self._scene_key, {}), request, rng)]
     else:
       qs = vocab.question_set(request.kind)
-      agents = truth.get("agents", {})
+      agents = truth.get(self._agents_key, {})
       answers = []
       of_class = [(k, v) for k, v in sorted(agents.items(), key=lambda kv: int(kv[0]))
                   if v.get("class") == request.kind]
@@ -176,7 +192,7 @@ class SimulatedBackend(base.Backend):
     text = self.render(request, answers, defect, rng)
     usage = base.Usage(input_tokens=len(request.prompt) // 4 + 258 * len(request.images),
                        output_tokens=len(text) // 4)
-    return base.MLLMResponse(text=text, usage=usage, model_version="simulated-v1",
+    return base.MLLMResponse(text=text, usage=usage, model_version=self.model,
                              finish_reason=base.FINISH_MAX_TOKENS if defect == "truncated"
                              else base.FINISH_STOP)
 
