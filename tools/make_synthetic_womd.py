@@ -1,11 +1,14 @@
 """Generates a synthetic WOMD-format dataset (tf.Example shards + hidden variables).
 
   python tools/make_synthetic_womd.py --out /tmp/syn --num_scenarios 1000 --num_shards 8 \
-      --seed 0 --split train [--workers 2] [--num_roadgraph_samples 20000]
+      --seed 0 --split train [--workers 2] [--num_roadgraph_samples 20000] [--future_seed K]
 
 Writes DIR/{split}.tfrecord-XXXXX-of-YYYYY and DIR/{split}.tfrecord-XXXXX-of-YYYYY.hidden.jsonl.
 The data is synthetic (scenario ids start with "syn"); label any result on it as such.
 Train and validation use disjoint seeds for the same --seed. Re-running keeps finished shards.
+--future_seed K re-rolls every random choice that acts after the current step: two datasets of
+one --seed and different K have the same histories byte for byte and different futures, so
+anything that only sees the present (the simulated MLLM's sidecars) must come out identical.
 """
 
 from __future__ import annotations
@@ -34,8 +37,11 @@ def main(argv=None) -> int:
                  help="generator processes (default: the CPU count, at most 8)")
   p.add_argument("--num_roadgraph_samples", type=int, default=None,
                  help="roadgraph length per record (20000 = v1.0/v1.1 layout, 30000 = v1.2+)")
+  p.add_argument("--future_seed", type=int, default=-1,
+                 help="re-roll what happens after the current step with this seed (-1: off)")
   args = p.parse_args(argv)
   cfg = config_lib.get_synthetic_config()
+  cfg.future_seed = args.future_seed
   if args.num_roadgraph_samples:
     cfg.num_roadgraph_samples = args.num_roadgraph_samples
   writer.scenario_id(args.split, args.seed, max(args.num_scenarios - 1, 0))  # fails early if too long

@@ -414,6 +414,56 @@ def _slowdown_plan(rng, v_des: float, t_now: float, cfg, highway: bool) -> dict:
               jerk=rng.uniform(1.0, 2.5), plan="slow_down", alt=dict(slow_t=np.inf, brake_t=np.inf))
 
 
+# Plans acting later than this after the current step are re-rolled by `reroll_future`; the
+# margin keeps the simulation's steps up to the current one untouched.
+FUTURE_MARGIN_S = 0.15
+KERB_LATE_SHARE = 0.15  # kerb pedestrians who step off only 4-7 s after the current step
+
+
+def reroll_future(spec: behaviour.AgentSpecs, meta: AgentMeta, rng, t_now: float,
+                  cfg) -> behaviour.AgentSpecs:
+  """The same agents with the random choices that act only after the current step drawn
+  again from `rng`, and every cue they show now kept:
+    - a planned slow-down: when it starts and to what speed (brake lights already on stay on;
+      the plan itself stays; the driver's jerk limit acts all along and stays too);
+    - a pedestrian at a kerb: whether it steps off soon, later or not at all, drawn again
+      given what it shows now (facing the road or not, `cfg.kerb_look_share`);
+    - a car pulling out: whether it goes soon or waits for a late gap (its signal is on
+      either way).
+  """
+  spec = spec.subset(np.ones(spec.num_agents, bool))  # a copy
+  after = t_now + FUTURE_MARGIN_S
+  n = spec.num_agents
+  slowing = np.isfinite(spec.slow_t) & (spec.slow_t > after) & ~spec.is_ev
+  slow_t = after + rng.uniform(0.0, max(cfg.slowdown_delay_s[1] - FUTURE_MARGIN_S, 0.1), n)
+  frac = rng.uniform(*cfg.slowdown_speed_fraction, n)
+  brake_lead = rng.uniform(0.0, 0.6, n)
+  spec.slow_t = np.where(slowing, slow_t, spec.slow_t)
+  spec.slow_v = np.where(slowing & (spec.slow_v > 0), spec.v_des * frac, spec.slow_v)
+  later_brake = slowing & (spec.brake_t > t_now)
+  spec.brake_t = np.where(later_brake, np.maximum(spec.slow_t - brake_lead, after), spec.brake_t)
+  # Kerb decisions given the gaze: Bayes over the generator's own shares.
+  held = ~(spec.t_go <= after)  # still held at the margin (inf: never released)
+  kerb = (meta.plan == "kerb") & held & np.isfinite(spec.hold_s)
+  cross, late = cfg.pedestrian_cross_probability, KERB_LATE_SHARE
+  go_look, wait_look = cfg.kerb_look_share
+  look = np.where(meta.looking, go_look, 1.0 - go_look)
+  other_look = np.where(meta.looking, wait_look, 1.0 - wait_look)
+  p_soon = cross * look / (cross * look + (1.0 - cross) * other_look)
+  p_late = (1.0 - p_soon) * late / max(1.0 - cross, 1e-9)
+  u = rng.random(n)
+  soon_t = t_now + np.maximum(rng.uniform(*cfg.pedestrian_cross_delay_s, n), FUTURE_MARGIN_S)
+  late_t = t_now + rng.uniform(4.0, 7.0, n)
+  kerb_t = np.where(u < p_soon, soon_t, np.where(u < p_soon + p_late, late_t, np.inf))
+  spec.t_go = np.where(kerb, kerb_t, spec.t_go)
+  pulling = (meta.plan == "pull_out") & held
+  pull_t = np.where(rng.random(n) < cfg.pull_out_late_share,
+                    t_now + rng.uniform(3.5, 8.0, n),
+                    t_now + np.maximum(rng.uniform(*cfg.pull_out_delay_s, n), FUTURE_MARGIN_S))
+  spec.t_go = np.where(pulling, pull_t, spec.t_go)
+  return spec
+
+
 def _point_segment_distance(p, a, b) -> float:
   ab = b - a
   t = np.clip(np.dot(p - a, ab) / max(np.dot(ab, ab), 1e-9), 0.0, 1.0)
@@ -463,7 +513,7 @@ def _add_pedestrian(rng, b: _Builder, m: maps.MapData, p: maps.PedPath, cfg, wf,
     late_t = t_now + rng.uniform(4.0, 7.0)
     if u < cfg.pedestrian_cross_probability:
       t_go, alt_t = soon_t, np.inf
-    elif u < cfg.pedestrian_cross_probability + 0.15:
+    elif u < cfg.pedestrian_cross_probability + KERB_LATE_SHARE:
       t_go, alt_t = late_t, soon_t
     else:
       t_go, alt_t = np.inf, soon_t

@@ -65,5 +65,9 @@ def get_synthetic_config() -> ml_collections.ConfigDict:
   c.occlusion_min_distance_m = 12.0
   c.dropout_probability = 0.02  # per agent: one random short invalid span
   c.warmup_steps = 10  # simulated before the first recorded step, discarded
+  # >= 0: every random choice that acts only after the current step (plan timings, the
+  # sensor's later dropouts) drawn again with this seed, the history kept byte for byte
+  # (`scene._reroll_future`); -1: each scene's own future.
+  c.future_seed = -1
   c.max_targets = 8
   return c

@@ -158,6 +158,13 @@ def _scenario_steps(seed: np.random.SeedSequence, scenario_id: str,
       break
   else:
     raise RuntimeError(f"{scenario_id}: no scene with an SDC and a target in 50 tries")
+  rerolled = None
+  if cfg.future_seed >= 0:
+    # Everything up to now as drawn above (the scene's own generator keeps its sequence, so
+    # every byte of the history is the same); only what acts later is drawn again.
+    ro, visible, labels, rerolled = yield from _reroll_future(
+        seed, cfg, m, spec, meta, ro, sdc, visible, labels, occluded_fraction, weather,
+        time_of_day)
   interest = sensor.objects_of_interest(ro, visible, seen, sdc)
   slots = rng.permutation(len(seen))  # slot of each kept agent
   # The targets keep their random slots as a set, in rank order: readers that take the first
@@ -187,8 +194,42 @@ def _scenario_steps(seed: np.random.SeedSequence, scenario_id: str,
       "generator": "pnf_jax.data.synthetic (synthetic, not real WOMD)",
       "map_kind": kind,
   }
+  if rerolled is not None:
+    record["future_seed"] = int(cfg.future_seed)
+    record["future_rerolled"] = bool(rerolled)
   plans = [str(meta.plan[a]) for a in agent_at_slot if a >= 0 and a in targets]
   return Scenario(scenario_id=scenario_id, features=features, hidden=record, target_plans=plans)
+
+
+_PAST_FIELDS = ("xy", "heading", "speed", "velocity", "brake_light", "s", "leader")
+FUTURE_TRIES = 5
+
+
+def _reroll_future(seed, cfg, m, spec, meta, ro, sdc, visible, labels, occluded_fraction,
+                   weather, time_of_day):
+  """(rollout, visibility, future-oracle labels, rerolled) with the random choices acting after
+  the current step drawn again from the scenario's seed and `cfg.future_seed`
+  (`agents.reroll_future`), simulated again. The steps up to the current one must come out
+  identical and the new future plausible; after FUTURE_TRIES draws that are not, the scene
+  keeps its own future (rerolled False)."""
+  c = womd_spec.CURRENT_INDEX
+  frng = np.random.default_rng(np.random.SeedSequence(
+      seed.entropy, spawn_key=tuple(seed.spawn_key) + (0xF0, int(cfg.future_seed))))
+  for _ in range(FUTURE_TRIES):
+    spec2 = agents_lib.reroll_future(spec, meta, frng, c * behaviour.DT, cfg)
+    ro2 = yield spec2, m
+    same_past = all(np.array_equal(getattr(ro2, f)[:, :c + 1], getattr(ro, f)[:, :c + 1])
+                    for f in _PAST_FIELDS)
+    if same_past and not sensor.implausible_agents(ro2, spec2, meta).any():
+      break
+  else:
+    return ro, visible, labels, False
+  # What the sensor sees later follows the new motion; up to now it is the same.
+  seen_later, _ = sensor.observe(frng, ro2, spec2, meta, sdc, cfg, m.extent)
+  visible = np.concatenate([visible[:, :c + 1], seen_later[:, c + 1:]], axis=1)
+  labels = hidden.agent_labels(ro2, spec2, meta, m, sdc, occluded_fraction, weather=weather,
+                               time_of_day=time_of_day)
+  return ro2, visible, labels, True
 
 
 def _state_features(rng, ro, spec, meta, visible, agent_at_slot, sdc, targets, interest, labels):
