@@ -58,9 +58,10 @@ def main(argv):
   from pnf_jax.train import demo, parallel, train  # pylint: disable=g-import-not-at-top
 
   base = _CONFIG.value
-  train_glob, eval_glob = demo.ensure_dataset(base)
-  sidecars = demo.ensure_sidecars(base, train_glob, eval_glob) if base.model.pnf.enabled else ""
-  config = demo.run_config(base, train_glob, eval_glob, sidecars, base.model.pnf.enabled)
+  splits = demo.ensure_dataset(base)
+  sidecars = demo.ensure_sidecars(base, splits) if base.model.pnf.enabled else ""
+  config = demo.run_config(base, splits.train, splits.validation, sidecars,
+                           base.model.pnf.enabled)
   warmup = FLAGS.log_every
   config.train.num_steps = warmup + FLAGS.steps
   config.train.log_every_steps = FLAGS.log_every

@@ -72,7 +72,8 @@ def get_config(arg: str = "") -> config_dict.ConfigDict:
 def _data_config() -> config_dict.ConfigDict:
   c = config_dict.ConfigDict()
   c.train_files = ""  # a path, glob or comma list (local or gs://); "" runs the synthetic demo
-  c.eval_files = ""
+  c.eval_files = ""  # the validation split: every evaluation and choice reads it
+  c.test_files = ""  # evaluated once, by the final state only ("" none)
   c.sidecar_dir = ""  # the MLLM sidecars of both splits (tools/annotate.py); PnF needs them
   c.num_roadgraph_samples = 20000  # in each record: 20000 for WOMD v1.0/v1.1, 30000 for v1.2+
   c.num_targets = 8  # targets per scenario (tracks_to_predict)
@@ -152,8 +153,11 @@ def _demo_section() -> config_dict.ConfigDict:
   c = config_dict.ConfigDict()
   c.data_dir = ""  # the generated dataset's folder; "" = one keyed by its settings under
   # $PNF_JAX_CACHE (default ~/.cache/pnf_jax)
+  # Three disjoint splits: train; validation, on which every setting of the demo is chosen;
+  # test, the headline, read once by each run's final state.
   c.num_train_scenarios = 1600
-  c.num_eval_scenarios = 2000
+  c.num_validation_scenarios = 1000
+  c.num_test_scenarios = 2000
   c.num_shards = 4
   c.num_workers = 0  # generator processes; 0: one for small sets, else the CPU count
   c.seed = 0  # of the generated scenes
@@ -184,9 +188,8 @@ def _demo(config: config_dict.ConfigDict) -> None:
   # short needs; MultiPath++'s aggregation of them.
   m.decoder.intention_points = "kmeans"
   m.aggregation.method = "multipath"
-  # Plain addition: in a run this short the learned gate, closed at initialisation, hardly
-  # opens; the paper finds the two equivalent after full training.
-  m.pnf.gain = "none"
+  # The PnF gain stays the paper's learned gate (closed at initialisation, so +PnF starts as
+  # the baseline): chosen on the validation split over "none" and "constant".
   t = config.train
   t.num_steps, t.learning_rate, t.warmup_steps, t.eval_every_steps = 1500, 2e-3, 40, 1500
   config.checkpoint.every_steps = 250
@@ -207,5 +210,6 @@ def _tiny(config: config_dict.ConfigDict) -> None:
   config.checkpoint.every_steps = 2
   config.checkpoint.max_to_keep = 2
   config.logging.progress_bar = False
-  config.demo.num_train_scenarios, config.demo.num_eval_scenarios = 16, 8
+  config.demo.num_train_scenarios = 16
+  config.demo.num_validation_scenarios = config.demo.num_test_scenarios = 8
   config.demo.num_shards = 2

@@ -50,8 +50,8 @@ def get_mllm_config() -> ml_collections.ConfigDict:
   # is answered as another agent of its class in the scene, so rare events stay rare) or
   # "flip" (each question independently; most rare-event YES answers are then false alarms).
   # knowledge: "present" (what a camera shows at the annotated step; the honest setting) or
-  # "future_oracle" (intentions measured on the simulated future: an upper bound, labelled
-  # ORACLE wherever printed). See pnf_jax/mllm/backends/simulated.py.
+  # "future_oracle" (3-second intentions measured on the simulated future: a foresight no
+  # real MLLM has, labelled ORACLE wherever printed). See pnf_jax/mllm/backends/simulated.py.
   c.simulated = ml_collections.ConfigDict(dict(
       knowledge="present",
       accuracy=0.85, unsure_rate=0.1, hallucination_rate=0.02, format_defect_rate=0.1,

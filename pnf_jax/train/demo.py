@@ -13,12 +13,15 @@ run sizes; `config.demo` says what to generate and how to schedule the two runs)
      a CPU-only host with two or more cores and `config.demo.side_by_side_min_available_gb`
      of available memory the two runs train side by side, each in its own process
      (`pnf_jax.train.processes`; `config.demo.side_by_side=False` runs them in turn);
-  4. evaluates both on the held-out synthetic split, prints the comparison table (labelled
-     SYNTHETIC) and writes DIR/demo_report.json:
-       {"baseline": {"minADE": .., "minADE_stderr": .., "minFDE": .., ..., "SoftmAP_stderr": ..},
-        "pnf": {...}, "synthetic": true, "comparison": {...}, "by_type": {"VEHICLE": {"minADE":
-        {"baseline", "pnf", "improvement", "paired_stderr"}, ..}, ..}, "meta": {...}}
-     and DIR/demo_report.md (per type and horizon, `pnf_jax.eval.tables` format).
+  4. evaluates both on the validation split during training (every choice of the demo's
+     settings is made on it) and once, at the end, on the test split (the headline, on which
+     nothing is chosen); prints the comparison table (labelled SYNTHETIC, and ORACLE when the
+     simulated MLLM reads the future) and writes DIR/demo_report.json:
+       {"split": "test", "baseline": {"minADE": .., "minADE_stderr": .., ..., "SoftmAP_stderr":
+        ..}, "pnf": {...}, "synthetic": true, "comparison": {...}, "by_type": {"VEHICLE":
+        {"minADE": {"baseline", "pnf", "improvement", "paired_stderr"}, ..}, ..},
+        "validation": {the same blocks on the validation split}, "meta": {...}}
+     and DIR/demo_report.md (test split, per type and horizon, `pnf_jax.eval.tables` format).
 The two runs' configs are the given one with PnF off and on (`run_config`), so every option
 of the config carries over: `--config=configs/womd_wayformer.py:gain=constant` demos that
 ablation.
@@ -32,7 +35,7 @@ import json
 import os
 import resource
 import time
-from typing import Any
+from typing import Any, NamedTuple, Sequence
 
 import ml_collections
 
@@ -51,6 +54,22 @@ REPORT_METRICS = ("minADE", "minFDE", "MissRate", "mAP", "SoftmAP")
 LOWER_IS_BETTER = {"minADE": True, "minFDE": True, "MissRate": True, "mAP": False,
                    "SoftmAP": False}
 RUNS = (("baseline", False), ("pnf", True))
+ORACLE_LABEL = ("ORACLE: the simulated MLLM's intentions are read from the simulated future "
+                "(mllm.simulated.knowledge=future_oracle), a foresight no real MLLM has")
+
+
+class Splits(NamedTuple):
+  """The globs of the demo dataset's splits."""
+  train: str
+  validation: str
+  test: str
+
+
+def label(config: ml_collections.ConfigDict) -> str:
+  """What every printed demo result says it is."""
+  if config.mllm.backend == "simulated" and config.mllm.simulated.knowledge == "future_oracle":
+    return f"{SYNTHETIC_LABEL}. {ORACLE_LABEL}"
+  return SYNTHETIC_LABEL
 
 # The report's per-type view: the leaderboard averages these types with equal weight, so a
 # type with few targets (the demo's cyclists, no MLLM prompt of their own) moves it as much as
@@ -75,33 +94,36 @@ def dataset_dir(config: ml_collections.ConfigDict) -> str:
   key = json.dumps({"generator": synthetic_config_lib.GENERATOR_VERSION,
                     "synthetic": config.demo.synthetic.to_dict(),
                     "train": config.demo.num_train_scenarios,
-                    "eval": config.demo.num_eval_scenarios,
+                    "validation": config.demo.num_validation_scenarios,
+                    "test": config.demo.num_test_scenarios,
                     "seed": config.demo.seed}, sort_keys=True, default=str)
   digest = hashlib.sha256(key.encode()).hexdigest()[:12]
   return os.path.join(_cache_root(), "synthetic_womd", digest)
 
 
-def ensure_dataset(config: ml_collections.ConfigDict) -> tuple[str, str]:
-  """Generates the synthetic train/validation shards unless cached; returns their globs.
+def ensure_dataset(config: ml_collections.ConfigDict) -> Splits:
+  """Generates the synthetic train/validation/test shards unless cached; returns their globs.
 
-  The writer keeps finished shards, so a killed generation continues; `COMPLETE` marks a
-  finished dataset (then nothing is read or generated).
+  The three splits are disjoint scenes of one seed. The writer keeps finished shards, so a
+  killed generation continues; `COMPLETE` marks a finished dataset (then nothing is read or
+  generated).
   """
   directory = dataset_dir(config)
   d = config.demo
+  counts = (("train", d.num_train_scenarios), ("validation", d.num_validation_scenarios),
+            ("testing", d.num_test_scenarios))  # WOMD's name of its test split
   if not os.path.exists(os.path.join(directory, "COMPLETE")):
     t0 = time.perf_counter()
     workers = d.num_workers or (1 if d.num_train_scenarios < 200 else min(os.cpu_count() or 1, 8))
-    splits = [(split, count, max(1, min(d.num_shards, count))) for split, count in
-              (("train", d.num_train_scenarios), ("validation", d.num_eval_scenarios))]
-    print(f"[demo] generating {d.num_train_scenarios} synthetic train and "
-          f"{d.num_eval_scenarios} validation scenarios into {directory}", flush=True)
+    splits = [(split, count, max(1, min(d.num_shards, count))) for split, count in counts]
+    print(f"[demo] generating {d.num_train_scenarios} synthetic train, "
+          f"{d.num_validation_scenarios} validation and {d.num_test_scenarios} test scenarios "
+          f"into {directory}", flush=True)
     synthetic_writer.write_splits(directory, splits, d.seed, d.synthetic,
                                   num_workers=workers)
     with open(os.path.join(directory, "COMPLETE"), "w") as f:
       f.write(f"generated in {time.perf_counter() - t0:.1f} s\n")
-  return (os.path.join(directory, "train.tfrecord-*"),
-          os.path.join(directory, "validation.tfrecord-*"))
+  return Splits(*(os.path.join(directory, f"{split}.tfrecord-*") for split, _ in counts))
 
 
 def _mllm_setting(config: ml_collections.ConfigDict) -> str:
@@ -122,7 +144,7 @@ def sidecar_dir(config: ml_collections.ConfigDict, train_glob: str) -> str:
                       f"mllm_{c.backend}_k{int(c.time_offset_s)}_{digest}")
 
 
-def ensure_sidecars(config: ml_collections.ConfigDict, train_glob: str, eval_glob: str) -> str:
+def ensure_sidecars(config: ml_collections.ConfigDict, globs: Sequence[str]) -> str:
   """Annotates every shard with `config.mllm` (simulated by default); returns the sidecar dir.
 
   A finished annotation is marked `COMPLETE` with what it was made from (the shards' names,
@@ -135,8 +157,8 @@ def ensure_sidecars(config: ml_collections.ConfigDict, train_glob: str, eval_glo
   from pnf_jax.mllm import annotate as annotate_lib  # pylint: disable=g-import-not-at-top
   c = config.mllm
   setting = _mllm_setting(config)
-  directory = sidecar_dir(config, train_glob)
-  shards = files.list_shards(f"{train_glob},{eval_glob}")
+  directory = sidecar_dir(config, globs[0])
+  shards = files.list_shards(",".join(g for g in globs if g))
   # What the sidecars were made from. When `COMPLETE` holds the same, the annotation is not run
   # again: a run over cached answers still reads, plans and rewrites every shard.
   stats = [(os.path.basename(s), os.stat(s)) for s in shards]
@@ -159,10 +181,11 @@ def ensure_sidecars(config: ml_collections.ConfigDict, train_glob: str, eval_glo
 
 
 def run_config(config: ml_collections.ConfigDict, train_glob: str, eval_glob: str,
-               sidecar_dir: str, pnf: bool) -> ml_collections.ConfigDict:
+               sidecar_dir: str, pnf: bool, test_glob: str = "") -> ml_collections.ConfigDict:
   """The config of one demo run: the given config on the generated data, PnF on or off."""
   c = ml_collections.ConfigDict(config.to_dict())
   c.data.train_files, c.data.eval_files = train_glob, eval_glob
+  c.data.test_files = test_glob
   # The generated records hold the generator's sample count, whatever the overrides said.
   c.data.num_roadgraph_samples = config.demo.synthetic.num_roadgraph_samples
   c.data.sidecar_dir = sidecar_dir if pnf else ""
@@ -197,39 +220,40 @@ def run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   return report
 
 
-def prepare_dataset(config_dict: dict) -> tuple[str, str, float]:
-  """`ensure_dataset`: (train glob, eval glob, seconds). Takes the config as a dict so that it
-  can run in a child process."""
+def prepare_dataset(config_dict: dict) -> tuple[Splits, float]:
+  """`ensure_dataset`: (splits, seconds). Takes the config as a dict so that it can run in a
+  child process."""
   t0 = time.perf_counter()
-  train_glob, eval_glob = ensure_dataset(ml_collections.ConfigDict(config_dict))
-  return train_glob, eval_glob, time.perf_counter() - t0
+  splits = ensure_dataset(ml_collections.ConfigDict(config_dict))
+  return Splits(*splits), time.perf_counter() - t0
 
 
-def prepare_sidecars(config_dict: dict, train_glob: str, eval_glob: str) -> None:
+def prepare_sidecars(config_dict: dict, globs: Sequence[str]) -> None:
   """`ensure_sidecars` from the config as a dict: the +PnF run's `prepare` work."""
-  ensure_sidecars(ml_collections.ConfigDict(config_dict), train_glob, eval_glob)
+  ensure_sidecars(ml_collections.ConfigDict(config_dict), globs)
 
 
 def _run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   t0 = time.perf_counter()
   os.makedirs(workdir, exist_ok=True)
-  print(SYNTHETIC_LABEL, flush=True)
+  print(label(config), flush=True)
   side_by_side = config.demo.side_by_side and processes.side_by_side_possible(
       len(RUNS), config.demo.side_by_side_min_available_gb)
   if side_by_side:
     # In a child: then this process, which waits while the runs train, never loads the
     # generator's libraries (its RSS would count once more in the side-by-side peak).
-    (train_glob, eval_glob, data_s), _ = processes.call_in_child(
-        "data", prepare_dataset, config.to_dict())
+    (splits, data_s), _ = processes.call_in_child("data", prepare_dataset, config.to_dict())
   else:
-    train_glob, eval_glob, data_s = prepare_dataset(config.to_dict())
+    splits, data_s = prepare_dataset(config.to_dict())
+  splits = Splits(*splits)
   t_data = time.perf_counter()
-  sidecars = sidecar_dir(config, train_glob)
+  sidecars = sidecar_dir(config, splits.train)
   # The +PnF run's MLLM annotation is its `prepare` work: side by side, in its own process
   # while the baseline already starts (that process loads TensorFlow to train anyway).
-  annotate = functools.partial(prepare_sidecars, config.to_dict(), train_glob, eval_glob)
-  runs = [processes.RunSpec(name, run_config(config, train_glob, eval_glob, sidecars, pnf),
-                                os.path.join(workdir, name), annotate if pnf else None)
+  annotate = functools.partial(prepare_sidecars, config.to_dict(), list(splits))
+  runs = [processes.RunSpec(name, run_config(config, splits.train, splits.validation, sidecars,
+                                             pnf, test_glob=splits.test),
+                            os.path.join(workdir, name), annotate if pnf else None)
           for name, pnf in RUNS]
   for (name, pnf), spec in zip(RUNS, runs):
     print(f"[demo] training {name} "
@@ -249,14 +273,22 @@ def _run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]
       mllm_s += processes.run_prepare(spec.prepare)
       metrics[spec.name] = train.train_and_evaluate(spec.config, spec.workdir,
                                                     progress_label=spec.name)
-  accumulators = {spec.name: womd.MotionMetricsAccumulator.load(
-      logs.records_path(spec.workdir, "eval", config.train.num_steps)) for spec in runs}
-  report = build_report(metrics, accumulators)
+  def load(tag):
+    return {spec.name: womd.MotionMetricsAccumulator.load(
+        logs.records_path(spec.workdir, tag, config.train.num_steps)) for spec in runs}
+  accumulators, validation = load("test"), load("eval")
+  # The headline is the test split's; the validation figures, on which settings are chosen,
+  # go beside them.
+  report = {"split": "test", **build_report(accumulators),
+            "validation": {"split": "validation", **build_report(validation)}}
   report["meta"] = {
-      "label": SYNTHETIC_LABEL, "data": os.path.dirname(train_glob), "sidecars": sidecars,
+      "label": label(config), "data": os.path.dirname(splits.train), "sidecars": sidecars,
       "mllm_backend": config.mllm.backend,
+      "mllm_knowledge": (config.mllm.simulated.knowledge if config.mllm.backend == "simulated"
+                         else "real"),
       "pnf_gain": config.model.pnf.gain,
-      "num_eval_scenarios": len(accumulators["pnf"].scenario_ids),
+      "num_test_scenarios": len(accumulators["pnf"].scenario_ids),
+      "num_validation_scenarios": len(validation["pnf"].scenario_ids),
       "num_train_scenarios": config.demo.num_train_scenarios,
       "train_steps": config.train.num_steps,
       "side_by_side": side_by_side,
@@ -268,25 +300,27 @@ def _run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]
       "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 + child_rss_mb}
   # The full breakdown (per type and horizon) in the project's comparison-table format.
   table = tables.comparison({n: a.result() for n, a in accumulators.items()}, "baseline",
-                            SYNTHETIC_LABEL, stderrs={n: {k: report[n][f"{k}_stderr"]
-                                                          for k in REPORT_METRICS}
-                                                      for n, _ in RUNS},
-                            title="Demo: baseline vs +PnF")
+                            label(config), stderrs={n: {k: report[n][f"{k}_stderr"]
+                                                        for k in REPORT_METRICS}
+                                                    for n, _ in RUNS},
+                            title="Demo: baseline vs +PnF, test split")
   with open(os.path.join(workdir, "demo_report.md"), "w") as f:
     f.write(tables.to_markdown(table, ("leaderboard", "VEHICLE", "PEDESTRIAN", "CYCLIST",
                                        "3s", "5s", "8s")))
   return report
 
 
-def build_report(metrics: dict[str, dict[str, float]],
-                 accumulators: dict[str, womd.MotionMetricsAccumulator]) -> dict[str, Any]:
-  """The report's runs (leaderboard averages + standard errors) and their comparison."""
+def build_report(accumulators: dict[str, womd.MotionMetricsAccumulator]) -> dict[str, Any]:
+  """The report's runs (leaderboard averages + jackknife standard errors over scenarios, as
+  the training loop logs them) and their comparison, from the runs' metric records."""
   report: dict[str, Any] = {"synthetic": True}
   for name, _ in RUNS:
+    leaderboard = accumulators[name].result()["leaderboard"]
+    errors = stderr.jackknife_standard_errors(accumulators[name])["leaderboard"]
     report[name] = {}
     for k in REPORT_METRICS:
-      report[name][k] = metrics[name][k]
-      report[name][f"{k}_stderr"] = metrics[name][f"{k}_stderr"]
+      report[name][k] = float(leaderboard[k])
+      report[name][f"{k}_stderr"] = float(errors[k])
   paired = stderr.paired_difference_stderrs(accumulators["baseline"], accumulators["pnf"],
                                             REPORT_METRICS, ("leaderboard",) + TYPES)
   comparison = {}
@@ -313,8 +347,11 @@ def build_report(metrics: dict[str, dict[str, float]],
 
 
 def format_table(report: dict[str, Any]) -> str:
-  """The comparison table, labelled SYNTHETIC."""
-  lines = ["", f"=== {SYNTHETIC_LABEL} ===",
+  """The comparison table of the test split, labelled SYNTHETIC (and ORACLE where it is),
+  with the validation split's improvements beside it."""
+  label_text = report.get("meta", {}).get("label", SYNTHETIC_LABEL)
+  lines = ["", f"=== {label_text} ===",
+           f"{report.get('split', 'eval')} split:",
            f"{'metric':<9}{'baseline':>18}{'+PnF':>18}{'improvement':>13}{'paired se':>11}"
            "  ahead by > run se / paired se"]
   for k in REPORT_METRICS:
@@ -329,4 +366,9 @@ def format_table(report: dict[str, Any]) -> str:
   for t in TYPES:
     lines.append(f"  {t:<11}" + "  ".join(f"{k} {c['improvement']:+.4f} ({c['paired_stderr']:.4f})"
                                            for k, c in report["by_type"][t].items()))
+  if "validation" in report:
+    v = report["validation"]["comparison"]
+    lines.append("validation split (where settings are chosen), +PnF improvement (paired se): "
+                 + "  ".join(f"{k} {v[k]['improvement']:+.4f} ({v[k]['paired_stderr']:.4f})"
+                             for k in REPORT_METRICS))
   return "\n".join(lines)

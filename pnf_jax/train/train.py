@@ -176,15 +176,16 @@ def train_batches(run: Run, start_batch: int) -> Iterator[Batch]:
       process_count=jax.process_count(), sidecar_dir=_sidecar_dir(run))
 
 
-def eval_batches(run: Run) -> Iterator[Batch]:
-  """One pass over this process's share of the eval split (last batch padded).
+def eval_batches(run: Run, files: str | None = None) -> Iterator[Batch]:
+  """One pass over this process's share of the eval split, or of `files` (last batch padded).
 
   Every eval step is one computation over all devices, so on several hosts each process must
   yield the same number of batches: give the eval split a shard count that divides evenly.
   """
   c = run.config.data
   batches = pipeline.iterate_batches(
-      c.eval_files, _process_data_config(c, run.mesh), run.layout, training=False, seed=c.seed,
+      files or c.eval_files, _process_data_config(c, run.mesh), run.layout, training=False,
+      seed=c.seed,
       process_index=jax.process_index(), process_count=jax.process_count(),
       sidecar_dir=_sidecar_dir(run))
   max_batches = run.config.eval.max_batches
@@ -247,14 +248,15 @@ def _sidecar_dir(run: Run) -> Optional[str]:
 # 3. Evaluation
 # ----------------------------------------------------------------------------------------------
 
-def infer(run: Run, eval_step, state: step_lib.TrainState
+def infer(run: Run, eval_step, state: step_lib.TrainState, files: str | None = None
           ) -> Iterator[tuple[Batch, Batch, jax.Array, jax.Array]]:
-  """(host batch, device batch, trajectories [B,T,6,F,2], scores [B,T,6]) over the eval split.
+  """(host batch, device batch, trajectories [B,T,6,F,2], scores [B,T,6]) over the eval split
+  (or `files`).
 
   Trajectories and scores are global (sharded) arrays in the target frame.
   """
   params, model_state = state.eval_params(), state.model_state
-  with parallel.DevicePrefetcher(eval_batches(run), parallel.batch_sharded(run.mesh),
+  with parallel.DevicePrefetcher(eval_batches(run, files), parallel.batch_sharded(run.mesh),
                                  size=run.config.train.prefetch) as stream:
     for host_batch, batch in stream:
       trajectories, scores = eval_step(params, model_state, batch)
@@ -262,15 +264,15 @@ def infer(run: Run, eval_step, state: step_lib.TrainState
 
 
 def evaluate_state(run: Run, eval_step, state: step_lib.TrainState, workdir: str,
-                   tag: str = "eval") -> dict[str, float]:
-  """The WOMD metrics of `state` on the eval split, flattened for logging.
+                   tag: str = "eval", files: str | None = None) -> dict[str, float]:
+  """The WOMD metrics of `state` on the eval split (or `files`), flattened for logging.
 
   Also saves the per-group metric records as `workdir/eval/records_<tag>_<step>.npz`
   (`MotionMetricsAccumulator.save`), the input of `python -m pnf_jax.eval.report` (comparison
   tables, standard errors, hardest split). Returns `flatten_metrics` of them.
   """
   accumulator = womd.MotionMetricsAccumulator()
-  for host_batch, batch, trajectories, scores in infer(run, eval_step, state):
+  for host_batch, batch, trajectories, scores in infer(run, eval_step, state, files):
     add_records(accumulator, host_batch, batch, trajectories, scores)
   accumulator = _merge_over_processes(accumulator, workdir)
   if jax.process_index() == 0:
@@ -330,8 +332,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
                        progress_position: int | None = None) -> dict[str, float]:
   """Trains `config.model` on `config.data.train_files`, evaluating on `eval_files`.
 
-  Resumes from the latest checkpoint in `workdir/checkpoints` if there is one, reading the
-  same batches an uninterrupted run would have read. Returns the final evaluation metrics.
+  `eval_files` is the validation split: every evaluation during training reads it (and the
+  checkpoints are ranked by it). `test_files`, when set, is read once, by the final state
+  only (records tag "test", `workdir/eval/metrics_test_<step>.json`), so that nothing is
+  chosen on it. Resumes from the latest checkpoint in `workdir/checkpoints` if there is one,
+  reading the same batches an uninterrupted run would have read. Returns the final
+  validation metrics.
   `progress_label` names the progress bar; `progress_position` is its terminal line when
   several runs share one terminal (`pnf_jax.train.processes`).
   """
@@ -397,6 +403,13 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
         break
     if not eval_metrics and not guard.requested:  # resumed a finished run: report it again
       eval_metrics = evaluate_state(run, eval_step, run.state(leaves), workdir)
+    if config.data.test_files and step == c.num_steps and not guard.requested:
+      test_metrics = evaluate_state(run, eval_step, run.state(leaves), workdir, tag="test",
+                                    files=config.data.test_files)
+      writer.write_scalars(step, {f"test/{k}": v for k, v in test_metrics.items()})
+      logs.write_metrics_json(workdir, "test", step, test_metrics,
+                              extra={"test_files": config.data.test_files})
+      progress.write(f"step {step}, test split: " + _summary(test_metrics))
     writer.flush()
   writer.close()
   progress.close()

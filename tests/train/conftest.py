@@ -32,8 +32,8 @@ def tiny_demo(tmp_path_factory) -> tuple[str, str]:
   from pnf_jax.train import demo  # pylint: disable=g-import-not-at-top
   config = womd_wayformer.get_config("demo,tiny")
   config.demo.data_dir = str(tmp_path_factory.mktemp("synthetic"))
-  train_glob, eval_glob = demo.ensure_dataset(config)
-  sidecar_dir = demo.ensure_sidecars(config, train_glob, eval_glob)
+  splits = demo.ensure_dataset(config)
+  sidecar_dir = demo.ensure_sidecars(config, splits)
   return config.demo.data_dir, sidecar_dir
 
 

@@ -42,13 +42,24 @@ def test_demo_writes_the_labelled_comparison(tiny_demo_dir, tmp_path, capsys, mo
     for k in METRICS:
       assert saved[run][k] == pytest.approx(report[run][k])
       assert saved[run][f"{k}_stderr"] >= 0
-  assert saved["meta"]["num_eval_scenarios"] == config.demo.num_eval_scenarios
+  assert saved["split"] == "test" and saved["validation"]["split"] == "validation"
+  assert saved["meta"]["num_test_scenarios"] == config.demo.num_test_scenarios
+  assert saved["meta"]["num_validation_scenarios"] == config.demo.num_validation_scenarios
+  assert saved["meta"]["mllm_knowledge"] == "present" and "ORACLE" not in out
+  # The test split is read once, by each run's final state; every other evaluation reads
+  # the validation split.
+  for run in ("baseline", "pnf"):
+    evals = os.listdir(tmp_path / run / "eval")
+    steps = config.train.num_steps
+    assert sorted(n for n in evals if "test" in n) == [f"metrics_test_{steps}.json",
+                                                      f"records_test_{steps}.npz"]
+    assert len([n for n in evals if n.startswith("records_eval_")]) >= 1
   for k in METRICS:
     c = saved["comparison"][k]
     assert c["delta"] == pytest.approx(saved["pnf"][k] - saved["baseline"][k])
     assert c["paired_stderr"] >= 0
   results = {run: womd.MotionMetricsAccumulator.load(
-      logs.records_path(str(tmp_path / run), "eval", config.train.num_steps)).result()
+      logs.records_path(str(tmp_path / run), "test", config.train.num_steps)).result()
       for run in ("baseline", "pnf")}
   vehicle_ade = saved["by_type"]["VEHICLE"]["minADE"]
   assert vehicle_ade["baseline"] == pytest.approx(
@@ -109,8 +120,8 @@ def test_the_demo_runs_share_a_compilation_cache_unless_told_otherwise(monkeypat
 def test_the_demo_variant_sets_the_demo_sizes_over_the_paper_config():
   paper, small = womd_wayformer.get_config(""), womd_wayformer.get_config("demo")
   assert paper.model.pnf.gain == "learned"  # the product's default stays the paper's
-  assert small.model.pnf.gain == "none"  # the demo's: plain addition
-  assert womd_wayformer.get_config("demo,gain=learned").model.pnf.gain == "learned"
+  assert small.model.pnf.gain == "learned"  # the demo's too (chosen on validation)
+  assert womd_wayformer.get_config("demo,gain=none").model.pnf.gain == "none"
   assert (paper.model.encoder.roadgraph_tokens, small.model.encoder.roadgraph_tokens) == (
       "points", "polylines")
   assert (paper.model.decoder.intention_points, small.model.decoder.intention_points) == (
@@ -146,25 +157,26 @@ def test_finished_sidecars_are_not_annotated_again(tiny_demo, tmp_path, monkeypa
   copy = shutil.copytree(data_dir, tmp_path / "data")  # the session's dataset stays untouched
   config = womd_wayformer.get_config("demo,tiny")
   config.demo.data_dir = str(copy)
-  train_glob, eval_glob = demo.ensure_dataset(config)
+  splits = demo.ensure_dataset(config)
+  train_glob = splits.train
   calls = []
   annotate = annotate_lib.annotate
   monkeypatch.setattr(annotate_lib, "annotate",
                       lambda *a, **k: calls.append(a) or annotate(*a, **k))
   copied_sidecars = str(copy / os.path.basename(sidecar_dir))
-  assert demo.ensure_sidecars(config, train_glob, eval_glob) == copied_sidecars
+  assert demo.ensure_sidecars(config, splits) == copied_sidecars
   assert not calls  # marked COMPLETE by the fixture's annotation: nothing ran
   monkeypatch.setattr(parse, "PARSER_VERSION", "pnf-parse-test")  # the answers need re-parsing
-  assert demo.ensure_sidecars(config, train_glob, eval_glob) == copied_sidecars
+  assert demo.ensure_sidecars(config, splits) == copied_sidecars
   assert len(calls) == 1
-  assert demo.ensure_sidecars(config, train_glob, eval_glob) == copied_sidecars
+  assert demo.ensure_sidecars(config, splits) == copied_sidecars
   assert len(calls) == 1  # marked again
   os.remove(os.path.join(copied_sidecars, "COMPLETE"))  # e.g. a killed annotation
-  demo.ensure_sidecars(config, train_glob, eval_glob)
+  demo.ensure_sidecars(config, splits)
   assert len(calls) == 2
   shard = sorted(glob.glob(train_glob))[0]
   os.utime(shard, ns=(os.stat(shard).st_atime_ns, os.stat(shard).st_mtime_ns + 10**9))
-  demo.ensure_sidecars(config, train_glob, eval_glob)  # a shard written again
+  demo.ensure_sidecars(config, splits)  # a shard written again
   assert len(calls) == 3
 
 

@@ -12,7 +12,7 @@ Two answer sets per record, in the canonical names and words of the MLLM vocabul
   `present_view` is the only input of that reasoning and holds steps 0..10 only.
 - `agents_future_oracle` / `scene_future_oracle`: the intentions MEASURED on the simulated
   steps 11..40 (the old behaviour of the simulated MLLM), kept as the truth for measurements
-  and as an explicitly named upper bound (`mllm.simulated.knowledge=future_oracle`, ORACLE).
+  and as an explicitly named foresight (`mllm.simulated.knowledge=future_oracle`, ORACLE).
 
 Cyclists get the vehicle intention questions (no MLLM prompt asks about them yet). Files:
 `<shard>.hidden.jsonl`, one JSON object per record, in record order.

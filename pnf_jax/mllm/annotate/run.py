@@ -60,12 +60,20 @@ def _defects_for(resp_text: str | None, finish: str, kind: str, mode: str, n: in
   return answers, dict(defects)
 
 
+def _label(backend: base.Backend) -> str:
+  if not backend.simulated:
+    return ""
+  if getattr(getattr(backend, "original", backend), "oracle", False):
+    return f"{SIMULATED_LABEL}; ORACLE: the intentions are read from the simulated future"
+  return SIMULATED_LABEL
+
+
 def _settings(c, backend: base.Backend) -> dict[str, Any]:
   return {"vocab_version": vocab.VOCAB_VERSION, "agent_multihot_dim": vocab.AGENT_MULTIHOT_DIM,
           "scene_multihot_dim": vocab.SCENE_MULTIHOT_DIM, "prompt_version": prompts.PROMPT_VERSION,
           "backend": backend.original.name if hasattr(backend, "original") else backend.name,
           "model": backend.model, "params": backend.params, "simulated": backend.simulated,
-          "label": SIMULATED_LABEL if backend.simulated else "", "mode": c.mode,
+          "label": _label(backend), "mode": c.mode,
           "time_offset_s": int(c.time_offset_s), "num_context_agents": c.num_context_agents,
           "max_agents_per_request": c.max_agents_per_request}
 

@@ -4,8 +4,9 @@ No model is called. The "truth" is the synthetic generator's hidden variables
 (`<shard>.hidden.jsonl`, one line per record): with `knowledge="present"` (the default) its
 present answers, what a camera shows at the annotated step and the intentions reasoned from
 those cues (`pnf_jax.data.synthetic.hidden`); with `knowledge="future_oracle"` the intentions
-measured on the simulated future, an upper bound no real MLLM reaches (the backend's name and
-manifest say ORACLE). The answer is written in the same text formats a
+measured on the simulated steps 11..40, a 3-second foresight no real MLLM has (the model name
+and the manifest say ORACLE). It is not a superset of the present answers: a turn signal seen
+now tells a route beyond those 3 s, which the oracle's TURN does not. The answer is written in the same text formats a
 real model uses (explanations + <ANSWER> table, `Final answer:` line, or JSON), so the real
 parser always runs. Knobs (config.mllm.simulated): accuracy, unsure_rate (per question),
 hallucination_rate (per agent, a rare event the truth lacks: an emergency vehicle, hazard

@@ -9,7 +9,7 @@ import pytest
 
 from pnf_jax.data import sidecar, womd_spec
 from pnf_jax.data.synthetic import config, writer
-from pnf_jax.mllm import annotate
+from pnf_jax.mllm import annotate, manifest
 from pnf_jax.mllm import config as mllm_config
 from tests.data.synthetic.conftest import read_examples
 
@@ -68,6 +68,7 @@ def test_the_simulated_mllm_sidecars_are_byte_identical_only_if_it_sees_the_pres
     out = str(tmp_path / f"sidecars{future_seed}")
     assert annotate.annotate(paths, out, c).finished
     made.append([open(sidecar.sidecar_path(p, out), "rb").read() for p in paths])
+    assert ("ORACLE" in manifest.read_manifest(out)["label"]) == (knowledge == "future_oracle")
   if knowledge == "present":
     assert made[0] == made[1]
   else:  # the test can fail: answers that read the future do differ
