@@ -5,7 +5,9 @@
 
 Writes DIR/{split}.tfrecord-XXXXX-of-YYYYY and DIR/{split}.tfrecord-XXXXX-of-YYYYY.hidden.jsonl.
 The data is synthetic (scenario ids start with "syn"); label any result on it as such.
-Train and validation use disjoint seeds for the same --seed. Re-running keeps finished shards.
+Train and validation use disjoint seeds for the same --seed. Re-running keeps finished shards
+when DIR/{split}.settings.json matches the arguments; a folder made with other settings is
+refused (exit status 2), never mixed.
 --future_seed K re-rolls every random choice that acts after the current step: two datasets of
 one --seed and different K have the same histories byte for byte and different futures, so
 anything that only sees the present (the simulated MLLM's sidecars) must come out identical.
@@ -23,7 +25,7 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 import tqdm  # noqa: E402
 
 from pnf_jax.data.synthetic import config as config_lib  # noqa: E402
-from pnf_jax.data.synthetic import writer  # noqa: E402
+from pnf_jax.data.synthetic import hidden, writer  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -45,13 +47,22 @@ def main(argv=None) -> int:
   if args.num_roadgraph_samples:
     cfg.num_roadgraph_samples = args.num_roadgraph_samples
   writer.scenario_id(args.split, args.seed, max(args.num_scenarios - 1, 0))  # fails early if too long
+  shards = [os.path.join(args.out, writer.shard_name(args.split, k, args.num_shards))
+            for k in range(max(args.num_shards, 0))]
+  kept = sum(os.path.exists(s) and os.path.exists(hidden.hidden_path(s)) for s in shards)
   start = time.time()
-  with tqdm.tqdm(total=args.num_scenarios, unit="scenario", desc=f"synthetic {args.split}") as bar:
-    paths = writer.write_dataset(args.out, args.split, args.num_scenarios, args.num_shards, args.seed,
-                                 cfg, num_workers=args.workers, progress=bar.update)
+  try:
+    with tqdm.tqdm(total=args.num_scenarios, unit="scenario",
+                   desc=f"synthetic {args.split}") as bar:
+      paths = writer.write_dataset(args.out, args.split, args.num_scenarios, args.num_shards,
+                                   args.seed, cfg, num_workers=args.workers, progress=bar.update)
+  except ValueError as e:  # bad counts, or a folder made with other settings
+    print(f"make_synthetic_womd: {e}", file=sys.stderr)
+    return 2
   took = time.time() - start
-  print(f"wrote {args.num_scenarios} synthetic scenarios in {len(paths)} shards to {args.out} "
-        f"({took:.1f} s, {args.num_scenarios / max(took, 1e-9):.1f} scenarios/s)")
+  note = f"; {kept} finished shards of an earlier run with the same settings kept" if kept else ""
+  print(f"{args.num_scenarios} synthetic scenarios in {len(paths)} shards in {args.out} "
+        f"({len(paths) - kept} shards written in {took:.1f} s{note})")
   return 0
 
 

@@ -1,7 +1,9 @@
 """Serialising scenarios as WOMD tf.Example records and writing sharded datasets.
 
 Records are encoded by `pnf_jax.data.example_wire` (packed numpy arrays, not protos). Shards are named
-`{split}.tfrecord-XXXXX-of-YYYYY`, each with `<shard>.hidden.jsonl` beside it.
+`{split}.tfrecord-XXXXX-of-YYYYY`, each with `<shard>.hidden.jsonl` beside it, and
+`{split}.settings.json` names what the split was made with (generator version, seed, counts,
+generator settings): a folder keeps finished shards only for the same settings.
 """
 
 from __future__ import annotations
@@ -9,8 +11,10 @@ from __future__ import annotations
 import contextlib
 import errno
 import glob
+import json
 import multiprocessing
 import os
+import re
 import shutil
 from typing import BinaryIO, Callable, Iterator, Optional, Sequence
 
@@ -18,6 +22,7 @@ import ml_collections
 import numpy as np
 
 from pnf_jax.data import example_wire, tfrecord_file, womd_spec
+from pnf_jax.data.synthetic import config as config_lib
 from pnf_jax.data.synthetic import hidden as hidden_lib
 
 SPLIT_CODES = {"train": 0, "validation": 1, "testing": 2}
@@ -137,6 +142,33 @@ def _append_file(dst: BinaryIO, src_path: str) -> None:
   os.remove(src_path)
 
 
+def settings_path(out_dir: str, split: str) -> str:
+  return os.path.join(out_dir, f"{split}.settings.json")
+
+
+def _check_settings(out_dir: str, split: str, settings: dict) -> None:
+  """Writes the split's settings, or raises ValueError if the folder holds the split made
+  with other ones (finished shards are kept only for the same settings)."""
+  path = settings_path(out_dir, split)
+  if os.path.exists(path):
+    with open(path, encoding="utf-8") as f:
+      found = json.load(f)
+    if found != settings:
+      differ = sorted(k for k in set(found) | set(settings) if found.get(k) != settings.get(k))
+      raise ValueError(f"{out_dir} holds the {split!r} split made with other settings "
+                       f"(differ: {', '.join(differ)}; see {path}): write to another folder, "
+                       "or delete that split's files")
+    return
+  finished = [n for n in glob.glob(os.path.join(glob.escape(out_dir), f"{split}.tfrecord-*"))
+              if re.fullmatch(r"\d{5}-of-\d{5}", n.rsplit("tfrecord-", 1)[1])]
+  if finished:
+    raise ValueError(f"{out_dir} holds {split!r} shards without {os.path.basename(path)}: "
+                     "their settings are unknown; write to another folder, or delete them")
+  with open(path + ".tmp", "w", encoding="utf-8") as f:
+    json.dump(settings, f, indent=1, sort_keys=True)
+  os.replace(path + ".tmp", path)
+
+
 def write_dataset(out_dir: str, split: str, num_scenarios: int, num_shards: int, seed: int,
                   cfg, num_workers: int = 1,
                   progress: Optional[Callable[[int], None]] = None) -> list[str]:
@@ -162,6 +194,11 @@ def write_splits(out_dir: str, splits: Sequence[tuple[str, int, int]], seed: int
       raise ValueError(f"need 1 <= num_shards <= num_scenarios, got {num_shards} shards for "
                        f"{num_scenarios} scenarios")
   os.makedirs(out_dir, exist_ok=True)
+  for split, num_scenarios, num_shards in splits:
+    _check_settings(out_dir, split, {
+        "generator": config_lib.GENERATOR_VERSION, "seed": int(seed),
+        "num_scenarios": int(num_scenarios), "num_shards": int(num_shards),
+        "synthetic": json.loads(json.dumps(cfg.to_dict(), default=str))})
   paths: dict[str, list[str]] = {}
   todo = []  # (split, path, first index, end index) of each shard to write
   for split, num_scenarios, num_shards in splits:

@@ -18,13 +18,22 @@ def test_tool_writes_named_shards_with_hidden_files(tmp_path, capsys):
   assert main(["--out", str(tmp_path), "--num_scenarios", "3", "--num_shards", "2", "--seed", "1",
                "--split", "validation", "--workers", "1"]) == 0
   names = sorted(os.listdir(tmp_path))
-  assert names == ["validation.tfrecord-00000-of-00002", "validation.tfrecord-00000-of-00002.hidden.jsonl",
+  assert names == ["validation.settings.json",
+                   "validation.tfrecord-00000-of-00002", "validation.tfrecord-00000-of-00002.hidden.jsonl",
                    "validation.tfrecord-00001-of-00002", "validation.tfrecord-00001-of-00002.hidden.jsonl"]
+  names = names[1:]
   counts = [sum(1 for _ in tf.data.TFRecordDataset(str(tmp_path / n))) for n in names[::2]]
   assert counts == [1, 2]
   ids = [r["scenario_id"] for n in names[::2] for r in hidden.read_hidden(str(tmp_path / n))]
   assert ids == ["syn-va-1-0000000", "syn-va-1-0000001", "syn-va-1-0000002"]
   assert "synthetic" in capsys.readouterr().out
+  # Again with another seed: refused in one line, the folder as it was.
+  before = {n: (tmp_path / n).read_bytes() for n in os.listdir(tmp_path)}
+  assert main(["--out", str(tmp_path), "--num_scenarios", "3", "--num_shards", "2", "--seed", "2",
+               "--split", "validation", "--workers", "1"]) == 2
+  err = capsys.readouterr().err
+  assert "other settings" in err and "seed" in err and "Traceback" not in err
+  assert {n: (tmp_path / n).read_bytes() for n in os.listdir(tmp_path)} == before
 
 
 def test_finished_shards_are_kept_and_missing_ones_regenerated(tmp_path):
@@ -40,6 +49,23 @@ def test_finished_shards_are_kept_and_missing_ones_regenerated(tmp_path):
   assert not [n for n in os.listdir(tmp_path) if n.endswith(".tmp")]
 
 
+def test_a_folder_made_with_other_settings_is_refused_not_reused(tmp_path):
+  cfg = config.get_synthetic_config()
+  paths = writer.write_dataset(str(tmp_path), "train", 2, 1, seed=2, cfg=cfg)
+  before = pathlib.Path(paths[0]).read_bytes()
+  other = config.get_synthetic_config()
+  other.future_seed = 3
+  for kwargs, differ in ((dict(seed=3, cfg=cfg), "seed"), (dict(seed=2, cfg=other), "synthetic")):
+    with pytest.raises(ValueError, match=f"other settings.*{differ}"):
+      writer.write_dataset(str(tmp_path), "train", 2, 1, **kwargs)
+  with pytest.raises(ValueError, match="num_scenarios"):
+    writer.write_dataset(str(tmp_path), "train", 4, 1, seed=2, cfg=cfg)
+  assert pathlib.Path(paths[0]).read_bytes() == before  # nothing finished was touched
+  os.remove(writer.settings_path(str(tmp_path), "train"))  # shards of unknown settings
+  with pytest.raises(ValueError, match="settings are unknown"):
+    writer.write_dataset(str(tmp_path), "train", 2, 1, seed=2, cfg=cfg)
+
+
 def test_parts_left_by_a_killed_run_are_replaced(tmp_path):
   cfg = config.get_synthetic_config()
   want = writer.write_dataset(str(tmp_path / "clean"), "train", 3, 1, seed=5, cfg=cfg)[0]
@@ -49,7 +75,8 @@ def test_parts_left_by_a_killed_run_are_replaced(tmp_path):
     pathlib.Path(str(shard) + name).write_bytes(b"half a record")
   writer.write_dataset(str(shard.parent), "train", 3, 1, seed=5, cfg=cfg)
   assert shard.read_bytes() == pathlib.Path(want).read_bytes()
-  assert sorted(os.listdir(shard.parent)) == [shard.name, shard.name + hidden.HIDDEN_SUFFIX]
+  assert sorted(os.listdir(shard.parent)) == sorted([shard.name, shard.name + hidden.HIDDEN_SUFFIX,
+                                                     "train.settings.json"])
 
 
 def test_same_bytes_without_copy_file_range(tmp_path, monkeypatch):
