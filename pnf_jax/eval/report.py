@@ -4,7 +4,10 @@ per-horizon breakdowns, and the hardest-split analysis, as Markdown and JSON.
   python -m pnf_jax.eval.report --run wayformer=base.npz --run pnf=pnf.npz \
       --baseline wayformer --dataset "synthetic WOMD-format data" --out reports/womd
 
-Each .npz is a `MotionMetricsAccumulator.save` of one run on the same scenarios.
+Each .npz is a `MotionMetricsAccumulator.save` of one run on the same scenarios: runs scored
+on different scenario sets are refused (a comparison of them would mix scenario difficulty into
+the deltas), unless `--intersect` restricts every run to the scenarios all of them have, which
+the tables then say. Run names must be unique.
 """
 
 from __future__ import annotations
@@ -12,15 +15,52 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
+import sys
 
 from pnf_jax.eval import hardest, stderr, tables
 from pnf_jax.metrics.womd.accumulator import MotionMetricsAccumulator
 
 
+def same_scenarios(runs: dict[str, MotionMetricsAccumulator], baseline: str,
+                   intersect: bool = False) -> tuple[dict[str, MotionMetricsAccumulator], str]:
+  """The runs on one scenario set, and a note for the tables ("" when they already were).
+
+  Raises ValueError naming each run that differs from `baseline`, unless `intersect`: then
+  every run keeps the scenarios all runs have (in the baseline's order)."""
+  if baseline not in runs:
+    raise ValueError(f"--baseline {baseline!r} is not one of the runs {sorted(runs)}")
+  for name, acc in runs.items():
+    if len(acc.scenario_ids) < 2:
+      raise ValueError(f"run {name!r} has {len(acc.scenario_ids)} scenario(s); standard "
+                       "errors need at least 2")
+  want = set(runs[baseline].scenario_ids)
+  differ = {name: acc for name, acc in runs.items() if set(acc.scenario_ids) != want}
+  if not differ:
+    return runs, ""
+  if not intersect:
+    lines = [f"run {name!r}: {len(acc.scenario_ids)} scenarios, "
+             f"{len(set(acc.scenario_ids) - want)} not in {baseline!r}, "
+             f"{len(want - set(acc.scenario_ids))} of {baseline!r}'s missing"
+             for name, acc in differ.items()]
+    raise ValueError(f"the runs were scored on different scenarios ({'; '.join(lines)}; "
+                     f"{baseline!r} has {len(want)}): pass --intersect to compare them on "
+                     "the scenarios they share")
+  common = set.intersection(*(set(acc.scenario_ids) for acc in runs.values()))
+  ids = [s for s in runs[baseline].scenario_ids if s in common]
+  if len(ids) < 2:
+    raise ValueError(f"the runs share {len(ids)} scenario(s); a comparison needs at least 2")
+  note = (f"the {len(ids)} scenarios all runs share (of "
+          + ", ".join(f"{name} {len(acc.scenario_ids)}" for name, acc in runs.items()) + ")")
+  return {name: acc.subset(ids) for name, acc in runs.items()}, note
+
+
 def build_report(runs: dict[str, MotionMetricsAccumulator], baseline: str, dataset: str,
                  hardest_fraction: float = 0.1,
-                 stderr_blocks: int = stderr.NUM_BLOCKS) -> dict:
+                 stderr_blocks: int = stderr.NUM_BLOCKS, intersect: bool = False) -> dict:
   """{"overall": comparison, "hardest": comparison, "hardest_scenarios": [...]}."""
+  runs, note = same_scenarios(runs, baseline, intersect)
+  if note:
+    dataset = f"{dataset}; {note}"
   results = {name: acc.result() for name, acc in runs.items()}
   ses = {name: stderr.jackknife_standard_errors(acc, stderr_blocks)["leaderboard"]
          for name, acc in runs.items()}
@@ -49,15 +89,26 @@ def main(argv=None) -> None:
   parser.add_argument("--hardest-fraction", type=float, default=0.1)
   parser.add_argument("--stderr-blocks", type=int, default=stderr.NUM_BLOCKS,
                       help="jackknife blocks for mAP/SoftmAP (the means use delete-one)")
+  parser.add_argument("--intersect", action="store_true",
+                      help="compare runs of different scenario sets on the ones they share")
   args = parser.parse_args(argv)
   runs = {}
   for spec in args.run:
     name, sep, path = spec.partition("=")
     if not sep:
       parser.error(f"--run expects NAME=PATH, got {spec!r}")
-    runs[name] = MotionMetricsAccumulator.load(path)
-  report = build_report(runs, args.baseline, args.dataset, args.hardest_fraction,
-                        args.stderr_blocks)
+    if name in runs:
+      parser.error(f"--run {name!r} is given twice: run names must be unique")
+    try:
+      runs[name] = MotionMetricsAccumulator.load(path)
+    except (OSError, KeyError, ValueError) as e:
+      parser.error(f"--run {name}={path}: not a metric-records file ({e})")
+  try:
+    report = build_report(runs, args.baseline, args.dataset, args.hardest_fraction,
+                          args.stderr_blocks, args.intersect)
+  except ValueError as e:
+    print(f"eval.report: {e}", file=sys.stderr)
+    raise SystemExit(2) from None
   out = pathlib.Path(args.out)
   out.parent.mkdir(parents=True, exist_ok=True)
   out.with_suffix(".md").write_text(report_markdown(report))

@@ -140,3 +140,32 @@ def test_report_cli_writes_markdown_and_json(tmp_path, capsys):
       -20.0, rel=1e-4)
   assert data["overall"]["stderr"]["Wayformer"]["minADE"] > 0
   assert DATASET in capsys.readouterr().out
+
+
+def test_report_refuses_runs_of_other_scenarios_unless_told_to_intersect(tmp_path, capsys):
+  offsets = np.linspace(0.1, 3.0, 20)
+  run(offsets).save(tmp_path / "base.npz")
+  run(offsets[:10] * 0.8).save(tmp_path / "half.npz")  # the first 10 scenarios only
+  run(offsets[:1]).save(tmp_path / "one.npz")
+  def main(*runs, extra=()):
+    args = [a for name, path in runs for a in ("--run", f"{name}={tmp_path / path}")]
+    return report.main(args + ["--baseline", "base", "--dataset", DATASET,
+                               "--out", str(tmp_path / "out" / "r"), *extra])
+  with pytest.raises(SystemExit) as stop:
+    main(("base", "base.npz"), ("half", "half.npz"))
+  err = capsys.readouterr().err
+  assert stop.value.code == 2 and "different scenarios" in err and "'half': 10 scenarios" in err
+  assert not (tmp_path / "out").exists()
+  main(("base", "base.npz"), ("half", "half.npz"), extra=["--intersect", "--stderr-blocks", "5"])
+  md = (tmp_path / "out" / "r.md").read_text()
+  assert "the 10 scenarios all runs share (of base 20, half 10)" in md
+  # The intersection is exactly the baseline restricted to those scenarios.
+  data = json.loads((tmp_path / "out" / "r.json").read_text())
+  want = run(offsets[:10]).result()["leaderboard"]["minADE"]
+  assert data["overall"]["values"]["base"]["leaderboard"]["minADE"] == pytest.approx(want)
+  with pytest.raises(SystemExit):
+    main(("base", "base.npz"), ("base", "half.npz"))
+  assert "given twice" in capsys.readouterr().err
+  with pytest.raises(SystemExit):
+    main(("base", "base.npz"), ("one", "one.npz"))
+  assert "run 'one' has 1 scenario" in capsys.readouterr().err

@@ -94,6 +94,22 @@ class MotionMetricsAccumulator:
       out.merge(p)
     return out
 
+  def subset(self, scenario_ids: Sequence[str]) -> "MotionMetricsAccumulator":
+    """A new accumulator of these scenarios' records only (each must be present)."""
+    missing = [s for s in scenario_ids if s not in self._scenario_index]
+    if missing:
+      raise ValueError(f"{len(missing)} scenarios are not in this accumulator, e.g. "
+                       f"{missing[0]!r}")
+    out = MotionMetricsAccumulator(self.config)
+    remap = np.full(len(self._scenario_ids) + 1, -1, np.int64)
+    for s in scenario_ids:
+      remap[self._scenario_index[s]] = out._index_of(s)
+    recs = self.records()
+    recs["scenario"] = remap[recs["scenario"]]
+    keep = recs["scenario"] >= 0
+    out._chunks.append({n: v[keep] for n, v in recs.items()})
+    return out
+
   # ---- reading --------------------------------------------------------------------------
   @property
   def scenario_ids(self) -> list[str]:
