@@ -16,6 +16,7 @@ from typing import Any, Sequence
 
 import numpy as np
 import tensorflow as tf
+from google.protobuf import message as message_lib
 
 from pnf_jax.data import files as files_lib
 from pnf_jax.data import records as records_lib
@@ -55,8 +56,46 @@ def _count_batch(parsed: dict[str, np.ndarray], totals: dict[str, Any]) -> None:
     totals["traffic_light_states_current"][name] += int(c)
 
 
+def _bad(totals: dict[str, Any], kind: str, message: str) -> None:
+  totals["bad_records_by_kind"][kind] += 1
+  totals["bad_records"].append(f"{kind}: {message}")
+
+
+def _decode(raw: bytes, path: str, index: int, totals: dict[str, Any]):
+  """The record's tf.Example, or None after listing it as undecodable."""
+  try:
+    return tf.train.Example.FromString(raw)
+  except message_lib.DecodeError as e:
+    _bad(totals, "undecodable", f"{path}: record {index}: not a tf.Example ({e})")
+    return None
+
+
+def _parse_one_by_one(chunk, start, path, spec, num_samples, totals):
+  """The records of a chunk that failed to parse as a batch: each bad one listed by kind, the
+  good ones parsed (None when none is)."""
+  good = []
+  for i, raw in enumerate(chunk):
+    example = _decode(raw, path, start + i, totals)
+    if example is None:
+      continue
+    try:
+      womd_spec.check_example_schema(example, num_samples, path, start + i)
+      tf.io.parse_example([raw], spec)  # what the schema check does not cover
+    except womd_spec.SchemaError as e:
+      _bad(totals, "schema", str(e))
+      continue
+    except tf.errors.InvalidArgumentError as e:
+      _bad(totals, "schema", f"{path}: record {start + i}: {e.message.splitlines()[0]}")
+      continue
+    good.append(raw)
+  return tf.io.parse_example(good, spec) if good else None
+
+
 def summarise(pattern: str | Sequence[str]) -> dict[str, Any]:
-  """The summary of every shard matching `pattern` (see module docstring)."""
+  """The summary of every shard matching `pattern` (see module docstring). Every record is
+  read to the end of its file (a CRC failure or a truncation ends a file: TFRecords cannot be
+  re-synchronised after one); each bad record is listed and counted by kind: crc, truncated,
+  undecodable (not a tf.Example), schema (keys, lengths or types not WOMD's)."""
   files = files_lib.list_shards(pattern)
   totals: dict[str, Any] = {
       "files": len(files), "scenarios": 0, "format": {},
@@ -64,6 +103,7 @@ def summarise(pattern: str | Sequence[str]) -> dict[str, Any]:
       "objects_of_interest": 0, "sdc": 0, "roadgraph_samples_by_type": collections.Counter(),
       "roadgraph_polylines": 0, "traffic_lights_current": 0,
       "traffic_light_states_current": collections.Counter(), "bad_records": [],
+      "bad_records_by_kind": collections.Counter(),
   }
   stats = records_lib.PipelineStats()
   reader = records_lib.RecordReader(stats, skip_corrupt=True)
@@ -71,27 +111,37 @@ def summarise(pattern: str | Sequence[str]) -> dict[str, Any]:
     records = reader(path)
     start, spec, num_samples = 0, None, 0
     while chunk := list(itertools.islice(records, _BATCH)):
-      if spec is None:  # the format is detected per file, from its first record
-        num_samples = womd_spec.detect_roadgraph_samples(tf.train.Example.FromString(chunk[0]))
-        spec = womd_spec.parsing_spec(num_samples)
-      fmt = womd_spec.format_version(num_samples)
-      totals["format"][fmt] = totals["format"].get(fmt, 0) + len(chunk)
+      if spec is None:  # the format is detected per file, from its first usable record
+        for i, raw in enumerate(chunk):
+          example = _decode(raw, path, start + i, totals)
+          if example is None:
+            continue
+          try:
+            num_samples = womd_spec.detect_roadgraph_samples(example)
+          except womd_spec.SchemaError as e:
+            _bad(totals, "schema", f"{path}: record {start + i}: {e}")
+            continue
+          spec = womd_spec.parsing_spec(num_samples)
+          chunk, start = chunk[i:], start + i  # the records before it are listed above
+          break
+        else:
+          start += len(chunk)
+          continue
       try:
         parsed = tf.io.parse_example(chunk, spec)
+        usable = len(chunk)
       except tf.errors.InvalidArgumentError:
-        good = []
-        for i, raw in enumerate(chunk):
-          try:
-            womd_spec.check_example_schema(tf.train.Example.FromString(raw), num_samples, path,
-                                           start + i)
-            good.append(raw)
-          except womd_spec.SchemaError as e:
-            totals["bad_records"].append(str(e))
-        parsed = tf.io.parse_example(good, spec) if good else None
+        before = len(totals["bad_records"])
+        parsed = _parse_one_by_one(chunk, start, path, spec, num_samples, totals)
+        usable = len(chunk) - (len(totals["bad_records"]) - before)
+      fmt = womd_spec.format_version(num_samples)
+      if usable:
+        totals["format"][fmt] = totals["format"].get(fmt, 0) + usable
       if parsed is not None:
         _count_batch({k: v.numpy() for k, v in parsed.items()}, totals)
       start += len(chunk)
-  totals["bad_records"].extend(stats.corrupt_files)
+  for message in stats.corrupt_files:
+    _bad(totals, "truncated" if "truncat" in message.lower() else "crc", message)
   return {k: dict(v) if isinstance(v, collections.Counter) else v for k, v in totals.items()}
 
 
@@ -110,7 +160,8 @@ def _print_table(summary: dict[str, Any]) -> None:
   print(f"traffic lights (current step): {summary['traffic_lights_current']}")
   for name, n in sorted(summary["traffic_light_states_current"].items()):
     print(f"  {name:<20}{n:>6}")
-  print(f"bad records: {len(summary['bad_records'])}")
+  kinds = ", ".join(f"{k} {n}" for k, n in sorted(summary["bad_records_by_kind"].items()))
+  print(f"bad records: {len(summary['bad_records'])}" + (f" ({kinds})" if kinds else ""))
   for line in summary["bad_records"]:
     print(f"  {line}")
 

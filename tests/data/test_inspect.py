@@ -2,6 +2,8 @@ import json
 import subprocess
 import sys
 
+import tensorflow as tf
+
 from pnf_jax.data import inspect
 from tests.data import womd_records
 
@@ -27,6 +29,34 @@ def test_inspect_lists_bad_records_and_keeps_going(womd_fixture, tmp_path):
   assert summary["scenarios"] == 2
   assert len(summary["bad_records"]) == 1 and "record 1" in summary["bad_records"][0]
   assert "state/future/y" in summary["bad_records"][0]
+
+
+def test_inspect_reads_on_past_every_kind_of_bad_record(womd_fixture, tmp_path, capsys):
+  """Undecodable and wrong-schema records, first ones included, and a CRC failure: each listed
+  by kind, the good records all counted, a non-zero exit."""
+  (example,) = womd_records.read_examples(womd_fixture)
+  not_womd = tf.train.Example()
+  not_womd.features.feature["scenario/id"].bytes_list.value.append(b"x")
+  first = tmp_path / "a.tfrecord"
+  with tf.io.TFRecordWriter(str(first)) as writer:
+    for raw in (b"\xff\x00 not a proto", not_womd.SerializeToString(),
+                example.SerializeToString(),
+                womd_records.variant(example, lambda f: f.pop("state/id")).SerializeToString(),
+                example.SerializeToString()):
+      writer.write(raw)
+  crc = tmp_path / "b.tfrecord"
+  womd_records.write_records(crc, [example, example])
+  data = bytearray(crc.read_bytes())
+  data[len(data) * 3 // 4] ^= 0xFF  # inside record 1's payload
+  crc.write_bytes(bytes(data))
+  summary = inspect.summarise(f"{first},{crc}")
+  assert summary["scenarios"] == 3  # a's records 2 and 4, b's record 0
+  assert summary["bad_records_by_kind"] == {"undecodable": 1, "schema": 2, "crc": 1}
+  bad = "\n".join(summary["bad_records"])
+  assert "a.tfrecord: record 0" in bad and "a.tfrecord: record 1" in bad
+  assert "a.tfrecord: record 3" in bad and "state/id" in bad and "b.tfrecord: record 1" in bad
+  assert inspect.main([f"{first},{crc}"]) == 1
+  assert "bad records: 4 (crc 1, schema 2, undecodable 1)" in capsys.readouterr().out
 
 
 def test_inspect_cli_json(womd_fixture):
