@@ -95,7 +95,8 @@ def summarise(pattern: str | Sequence[str]) -> dict[str, Any]:
   """The summary of every shard matching `pattern` (see module docstring). Every record is
   read to the end of its file (a CRC failure or a truncation ends a file: TFRecords cannot be
   re-synchronised after one); each bad record is listed and counted by kind: crc, truncated,
-  undecodable (not a tf.Example), schema (keys, lengths or types not WOMD's)."""
+  undecodable (not a tf.Example), schema (keys, lengths or types not WOMD's), and a file with
+  no record at all as empty."""
   files = files_lib.list_shards(pattern)
   totals: dict[str, Any] = {
       "files": len(files), "scenarios": 0, "format": {},
@@ -140,6 +141,8 @@ def summarise(pattern: str | Sequence[str]) -> dict[str, Any]:
       if parsed is not None:
         _count_batch({k: v.numpy() for k, v in parsed.items()}, totals)
       start += len(chunk)
+    if start == 0 and not any(m.startswith(f"{path}:") for m in stats.corrupt_files):
+      _bad(totals, "empty", f"{path}: no records")
   for message in stats.corrupt_files:
     _bad(totals, "truncated" if "truncat" in message.lower() else "crc", message)
   return {k: dict(v) if isinstance(v, collections.Counter) else v for k, v in totals.items()}

@@ -49,14 +49,18 @@ def test_inspect_reads_on_past_every_kind_of_bad_record(womd_fixture, tmp_path, 
   data = bytearray(crc.read_bytes())
   data[len(data) * 3 // 4] ^= 0xFF  # inside record 1's payload
   crc.write_bytes(bytes(data))
-  summary = inspect.summarise(f"{first},{crc}")
+  empty = tmp_path / "c.tfrecord"
+  empty.write_bytes(b"")
+  summary = inspect.summarise(f"{first},{crc},{empty}")
   assert summary["scenarios"] == 3  # a's records 2 and 4, b's record 0
-  assert summary["bad_records_by_kind"] == {"undecodable": 1, "schema": 2, "crc": 1}
+  assert summary["bad_records_by_kind"] == {"undecodable": 1, "schema": 2, "crc": 1,
+                                            "empty": 1}
   bad = "\n".join(summary["bad_records"])
   assert "a.tfrecord: record 0" in bad and "a.tfrecord: record 1" in bad
   assert "a.tfrecord: record 3" in bad and "state/id" in bad and "b.tfrecord: record 1" in bad
-  assert inspect.main([f"{first},{crc}"]) == 1
-  assert "bad records: 4 (crc 1, schema 2, undecodable 1)" in capsys.readouterr().out
+  assert inspect.main([f"{first},{crc},{empty}"]) == 1
+  assert ("bad records: 5 (crc 1, empty 1, schema 2, undecodable 1)"
+          in capsys.readouterr().out)
 
 
 def test_inspect_cli_json(womd_fixture):
