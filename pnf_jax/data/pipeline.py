@@ -356,7 +356,8 @@ def iterate_batches(files: str | Sequence[str], data_config, layout: batch_lib.B
   stats = stats if stats is not None else records_lib.PipelineStats()
   all_files = files_lib.list_shards(files) if isinstance(files, str) else list(files)
   mine = process_files(all_files, process_index, process_count)
-  records_lib.check_first_record(mine[0], data_config.num_roadgraph_samples)
+  records_lib.check_first_record(mine[0], data_config.num_roadgraph_samples,
+                                 data_config.skip_corrupt)
   preprocessed, records_per_epoch = False, None
   if training and data_config.preprocessed_dir:
     mine, records_per_epoch = preprocess_shards(mine, data_config, layout,

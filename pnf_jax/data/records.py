@@ -9,6 +9,7 @@ record. All of them are for the error path or run once per file, never per batch
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import os
 import pathlib
@@ -17,6 +18,7 @@ import threading
 from typing import Any, Iterator, Sequence
 
 import tensorflow as tf
+from google.protobuf import message as message_lib
 
 from pnf_jax.data import womd_spec
 
@@ -38,10 +40,19 @@ class PipelineStats:
     return dataclasses.asdict(self)
 
 
-def check_first_record(path: str, num_roadgraph_samples: int) -> None:
-  """Fails fast, with file/key/shapes, when the first record of a shard has the wrong schema."""
-  for raw in tf.data.TFRecordDataset(path).take(1):
-    example = tf.train.Example.FromString(raw.numpy())
+def check_first_record(path: str, num_roadgraph_samples: int,
+                       skip_corrupt: bool = False) -> None:
+  """Fails fast, with file/key/shapes, when the first record of a shard has the wrong schema.
+
+  Read through `RecordReader`, as the pipeline reads: a corrupt or truncated first record is
+  a CorruptRecordError naming file and record, or under `skip_corrupt` left to the pipeline,
+  which skips and counts it."""
+  reader = RecordReader(PipelineStats(), skip_corrupt)  # its counts are the pipeline's to keep
+  for raw in itertools.islice(reader(path), 1):
+    try:
+      example = tf.train.Example.FromString(raw)
+    except message_lib.DecodeError as e:
+      raise womd_spec.SchemaError(f"{path}: record 0: not a tf.Example ({e})") from None
     womd_spec.check_example_schema(example, num_roadgraph_samples, path, 0)
 
 

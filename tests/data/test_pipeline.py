@@ -158,6 +158,21 @@ def test_corrupt_record_names_file_and_record_or_is_skipped_and_counted(shards, 
   assert stats.corrupt_records == 1 and "bad.tfrecord: record" in stats.corrupt_files[0]
 
 
+def test_a_corrupt_first_record_of_the_first_shard_is_named_or_skipped(shards, tmp_path):
+  raw = bytearray(open(shards[0], "rb").read())
+  raw[5000] ^= 0xFF  # inside record 0's payload
+  bad = tmp_path / "first.tfrecord"
+  bad.write_bytes(bytes(raw))
+  cfg = data_config()
+  layout = pipeline.layout_from_config(cfg)
+  with pytest.raises(records_lib.CorruptRecordError, match="first.tfrecord: record 0"):
+    list(pipeline.iterate_batches([str(bad), shards[1]], cfg, layout, training=False, seed=0))
+  stats = records_lib.PipelineStats()
+  batches = list(pipeline.iterate_batches([str(bad), shards[1]], data_config(skip_corrupt=True),
+                                          layout, training=False, seed=0, stats=stats))
+  assert len(_ids(batches)) == 3 and stats.corrupt_records == 1  # shard 1's three records
+
+
 def test_schema_error_names_file_record_key_and_shapes(womd_fixture, tmp_path):
   (example,) = womd_records.read_examples(womd_fixture)
   def shorten(f):
