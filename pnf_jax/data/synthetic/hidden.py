@@ -27,7 +27,7 @@ import os
 import numpy as np
 
 from pnf_jax.data import womd_spec
-from pnf_jax.data.synthetic import maps
+from pnf_jax.data.synthetic import behaviour, maps
 
 WINDOW = 30  # 3 s at 10 Hz
 HIDDEN_SUFFIX = ".hidden.jsonl"
@@ -61,6 +61,23 @@ def window_motion(speed: np.ndarray, heading: np.ndarray, c: int = womd_spec.CUR
           "max_turn": np.abs(dh).max(1), "v_max_first_s": speed[:, c:c + 11].max(1)}
 
 
+def turn_signal_on(ro, meta) -> np.ndarray:
+  """[N] bool, the turn signal at the current step (on over an arc-length or a time span)."""
+  c = womd_spec.CURRENT_INDEX
+  s_now, t_now = ro.s[:, c], c * behaviour.DT
+  on = (s_now >= meta.signal_s[:, 0]) & (s_now <= meta.signal_s[:, 1])
+  return on | ((t_now >= meta.signal_t[:, 0]) & (t_now <= meta.signal_t[:, 1]))
+
+
+def _lights_word(hazard: bool, turn_signal: bool, brake: bool) -> str:
+  """The `signal` answer: what the lights show, the most telling first."""
+  if hazard:
+    return "HAZARD LIGHTS"
+  if turn_signal:
+    return "TURN SIGNAL"
+  return "BRAKE LIGHTS" if brake else "NONE"
+
+
 def vehicle_intentions(mo: dict, parked: np.ndarray) -> dict:
   """[N] bool arrays of the vehicle 3 s intentions from window_motion stats."""
   u_turn = mo["max_turn"] > UTURN_MIN_RAD
@@ -78,10 +95,7 @@ def agent_labels(ro, spec, meta, m, sdc, occluded_fraction, *, weather, time_of_
   c = womd_spec.CURRENT_INDEX
   n = spec.num_agents
   mo = window_motion(ro.speed, ro.heading)
-  s_now = ro.s[:, c]
-  t_now = c * 0.1
-  sig = (s_now >= meta.signal_s[:, 0]) & (s_now <= meta.signal_s[:, 1])
-  sig |= (t_now >= meta.signal_t[:, 0]) & (t_now <= meta.signal_t[:, 1])
+  sig = turn_signal_on(ro, meta)
   brake = ro.brake_light[:, c]
   parked_win = spec.parked & (ro.speed[:, c:c + WINDOW + 1].max(1) < 0.1)
   veh = vehicle_intentions(mo, parked_win)
@@ -97,16 +111,8 @@ def agent_labels(ro, spec, meta, m, sdc, occluded_fraction, *, weather, time_of_
     cls = meta.agent_class[a]
     lab = {"class": cls}
     if cls == "vehicle":
-      if meta.hazard[a]:
-        signal = "HAZARD LIGHTS"
-      elif sig[a]:
-        signal = "TURN SIGNAL"
-      elif brake[a]:
-        signal = "BRAKE LIGHTS"
-      else:
-        signal = "NONE"
       lab.update(emergency_vehicle=_yn(spec.is_ev[a]), vehicle_type=str(meta.vehicle_type[a]),
-                 signal=signal)
+                 signal=_lights_word(meta.hazard[a], sig[a], brake[a]))
       lab.update({q: _yn(veh[q][a]) for q in ("keep_forward", "slow_down", "turn", "u_turn",
                                              "parked", "stop")})
       lab["heavy_occlusion"] = _yn(occluded_fraction[a] >= 0.6)
@@ -155,7 +161,7 @@ class PresentView:
     is_ev, parked, hazard, micromobility, looking: [N] bool, visible attributes (`looking`: a
       pedestrian facing the road).
     speed_hist, heading_hist: [N,c+1] speed and heading over steps 0..c.
-    xy, velocity: [N,2] at c. length: [N].
+    xy, velocity: [N,2] at c.
     signal_on, brake: [N] bool, turn signal and brake lights at c.
     stop_ahead: [N] metres from the vehicle's front to its lane's stop line (inf none).
     stop_light: [N] that line's light state at c (-1 none). stop_sign: [N] bool.
@@ -177,7 +183,6 @@ class PresentView:
   heading_hist: np.ndarray
   xy: np.ndarray
   velocity: np.ndarray
-  length: np.ndarray
   signal_on: np.ndarray
   brake: np.ndarray
   stop_ahead: np.ndarray
@@ -202,9 +207,6 @@ def present_view(ro, spec, meta, m, sdc, occluded_fraction, *, weather,
   agents' specs only what the map or the agent shows (no plan, no route beyond the stop line)."""
   c = womd_spec.CURRENT_INDEX
   s_now = ro.s[:, c]
-  t_now = c * 0.1
-  signal = (s_now >= meta.signal_s[:, 0]) & (s_now <= meta.signal_s[:, 1])
-  signal |= (t_now >= meta.signal_t[:, 0]) & (t_now <= meta.signal_t[:, 1])
   if ro.light_states.shape[1]:
     stop_light = np.where(spec.light >= 0, ro.light_states[c][np.maximum(spec.light, 0)], -1)
   else:
@@ -214,7 +216,7 @@ def present_view(ro, spec, meta, m, sdc, occluded_fraction, *, weather,
       agent_class=meta.agent_class, vehicle_type=meta.vehicle_type, is_ev=spec.is_ev,
       parked=spec.parked, hazard=meta.hazard, micromobility=meta.micromobility,
       looking=meta.looking, speed_hist=ro.speed[:, :c + 1], heading_hist=ro.heading[:, :c + 1],
-      xy=ro.xy[:, c], velocity=ro.velocity[:, c], length=spec.length, signal_on=signal,
+      xy=ro.xy[:, c], velocity=ro.velocity[:, c], signal_on=turn_signal_on(ro, meta),
       brake=ro.brake_light[:, c],
       stop_ahead=np.where(np.isfinite(spec.stop_s), spec.stop_s - s_now - spec.length / 2,
                           np.inf),
@@ -235,7 +237,8 @@ def present_agent_answers(v: PresentView) -> list[dict]:
   """One dict per agent (class plus question -> answer), reasoned from `v` alone."""
   n = len(v.agent_class)
   speed = v.speed_hist[:, -1]
-  turning = (_heading_change(v.heading_hist, 5) > np.radians(8.0)) & (speed > 1.0)
+  half_second_turn = _heading_change(v.heading_hist, 5)
+  turning = (half_second_turn > np.radians(8.0)) & (speed > 1.0)
   u_turning = _heading_change(v.heading_hist, 10) > np.radians(60.0)
   red = (v.stop_light >= 0) & (v.stop_light != maps.LIGHT_GO)
   # A stop line close enough to matter now: within comfortable braking distance, plus margin.
@@ -268,16 +271,8 @@ def present_agent_answers(v: PresentView) -> list[dict]:
       intentions = {"keep_forward": keep, "slow_down": slow, "turn": turn and not u_turn,
                     "u_turn": u_turn, "parked": parked, "stop": stop}
       if cls == "vehicle":
-        if v.hazard[a]:
-          word = "HAZARD LIGHTS"
-        elif v.signal_on[a]:
-          word = "TURN SIGNAL"
-        elif v.brake[a]:
-          word = "BRAKE LIGHTS"
-        else:
-          word = "NONE"
         lab.update(emergency_vehicle=_yn(v.is_ev[a]), vehicle_type=str(v.vehicle_type[a]),
-                   signal=word)
+                   signal=_lights_word(v.hazard[a], v.signal_on[a], v.brake[a]))
         lab.update({q: _yn(x) for q, x in intentions.items()})
         lab["heavy_occlusion"] = _yn(v.occluded_fraction[a] >= 0.6)
       else:
@@ -293,8 +288,7 @@ def present_agent_answers(v: PresentView) -> list[dict]:
           micromobility=_yn(v.micromobility[a]),
           walk_sidewalk=_yn(speed[a] > 0.4 and not cross),
           cross=_yn(cross),
-          turn=_yn(speed[a] > 0.4 and _heading_change(v.heading_hist[a:a + 1], 5)[0]
-                   > np.radians(15.0)),
+          turn=_yn(speed[a] > 0.4 and half_second_turn[a] > np.radians(15.0)),
           stop=_yn(nearing and not v.looking[a]),
           waiting=_yn(speed[a] < 0.2 and not cross),
           low_visibility=_yn(v.occluded_fraction[a] >= 0.6 or (dark and far[a])))
