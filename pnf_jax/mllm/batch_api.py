@@ -26,6 +26,7 @@ from typing import Callable, Sequence
 from pnf_jax.mllm import cache as cache_lib
 from pnf_jax.mllm import parse
 from pnf_jax.mllm.backends import base, gemini, openai_compat
+from pnf_jax.mllm.images import codec
 
 RUNNING, SUCCEEDED, FAILED = "RUNNING", "SUCCEEDED", "FAILED"
 
@@ -79,7 +80,7 @@ class GeminiBatchClient(BatchClient):
     from google.genai import types  # pylint: disable=g-import-not-at-top
     src = []
     for key, req in items:
-      parts = [types.Part.from_bytes(data=b, mime_type="image/png") for b in req.images]
+      parts = [types.Part.from_bytes(data=b, mime_type=codec.mime_type(b)) for b in req.images]
       parts.append(types.Part.from_text(text=req.prompt))
       src.append(types.InlinedRequest(contents=[types.Content(role="user", parts=parts)],
                                       config=self.backend._config(req), metadata={"key": key}))

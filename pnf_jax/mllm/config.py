@@ -20,6 +20,25 @@ def get_mllm_config() -> ml_collections.ConfigDict:
   c.mode = prompts.MODE_TABLE  # "table" (paper: CoT + <ANSWER> table) or "json" (schema)
   c.temperature = 0.0
   c.max_output_tokens = 2048
+  # The agent classes the VSA asks about: all three, or the paper's "vehicle,pedestrian"
+  # (the multi-hot layout holds every class either way; unasked classes stay zero).
+  c.agent_classes = "vehicle,pedestrian,cyclist"
+  # What the MLLM sees: "none" (text only), "bev" (a rendered top-down map of the record, the
+  # way to show public WOMD, which has no RGB frames) or "camera" (calibrated camera frames
+  # from camera.log_dir, see pnf_jax/mllm/images/camera.py). "auto": bev for a real backend
+  # (and a replay of one), none for the simulated backend, which reads no pixels.
+  c.images = "auto"
+  c.bev = ml_collections.ConfigDict(dict(
+      size_px=512, metres_per_pixel=0.25, orientation="ego_up", trail_steps=10, label_px=16))
+  c.camera = ml_collections.ConfigDict(dict(
+      log_dir="", crop_size=224, crop_step_stride=5, num_past_crops=2, sc_cameras="CAM_FRONT",
+      max_occluded=0.6, min_box_px=24, max_distance_m=50.0))
+  # Request size: an image larger than image_max_side is downscaled, and one whose PNG exceeds
+  # image_max_bytes is sent as JPEG (downscaled by halves until it fits): providers cap inline
+  # requests (about 20 MB for both APIs), and larger pixels are billed as more tiles.
+  c.image_max_side = 2048
+  c.image_max_bytes = 3_000_000
+  c.request_max_image_bytes = 15_000_000  # all images of one request together
   # Precompute.
   c.num_context_agents = 4  # nearest agents per target annotated besides the targets
   c.max_agents_per_request = 8  # agents of one class per VSA request (more: several requests)
@@ -36,10 +55,12 @@ def get_mllm_config() -> ml_collections.ConfigDict:
   # Prices in USD per million tokens: set them from your provider's current price list (the
   # dry run and the cost ceiling use them). Zero means "unknown": costs print as 0.
   c.pricing = ml_collections.ConfigDict(dict(input_per_mtok=0.0, output_per_mtok=0.0))
-  # Token estimate for the dry run when no answer is cached yet.
+  # Token estimate for the dry run when no answer is cached yet. image_token_rule: how the
+  # provider bills an image ("gemini", "openai", "qwen2_vl", "fixed" = tokens_per_image each;
+  # "auto": the backend's own rule; see pnf_jax/mllm/images/tokens.py).
   c.estimate = ml_collections.ConfigDict(dict(
-      tokens_per_image=258, output_tokens_vsa_per_agent=120, output_tokens_vsa_base=150,
-      output_tokens_sc=180))
+      image_token_rule="auto", tokens_per_image=258, output_tokens_vsa_per_agent=120,
+      output_tokens_vsa_base=150, output_tokens_sc=180))
   # Batch-API mode (gemini, openai): about half the price, hours of latency. Cache misses go
   # into jobs first; the online pass then writes the sidecars (and, with online_fallback,
   # asks online for whatever a failed job left unanswered).

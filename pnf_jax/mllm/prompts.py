@@ -22,7 +22,7 @@ from typing import Any, Sequence
 
 from pnf_jax.mllm import vocab
 
-PROMPT_VERSION = "pnf-prompts-1"
+PROMPT_VERSION = "pnf-prompts-2"
 MODE_TABLE = "table"
 MODE_JSON = "json"
 MODES = (MODE_TABLE, MODE_JSON)
@@ -30,7 +30,8 @@ KIND_SCENE = vocab.SCENE.name  # request kinds: "vehicle", "pedestrian", "scene"
 ANSWER_OPEN, ANSWER_CLOSE = "<ANSWER>", "</ANSWER>"
 AGENT_INDEX_HEADER = "Agent"
 
-_NOUNS = {"vehicle": ("vehicle", "vehicles"), "pedestrian": ("pedestrian", "pedestrians")}
+_NOUNS = {"vehicle": ("vehicle", "vehicles"), "pedestrian": ("pedestrian", "pedestrians"),
+          "cyclist": ("cyclist", "cyclists")}
 
 # Worked examples (two agents each), answers given in question order.
 _VSA_EXAMPLES = {
@@ -50,6 +51,14 @@ _VSA_EXAMPLES = {
          "corner and will probably turn there."),
         (("NO", "YES", "NO", "YES", "NO", "NO", "NO", "NO"),
          ("NO", "NO", "YES", "NO", "YES", "NO", "NO", "NO")),
+    ),
+    "cyclist": (
+        ("Cyclist in the bike lane (row 1)", "They ride steadily in the bike lane and look "
+         "straight ahead, so they will most likely keep going forward."),
+        ("Cyclist at the junction (row 2)", "They stop pedalling and look over the left "
+         "shoulder before the junction: slowing down, a left turn is possible."),
+        (("YES", "NO", "NO", "NO", "NO", "NO"),
+         ("UNSURE", "YES", "UNSURE", "NO", "NO", "NO")),
     ),
 }
 
@@ -125,34 +134,33 @@ def table_row(answers: Sequence[str], index: int | None = None) -> str:
 
 
 def render_vsa(agent_class: str, agent_notes: Sequence[str], mode: str = MODE_TABLE,
-               num_images_per_agent: int = 0, num_scene_images: int = 0) -> RenderedPrompt:
+               images_description: str = "") -> RenderedPrompt:
   """The VSA prompt for `len(agent_notes)` agents of one class, in the given order.
 
   Args:
     agent_notes: one short locating description per agent (e.g. "12 m ahead, 3 m left"),
-      in the order the answers must follow.
-    num_images_per_agent / num_scene_images: how many images the request carries (the text
-      describes them; the backend sends the bytes).
+      in the order the answers must follow; agent i of the list is number i in the images.
+    images_description: what the request's images are, in order (the image source's words;
+      "" for a text-only request).
   """
   _check_mode(mode)
   qs = vocab.question_set(agent_class)
   one, many = _NOUNS[agent_class]
   n = len(agent_notes)
   lines = [
-      "You are the perception system of a self-driving car with cameras pointing in all "
-      f"directions. For each of the {n} {many if n != 1 else one} listed below, tell me what it "
-      "is, what it shows and how it will move in the next 3 seconds.",
+      "You are the perception system of a self-driving car. "
+      + (f"For each of the {n} {many} listed below" if n != 1 else f"For the {one} listed below")
+      + ", tell me what it is, what it shows and how it will move in the next 3 seconds.",
       "",
-      f"The {many}, in this order (answer for each one, in the same order):",
+      f"The {many}, in this order (answer for each one, in the same order; positions are "
+      "relative to your car):",
   ]
   lines += [f"{i + 1}. {one} {i + 1}: {note}" for i, note in enumerate(agent_notes)]
+  if images_description:
+    lines += ["", f"Images: {images_description} Agent number i in the images is {one} i of "
+              "the list."]
   lines += ["", "Questions:"]
   lines += [f"- {q.header} — {q.text} Select from: {_choices_text(q)}." for q in qs.questions]
-  if num_images_per_agent:
-    lines += ["", f"For each {one} you get {num_images_per_agent} image crops from the past "
-              "second, in the order above; the red box numbers match the list."]
-  if num_scene_images:
-    lines += [f"Use the scene context too: {num_scene_images} camera images around you."]
   title_a, why_a, title_b, why_b, rows = _example(agent_class)
   lines += ["", "Example, for two " + many + ":", "**Explanation of certain predictions:**",
             f"* **{title_a}:** {why_a}", f"* **{title_b}:** {why_b}"]
@@ -161,7 +169,7 @@ def render_vsa(agent_class: str, agent_notes: Sequence[str], mode: str = MODE_TA
     lines += [table_row(r, i + 1) for i, r in enumerate(rows)]
     lines += [ANSWER_CLOSE, ""]
     closing = (f"Explain first, then output the table of answers last, one row per {one} "
-               f"({n} rows), wrapped in {ANSWER_OPEN} and {ANSWER_CLOSE} tags.")
+               f"({n} row{'s' if n != 1 else ''}), wrapped in {ANSWER_OPEN} and {ANSWER_CLOSE} tags.")
   else:
     example = {"reasoning": f"{title_a}: {why_a} {title_b}: {why_b}",
                "agents": [{"agent": i + 1, **dict(zip(qs.names, r))} for i, r in enumerate(rows)]}
@@ -179,13 +187,12 @@ def _example(agent_class: str):
   return title_a, why_a, title_b, why_b, rows
 
 
-def render_sc(mode: str = MODE_TABLE, num_images: int = 0) -> RenderedPrompt:
-  """The SC prompt (one per scene)."""
+def render_sc(mode: str = MODE_TABLE, images_description: str = "") -> RenderedPrompt:
+  """The SC prompt (one per scene); `images_description` says what its images are."""
   _check_mode(mode)
   qs = vocab.SCENE.questions
   lines = [
-      "You are a self-driving car. A camera points forward and shows what is in front of you. "
-      "Describe the driving scene: the weather, the time of day, the type of road, whether "
+      "You are a self-driving car. Describe the driving scene: the weather, the time of day, the type of road, whether "
       "you are approaching an intersection or a lane merge, and how the scene may evolve in "
       "the next 3 seconds (which actors matter).",
       "",
@@ -206,8 +213,8 @@ def render_sc(mode: str = MODE_TABLE, num_images: int = 0) -> RenderedPrompt:
     lines += [json.dumps({"reasoning": example_logic[len("Logic: "):],
                           **dict(zip(vocab.SCENE.names, example))}), ""]
     closing = "Answer with one JSON object: the reasoning first, then the four answers."
-  if num_images:
-    lines += [f"Now look at the {num_images} image(s) of this scene."]
+  if images_description:
+    lines += [f"Now look at this scene. Images: {images_description}"]
   lines += [f"Default to <{vocab.UNSURE}> unless you are certain.", closing]
   schema = sc_schema() if mode == MODE_JSON else None
   return RenderedPrompt(KIND_SCENE, mode, "\n".join(lines), schema, 0)

@@ -2,7 +2,7 @@
 
 This file is the one source of truth for what PnF asks an MLLM. The prompts, parsers, encoders,
 the simulated backend, the sidecars and the model's ablation masks all derive from it, so
-extending the question set (a cyclist prompt, a new question) is a change here only.
+extending the question set (a new class, a new question) is a change here only.
 
 Canonical names: questions are snake_case (`emergency_vehicle`, `walk_sidewalk`, ...); answers
 are the upper-case vocabulary words with single spaces (`YES`, `TURN SIGNAL`, `SUV`, ...).
@@ -40,7 +40,7 @@ GROUPS = (GROUP_SIGNAL, GROUP_INTENTION, GROUP_TYPE, GROUP_SCENE)
 
 # Bumped whenever the question set or the column layout changes (sidecars built with another
 # version have other columns).
-VOCAB_VERSION = "pnf-vocab-1"
+VOCAB_VERSION = "pnf-vocab-2"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -159,6 +159,23 @@ PEDESTRIAN = QuestionSet("pedestrian", (
             ("Visibility", "Occluded", "Occlusion", "Not Visible")),
 ))
 
+# Cyclists: the vehicle intentions that a bicycle has, plus the pedestrian visibility question
+# (a rider is as easily hidden as a walker). Not in the paper, whose VSA asks vehicles and
+# pedestrians only; `mllm.agent_classes` selects the paper's two.
+_NEXT_3S_CYC = "In the next 3 seconds, will the cyclist"
+CYCLIST = QuestionSet("cyclist", (
+    _yes_no("keep_forward", "Keep Forward", f"{_NEXT_3S_CYC} keep going forward?",
+            GROUP_INTENTION, ("Forward", "Go Straight", "Keep Straight")),
+    _yes_no("slow_down", "Slow Down", f"{_NEXT_3S_CYC} slow down?", GROUP_INTENTION,
+            ("Slowing Down", "Decelerate")),
+    _yes_no("turn", "Turn", f"{_NEXT_3S_CYC} turn?", GROUP_INTENTION, ("Turning",)),
+    _yes_no("u_turn", "U-Turn", f"{_NEXT_3S_CYC} make a U-turn?", GROUP_INTENTION,
+            ("UTurn", "U Turn")),
+    _yes_no("stop", "Stop", f"{_NEXT_3S_CYC} stop?", GROUP_INTENTION, ("Stopping", "Stopped")),
+    _yes_no("low_visibility", "Low Visibility", "Is the cyclist occluded or hard to see?",
+            GROUP_TYPE, ("Visibility", "Occluded", "Occlusion", "Not Visible")),
+))
+
 SCENE = QuestionSet("scene", (
     Question("weather", "Weather", "What is the weather condition?",
              ("SUNNY", "RAINY", "SNOWY", "FOGGY", "DARK", UNSURE), GROUP_SCENE, (),
@@ -178,11 +195,25 @@ SCENE = QuestionSet("scene", (
             ("Approaching Intersection", "Lane Merge")),
 ))
 
-# The agent classes that are asked, in multi-hot block order; WOMD state/type -> class.
-AGENT_QUESTION_SETS = (VEHICLE, PEDESTRIAN)
+# The agent classes that can be asked, in multi-hot block order; WOMD state/type -> class.
+# The layout always holds every class (a run that asks fewer leaves their blocks zero), so
+# sidecars of the paper's two-class prompts and of all three share one D_a.
+AGENT_QUESTION_SETS = (VEHICLE, PEDESTRIAN, CYCLIST)
 AGENT_CLASSES = tuple(s.name for s in AGENT_QUESTION_SETS)
-WOMD_TYPE_TO_CLASS = {1: "vehicle", 2: "pedestrian"}  # cyclists (3) and others are not asked.
+PAPER_AGENT_CLASSES = ("vehicle", "pedestrian")
+WOMD_TYPE_TO_CLASS = {1: "vehicle", 2: "pedestrian", 3: "cyclist"}  # "other" (4) is not asked.
 ANNOTATED = "annotated"
+
+
+def check_agent_classes(classes) -> tuple[str, ...]:
+  """The asked classes as a tuple in layout order; unknown names are an error."""
+  if isinstance(classes, str):
+    classes = [c.strip() for c in classes.split(",") if c.strip()]
+  unknown = [c for c in classes if c not in AGENT_CLASSES]
+  if unknown or not classes:
+    raise ValueError(f"mllm.agent_classes must name some of {', '.join(AGENT_CLASSES)}; got "
+                     f"{list(classes)!r}")
+  return tuple(c for c in AGENT_CLASSES if c in classes)
 
 
 def question_set(agent_class_or_scene: str) -> QuestionSet:

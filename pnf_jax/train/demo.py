@@ -72,8 +72,8 @@ def label(config: ml_collections.ConfigDict) -> str:
   return SYNTHETIC_LABEL
 
 # The report's per-type view: the leaderboard averages these types with equal weight, so a
-# type with few targets (the demo's cyclists, no MLLM prompt of their own) moves it as much as
-# the vehicles, whose answers carry most of the information.
+# type with few targets (the demo's cyclists) moves it as much as the vehicles, whose answers
+# carry most of the information.
 TYPES = ("VEHICLE", "PEDESTRIAN", "CYCLIST")
 BY_TYPE_METRICS = ("minADE", "minFDE", "mAP")
 
@@ -128,7 +128,8 @@ def ensure_dataset(config: ml_collections.ConfigDict) -> Splits:
 
 def _mllm_setting(config: ml_collections.ConfigDict) -> str:
   c = config.mllm
-  return json.dumps({"model": c.model, "mode": c.mode, "simulated": c.simulated.to_dict()},
+  return json.dumps({"model": c.model, "mode": c.mode, "simulated": c.simulated.to_dict(),
+                     "agent_classes": c.agent_classes, "images": c.images, "bev": c.bev.to_dict()},
                     sort_keys=True, default=str)
 
 

@@ -6,6 +6,7 @@ script of actions (status, JSON or raw body, headers, delay) and records every r
 
 from __future__ import annotations
 
+import base64
 import collections
 import http.server
 import json
@@ -48,6 +49,23 @@ def openai_error(status: int, message: str = "error", code: str | None = None,
                  headers: dict | None = None) -> dict:
   return {"status": status, "headers": headers or {},
           "body": {"error": {"message": message, "type": code or "error", "code": code}}}
+
+
+def inline_image(part: dict) -> tuple[str, bytes]:
+  """(MIME type, bytes) of a Gemini inline-data part (the SDK writes keys in mixed case)."""
+  d = part.get("inlineData") or part["inline_data"]
+  data = d["data"]  # standard or URL-safe base64, padded or not (the SDK sends URL-safe)
+  data = data.replace("-", "+").replace("_", "/") + "=" * (-len(data) % 4)
+  return d.get("mimeType") or d["mime_type"], base64.b64decode(data)
+
+
+def data_url_image(part: dict) -> tuple[str, bytes]:
+  """(MIME type, bytes) of an OpenAI `image_url` content part holding a data URL."""
+  url = part["image_url"]["url"]
+  head, data = url.split(",", 1)
+  if not head.startswith("data:") or not head.endswith(";base64"):
+    raise ValueError(f"not a base64 data URL: {head[:40]}")
+  return head[5:-len(";base64")], base64.b64decode(data)
 
 
 class FakeLLMServer:

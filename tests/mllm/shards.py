@@ -16,6 +16,7 @@ import tensorflow as tf
 from pnf_jax.mllm import vocab
 
 N = 128
+ROAD_SAMPLES = 64
 
 
 def _f(v):
@@ -55,6 +56,23 @@ def serialize(s) -> bytes:
     f[f"state/{span}/bbox_yaw"] = _f(np.zeros((N, steps)))
     f[f"state/{span}/speed"] = _f(np.full((N, steps), 3.0))
     f[f"state/{span}/valid"] = _i(s["valid"][:, sl])
+    f[f"state/{span}/z"] = _f(np.zeros((N, steps)))
+    f[f"state/{span}/length"] = _f(np.full((N, steps), 4.5))
+    f[f"state/{span}/width"] = _f(np.full((N, steps), 2.0))
+    f[f"state/{span}/height"] = _f(np.full((N, steps), 1.6))
+    for k in ("x", "y", "z"):
+      f[f"traffic_light_state/{span}/{k}"] = _f(np.zeros((steps, 16)))
+    f[f"traffic_light_state/{span}/state"] = _i(np.full((steps, 16), 4))
+    f[f"traffic_light_state/{span}/valid"] = _i(np.eye(16, dtype=np.int64)[0][None].repeat(steps, 0))
+  # A short roadgraph (a record may hold any number of samples; the renderer reads its length):
+  # one straight lane with its two edges.
+  t = np.linspace(-40, 40, ROAD_SAMPLES // 4)
+  lane = np.stack([t, np.zeros_like(t), np.zeros_like(t)], -1)
+  xyz = np.concatenate([lane, lane + [0, 4, 0], lane - [0, 4, 0], lane + [0, 8, 0]])
+  f["roadgraph_samples/xyz"] = _f(xyz)
+  f["roadgraph_samples/type"] = _i(np.repeat([2, 15, 15, 7], len(t))[:, None])
+  f["roadgraph_samples/id"] = _i(np.repeat([1, 2, 3, 4], len(t))[:, None])
+  f["roadgraph_samples/valid"] = _i(np.ones((len(xyz), 1)))
   return tf.train.Example(features=tf.train.Features(feature=f)).SerializeToString()
 
 

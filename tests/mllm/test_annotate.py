@@ -29,13 +29,16 @@ def dataset(tmp_path_factory):
   return root, shards.write_dataset(root, num_shards=2, records_per_shard=3)
 
 
-def test_selection_targets_nearest_no_sdc_no_cyclists(dataset):
+def test_selection_targets_nearest_no_sdc_cyclists_by_setting(dataset):
   _, paths = dataset
   a = annotate.read_shard_arrays(paths[0])
   assert a.step == 10 and len(a) == 3
   sel = annotate.select_agents(a, num_context_agents=2)
   assert not sel[:, 0].any()  # the SDC
-  assert not sel[a.agent_type == 3].any()  # cyclists have no prompt
+  assert sel[(a.agent_type == 3) & a.is_target & a.valid].all()  # cyclist targets are asked
+  paper = annotate.select_agents(a, 2, vocab.PAPER_AGENT_CLASSES)
+  assert not paper[a.agent_type == 3].any()  # the paper's two prompts: no cyclist
+  assert (a.agent_type == 3).any()
   assert (sel | ~(a.is_target & a.valid)).all()  # every valid target
   r = 0
   ok = annotate.askable(a)[r]
@@ -142,7 +145,7 @@ def _fake_answer(path, body):
   if "Final answer" in prompt:
     return fake.gemini_ok("Logic: dry.\nFinal answer: <SUNNY> <DAY> <HIGHWAY> <NO>")
   n = sum(1 for line in prompt.splitlines() if line[:1].isdigit() and ". " in line[:4])
-  cls = "pedestrian" if "1. pedestrian 1:" in prompt else "vehicle"
+  cls = next(c for c in vocab.AGENT_CLASSES if f"1. {c} 1:" in prompt)
   qs = vocab.question_set(cls)
   rows = "\n".join("| " + " | ".join(q.choices[0] for q in qs.questions) + " |" for _ in range(n))
   header = "| " + " | ".join(q.header for q in qs.questions) + " |\n" + "|---" * len(qs.questions) + "|"

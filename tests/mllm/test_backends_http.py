@@ -23,7 +23,7 @@ def server():
 
 
 def _request(mode=prompts.MODE_TABLE):
-  rp = prompts.render_sc(mode, num_images=1)
+  rp = prompts.render_sc(mode, "Image 1 is a test image.")
   return base.MLLMRequest(kind="scene", mode=mode, prompt=rp.text, schema=rp.schema,
                           images=(PNG,), scenario_id="s0")
 

@@ -1,11 +1,14 @@
 """Batch-API mode with the real SDKs against fake Gemini / OpenAI batch endpoints."""
 
 import json
+import os
 
 import pytest
 
 from pnf_jax.data import sidecar
 from pnf_jax.mllm import annotate, cache, config, vocab
+from pnf_jax.mllm.backends import factory
+from pnf_jax.mllm.images import create as images_lib
 from tests.mllm import fake_llm_server as fake
 from tests.mllm import shards
 
@@ -14,7 +17,7 @@ def _text_for(prompt: str) -> str:
   if "Final answer" in prompt:
     return "Logic: clear.\nFinal answer: <SUNNY> <DAY> <RESIDENTIAL> <YES>"
   n = sum(1 for line in prompt.splitlines() if line[:1].isdigit() and ". " in line[:4])
-  cls = "pedestrian" if "1. pedestrian 1:" in prompt else "vehicle"
+  cls = next(c for c in vocab.AGENT_CLASSES if f"1. {c} 1:" in prompt)
   qs = vocab.question_set(cls)
   head = "| " + " | ".join(q.header for q in qs.questions) + " |\n" + "|---" * len(qs.questions) + "|"
   rows = "\n".join("| " + " | ".join(q.choices[0] for q in qs.questions) + " |" for _ in range(n))
@@ -32,6 +35,7 @@ class FakeBatches:
     self.online = 0
     self.polls_until_done = polls_until_done
     self.fail_jobs = set(fail_jobs)
+    self.images = {}  # request key -> [(MIME type, bytes)] the job carried, in order
 
   def __call__(self, path, body):
     path, _, _ = path.partition("?")
@@ -67,6 +71,10 @@ class FakeBatches:
     self.creates += 1
     n = len(self.jobs)
     reqs = body["batch"]["inputConfig"]["requests"]["requests"]
+    for r in reqs:
+      self.images[r["metadata"]["key"]] = [
+          (fake.inline_image(p))
+          for p in r["request"]["contents"][0]["parts"][:-1]]
     job = {"api": "gemini", "name": f"batches/job{n}", "display": body["batch"].get("displayName"),
            "polls": 0, "n": n,
            "items": [(r["metadata"]["key"], r["request"]["contents"][0]["parts"][-1]["text"])
@@ -108,6 +116,9 @@ class FakeBatches:
     self.creates += 1
     n = len(self.jobs)
     lines = [json.loads(l) for l in self.files[body["input_file_id"]].splitlines() if l.strip()]
+    for l in lines:
+      self.images[l["custom_id"]] = [fake.data_url_image(p)
+                                     for p in l["body"]["messages"][0]["content"][:-1]]
     job = {"api": "openai", "name": f"batch_{n}", "n": n, "polls": 0,
            "metadata": body.get("metadata"), "input": body["input_file_id"],
            "items": [(l["custom_id"], l["body"]["messages"][0]["content"][-1]["text"])
@@ -168,6 +179,17 @@ def test_batch_mode_end_to_end(backend, dataset, tmp_path, monkeypatch):
     assert r.defects == {}
     again = annotate.annotate(dataset, out, c)
     assert again.finished and svc.creates == r.batch["jobs_created"] and svc.online == 0
+  # The jobs carried the rendered images of every request, byte for byte, in order.
+  planned = {}
+  with cache.ResponseCache(os.path.join(out, "mllm_cache.sqlite")) as db:
+    annotator = annotate.Annotator(factory.create_backend(c), db, c, out,
+                                   images_lib.create_image_source(c))
+    for path in dataset:
+      planned.update({p.key: p.request.images for p in annotator._load(path, True).planned})
+  assert set(svc.images) == set(planned)
+  for key, sent in svc.images.items():
+    assert [b for _, b in sent] == list(planned[key]) and len(sent) == 1
+    assert all(m == "image/png" for m, _ in sent)
   _, _, scene = sidecar.read_shard(sidecar.sidecar_path(dataset[0], out), *vocab.MULTIHOT_DIMS)
   assert (scene[:, vocab.scene_column("intersection", "YES")] == 1).all()
 

@@ -37,7 +37,7 @@ def test_json_mode_schemas():
     _strict(p.schema)
     assert list(p.schema["properties"]) == ["reasoning", "agents"]  # reasoning first
     item = p.schema["properties"]["agents"]["items"]["properties"]
-    assert item["signal" if cls == "vehicle" else "cross"]["enum"][-1] == "UNSURE"
+    assert item[vocab.question_set(cls).questions[-1].name]["enum"][-1] == "UNSURE"
     assert "<ANSWER>" not in p.text
   sc = prompts.render_sc(prompts.MODE_JSON)
   _strict(sc.schema)

@@ -6,7 +6,7 @@ from pnf_jax.mllm import vocab
 
 
 def test_dimensions_and_unsure_default():
-  assert vocab.AGENT_MULTIHOT_DIM == len(vocab.AGENT_COLUMNS) == 61
+  assert vocab.AGENT_MULTIHOT_DIM == len(vocab.AGENT_COLUMNS) == 80  # 30 + 24 + 19 + 3 flags
   assert vocab.SCENE_MULTIHOT_DIM == len(vocab.SCENE_COLUMNS) == 20
   for s in vocab.AGENT_QUESTION_SETS + (vocab.SCENE,):
     for q in s.questions:
@@ -22,7 +22,19 @@ def test_canonical_names_of_the_issue():
                                  "heavy_occlusion")
   assert vocab.PEDESTRIAN.names == ("jaywalking", "micromobility", "walk_sidewalk", "cross",
                                     "turn", "stop", "waiting", "low_visibility")
+  assert vocab.CYCLIST.names == ("keep_forward", "slow_down", "turn", "u_turn", "stop",
+                                 "low_visibility")
   assert vocab.SCENE.names == ("weather", "time_of_day", "road_type", "intersection")
+
+
+def test_agent_classes_setting():
+  assert vocab.check_agent_classes("cyclist, vehicle") == ("vehicle", "cyclist")
+  assert vocab.check_agent_classes(vocab.PAPER_AGENT_CLASSES) == ("vehicle", "pedestrian")
+  assert vocab.WOMD_TYPE_TO_CLASS[3] == "cyclist"
+  with pytest.raises(ValueError, match="agent_classes"):
+    vocab.check_agent_classes("vehicle,truck")
+  with pytest.raises(ValueError, match="agent_classes"):
+    vocab.check_agent_classes("")
 
 
 def test_groups_partition_the_answer_columns():

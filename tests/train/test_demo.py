@@ -188,3 +188,30 @@ def test_dataset_cache_key_follows_the_generator_settings():
   assert demo.dataset_dir(a) == demo.dataset_dir(womd_wayformer.get_config())
   a.demo.data_dir = "/x"
   assert demo.dataset_dir(a) == "/x"
+
+
+def test_demo_annotation_renders_images_when_asked(tiny_demo, tmp_path):
+  """--config.mllm.images=bev runs the real image path offline: every request carries its
+  rendering (other cache keys, another sidecar folder), and the simulated answers, which read
+  no pixels, are the same as without images."""
+  from pnf_jax.data import files, sidecar  # pylint: disable=g-import-not-at-top
+  from pnf_jax.mllm import manifest, vocab  # pylint: disable=g-import-not-at-top
+  data_dir, sidecar_dir = tiny_demo
+  copy = shutil.copytree(data_dir, tmp_path / "data", ignore=shutil.ignore_patterns("mllm_*"))
+  config = womd_wayformer.get_config("demo,tiny")
+  config.demo.data_dir = str(copy)
+  config.mllm.images = "bev"
+  config.mllm.simulated.request_log = str(tmp_path / "requests.jsonl")
+  splits = demo.ensure_dataset(config)
+  with_images = demo.ensure_sidecars(config, splits)
+  with open(tmp_path / "requests.jsonl", encoding="utf-8") as f:
+    logged = [json.loads(line) for line in f]
+  assert logged and all(r["images"] == 1 for r in logged)
+  assert os.path.basename(with_images) != os.path.basename(sidecar_dir)
+  m = manifest.read_manifest(with_images)
+  assert m["images"] == "bev" and m["bev"]["size_px"] == 512
+  for shard in files.list_shards(splits.train):
+    name = os.path.basename(sidecar.sidecar_path(shard, with_images))
+    a = sidecar.read_shard(os.path.join(with_images, name), *vocab.MULTIHOT_DIMS)
+    b = sidecar.read_shard(os.path.join(sidecar_dir, name), *vocab.MULTIHOT_DIMS)
+    assert a[0] == b[0] and (a[1] == b[1]).all() and (a[2] == b[2]).all()

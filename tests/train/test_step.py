@@ -15,7 +15,8 @@ from pnf_jax.mllm import vocab
 from pnf_jax.models import factory, loss, presets
 
 LAYOUT = BatchLayout(num_targets=2, num_agents=4, num_polylines=4, points_per_polyline=3,
-                     agent_multihot_dim=61, scene_multihot_dim=20)
+                     agent_multihot_dim=vocab.AGENT_MULTIHOT_DIM,
+                     scene_multihot_dim=vocab.SCENE_MULTIHOT_DIM)
 
 
 def _train_config(**overrides):

@@ -6,7 +6,7 @@ import ml_collections
 
 from pnf_jax.data import womd_spec
 
-GENERATOR_VERSION = "pnf_jax-synthetic-5"  # bump when the output for a seed changes
+GENERATOR_VERSION = "pnf_jax-synthetic-6"  # bump when the output for a seed changes
 
 
 def get_synthetic_config() -> ml_collections.ConfigDict:

@@ -14,7 +14,7 @@ Two answer sets per record, in the canonical names and words of the MLLM vocabul
   steps 11..40 (the old behaviour of the simulated MLLM), kept as the truth for measurements
   and as an explicitly named foresight (`mllm.simulated.knowledge=future_oracle`, ORACLE).
 
-Cyclists get the vehicle intention questions (no MLLM prompt asks about them yet). Files:
+Cyclists get the vehicle intentions a bicycle has and the visibility question. Files:
 `<shard>.hidden.jsonl`, one JSON object per record, in record order.
 """
 
@@ -35,7 +35,7 @@ VEHICLE_QUESTIONS = ("emergency_vehicle", "vehicle_type", "signal", "keep_forwar
                      "turn", "u_turn", "parked", "stop", "heavy_occlusion")
 PEDESTRIAN_QUESTIONS = ("jaywalking", "micromobility", "walk_sidewalk", "cross", "turn", "stop",
                         "waiting", "low_visibility")
-CYCLIST_QUESTIONS = ("keep_forward", "slow_down", "turn", "u_turn", "stop")
+CYCLIST_QUESTIONS = ("keep_forward", "slow_down", "turn", "u_turn", "stop", "low_visibility")
 SCENE_QUESTIONS = ("weather", "time_of_day", "road_type", "intersection")
 TURN_MIN_RAD = np.radians(35.0)
 UTURN_MIN_RAD = np.radians(150.0)
@@ -129,7 +129,8 @@ def agent_labels(ro, spec, meta, m, sdc, occluded_fraction, *, weather, time_of_
           waiting=_yn(waiting),
           low_visibility=_yn(occluded_fraction[a] >= 0.6 or (dark and dist[a] > 25.0)))
     else:
-      lab.update({q: _yn(veh[q][a]) for q in CYCLIST_QUESTIONS})
+      lab.update({q: _yn(veh[q][a]) for q in CYCLIST_QUESTIONS if q in veh})
+      lab["low_visibility"] = _yn(occluded_fraction[a] >= 0.6 or (dark and dist[a] > 25.0))
     out.append(lab)
   return out
 
@@ -276,7 +277,8 @@ def present_agent_answers(v: PresentView) -> list[dict]:
         lab.update({q: _yn(x) for q, x in intentions.items()})
         lab["heavy_occlusion"] = _yn(v.occluded_fraction[a] >= 0.6)
       else:
-        lab.update({q: _yn(intentions[q]) for q in CYCLIST_QUESTIONS})
+        lab.update({q: _yn(intentions[q]) for q in CYCLIST_QUESTIONS if q in intentions})
+        lab["low_visibility"] = _yn(v.occluded_fraction[a] >= 0.6 or (dark and far[a]))
     else:
       has_kerb = np.isfinite(v.kerb_ahead[a])
       at_kerb = has_kerb and -0.5 < v.kerb_ahead[a] < 1.5 and speed[a] < 0.3

@@ -3,8 +3,10 @@
 Per scenario: VSA requests for the agents to annotate (the `tracks_to_predict` targets and,
 per target, its `num_context_agents` nearest vehicles/pedestrians), one request per class and
 up to `max_agents_per_request` agents (nearest to the SDC first), plus one SC request. The SDC
-itself is never asked (the cameras are on it) and neither are cyclists/others (no prompt yet:
-a cyclist prompt is a change in vocab.py and WOMD_TYPE_TO_CLASS).
+itself is never asked (the cameras are on it), nor are agents of type "other"; which of
+vehicles, pedestrians and cyclists are asked is `mllm.agent_classes`. The images of each request
+come from the run's image source (`mllm.images`, pnf_jax/mllm/images/): a rendered top-down map
+with the request's agents numbered, or camera frames and crops.
 
 Latency study (`time_offset_s` = k): everything is taken at step t0 - 10k of the record
 (clipped to its first step: a WOMD record holds 1 s of history, so k=2 uses step 0 as k=1
@@ -26,8 +28,7 @@ answered; a stopped run (cost ceiling, per-day quota, bad key/model, Ctrl-C) wri
 partial sidecar and loses no answer: re-running the same command continues.
 """
 
-from pnf_jax.mllm.annotate.plan import (ImageSource, NoImages, PlannedRequest, agent_notes,
-                                        estimate_tokens, plan_requests)
+from pnf_jax.mllm.annotate.plan import PlannedRequest, agent_notes, estimate_tokens, plan_requests
 from pnf_jax.mllm.annotate.report import SIMULATED_LABEL, Report
 from pnf_jax.mllm.annotate.run import Annotator, annotate
 from pnf_jax.mllm.annotate.select import (ScenarioArrays, annotation_step, askable,

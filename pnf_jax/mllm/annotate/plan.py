@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Protocol, Sequence
+from typing import Sequence
 
 import numpy as np
 
@@ -11,6 +11,8 @@ from pnf_jax.data import frames
 from pnf_jax.mllm import prompts, vocab
 from pnf_jax.mllm.annotate.select import ScenarioArrays, select_agents
 from pnf_jax.mllm.backends import base
+from pnf_jax.mllm.images import codec, tokens
+from pnf_jax.mllm.images.source import ImageSource, NoImages
 
 
 def agent_notes(a: ScenarioArrays, r: int, slots: Sequence[int]) -> list[str]:
@@ -31,26 +33,6 @@ def agent_notes(a: ScenarioArrays, r: int, slots: Sequence[int]) -> list[str]:
   return notes
 
 
-class ImageSource(Protocol):
-  """Images for a request (the visual-prompts issue provides a real one)."""
-
-  def vsa_images(self, shard: str, record: int, scenario_id: str, slots: Sequence[int],
-                 step: int) -> tuple[bytes, ...]: ...
-
-  def sc_images(self, shard: str, record: int, scenario_id: str, step: int
-                ) -> tuple[bytes, ...]: ...
-
-
-class NoImages:
-  """Text-only requests (the simulated backend needs no images)."""
-
-  def vsa_images(self, shard, record, scenario_id, slots, step):
-    return ()
-
-  def sc_images(self, shard, record, scenario_id, step):
-    return ()
-
-
 @dataclasses.dataclass
 class PlannedRequest:
   record: int
@@ -58,43 +40,56 @@ class PlannedRequest:
   key: str = ""
 
 
-def plan_requests(shard: str, a: ScenarioArrays, c, images: ImageSource | None = None
-                  ) -> list[PlannedRequest]:
-  """The VSA and SC requests of one shard, in record order."""
+def plan_requests(shard: str, a: ScenarioArrays, c, images: ImageSource | None = None,
+                  records: Sequence[int] | None = None) -> list[PlannedRequest]:
+  """The VSA and SC requests of one shard (or of its `records` only), in record order."""
   images = images or NoImages()
-  selected = select_agents(a, c.num_context_agents)
+  classes = vocab.check_agent_classes(c.agent_classes)
+  selected = select_agents(a, c.num_context_agents, classes)
   # Nearest to the SDC first: the order the prompt states and the answers follow.
   sdc_xy = np.where(a.is_sdc[..., None], a.xy, 0.0).sum(axis=1)  # [R,2]
   dist = np.linalg.norm(a.xy - sdc_xy[:, None, :], axis=-1)
   chunk = max(1, int(c.max_agents_per_request))
+
+  def fit(data: tuple[bytes, ...]) -> tuple[bytes, ...]:
+    return codec.fit_request(data, int(c.request_max_image_bytes))
+
   out = []
-  for r, sid in enumerate(a.scenario_ids):
+  for r in (range(len(a)) if records is None else records):
+    sid = a.scenario_ids[r]
     for type_id, cls in vocab.WOMD_TYPE_TO_CLASS.items():
+      if cls not in classes:
+        continue
       slots = np.flatnonzero(selected[r] & (a.agent_type[r] == type_id))
       if not len(slots):
         continue
       slots = slots[np.argsort(dist[r, slots], kind="stable")]
       for i in range(0, len(slots), chunk):
         part = tuple(int(s) for s in slots[i:i + chunk])
-        imgs = tuple(images.vsa_images(shard, r, sid, part, a.step))
-        rp = prompts.render_vsa(cls, agent_notes(a, r, part), c.mode,
-                                num_images_per_agent=len(imgs) // max(len(part), 1))
+        imgs = images.vsa_images(shard, r, sid, part, a.step)
+        rp = prompts.render_vsa(cls, agent_notes(a, r, part), c.mode, imgs.description)
         out.append(PlannedRequest(r, base.MLLMRequest(
-            kind=cls, mode=c.mode, prompt=rp.text, schema=rp.schema, images=imgs,
+            kind=cls, mode=c.mode, prompt=rp.text, schema=rp.schema, images=fit(imgs.data),
             num_agents=len(part), scenario_id=sid, agent_slots=part,
             time_offset_s=int(c.time_offset_s), prompt_version=rp.version)))
-    imgs = tuple(images.sc_images(shard, r, sid, a.step))
-    rp = prompts.render_sc(c.mode, num_images=len(imgs))
+    imgs = images.sc_images(shard, r, sid, a.step)
+    rp = prompts.render_sc(c.mode, imgs.description)
     out.append(PlannedRequest(r, base.MLLMRequest(
-        kind=prompts.KIND_SCENE, mode=c.mode, prompt=rp.text, schema=rp.schema, images=imgs,
+        kind=prompts.KIND_SCENE, mode=c.mode, prompt=rp.text, schema=rp.schema,
+        images=fit(imgs.data),
         scenario_id=sid, time_offset_s=int(c.time_offset_s), prompt_version=rp.version)))
   return out
 
 
 def estimate_tokens(req: base.MLLMRequest, c) -> tuple[int, int]:
-  """(input, output) token estimate of a request not made yet (~4 characters a token)."""
+  """(input, output) token estimate of a request not made yet (~4 characters a token; images
+  by the provider's rule, see images/tokens.py)."""
   e = c.estimate
-  inp = len(req.prompt) // 4 + e.tokens_per_image * len(req.images)
+  rule = tokens.rule_for(e.image_token_rule,
+                         c.replay_backend if c.backend == "replay" else c.backend)
+  inp = len(req.prompt) // 4 + sum(tokens.image_tokens(rule, *codec.size_of(b),
+                                                       tokens_per_image=e.tokens_per_image)
+                                   for b in req.images)
   if req.kind == prompts.KIND_SCENE:
     return inp, e.output_tokens_sc
   return inp, e.output_tokens_vsa_base + e.output_tokens_vsa_per_agent * req.num_agents

@@ -22,11 +22,12 @@ from tqdm import tqdm
 from pnf_jax.data import sidecar, womd_spec
 from pnf_jax.mllm import batch_api, encode, manifest, parse, prompts, retry, vocab
 from pnf_jax.mllm import cache as cache_lib
-from pnf_jax.mllm.annotate.plan import (ImageSource, NoImages, PlannedRequest, estimate_tokens,
-                                        plan_requests)
+from pnf_jax.mllm.annotate.plan import PlannedRequest, estimate_tokens, plan_requests
 from pnf_jax.mllm.annotate.report import SIMULATED_LABEL, Report
 from pnf_jax.mllm.annotate.select import ScenarioArrays, read_shard_arrays
 from pnf_jax.mllm.backends import base, factory, replay
+from pnf_jax.mllm.images import create as images_lib
+from pnf_jax.mllm.images.source import ImageSource, NoImages
 
 
 @dataclasses.dataclass
@@ -75,7 +76,9 @@ def _settings(c, backend: base.Backend) -> dict[str, Any]:
           "model": backend.model, "params": backend.params, "simulated": backend.simulated,
           "label": _label(backend), "mode": c.mode,
           "time_offset_s": int(c.time_offset_s), "num_context_agents": c.num_context_agents,
-          "max_agents_per_request": c.max_agents_per_request}
+          "max_agents_per_request": c.max_agents_per_request,
+          "agent_classes": list(vocab.check_agent_classes(c.agent_classes)),
+          **images_lib.image_settings(c)}
 
 
 class Annotator:
@@ -384,6 +387,7 @@ def annotate(shards: Sequence[str], sidecar_dir: str, c, *, dry_run: bool = Fals
              images: ImageSource | None = None, backend: base.Backend | None = None) -> Report:
   """Library entry point (tools/annotate.py is a thin wrapper)."""
   backend = backend or factory.create_backend(c)
+  images = images or images_lib.create_image_source(c)
   path = c.cache_path or os.path.join(sidecar_dir, "mllm_cache.sqlite")
   with cache_lib.ResponseCache(path) as cache:
     batch = {}

@@ -92,15 +92,16 @@ def read_shard_arrays(path: str, time_offset_s: int = 0, parse_batch_size: int =
       is_target=cat["state/tracks_to_predict"] > 0, is_sdc=cat["state/is_sdc"] > 0, step=step)
 
 
-def askable(a: ScenarioArrays) -> np.ndarray:
+def askable(a: ScenarioArrays, classes=vocab.AGENT_CLASSES) -> np.ndarray:
   """[R,128] bool: valid agents of an asked class, the SDC excluded."""
-  classes = np.isin(a.agent_type, list(vocab.WOMD_TYPE_TO_CLASS))
-  return a.valid & classes & ~a.is_sdc
+  types = [t for t, cls in vocab.WOMD_TYPE_TO_CLASS.items() if cls in classes]
+  return a.valid & np.isin(a.agent_type, types) & ~a.is_sdc
 
 
-def select_agents(a: ScenarioArrays, num_context_agents: int) -> np.ndarray:
+def select_agents(a: ScenarioArrays, num_context_agents: int,
+                  classes=vocab.AGENT_CLASSES) -> np.ndarray:
   """[R,128] bool: the targets plus each target's nearest askable agents (vectorised)."""
-  ok = askable(a)
+  ok = askable(a, classes)
   targets = a.is_target & ok
   selected = targets.copy()
   k = min(num_context_agents, womd_spec.NUM_AGENTS - 1)

@@ -14,6 +14,7 @@ from typing import Any
 
 from pnf_jax.mllm import prompts
 from pnf_jax.mllm.backends import base
+from pnf_jax.mllm.images import codec
 
 DEFAULT_KEY_ENVS = ("GOOGLE_API_KEY", "GEMINI_API_KEY")
 
@@ -65,7 +66,7 @@ class GeminiBackend(base.Backend):
 
   async def generate(self, request: base.MLLMRequest) -> base.MLLMResponse:
     from google.genai import errors, types  # pylint: disable=g-import-not-at-top
-    contents: list[Any] = [types.Part.from_bytes(data=b, mime_type="image/png")
+    contents: list[Any] = [types.Part.from_bytes(data=b, mime_type=codec.mime_type(b))
                            for b in request.images]
     contents.append(request.prompt)
     aio = self._aio()

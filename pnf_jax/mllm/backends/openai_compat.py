@@ -17,6 +17,7 @@ from typing import Any
 
 from pnf_jax.mllm import prompts
 from pnf_jax.mllm.backends import base
+from pnf_jax.mllm.images import codec
 
 
 class OpenAICompatBackend(base.Backend):
@@ -48,7 +49,8 @@ class OpenAICompatBackend(base.Backend):
   def _body(self, request: base.MLLMRequest) -> dict[str, Any]:
     content: list[dict[str, Any]] = [
         {"type": "image_url",
-         "image_url": {"url": "data:image/png;base64," + base64.b64encode(b).decode()}}
+         "image_url": {"url": f"data:{codec.mime_type(b)};base64,"
+                                       + base64.b64encode(b).decode()}}
         for b in request.images]
     content.append({"type": "text", "text": request.prompt})
     body: dict[str, Any] = {"model": self.model, "messages": [{"role": "user", "content": content}],

@@ -47,7 +47,8 @@ from pnf_jax.mllm import prompts, vocab
 from pnf_jax.mllm.backends import base
 
 _RARE_EVENTS = {"vehicle": (("emergency_vehicle", "YES"), ("signal", "HAZARD LIGHTS")),
-                "pedestrian": (("jaywalking", "YES"), ("micromobility", "YES"))}
+                "pedestrian": (("jaywalking", "YES"), ("micromobility", "YES")),
+                "cyclist": (("u_turn", "YES"), ("low_visibility", "YES"))}
 TABLE_DEFECTS = ("misspelled_tag", "no_tags", "casing", "missing_cell", "extra_cell",
                  "missing_row", "extra_row", "renamed_reordered_columns", "echo_example",
                  "truncated", "prose_after", "no_index")
@@ -146,7 +147,8 @@ class SimulatedBackend(base.Backend):
     if self._log:
       self._log.write(json.dumps({"scenario_id": request.scenario_id, "kind": request.kind,
                                   "slots": list(request.agent_slots),
-                                  "k": request.time_offset_s}) + "\n")
+                                  "k": request.time_offset_s,
+                                  "images": len(request.images)}) + "\n")
     if self.delay_s:
       await asyncio.sleep(self.delay_s)
     if self.transient_error_rate:
@@ -275,6 +277,22 @@ def _explain_pedestrian(a: dict[str, str]) -> tuple[str, str]:
   return title, why
 
 
+def _explain_cyclist(a: dict[str, str]) -> tuple[str, str]:
+  if a["turn"] == "YES":
+    why = "They lean and look over the shoulder towards a turn."
+  elif a["stop"] == "YES":
+    why = "They slow towards the stop line and will likely stop."
+  elif a["slow_down"] == "YES":
+    why = "They stop pedalling ahead of the junction and will likely slow down."
+  else:
+    why = "They ride steadily in the lane; no sign of a change."
+  return "Cyclist", why
+
+
+_EXPLAIN = {"vehicle": _explain_vehicle, "pedestrian": _explain_pedestrian,
+            "cyclist": _explain_cyclist}
+
+
 def _cell(answer: str, casing: str) -> str:
   return casing.format(a=answer, l=answer.lower(), t=answer.title(),
                        u=answer.replace(" ", "_"))
@@ -283,7 +301,7 @@ def _cell(answer: str, casing: str) -> str:
 def _render_table(request: base.MLLMRequest, answers: list[dict[str, str]], defect: str,
                   rng: random.Random) -> str:
   qs = vocab.question_set(request.kind)
-  explain = _explain_vehicle if request.kind == "vehicle" else _explain_pedestrian
+  explain = _EXPLAIN[request.kind]
   lines = ["**Explanation of certain predictions:**", ""]
   for i, a in enumerate(answers):
     title, why = explain(a)
