@@ -1,5 +1,5 @@
-"""MLLM precompute overhead: requests/s of our pipeline with the SIMULATED backend, plus the
-cost estimate of annotating the full WOMD training set with a real model.
+"""MLLM precompute overhead: requests/s of our pipeline with the SIMULATED backend, with and
+without rendered images, plus the cost estimate of annotating the WOMD training set.
 
   python bench/annotate.py [--shards 4] [--records 100] [--concurrency 16]
       [--input_price 0.10 --output_price 0.40] [--train_scenarios 487002]
@@ -59,8 +59,6 @@ def main():
                   help="USD per 1M output tokens (an assumption)")
   ap.add_argument("--train_scenarios", type=int, default=487002,
                   help="WOMD v1.x training scenarios")
-  ap.add_argument("--crops_per_agent", type=int, default=3)
-  ap.add_argument("--scene_images", type=int, default=3)
   args = ap.parse_args()
 
   root = pathlib.Path(tempfile.mkdtemp(prefix="bench_annotate_"))
@@ -72,50 +70,48 @@ def main():
   annotate.annotate(paths[:1], str(root / "warmup"), c)  # TF tracing, imports: not overhead
   cold = annotate.annotate(paths, out, c)
   warm = annotate.annotate(paths, out, c)
-  dry = annotate.annotate(paths, str(root / "dry"), c, dry_run=True)
+  # The same job with the images a real backend gets (a rendered top-down map per request):
+  # the simulated backend reads no pixels, so the difference is the rendering.
+  ci = c.copy_and_resolve_references()
+  ci.images = "bev"
+  ci.estimate.image_token_rule = "gemini"
+  annotate.annotate(paths[:1], str(root / "warmup_bev"), ci)
+  cold_bev = annotate.annotate(paths, str(root / "side_bev"), ci)
+  dry = annotate.annotate(paths, str(root / "dry"), ci, dry_run=True)
   parse_rate = _parse_rate()
 
   print(f"machine: {platform.machine()} {platform.processor() or '?'}, {os.cpu_count()} CPUs, "
         f"python {platform.python_version()} (shared machine: noisy)")
   print(annotate.SIMULATED_LABEL)
-  print(f"{'run':<34}{'requests':>10}{'seconds':>10}{'req/s':>10}")
+  print(f"{'run':<40}{'requests':>10}{'seconds':>10}{'req/s':>10}")
   for name, r, n in (("cold cache (simulated backend)", cold, cold.requests_made),
-                     ("warm cache (no backend calls)", warm, warm.requests_planned)):
-    print(f"{name:<34}{n:>10}{r.seconds:>10.2f}{n / r.seconds:>10.0f}")
-  print(f"{'parser alone (8-agent VSA table)':<34}{2000:>10}{'':>10}{parse_rate:>10.0f}")
+                     ("warm cache (no backend calls)", warm, warm.requests_planned),
+                     ("cold cache, images=bev (rendered)", cold_bev, cold_bev.requests_made)):
+    print(f"{name:<40}{n:>10}{r.seconds:>10.2f}{n / r.seconds:>10.0f}")
+  print(f"{'parser alone (8-agent VSA table)':<40}{2000:>10}{'':>10}{parse_rate:>10.0f}")
   print(f"cold/warm time ratio: {cold.seconds / warm.seconds:.2f}; "
         f"defects in {cold.responses_with_defects}/{cold.responses} simulated responses")
 
-  # Full-WOMD cost estimate from the planned requests per scenario (synthetic scenes: their
-  # agent counts differ from real WOMD; the images are what the paper's prompts carry).
+  # Full-WOMD cost estimate from the dry run over the planned requests, images included
+  # (one 512 x 512 rendering per request, Gemini's token rule). The shards are the test
+  # fixtures': their agent counts differ from real WOMD.
   per_scn = dry.requests_planned / dry.records
-  vsa = dry.requests_planned - dry.records
-  agents_per_vsa = 0.0
-  planned = []
-  for p in paths[:1]:
-    planned = annotate.plan_requests(p, annotate.read_shard_arrays(p), c)
-  vs = [q.request for q in planned if q.request.kind != "scene"]
-  agents_per_vsa = sum(r.num_agents for r in vs) / max(len(vs), 1)
-  img_tok = c.estimate.tokens_per_image
   in_tok = dry.estimated_input_tokens / dry.requests_planned
   out_tok = dry.estimated_output_tokens / dry.requests_planned
-  imgs_vsa = agents_per_vsa * args.crops_per_agent + args.scene_images
-  img_per_req = (vsa / dry.records * imgs_vsa + 1) / per_scn
   n_req = per_scn * args.train_scenarios
-  tot_in = n_req * (in_tok + img_per_req * img_tok)
-  tot_out = n_req * out_tok
+  tot_in, tot_out = n_req * in_tok, n_req * out_tok
   cost = (tot_in * args.input_price + tot_out * args.output_price) / 1e6
-  print(f"\nWOMD training set estimate ({args.train_scenarios} scenarios; assumptions: "
-        f"{per_scn:.2f} requests/scenario and {agents_per_vsa:.1f} agents/VSA request as "
-        f"planned on the synthetic shards, {args.crops_per_agent} crops/agent + "
-        f"{args.scene_images} scene images per VSA request, 1 image per SC, {img_tok} "
-        f"tokens/image, ${args.input_price}/M in, ${args.output_price}/M out)")
+  print(f"\nWOMD training set estimate ({args.train_scenarios} scenarios; {per_scn:.2f} "
+        f"requests/scenario as planned on the fixture shards, one bev image per request, "
+        f"{in_tok:.0f} input and {out_tok:.0f} output tokens per request, "
+        f"${args.input_price}/M in, ${args.output_price}/M out)")
   print(f"{'requests':<22}{n_req:>16,.0f}")
   print(f"{'input tokens':<22}{tot_in:>16,.0f}")
   print(f"{'output tokens':<22}{tot_out:>16,.0f}")
   print(f"{'cost (USD)':<22}{cost:>16,.0f}   (batch API: about half)")
-  print(f"{'our overhead (hours)':<22}{n_req / (cold.requests_made / cold.seconds) / 3600:>16.2f}"
-        "   at the cold-cache rate above")
+  rate = cold_bev.requests_made / cold_bev.seconds
+  print(f"{'our overhead (hours)':<22}{n_req / rate / 3600:>16.2f}"
+        "   at the rendered cold-cache rate above")
 
 
 if __name__ == "__main__":

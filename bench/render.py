@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
+import multiprocessing
 import os
 import pathlib
 import platform
@@ -26,7 +27,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 from pnf_jax.data.synthetic import config as synthetic_config  # noqa: E402
 from pnf_jax.data.synthetic import writer  # noqa: E402
 from pnf_jax.mllm import annotate, config  # noqa: E402
-from pnf_jax.mllm.images import bev, codec, scene  # noqa: E402
+from pnf_jax.mllm.images import bev, codec  # noqa: E402
 
 WOMD = pathlib.Path(__file__).resolve().parents[2] / "shared/fixtures/womd/motion_data_one_example.tfrecord"
 
@@ -41,28 +42,26 @@ def _jobs(shard: str, size: int):
 
 
 def _render_all(shard: str, size: int, jobs, encode_only: bool = False) -> tuple[int, float, int]:
-  """(images, seconds, bytes) rendering `jobs` of `shard` in this process."""
-  src = bev.BevImages(bev.BevSettings(size_px=size))
-  scenes = scene.ShardScenes()
-  arrays = scenes.get(shard)  # reading the shard is not rendering: outside the clock
-  src.scenes = scenes
-  rgbs = []
+  """(images, seconds, bytes) rendering `jobs` of `shard` in this process; `encode_only`
+  times the PNG encoding of the same pixels (rendered before the clock starts)."""
+  settings = bev.BevSettings(size_px=size)
+  src = bev.BevImages(settings)
+  arrays = src.scenes.get(shard)  # reading the shard is not rendering: outside the clock
+  pixels = []
+  if encode_only:
+    for record, slots in jobs:
+      view = bev.view_for(arrays, record, 10, slots, settings)
+      pixels.append(bev.render(arrays, record, 10, view, settings, highlight=slots))
   t0 = time.perf_counter()
   nbytes = 0
-  for record, slots in jobs:
+  for i, (record, slots) in enumerate(jobs):
     if encode_only:
-      nbytes += len(codec.encode_png(rgbs[len(rgbs) % len(rgbs)] if rgbs else
-                                     _first(arrays, record, size)))
+      nbytes += len(codec.encode_png(pixels[i]))
       continue
     im = (src.vsa_images(shard, record, "", slots, 10) if slots else
           src.sc_images(shard, record, "", 10))
     nbytes += len(im.data[0])
   return len(jobs), time.perf_counter() - t0, nbytes
-
-
-def _first(arrays, record, size):
-  s = bev.BevSettings(size_px=size)
-  return bev.render(arrays, record, 10, bev.view_for(arrays, record, 10, (), s), s)
 
 
 def _worker(args):
@@ -72,7 +71,9 @@ def _worker(args):
 
 def _parallel(shard: str, size: int, jobs, workers: int, encode_only: bool = False):
   parts = [jobs[i::workers] for i in range(workers)]
-  with concurrent.futures.ProcessPoolExecutor(workers) as pool:
+  # Spawned, not forked: a fork of a process that has started TensorFlow's threads can hang.
+  ctx = multiprocessing.get_context("spawn")
+  with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
     list(pool.map(_worker, [(shard, size, p[:1], encode_only) for p in parts]))  # warm up
     t0 = time.perf_counter()
     out = list(pool.map(_worker, [(shard, size, p, encode_only) for p in parts]))
@@ -88,7 +89,7 @@ def main():
   args = ap.parse_args()
   tmp = tempfile.mkdtemp(prefix="bench_render_")
   cfg = synthetic_config.get_synthetic_config()
-  (syn,) = writer.write_dataset(tmp, "validation", args.scenarios, 1, 0, cfg, num_workers=2)
+  (syn,) = writer.write_dataset(tmp, "validation", args.scenarios, 1, 0, cfg, num_workers=1)
   data = [("synthetic (SYNTHETIC)", syn)]
   if WOMD.exists():
     data.append(("real WOMD record", str(WOMD)))
