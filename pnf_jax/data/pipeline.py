@@ -193,6 +193,8 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
                                    deterministic=True)
                  .unbatch().cache())
     count = records_per_epoch or records_lib.count_records(files)
+    if not count:
+      raise ValueError(f"{_files_text(files)} hold no records: nothing to train on")
     ds = (scenarios.shuffle(count, seed=_seed(seed, 2), reshuffle_each_iteration=True)
           .repeat().skip(start_batch * batch_size).batch(batch_size, drop_remainder=True))
     return ds.with_options(_options(threadpool_size)).prefetch(2)
@@ -210,8 +212,10 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
     first_epoch, skip = 0, start_batch * batch_size
     if skip:
       per_epoch = records_per_epoch or records_lib.count_records(files)
+      if not per_epoch:
+        raise ValueError(f"{_files_text(files)} hold no records: nothing to train on")
       first_epoch, skip = divmod(skip, per_epoch)
-    ds = tf.data.Dataset.range(first_epoch, 2**62).flat_map(epoch).skip(skip)
+    ds = _checked_epochs(tf.data.Dataset.range(first_epoch, 2**62), epoch).skip(skip)
   else:
     ds = tf.data.Dataset.range(len(files)).interleave(read_file, **interleave)
   # Parse in chunks of parse_batch_size so that several map calls run in parallel on a large
@@ -224,6 +228,40 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
     ds = ds.map(_graph_function(lambda out, counters: (_pad_batch(out, batch_size),
                                                         _pad_batch(counters, batch_size))))
   return ds.with_options(_options(threadpool_size)).prefetch(2)
+
+
+EMPTY_EPOCH_MESSAGE = "an epoch of the training files yielded no records"
+
+
+def _files_text(files: Sequence[str]) -> str:
+  return f"the {len(files)} training files ({', '.join(files[:3])}{', ...' if len(files) > 3 else ''})"
+
+
+def _checked_epochs(epochs: tf.data.Dataset, epoch) -> tf.data.Dataset:
+  """`epochs.flat_map(epoch)`, failing when an epoch yields nothing (empty shards, or every
+  record skipped as corrupt) instead of looping over empty epochs forever.
+
+  Each epoch ends with a marker element; a marker right after another (or first) is an empty
+  epoch. The markers are dropped again before the records are parsed.
+  """
+  def marked(e):
+    records = epoch(e)
+    flat = tf.nest.flatten(records.element_spec)
+    end = tf.nest.pack_sequence_as(records.element_spec,
+                                   [tf.zeros([], s.dtype) for s in flat])
+    return (records.map(lambda *x: (x[0] if len(x) == 1 else x, False))
+            .concatenate(tf.data.Dataset.from_tensors((end, True))))
+
+  def count(seen, item):
+    _, is_end = item
+    empty = tf.logical_and(is_end, tf.equal(seen, 0))
+    with tf.control_dependencies([tf.debugging.Assert(tf.logical_not(empty),
+                                                      [tf.constant(EMPTY_EPOCH_MESSAGE)])]):
+      seen = tf.where(is_end, tf.constant(0, tf.int64), seen + 1)
+    return seen, item
+
+  return (epochs.flat_map(marked).scan(tf.constant(0, tf.int64), count)
+          .filter(lambda x, is_end: tf.logical_not(is_end)).map(lambda x, is_end: x))
 
 
 def _with_empty_eval_only_fields(fields: dict[str, tf.Tensor], layout) -> dict[str, tf.Tensor]:
@@ -272,6 +310,10 @@ def _errors_explained(files: Sequence[str], data_config, layout: batch_lib.Batch
     records_lib.locate_corrupt_record(files)
     raise
   except tf.errors.InvalidArgumentError as e:
+    if EMPTY_EPOCH_MESSAGE in str(e):
+      raise ValueError(f"{EMPTY_EPOCH_MESSAGE}: {_files_text(list(files))} are empty, or "
+                       "every record was skipped as corrupt (python -m pnf_jax.data.inspect "
+                       "lists them)") from None
     if preprocessed:
       raise ValueError(f"a preprocessed file in {data_config.preprocessed_dir!r} does not "
                        f"decode ({str(e).splitlines()[0]}): delete it to build it "

@@ -197,33 +197,42 @@ def with_sharding(abstract_tree: Any, sharding: jax.sharding.Sharding) -> Any:
 
 
 class PreemptionGuard:
-  """Turns SIGTERM into a flag the training loop polls, so it can save before exiting.
+  """Turns SIGTERM and SIGINT into a flag the training loop polls, so it saves and stops.
 
-  Only the main thread may install signal handlers; elsewhere the guard is inert (and says so).
-  The previous handler is restored on exit.
+  A second SIGINT interrupts at once (KeyboardInterrupt). Only the main thread may install
+  signal handlers; elsewhere the guard is inert (and says so). The previous handlers are
+  restored on exit.
   """
+
+  SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
   def __init__(self):
     self._event = threading.Event()
-    self._previous = None
+    self._previous: dict[int, Any] = {}
+    self.signal_name = ""
 
   @property
   def requested(self) -> bool:
     return self._event.is_set()
 
   def _handle(self, signum, frame) -> None:
+    if signum == signal.SIGINT and self._event.is_set():
+      raise KeyboardInterrupt
     del frame
-    logging.warning("Received signal %d: saving a final checkpoint and stopping.", signum)
+    self.signal_name = signal.Signals(signum).name
+    logging.warning("Received %s: saving a final checkpoint and stopping (at the next step, "
+                    "or within a second when waiting for input).", self.signal_name)
     self._event.set()
 
   def __enter__(self) -> "PreemptionGuard":
     if threading.current_thread() is threading.main_thread():
-      self._previous = signal.signal(signal.SIGTERM, self._handle)
+      for sig in self.SIGNALS:
+        self._previous[sig] = signal.signal(sig, self._handle)
     else:
       logging.warning("Not on the main thread: SIGTERM will not trigger a final checkpoint.")
     return self
 
   def __exit__(self, *exc) -> None:
-    if self._previous is not None:
-      signal.signal(signal.SIGTERM, self._previous)
-      self._previous = None
+    for sig, previous in self._previous.items():
+      signal.signal(sig, previous)
+    self._previous = {}

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import queue
 import threading
-from typing import Any, Iterable, Iterator
+from typing import Any, Callable, Iterable, Iterator
 
 import jax
 import numpy as np
@@ -120,7 +120,20 @@ class DevicePrefetcher:
 
   def __next__(self) -> tuple[Any, Any]:
     """Returns (host batch, global device batch)."""
-    item = self._queue.get()
+    item = self.next(lambda: False)
+    assert item is not None
+    return item
+
+  def next(self, stop: Callable[[], bool], poll_s: float = 0.2) -> tuple[Any, Any] | None:
+    """(host batch, global device batch), or None once `stop()` is true while waiting: an
+    input wait (slow storage, a stalled reader) never keeps a signal from ending the run."""
+    while True:
+      try:
+        item = self._queue.get(timeout=poll_s)
+        break
+      except queue.Empty:
+        if stop():
+          return None
     if item is self._DONE:
       self._queue.put(item)  # keep raising StopIteration on later calls
       raise StopIteration

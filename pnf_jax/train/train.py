@@ -369,7 +369,16 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
       train_batches(run, start.batches_consumed), parallel.batch_sharded(run.mesh),
       size=c.prefetch) as stream, checkpointer:
     while step < c.num_steps:
-      _, batch = next(stream)
+      item = stream.next(stop=lambda: guard.requested)
+      if item is None:  # stopped while waiting for input: the state is the last step's
+        if checkpointer.latest_step() != step:
+          checkpointer.save(step, run.state(leaves), ckpt_lib.DataPosition(
+              step=step, batches_consumed=step, data_seed=config.data.seed,
+              process_count=jax.process_count()), force=True)
+        progress.write(f"Stopped by {guard.signal_name} at step {step} while waiting for "
+                       "input; checkpoint saved.")
+        break
+      _, batch = item
       leaves, metrics = train_step(leaves, batch)
       step += 1
       progress.update(step)
@@ -399,7 +408,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
         checkpointer.save(step, run.state(leaves), position,
                           metrics=eval_metrics if evaluated else None, force=guard.requested)
       if guard.requested:
-        progress.write(f"Stopped by SIGTERM at step {step}; checkpoint saved.")
+        progress.write(f"Stopped by {guard.signal_name} at step {step}; checkpoint saved.")
         break
     if not eval_metrics and not guard.requested:  # resumed a finished run: report it again
       eval_metrics = evaluate_state(run, eval_step, run.state(leaves), workdir)

@@ -271,3 +271,32 @@ def test_misaligned_or_missing_sidecars_are_clear_errors(shards, tmp_path):
   with pytest.raises(ValueError, match="do not match the shards"):
     list(pipeline.iterate_batches(shards, cfg, layout, training=False, seed=0,
                                   sidecar_dir=str(tmp_path)))
+
+
+@pytest.mark.parametrize("cached", [False, True])
+def test_training_on_files_without_records_fails_instead_of_spinning(shards, tmp_path, cached):
+  empty = tmp_path / "empty.tfrecord"
+  empty.write_bytes(b"")
+  cfg = data_config(cache_examples=cached)
+  layout = pipeline.layout_from_config(cfg)
+  with pytest.raises(ValueError, match="no records") as err:
+    next(pipeline.iterate_batches([str(empty)], cfg, layout, training=True, seed=0))
+  assert "empty.tfrecord" in str(err.value)
+
+
+def test_an_epoch_of_only_corrupt_records_fails_instead_of_spinning(shards, tmp_path):
+  raw = bytearray(open(shards[0], "rb").read())
+  for k in range(0, len(raw), 997):  # damage every record's payload
+    raw[k + 40 if k + 40 < len(raw) else k] ^= 0xFF
+  bad = tmp_path / "all_bad.tfrecord"
+  bad.write_bytes(bytes(raw))
+  cfg = data_config(skip_corrupt=True)
+  layout = pipeline.layout_from_config(cfg)
+  stats = records_lib.PipelineStats()
+  with pytest.raises(ValueError, match="yielded no records") as err:
+    next(pipeline.iterate_batches([str(bad)], cfg, layout, training=True, seed=0, stats=stats))
+  assert "all_bad.tfrecord" in str(err.value) and stats.corrupt_records >= 1
+  # Good files still train, through the same marked epochs, in the same order as before.
+  batches = _take(pipeline.iterate_batches(shards, data_config(), layout, training=True,
+                                           seed=0), 6)
+  assert len(set(_ids(batches))) == 9

@@ -111,10 +111,14 @@ def test_bad_options_are_rejected(tmp_path):
     checkpoint.Checkpointer(str(tmp_path), max_to_keep=0)
 
 
-def test_preemption_guard_turns_sigterm_into_a_flag():
-  before = signal.getsignal(signal.SIGTERM)
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_preemption_guard_turns_sigterm_and_sigint_into_a_flag(sig):
+  before = signal.getsignal(sig)
   with checkpoint.PreemptionGuard() as guard:
     assert not guard.requested
-    os.kill(os.getpid(), signal.SIGTERM)
-    assert guard.requested
-  assert signal.getsignal(signal.SIGTERM) is before
+    os.kill(os.getpid(), sig)
+    assert guard.requested and guard.signal_name == signal.Signals(sig).name
+    if sig == signal.SIGINT:  # a second Ctrl-C does not wait for the checkpoint
+      with pytest.raises(KeyboardInterrupt):
+        os.kill(os.getpid(), sig)
+  assert signal.getsignal(sig) is before

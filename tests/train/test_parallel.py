@@ -1,5 +1,8 @@
 """Mesh, batch sharding and the background device prefetcher."""
 
+import threading
+import time
+
 import jax
 import numpy as np
 import pytest
@@ -62,3 +65,19 @@ def test_prefetcher_close_stops_an_endless_stream():
   next(stream)
   stream.close()
   assert not stream._thread.is_alive()  # pylint: disable=protected-access
+
+
+def test_a_stop_request_ends_an_input_wait_within_a_poll():
+  never = threading.Event()
+
+  def stalled():  # a reader that never delivers (an empty epoch loop, a hung mount)
+    never.wait()
+    yield np.zeros((8,), np.float32)
+
+  stream = parallel.DevicePrefetcher(stalled(), parallel.batch_sharded(parallel.make_mesh()))
+  stop_at = time.monotonic() + 0.3
+  t0 = time.monotonic()
+  assert stream.next(stop=lambda: time.monotonic() > stop_at, poll_s=0.05) is None
+  assert time.monotonic() - t0 < 2.0
+  never.set()
+  stream.close()
