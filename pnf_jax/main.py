@@ -19,7 +19,8 @@ from absl import logging
 from ml_collections import config_flags
 from ml_collections.config_flags import config_path
 
-# Imports no JAX: the heap policy must be set before JAX starts its threads.
+# Neither imports JAX: the heap policy must be set before JAX starts its threads.
+from pnf_jax import cli
 from pnf_jax.train import host_memory
 
 _CONFIG = config_flags.DEFINE_config_file(
@@ -52,9 +53,15 @@ def demo_config():
   return config
 
 
+@cli.user_errors_as_one_line("pnf_jax.main")
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  try:  # ml_collections reports a config file that failed to load only when it is used
+    _CONFIG.value.get("data")
+  except OSError as e:
+    raise ValueError(f"--config={flags.FLAGS['config'].config_filename}: "
+                     f"{str(e).splitlines()[-1].strip()}") from None
   if _RETAIN_HEAP.value:
     host_memory.retain_freed_memory_on_cpu()
   # JAX, TensorFlow and the training code load only now: after the heap policy, and not at
@@ -79,4 +86,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  app.run(main, flags_parser=cli.absl_flags_parser("pnf_jax.main"))

@@ -24,13 +24,13 @@ import sys
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 from absl import app, flags  # noqa: E402
-from ml_collections import config_flags  # noqa: E402
 
+from pnf_jax import cli  # noqa: E402
 from pnf_jax.data import files  # noqa: E402
 from pnf_jax.mllm import annotate as annotate_lib  # noqa: E402
 from pnf_jax.mllm import config as config_lib  # noqa: E402
 
-_MLLM = config_flags.DEFINE_config_dict("mllm", config_lib.get_mllm_config())
+_MLLM = cli.define_config_dict("mllm", config_lib.get_mllm_config(), "annotate")
 _INPUT = flags.DEFINE_string("input", None, "Input shards: a path, glob or comma list.",
                              required=True)
 _SIDECAR_DIR = flags.DEFINE_string("sidecar_dir", None, "Output folder for the sidecars.",
@@ -42,6 +42,7 @@ _MAX_COST = flags.DEFINE_float("max_cost", None, "USD ceiling for this run's new
 EXIT_STOPPED = 3
 
 
+@cli.user_errors_as_one_line("annotate")
 def main(argv):
   del argv
   c = _MLLM.value
@@ -60,4 +61,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  app.run(main, flags_parser=cli.absl_flags_parser("annotate"))

@@ -24,10 +24,12 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 import tqdm  # noqa: E402
 
+from pnf_jax import cli  # noqa: E402
 from pnf_jax.data.synthetic import config as config_lib  # noqa: E402
 from pnf_jax.data.synthetic import hidden, writer  # noqa: E402
 
 
+@cli.user_errors_as_one_line("make_synthetic_womd")
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--out", required=True, help="output directory")
@@ -57,7 +59,7 @@ def main(argv=None) -> int:
       paths = writer.write_dataset(args.out, args.split, args.num_scenarios, args.num_shards,
                                    args.seed, cfg, num_workers=args.workers, progress=bar.update)
   except ValueError as e:  # bad counts, or a folder made with other settings
-    print(f"make_synthetic_womd: {e}", file=sys.stderr)
+    print(f"make_synthetic_womd: error: {e}", file=sys.stderr)
     return 2
   took = time.time() - start
   note = f"; {kept} finished shards of an earlier run with the same settings kept" if kept else ""

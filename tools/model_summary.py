@@ -12,6 +12,7 @@ from __future__ import annotations
 from absl import app, flags
 from ml_collections import config_flags
 
+from pnf_jax import cli
 from pnf_jax.mllm import vocab
 from pnf_jax.models import presets, summary
 from pnf_jax.train import train
@@ -23,6 +24,7 @@ _PRESET = flags.DEFINE_enum("preset", None, presets.PRESETS,
 _DEPTH = flags.DEFINE_integer("depth", 2, "Module path components per table row.")
 
 
+@cli.user_errors_as_one_line("model_summary")
 def main(argv):
   del argv
   if (_CONFIG.value is None) == (_PRESET.value is None):
@@ -41,4 +43,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  app.run(main, flags_parser=cli.absl_flags_parser("model_summary"))

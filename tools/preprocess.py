@@ -20,6 +20,7 @@ import time
 from absl import app, flags
 from ml_collections import config_flags
 
+from pnf_jax import cli
 from pnf_jax.data import files as files_lib
 from pnf_jax.data import pipeline
 from pnf_jax.data import records as records_lib
@@ -31,6 +32,7 @@ _SHARD_INDEX = flags.DEFINE_integer("shard_index", 0, "Which share of the shards
 _SHARD_COUNT = flags.DEFINE_integer("shard_count", 1, "How many shares the shards are split in.")
 
 
+@cli.user_errors_as_one_line("preprocess")
 def main(argv):
   del argv
   config = _CONFIG.value
@@ -40,8 +42,8 @@ def main(argv):
   data = config.data
   use_mllm = config.model.pnf.enabled
   if use_mllm and not data.sidecar_dir:
-    raise app.UsageError("PnF is enabled: give --config.data.sidecar_dir (the MLLM sidecars "
-                         "to join), or preprocess for the baseline (configs/...py:baseline)")
+    raise ValueError("PnF is enabled: give --config.data.sidecar_dir (the MLLM sidecars "
+                     "to join), or preprocess for the baseline (configs/...py:baseline)")
   layout = train.batch_layout(config)
   files = pipeline.process_files(files_lib.list_shards(data.train_files), _SHARD_INDEX.value,
                                  _SHARD_COUNT.value)
@@ -55,4 +57,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  app.run(main, flags_parser=cli.absl_flags_parser("preprocess"))

@@ -24,19 +24,20 @@ import sys
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 from absl import app, flags  # noqa: E402
-from ml_collections import config_flags  # noqa: E402
 
+from pnf_jax import cli  # noqa: E402
 from pnf_jax.data import files  # noqa: E402
 from pnf_jax.mllm import annotate  # noqa: E402
 from pnf_jax.mllm import config as config_lib  # noqa: E402
 from pnf_jax.mllm.images import codec, create  # noqa: E402
 
-_MLLM = config_flags.DEFINE_config_dict("mllm", config_lib.get_mllm_config())
+_MLLM = cli.define_config_dict("mllm", config_lib.get_mllm_config(), "render")
 _INPUT = flags.DEFINE_string("input", None, "Shards: a path, glob or comma list.", required=True)
 _SCENARIO = flags.DEFINE_string("scenario_id", "", "The scenario ('' = the first record).")
 _OUT = flags.DEFINE_string("out", None, "Output folder.", required=True)
 
 
+@cli.user_errors_as_one_line("render")
 def main(argv):
   del argv
   c = _MLLM.value
@@ -79,4 +80,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  app.run(main, flags_parser=cli.absl_flags_parser("render"))

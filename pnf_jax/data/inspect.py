@@ -18,6 +18,7 @@ import numpy as np
 import tensorflow as tf
 from google.protobuf import message as message_lib
 
+from pnf_jax import cli
 from pnf_jax.data import files as files_lib
 from pnf_jax.data import records as records_lib
 from pnf_jax.data import womd_spec
@@ -169,6 +170,7 @@ def _print_table(summary: dict[str, Any]) -> None:
     print(f"  {line}")
 
 
+@cli.user_errors_as_one_line("pnf_jax.data.inspect")
 def main(argv: Sequence[str] | None = None) -> int:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("pattern", help="a shard, a directory, a glob (local or gs://) or a comma list")

@@ -132,6 +132,11 @@ def _count_by_headers(path: str, size: int) -> int:
   return count
 
 
+def file_size(path: str) -> int:
+  """Bytes of a file (local or gs://)."""
+  return tf.io.gfile.stat(path).length
+
+
 def file_identity(path: str) -> str:
   """"path|size|mtime" (local or gs://): names a file's version in the caches built on it."""
   st = tf.io.gfile.stat(path)

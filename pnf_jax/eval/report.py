@@ -17,6 +17,7 @@ import json
 import pathlib
 import sys
 
+from pnf_jax import cli
 from pnf_jax.eval import hardest, stderr, tables
 from pnf_jax.metrics.womd.accumulator import MotionMetricsAccumulator
 
@@ -79,6 +80,7 @@ def report_markdown(report: dict) -> str:
           + tables.to_markdown(report["hardest"], ("leaderboard",)))
 
 
+@cli.user_errors_as_one_line("pnf_jax.eval.report")
 def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--run", action="append", required=True, metavar="NAME=PATH.npz")

@@ -341,6 +341,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
   `progress_label` names the progress bar; `progress_position` is its terminal line when
   several runs share one terminal (`pnf_jax.train.processes`).
   """
+  check_inputs(config, workdir)
   os.makedirs(workdir, exist_ok=True)
   _write_config(config, workdir)
   run = setup_run(config)
@@ -440,6 +441,26 @@ def _restore_or_init(run: Run, checkpointer: ckpt_lib.Checkpointer
                     "order will differ from an uninterrupted run.", run.config.data.seed,
                     jax.process_count(), position.data_seed, position.process_count)
   return state, position
+
+
+def check_inputs(config: ml_collections.ConfigDict, workdir: str) -> None:
+  """The run's paths, checked before anything is written: a mistyped path fails before a
+  workdir and its config.json exist."""
+  if os.path.exists(workdir) and not os.path.isdir(workdir):
+    raise NotADirectoryError(f"--workdir={workdir} is a file, not a folder")
+  d = config.data
+  for key in ("train_files", "eval_files", "test_files"):
+    if d.get(key):
+      try:
+        found = files_lib.list_shards(d[key])
+      except FileNotFoundError as e:
+        raise FileNotFoundError(f"config.data.{key}: {e}") from None
+      if key == "train_files" and not any(records_lib.file_size(f) for f in found):
+        raise ValueError(f"config.data.train_files: {', '.join(found[:3])} "
+                         f"{'are' if len(found) > 1 else 'is'} empty: nothing to train on")
+  if config.model.pnf.enabled and d.get("sidecar_dir") and not os.path.isdir(d.sidecar_dir):
+    raise FileNotFoundError(f"config.data.sidecar_dir={d.sidecar_dir} is not a folder (make "
+                            "the sidecars with tools/annotate.py)")
 
 
 def _write_config(config: ml_collections.ConfigDict, workdir: str) -> None:

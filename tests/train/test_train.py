@@ -267,7 +267,7 @@ def test_a_run_keeps_its_compiled_programs_in_the_configured_cache(tmp_path):
   assert os.listdir(first) and not second.exists()
 
 
-def test_training_on_an_empty_file_fails_at_once_and_saves_nothing(dataset, tmp_path):
+def test_training_on_an_empty_file_fails_before_the_workdir_is_made(dataset, tmp_path):
   empty = tmp_path / "empty.tfrecord"
   empty.write_bytes(b"")
   config = _config(dataset)
@@ -275,7 +275,7 @@ def test_training_on_an_empty_file_fails_at_once_and_saves_nothing(dataset, tmp_
   config.model.pnf.enabled = False
   workdir = str(tmp_path / "run")
   t0 = time.monotonic()
-  with pytest.raises(ValueError, match="no records") as err:
+  with pytest.raises(ValueError, match="is empty: nothing to train on") as err:
     train.train_and_evaluate(config, workdir)
   assert "empty.tfrecord" in str(err.value) and time.monotonic() - t0 < 120
-  assert not glob.glob(os.path.join(workdir, "checkpoints", "*"))
+  assert not os.path.exists(workdir)  # checked before the workdir is made

@@ -386,6 +386,8 @@ async def _batch_pass(annotator: Annotator, shards: Sequence[str]):
 def annotate(shards: Sequence[str], sidecar_dir: str, c, *, dry_run: bool = False,
              images: ImageSource | None = None, backend: base.Backend | None = None) -> Report:
   """Library entry point (tools/annotate.py is a thin wrapper)."""
+  if os.path.exists(sidecar_dir) and not os.path.isdir(sidecar_dir):
+    raise NotADirectoryError(f"--sidecar_dir={sidecar_dir} is a file, not a folder")
   backend = backend or factory.create_backend(c)
   images = images or images_lib.create_image_source(c)
   path = c.cache_path or os.path.join(sidecar_dir, "mllm_cache.sqlite")
