@@ -52,6 +52,8 @@ def get_config(arg: str = "") -> config_dict.ConfigDict:
   # The PnF and MLLM variants last: they hold whatever sizes the others chose.
   pnf = config.model.pnf
   pnf.enabled = not arg.baseline
+  pnf.embed_fan_in_agent = vocab.ACTIVE_AGENT_COLUMNS
+  pnf.embed_fan_in_scene = vocab.ACTIVE_SCENE_COLUMNS
   if arg.gain:
     if arg.gain not in presets.PNF_GAINS:
       raise ValueError(f"gain={arg.gain!r}: expected one of {presets.PNF_GAINS}")

@@ -252,6 +252,13 @@ SCENE_MULTIHOT_DIM = len(SCENE_COLUMNS)  # D_s, flag included
 MULTIHOT_DIMS = (AGENT_MULTIHOT_DIM, SCENE_MULTIHOT_DIM)  # (D_a, D_s), as a BatchLayout takes them
 
 
+# The most columns one row sets: an agent of the class with the most questions (one answer
+# each, plus its flag), a scene (its answers plus the flag). The PnF embeddings are initialised
+# by these, not by D_a / D_s, so adding a class does not shrink the others' embeddings.
+ACTIVE_AGENT_COLUMNS = max(len(s.questions) + 1 for s in AGENT_QUESTION_SETS)
+ACTIVE_SCENE_COLUMNS = len(SCENE.questions) + 1
+
+
 def multihot_dims(pnf_enabled: bool) -> tuple[int, int]:
   """The (D_a, D_s) of a run's batches: the vocabulary's with PnF, none without."""
   return MULTIHOT_DIMS if pnf_enabled else (0, 0)

@@ -71,8 +71,14 @@ class GatedEmbedding(nnx.Module):
 
   def __init__(self, in_dim: int, dim: int, column_mask: np.ndarray, gain: str,
                gain_hidden_dim: int, initial_gain: float = 0.0, *, rngs: nnx.Rngs,
-               cpu_kernels: bool = False):
-    self.embed = cpu.linear(in_dim, dim, use_bias=False, cpu_kernels=cpu_kernels, rngs=rngs)
+               cpu_kernels: bool = False, embed_fan_in: int = 0):
+    # A multi-hot row activates one column per question of its class, not all in_dim: the
+    # init variance 1/fan_in with `embed_fan_in` > 0 is set by the columns a row can
+    # activate, so the embedding's scale does not follow the vocabulary's width.
+    init = ({"kernel_init": nnx.initializers.normal(stddev=float(embed_fan_in) ** -0.5)}
+            if embed_fan_in > 0 else {})  # else nnx.Linear's own: variance 1/in_dim
+    self.embed = cpu.linear(in_dim, dim, use_bias=False, cpu_kernels=cpu_kernels, rngs=rngs,
+                            **init)
     self.gain = Gain(gain, dim, gain_hidden_dim, initial_gain, rngs=rngs,
                      cpu_kernels=cpu_kernels)
     # Static (hashable) column indices kept by the enabled groups; None keeps every column.
@@ -100,16 +106,19 @@ class PnfFusion(nnx.Module):
   def __init__(self, dim: int, agent_column_mask: np.ndarray, scene_column_mask: np.ndarray,
                *, gain: str = "learned", gain_hidden_dim: int = 8, initial_gain: float = 0.0,
                use_agent: bool = True, use_scene: bool = True, answer_dropout: float = 0.0,
-               rngs: nnx.Rngs, cpu_kernels: bool = False):
+               embed_fan_in: tuple[int, int] = (0, 0), rngs: nnx.Rngs,
+               cpu_kernels: bool = False):
     if not 0.0 <= answer_dropout < 1.0:
       raise ValueError(f"PnF answer_dropout={answer_dropout}: must lie in [0, 1)")
     agent = scene = None
     if use_agent and len(agent_column_mask) > 0:
       agent = GatedEmbedding(len(agent_column_mask), dim, agent_column_mask, gain,
-                             gain_hidden_dim, initial_gain, rngs=rngs, cpu_kernels=cpu_kernels)
+                             gain_hidden_dim, initial_gain, rngs=rngs, cpu_kernels=cpu_kernels,
+                             embed_fan_in=int(embed_fan_in[0]))
     if use_scene and len(scene_column_mask) > 0:
       scene = GatedEmbedding(len(scene_column_mask), dim, scene_column_mask, gain,
-                             gain_hidden_dim, initial_gain, rngs=rngs, cpu_kernels=cpu_kernels)
+                             gain_hidden_dim, initial_gain, rngs=rngs, cpu_kernels=cpu_kernels,
+                             embed_fan_in=int(embed_fan_in[1]))
     self.agent = nnx.data(agent)
     self.scene = nnx.data(scene)
     # Only its RNG stream is used (rows are dropped whole and not rescaled: a kept row must

@@ -87,6 +87,10 @@ def _base_config() -> config_dict.ConfigDict:
   # Training only: drop each agent's / scene's answers whole with this probability, as if that
   # agent or scene had not been annotated.
   c.pnf.answer_dropout = 0.0
+  # Init variance of the answer embeddings is 1/fan_in: 0 takes the multi-hot width (D_a,
+  # D_s); N > 0 takes N, e.g. the columns one row activates (see pnf_jax/models/pnf.py).
+  c.pnf.embed_fan_in_agent = 0
+  c.pnf.embed_fan_in_scene = 0
   c.pnf.groups = list(PNF_GROUPS)  # enabled reasoning groups; other columns are masked out
 
   c.loss = config_dict.ConfigDict()

@@ -82,6 +82,8 @@ class Wayformer(nnx.Module):
                       gain=config.pnf.gain, gain_hidden_dim=config.pnf.gain_hidden_dim,
                       initial_gain=config.pnf.initial_gain, use_agent=config.pnf.agent,
                       use_scene=config.pnf.scene, answer_dropout=config.pnf.answer_dropout,
+                      embed_fan_in=(config.pnf.embed_fan_in_agent,
+                                    config.pnf.embed_fan_in_scene),
                       rngs=rngs, cpu_kernels=cpu_kernels)
     self.pnf = nnx.data(pnf)
 

@@ -152,3 +152,22 @@ def test_answer_dropout_drops_whole_rows_in_training_only():
 
 def test_the_default_groups_are_the_vocabularys():
   assert sorted(presets.PNF_GROUPS) == sorted(vocab.GROUPS)
+
+
+def test_embedding_init_follows_the_columns_a_row_activates():
+  from pnf_jax.models.pnf import PnfFusion  # pylint: disable=g-import-not-at-top
+  masks = vocab.column_masks(vocab.GROUPS)
+  width = PnfFusion(256, *masks, rngs=nnx.Rngs(0))  # nnx.Linear's: variance 1/D_a
+  active = PnfFusion(256, *masks, embed_fan_in=(vocab.ACTIVE_AGENT_COLUMNS,
+                                                vocab.ACTIVE_SCENE_COLUMNS), rngs=nnx.Rngs(0))
+  std = lambda m: float(np.std(np.asarray(m.embed.kernel[...])))  # noqa: E731
+  assert std(width.agent) == pytest.approx(vocab.AGENT_MULTIHOT_DIM ** -0.5, rel=0.1)
+  assert std(active.agent) == pytest.approx(vocab.ACTIVE_AGENT_COLUMNS ** -0.5, rel=0.1)
+  assert std(active.scene) == pytest.approx(vocab.ACTIVE_SCENE_COLUMNS ** -0.5, rel=0.1)
+  # A vehicle's answers (one column per question and its flag) give z of about unit scale.
+  row = np.zeros(vocab.AGENT_MULTIHOT_DIM, np.float32)
+  for q in vocab.VEHICLE.questions:
+    row[vocab.agent_column("vehicle", q.name, q.choices[0])] = 1.0
+  row[vocab.agent_flag_column("vehicle")] = 1.0
+  z = np.asarray(active.agent.embed(jnp.asarray(row)))
+  assert 0.7 < float(np.std(z)) < 1.3
