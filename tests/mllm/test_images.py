@@ -169,3 +169,44 @@ def test_render_tool_writes_what_a_request_carries(tmp_path):
   bad = subprocess.run(cmd[:3] + ["--scenario_id=nope", f"--out={out}"], capture_output=True,
                        text=True, timeout=300, check=False)
   assert bad.returncode == 1 and "nope" in bad.stderr
+
+
+def test_camera_images_from_a_rig_folder_reach_the_planned_requests(tmp_path):
+  """mllm.images=camera end to end: a rig.json folder per scenario, boxes from the records."""
+  import json  # pylint: disable=g-import-not-at-top
+  from PIL import Image  # pylint: disable=g-import-not-at-top
+  from tests.mllm import shards  # pylint: disable=g-import-not-at-top
+  paths = shards.write_dataset(tmp_path, num_shards=1, records_per_shard=1, seed=2)
+  arrays = read_shard_arrays(paths[0])
+  sdc_xy = arrays.xy[0, 0]
+  # A camera on the SDC (heading 0 in these records) looking along +x, 1.5 m up.
+  sensor_to_ego = np.eye(4)
+  sensor_to_ego[:3, :3] = np.stack([[0, -1, 0], [0, 0, -1], [1, 0, 0]], axis=1)
+  sensor_to_ego[2, 3] = 1.5
+  pose = np.eye(4)
+  pose[:2, 3] = sdc_xy
+  folder = tmp_path / "rigs" / arrays.scenario_ids[0]
+  folder.mkdir(parents=True)
+  frames = []
+  for step in (0, 5, 10):
+    name = f"front_{step}.png"
+    Image.fromarray(np.full((480, 640, 3), 40 + 10 * step, np.uint8)).save(folder / name)
+    frames.append({"step": step, "camera": "CAM_FRONT", "image": name,
+                   "ego_to_global": pose.tolist()})
+  (folder / "rig.json").write_text(json.dumps({"cameras": [{
+      "name": "CAM_FRONT", "intrinsics": [[500, 0, 320], [0, 500, 240], [0, 0, 1]],
+      "sensor_to_ego": sensor_to_ego.tolist(), "width": 640, "height": 480}],
+      "frames": frames}))
+  c = config.get_mllm_config()
+  c.images, c.camera.log_dir = "camera", str(tmp_path / "rigs")
+  c.num_context_agents = 20
+  planned = plan_requests(paths[0], arrays, c, create.create_image_source(c))
+  with_frames = [p.request for p in planned if p.request.kind != "scene" and p.request.images]
+  assert with_frames, "no agent in front of the camera: change the seed"
+  for req in with_frames:
+    assert "camera frame (CAM_FRONT) with a red box" in req.prompt
+    first = codec.decode(req.images[0])
+    assert first.shape == (480, 640, 3) and _red(first).any()
+    assert all(codec.decode(b).shape == (224, 224, 3) for b in req.images[1:])
+  (scene_request,) = [p.request for p in planned if p.request.kind == "scene"]
+  assert len(scene_request.images) == 1 and "current camera frame" in scene_request.prompt
