@@ -8,6 +8,7 @@ record. All of them are for the error path or run once per file, never per batch
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import itertools
 import json
@@ -17,6 +18,7 @@ import re
 import threading
 from typing import Any, Iterator, Sequence
 
+import numpy as np
 import tensorflow as tf
 from google.protobuf import message as message_lib
 
@@ -163,3 +165,18 @@ def count_records(files: Sequence[str]) -> int:
   except OSError:
     pass  # a read-only home only costs a recount
   return total
+
+
+def read_parsed(path: str, parse_fn, batch_size: int, what: str) -> dict[str, np.ndarray]:
+  """`parse_fn` (a batched tf.io.parse_example) over every record of `path`, concatenated;
+  {} for a file without records. A read or parse failure is an IOError naming the file."""
+  parts = collections.defaultdict(list)
+  try:
+    for raw in tf.data.TFRecordDataset(path).batch(batch_size).prefetch(2):
+      for k, v in parse_fn(raw).items():
+        parts[k].append(v.numpy())
+  except tf.errors.OpError as e:
+    raise IOError(f"{path}: cannot read/parse its records for {what} ({type(e).__name__}: "
+                  f"{e.message.splitlines()[0] if e.message else e})") from e
+  return {k: np.concatenate(v) for k, v in parts.items()}
+

@@ -14,6 +14,8 @@ import threading
 import time
 from typing import Any, Callable
 
+from pnf_jax.mllm import vocab
+
 
 def gemini_ok(text: str | None, finish: str = "STOP", model_version: str = "gemini-fake-001",
               usage: dict | None = None, **extra) -> dict:
@@ -66,6 +68,19 @@ def data_url_image(part: dict) -> tuple[str, bytes]:
   if not head.startswith("data:") or not head.endswith(";base64"):
     raise ValueError(f"not a base64 data URL: {head[:40]}")
   return head[5:-len(";base64")], base64.b64decode(data)
+
+
+def table_answer(prompt: str, sc_answer: str = "<SUNNY> <DAY> <RESIDENTIAL> <YES>") -> str:
+  """A well-formed answer to one of our prompts: for a VSA prompt, a table with the first
+  choice of every question, one row per listed agent; for the SC prompt, `sc_answer`."""
+  if "Final answer" in prompt:
+    return f"Logic: test.\nFinal answer: {sc_answer}"
+  n = sum(1 for line in prompt.splitlines() if line[:1].isdigit() and ". " in line[:4])
+  cls = next(c for c in vocab.AGENT_CLASSES if f"1. {c} 1:" in prompt)
+  qs = vocab.question_set(cls)
+  head = "| " + " | ".join(q.header for q in qs.questions) + " |\n" + "|---" * len(qs.questions) + "|"
+  rows = "\n".join("| " + " | ".join(q.choices[0] for q in qs.questions) + " |" for _ in range(n))
+  return f"Reasoning.\n<ANSWER>\n{head}\n{rows}\n</ANSWER>"
 
 
 class FakeLLMServer:

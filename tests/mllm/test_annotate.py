@@ -141,15 +141,8 @@ def test_cost_ceiling_stops_without_partial_sidecars_then_resumes(dataset, tmp_p
 
 
 def _fake_answer(path, body):
-  prompt = body["contents"][0]["parts"][-1]["text"]
-  if "Final answer" in prompt:
-    return fake.gemini_ok("Logic: dry.\nFinal answer: <SUNNY> <DAY> <HIGHWAY> <NO>")
-  n = sum(1 for line in prompt.splitlines() if line[:1].isdigit() and ". " in line[:4])
-  cls = next(c for c in vocab.AGENT_CLASSES if f"1. {c} 1:" in prompt)
-  qs = vocab.question_set(cls)
-  rows = "\n".join("| " + " | ".join(q.choices[0] for q in qs.questions) + " |" for _ in range(n))
-  header = "| " + " | ".join(q.header for q in qs.questions) + " |\n" + "|---" * len(qs.questions) + "|"
-  return fake.gemini_ok(f"Reasoning.\n<ANSWER>\n{header}\n{rows}\n</ANSWER>")
+  return fake.gemini_ok(fake.table_answer(body["contents"][0]["parts"][-1]["text"],
+                                          "<SUNNY> <DAY> <HIGHWAY> <NO>"))
 
 
 def test_gemini_per_day_quota_stops_cleanly_and_resumes(dataset, tmp_path, monkeypatch):

@@ -14,14 +14,7 @@ from tests.mllm import shards
 
 
 def _text_for(prompt: str) -> str:
-  if "Final answer" in prompt:
-    return "Logic: clear.\nFinal answer: <SUNNY> <DAY> <RESIDENTIAL> <YES>"
-  n = sum(1 for line in prompt.splitlines() if line[:1].isdigit() and ". " in line[:4])
-  cls = next(c for c in vocab.AGENT_CLASSES if f"1. {c} 1:" in prompt)
-  qs = vocab.question_set(cls)
-  head = "| " + " | ".join(q.header for q in qs.questions) + " |\n" + "|---" * len(qs.questions) + "|"
-  rows = "\n".join("| " + " | ".join(q.choices[0] for q in qs.questions) + " |" for _ in range(n))
-  return f"<ANSWER>\n{head}\n{rows}\n</ANSWER>"
+  return fake.table_answer(prompt)
 
 
 class FakeBatches:

@@ -31,14 +31,7 @@ def _sent(api: str, body: dict) -> tuple[str, list[tuple[str, bytes]]]:
 
 
 def _answer_for(prompt: str) -> str:
-  if "Final answer" in prompt:
-    return "Logic: a map.\nFinal answer: <UNSURE> <DAY> <RESIDENTIAL> <YES>"
-  n = sum(1 for line in prompt.splitlines() if line[:1].isdigit() and ". " in line[:4])
-  cls = next(c for c in vocab.AGENT_CLASSES if f"1. {c} 1:" in prompt)
-  qs = vocab.question_set(cls)
-  head = "| " + " | ".join(q.header for q in qs.questions) + " |\n" + "|---" * len(qs.questions) + "|"
-  rows = "\n".join("| " + " | ".join(q.choices[0] for q in qs.questions) + " |" for _ in range(n))
-  return f"Because.\n<ANSWER>\n{head}\n{rows}\n</ANSWER>"
+  return fake.table_answer(prompt, "<UNSURE> <DAY> <RESIDENTIAL> <YES>")
 
 
 def _responder(api):

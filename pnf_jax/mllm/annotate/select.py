@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import functools
 
 import numpy as np
 import tensorflow as tf
 
-from pnf_jax.data import womd_spec
+from pnf_jax.data import records, womd_spec
 from pnf_jax.mllm import vocab
 
 _READ_KEYS = ("scenario/id", "state/type", "state/tracks_to_predict", "state/is_sdc")
@@ -66,21 +65,12 @@ def _parse_fn():
 def read_shard_arrays(path: str, time_offset_s: int = 0, parse_batch_size: int = 256
                       ) -> ScenarioArrays:
   """Reads one shard's agent tables with tf.data (a batched parse of the needed keys only)."""
-  parse_fn = _parse_fn()
-  parts = collections.defaultdict(list)
-  try:
-    for raw in tf.data.TFRecordDataset(path).batch(parse_batch_size).prefetch(2):
-      for k, v in parse_fn(raw).items():
-        parts[k].append(v.numpy())
-  except tf.errors.OpError as e:
-    raise IOError(f"{path}: cannot read/parse its records ({type(e).__name__}: "
-                  f"{e.message.splitlines()[0] if e.message else e})") from e
+  cat = records.read_parsed(path, _parse_fn(), parse_batch_size, "the MLLM precompute")
   step = annotation_step(time_offset_s)
-  if not parts:
+  if not cat:
     z = np.zeros((0, womd_spec.NUM_AGENTS))
     return ScenarioArrays([], z.astype(np.int32), z.astype(bool), np.zeros((0, 128, 2)),
                           z, z, z.astype(bool), z.astype(bool), step)
-  cat = {k: np.concatenate(v) for k, v in parts.items()}
   hist = {f: np.concatenate([cat[f"state/past/{f}"], cat[f"state/current/{f}"]], axis=-1)[:, :, step]
           for f in _STEP_FIELDS}
   return ScenarioArrays(

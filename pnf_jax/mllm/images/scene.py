@@ -6,14 +6,13 @@ sources index the result by record. Positions are global (the record's frame), i
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import functools
 
 import numpy as np
 import tensorflow as tf
 
-from pnf_jax.data import womd_spec
+from pnf_jax.data import records, womd_spec
 
 _AGENT_KEYS = ("scenario/id", "state/type", "state/tracks_to_predict", "state/is_sdc")
 _STATE_FIELDS = ("x", "y", "z", "bbox_yaw", "length", "width", "height", "valid")
@@ -87,18 +86,13 @@ def _roadgraph_samples(path: str) -> int:
 
 def read_scene_arrays(path: str, parse_batch_size: int = 64) -> SceneArrays:
   """Reads one shard's rendering inputs with tf.data (one batched parse per 64 records)."""
-  parts = collections.defaultdict(list)
   try:
     parse_fn = _parse_fn(_roadgraph_samples(path))
-    for raw in tf.data.TFRecordDataset(path).batch(parse_batch_size).prefetch(1):
-      for k, v in parse_fn(raw).items():
-        parts[k].append(v.numpy())
   except tf.errors.OpError as e:
-    raise IOError(f"{path}: cannot read/parse its records for rendering ({type(e).__name__}: "
-                  f"{e.message.splitlines()[0] if e.message else e})") from e
-  if not parts:
+    raise IOError(f"{path}: cannot read its first record for rendering ({e.message})") from e
+  cat = records.read_parsed(path, parse_fn, parse_batch_size, "rendering")
+  if not cat:
     raise ValueError(f"{path}: no records to render")
-  cat = {k: np.concatenate(v) for k, v in parts.items()}
 
   def hist(prefix: str, f: str, axis: int) -> np.ndarray:
     return np.concatenate([cat[f"{prefix}/past/{f}"], cat[f"{prefix}/current/{f}"]], axis=axis)
