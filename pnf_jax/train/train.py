@@ -263,17 +263,26 @@ def infer(run: Run, eval_step, state: step_lib.TrainState, files: str | None = N
       yield host_batch, batch, trajectories, scores
 
 
+class EvaluationStopped(Exception):
+  """A stop request (SIGTERM, SIGINT) arrived during an evaluation pass; nothing was saved."""
+
+
 def evaluate_state(run: Run, eval_step, state: step_lib.TrainState, workdir: str,
-                   tag: str = "eval", files: str | None = None) -> dict[str, float]:
+                   tag: str = "eval", files: str | None = None,
+                   stop=lambda: False) -> dict[str, float]:
   """The WOMD metrics of `state` on the eval split (or `files`), flattened for logging.
 
   Also saves the per-group metric records as `workdir/eval/records_<tag>_<step>.npz`
   (`MotionMetricsAccumulator.save`), the input of `python -m pnf_jax.eval.report` (comparison
-  tables, standard errors, hardest split). Returns `flatten_metrics` of them.
+  tables, standard errors, hardest split). Returns `flatten_metrics` of them. On one process,
+  raises EvaluationStopped when `stop()` turns true between batches (with several, every
+  process must finish the pass: the records are merged across them).
   """
   accumulator = womd.MotionMetricsAccumulator()
   for host_batch, batch, trajectories, scores in infer(run, eval_step, state, files):
     add_records(accumulator, host_batch, batch, trajectories, scores)
+    if jax.process_count() == 1 and stop():
+      raise EvaluationStopped
   accumulator = _merge_over_processes(accumulator, workdir)
   if jax.process_index() == 0:
     accumulator.save(logs.records_path(workdir, tag, int(state.step)))
@@ -395,7 +404,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
 
       evaluated = step % c.eval_every_steps == 0 or step == c.num_steps
       if evaluated:
-        eval_metrics = evaluate_state(run, eval_step, run.state(leaves), workdir)
+        try:
+          eval_metrics = evaluate_state(run, eval_step, run.state(leaves), workdir,
+                                        stop=lambda: guard.requested)
+        except EvaluationStopped:
+          evaluated, eval_metrics = False, {}  # saved below, unranked; the loop then stops
+      if evaluated:
         writer.write_scalars(step, {f"eval/{k}": v for k, v in eval_metrics.items()})
         logs.write_metrics_json(workdir, "eval", step, eval_metrics,
                                          extra={"num_params": num_params})

@@ -279,3 +279,18 @@ def test_training_on_an_empty_file_fails_before_the_workdir_is_made(dataset, tmp
     train.train_and_evaluate(config, workdir)
   assert "empty.tfrecord" in str(err.value) and time.monotonic() - t0 < 120
   assert not os.path.exists(workdir)  # checked before the workdir is made
+
+
+def test_a_stop_request_ends_an_evaluation_pass_between_batches(monkeypatch, tmp_path):
+  served = []
+
+  def endless(*args, **kwargs):
+    while True:
+      served.append(1)
+      yield None, None, None, None
+
+  monkeypatch.setattr(train, "infer", endless)
+  monkeypatch.setattr(train, "add_records", lambda *args: None)
+  with pytest.raises(train.EvaluationStopped):
+    train.evaluate_state(None, None, None, str(tmp_path), stop=lambda: len(served) >= 3)
+  assert len(served) == 3 and not os.listdir(tmp_path)  # no records file of a partial pass
