@@ -29,7 +29,8 @@ from pnf_jax.data.synthetic import writer  # noqa: E402
 from pnf_jax.mllm import annotate, config  # noqa: E402
 from pnf_jax.mllm.images import bev, codec  # noqa: E402
 
-WOMD = pathlib.Path(__file__).resolve().parents[2] / "shared/fixtures/womd/motion_data_one_example.tfrecord"
+WOMD = (pathlib.Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "womd"
+        / "motion_data_one_example.tfrecord")
 
 
 def _jobs(shard: str, size: int):

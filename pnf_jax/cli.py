@@ -28,7 +28,12 @@ def is_user_error(e: BaseException) -> bool:
   if isinstance(e, OSError) and getattr(e, "filename", None):
     return True  # open()/stat() of a path the user gave
   frames = traceback.extract_tb(e.__traceback__)
-  return bool(frames) and os.path.abspath(frames[-1].filename).startswith(_OWN)
+  if not frames:
+    return False
+  raised_in = os.path.abspath(frames[-1].filename)
+  # The project's package, tools and configs, and the script being run (a tool of a checkout
+  # whose package is installed from elsewhere).
+  return raised_in.startswith(_OWN) or raised_in == os.path.abspath(sys.argv[0])
 
 
 def user_errors_as_one_line(prog: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:

@@ -109,7 +109,7 @@ def main(argv=None) -> None:
     report = build_report(runs, args.baseline, args.dataset, args.hardest_fraction,
                           args.stderr_blocks, args.intersect)
   except ValueError as e:
-    print(f"eval.report: {e}", file=sys.stderr)
+    print(f"pnf_jax.eval.report: error: {e}", file=sys.stderr)
     raise SystemExit(2) from None
   out = pathlib.Path(args.out)
   out.parent.mkdir(parents=True, exist_ok=True)

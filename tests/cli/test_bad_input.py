@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import concurrent.futures
 import os
-import shutil
 import subprocess
 import sys
 
@@ -30,75 +29,113 @@ def _tool(name):
   return [sys.executable, os.path.join(REPO, "tools", name)]
 
 
+def _prepare(tmp):
+  """The files the cases read: a file where a folder belongs, an empty shard, a shard whose
+  first record is corrupt, a finished synthetic split, and two runs of other scenarios."""
+  from tests.eval.test_reports import run  # pylint: disable=g-import-not-at-top
+  import numpy as np  # pylint: disable=g-import-not-at-top
+  (tmp / "a_file").write_text("not a folder")
+  (tmp / "empty.tfrecord").write_bytes(b"")
+  made = subprocess.run(_tool("make_synthetic_womd.py") + [
+      f"--out={tmp / 'syn2'}", "--num_scenarios=2", "--workers=1"], capture_output=True,
+      text=True, timeout=240, check=False, cwd=REPO)
+  assert made.returncode == 0, made.stderr[-1000:]
+  raw = bytearray((tmp / "syn2" / "train.tfrecord-00000-of-00001").read_bytes())
+  raw[5000] ^= 0xFF  # inside record 0's payload: its CRC fails
+  (tmp / "corrupt.tfrecord").write_bytes(bytes(raw))
+  offsets = np.linspace(0.1, 3.0, 20)
+  run(offsets).save(tmp / "all.npz")
+  run(offsets[:10]).save(tmp / "half.npz")
+
+
 def _cases(tmp):
-  """(name, argv, exit status, what the one line must name)."""
+  """(name, argv, exit status, what the message must name, one `error:` line?)."""
   a_file = tmp / "a_file"
   empty = tmp / "empty.tfrecord"
+  report = [sys.executable, "-m", "pnf_jax.eval.report", "--baseline", "a", "--dataset", "x",
+            "--out", str(tmp / "rep")]
   return [
+      ("main: a corrupt first record (#2)", MAIN + [
+          TINY, f"--workdir={tmp / 'w5'}", f"--config.data.train_files={tmp / 'corrupt.tfrecord'}",
+          f"--config.data.eval_files={tmp / 'corrupt.tfrecord'}"], 2, "record 0", True),
+      ("make_synthetic_womd: a folder of other settings (#3)", _tool("make_synthetic_womd.py") + [
+          f"--out={tmp / 'syn2'}", "--num_scenarios=3", "--seed=1", "--workers=1"], 2,
+       "other settings (differ: num_scenarios, seed", True),
+      ("eval.report: runs of other scenarios (#4)", report + [
+          "--run", f"a={tmp / 'all.npz'}", "--run", f"b={tmp / 'half.npz'}"], 2,
+       "different scenarios", True),
+      ("eval.report: a run name given twice (#4)", report + [
+          "--run", f"a={tmp / 'all.npz'}", "--run", f"a={tmp / 'half.npz'}"], 2, "given twice",
+       True),
+      ("inspect: a corrupt record is listed, the summary kept (#5)", [
+          sys.executable, "-m", "pnf_jax.data.inspect", str(tmp / "corrupt.tfrecord")], 1,
+       "crc", False),
       ("main: --workdir is a file", MAIN + [TINY, f"--workdir={a_file}",
                                             f"--config.data.train_files={empty}"],
-       2, "is a file"),
+       2, "is a file", True),
       ("main: no training files", MAIN + [TINY, f"--workdir={tmp / 'w1'}",
                                           f"--config.data.train_files={tmp}/nope-*"],
-       2, "config.data.train_files: no files match"),
-      ("main: a misspelled config key", MAIN + [TINY, f"--workdir={tmp / 'w2'}",
-                                                "--config.train.num_stepz=3"], 2, "num_stepz"),
+       2, "config.data.train_files: no files match", True),
+      ("main: a misspelled config key", MAIN + [
+          TINY, f"--workdir={tmp / 'w2'}", "--config.train.num_stepz=3"], 2, "num_stepz", True),
       ("main: a config file that is not there", MAIN + [
-          "--config=configs/nope.py", f"--workdir={tmp / 'w3'}"], 2, "configs/nope.py"),
+          "--config=configs/nope.py", f"--workdir={tmp / 'w3'}"], 2, "configs/nope.py", True),
       ("main: an empty training file", MAIN + [
           TINY, f"--workdir={tmp / 'w4'}", f"--config.data.train_files={empty}",
-          f"--config.data.eval_files={empty}"], 2, "empty.tfrecord"),
+          f"--config.data.eval_files={empty}"], 2, "empty.tfrecord", True),
       ("inspect: a path that is not there", [sys.executable, "-m", "pnf_jax.data.inspect",
-                                             str(tmp / "nope.tfrecord")], 2, "nope.tfrecord"),
+                                             str(tmp / "nope.tfrecord")], 2, "nope.tfrecord", True),
       ("make_synthetic_womd: a negative count", _tool("make_synthetic_womd.py") + [
-          f"--out={tmp / 'syn'}", "--num_scenarios=-1"], 2, "num_scenarios"),
+          f"--out={tmp / 'syn'}", "--num_scenarios=-1"], 2, "num_scenarios", True),
       ("annotate: --sidecar_dir is a file", _tool("annotate.py") + [
-          f"--input={empty}", f"--sidecar_dir={a_file}"], 2, "is a file"),
+          f"--input={empty}", f"--sidecar_dir={a_file}"], 2, "is a file", True),
       ("annotate: no input", _tool("annotate.py") + [
-          f"--input={tmp}/nope-*", f"--sidecar_dir={tmp / 'side'}"], 2, "no files match"),
+          f"--input={tmp}/nope-*", f"--sidecar_dir={tmp / 'side'}"], 2, "no files match", True),
       ("annotate: a bad image kind", _tool("annotate.py") + [
           f"--input={empty}", f"--sidecar_dir={tmp / 'side2'}", "--mllm.images=photos"],
-       2, "mllm.images"),
+       2, "mllm.images", True),
       ("render: a misspelled flag key", _tool("render.py") + [
-          f"--input={empty}", f"--out={tmp / 'r'}", "--mllm.bev.sizepx=3"], 2, "sizepx"),
+          f"--input={empty}", f"--out={tmp / 'r'}", "--mllm.bev.sizepx=3"], 2, "sizepx", True),
       ("preprocess: no input", _tool("preprocess.py") + [
           "--config=configs/womd_wayformer.py:tiny,baseline",
           f"--config.data.train_files={tmp}/nope-*",
-          f"--config.data.preprocessed_dir={tmp / 'pre'}"], 2, "no files match"),
+          f"--config.data.preprocessed_dir={tmp / 'pre'}"], 2, "no files match", True),
       ("preprocess: PnF without sidecars", _tool("preprocess.py") + [
           "--config=configs/womd_wayformer.py:tiny", f"--config.data.train_files={empty}",
-          f"--config.data.preprocessed_dir={tmp / 'pre'}"], 2, "sidecar_dir"),
+          f"--config.data.preprocessed_dir={tmp / 'pre'}"], 2, "sidecar_dir", True),
       ("eval.report: a run file that is not there", [
           sys.executable, "-m", "pnf_jax.eval.report", "--run", f"a={tmp / 'a.npz'}",
           "--run", f"b={tmp / 'b.npz'}", "--baseline", "a", "--dataset", "x",
-          "--out", str(tmp / "rep")], 2, "a.npz"),
+          "--out", str(tmp / "rep")], 2, "a.npz", True),
   ]
 
 
 def test_every_entry_point_names_the_culprit_in_one_line(tmp_path):
-  (tmp_path / "a_file").write_text("not a folder")
-  (tmp_path / "empty.tfrecord").write_bytes(b"")
+  _prepare(tmp_path)
+  before = sorted(p.name for p in (tmp_path / "syn2").iterdir())
   cases = _cases(tmp_path)
   env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3", PYTHONWARNINGS="ignore")
   env.pop(cli.TRACEBACK_ENV, None)
 
   def run(case):
-    _, argv, _, _ = case
+    argv = case[1]
     return subprocess.run(argv, capture_output=True, text=True, cwd=REPO, env=env,
                           timeout=240, check=False)
 
   with concurrent.futures.ThreadPoolExecutor(4) as pool:
     results = list(pool.map(run, cases))
   failures = []
-  for (name, _, status, culprit), r in zip(cases, results):
+  for (name, _, status, culprit, one_line), r in zip(cases, results):
     errors = [l for l in r.stderr.splitlines() if ": error: " in l]
-    ok = (r.returncode == status and "Traceback" not in r.stderr and len(errors) == 1
-          and culprit in errors[0])
+    named = (len(errors) == 1 and culprit in errors[0]) if one_line else (
+        culprit in r.stdout + r.stderr)
+    ok = r.returncode == status and "Traceback" not in r.stderr and named
     if not ok:
       failures.append(f"{name}: exit {r.returncode}, stderr tail {r.stderr[-600:]!r}")
   assert not failures, "\n".join(failures)
   assert (tmp_path / "a_file").read_text() == "not a folder"  # nothing overwritten
   assert not any((tmp_path / w).exists() for w in ("w1", "w2", "w3", "w4/config.json"))
+  assert sorted(p.name for p in (tmp_path / "syn2").iterdir()) == before  # kept as it was
 
 
 def test_internal_errors_keep_their_traceback():
@@ -121,10 +158,15 @@ def test_internal_errors_keep_their_traceback():
 
 
 @pytest.fixture(scope="module")
-def one_record(womd_fixture, tmp_path_factory):
-  path = tmp_path_factory.mktemp("damage") / "good.tfrecord"
-  shutil.copy(womd_fixture, path)
-  return path.read_bytes()
+def one_record(tmp_path_factory):
+  """One synthetic WOMD-format record (the real one needs shared/; the reader is the same)."""
+  # pylint: disable=g-import-not-at-top
+  from pnf_jax.data.synthetic import config as synthetic_config
+  from pnf_jax.data.synthetic import writer
+  (path,) = writer.write_dataset(str(tmp_path_factory.mktemp("damage")), "train", 1, 1, 0,
+                                 synthetic_config.get_synthetic_config(), num_workers=1)
+  with open(path, "rb") as f:
+    return f.read()
 
 
 @settings(max_examples=12, deadline=None,

@@ -216,8 +216,9 @@ def render(scene: SceneArrays, r: int, step: int, view: View, s: BevSettings,
   ok = scene.valid[r, :, step]
   slots = np.flatnonzero(ok)
   size_m = scene.size[r, slots, step]
-  corners = view.to_pixels(_box_corners(scene.xyz[r, slots, step, :2], np.maximum(size_m[:, 0], 0.5),
-                                        np.maximum(size_m[:, 1], 0.5), scene.yaw[r, slots, step]))
+  corners = view.to_pixels(_box_corners(
+      scene.xyz[r, slots, step, :2], np.maximum(size_m[:, 0], 0.5),
+      np.maximum(size_m[:, 1], 0.5), scene.yaw[r, slots, step]))
   sdc = scene.sdc_slot(r)
   hl = {int(k): i + 1 for i, k in enumerate(highlight)}
   for k, c in zip(slots, corners):
