@@ -44,13 +44,20 @@ def user_errors_as_one_line(prog: str) -> Callable[[Callable[..., Any]], Callabl
       try:
         return main(*args, **kwargs)
       except (ValueError, OSError) as e:
-        if not is_user_error(e) or os.environ.get(TRACEBACK_ENV):
+        if not is_user_error(e):
           raise
-        print(f"{prog}: error: {_one_line(e)}  [{TRACEBACK_ENV}=1 shows the traceback]",
-              file=sys.stderr, flush=True)
-        sys.exit(EXIT_USER_ERROR)
+        _exit_with(prog, e, _one_line(e), hint=True)
     return run
   return decorate
+
+
+def _exit_with(prog: str, error: BaseException, message: str, hint: bool = False) -> None:
+  """Prints `prog: error: message` and exits 2; re-raises `error` under PNF_JAX_TRACEBACK."""
+  if os.environ.get(TRACEBACK_ENV):
+    raise error
+  suffix = f"  [{TRACEBACK_ENV}=1 shows the traceback]" if hint else ""
+  print(f"{prog}: error: {message}{suffix}", file=sys.stderr, flush=True)
+  sys.exit(EXIT_USER_ERROR)
 
 
 def _one_line(e: BaseException) -> str:
@@ -69,10 +76,7 @@ def absl_flags_parser(prog: str) -> Callable[[list[str]], list[str]]:
     try:
       return flags.FLAGS(argv)
     except (flags.Error, AttributeError, KeyError, TypeError, ValueError) as e:
-      if os.environ.get(TRACEBACK_ENV):
-        raise
-      print(f"{prog}: error: {_one_line(e)}", file=sys.stderr, flush=True)
-      sys.exit(EXIT_USER_ERROR)
+      _exit_with(prog, e, _one_line(e))
   return parse
 
 
@@ -83,7 +87,4 @@ def define_config_dict(name: str, config, prog: str):
   try:
     return config_flags.DEFINE_config_dict(name, config)
   except (AttributeError, KeyError, TypeError, ValueError) as e:
-    if os.environ.get(TRACEBACK_ENV):
-      raise
-    print(f"{prog}: error: --{name}: {_one_line(e)}", file=sys.stderr, flush=True)
-    sys.exit(EXIT_USER_ERROR)
+    _exit_with(prog, e, f"--{name}: {_one_line(e)}")

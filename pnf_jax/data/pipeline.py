@@ -192,9 +192,7 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
                  .batch(chunk).map(parse_and_transform, num_parallel_calls=num_calls,
                                    deterministic=True)
                  .unbatch().cache())
-    count = records_per_epoch or records_lib.count_records(files)
-    if not count:
-      raise ValueError(f"{_files_text(files)} hold no records: nothing to train on")
+    count = _records_to_train_on(files, records_per_epoch)
     ds = (scenarios.shuffle(count, seed=_seed(seed, 2), reshuffle_each_iteration=True)
           .repeat().skip(start_batch * batch_size).batch(batch_size, drop_remainder=True))
     return ds.with_options(_options(threadpool_size)).prefetch(2)
@@ -211,10 +209,7 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
 
     first_epoch, skip = 0, start_batch * batch_size
     if skip:
-      per_epoch = records_per_epoch or records_lib.count_records(files)
-      if not per_epoch:
-        raise ValueError(f"{_files_text(files)} hold no records: nothing to train on")
-      first_epoch, skip = divmod(skip, per_epoch)
+      first_epoch, skip = divmod(skip, _records_to_train_on(files, records_per_epoch))
     ds = _checked_epochs(tf.data.Dataset.range(first_epoch, 2**62), epoch).skip(skip)
   else:
     ds = tf.data.Dataset.range(len(files)).interleave(read_file, **interleave)
@@ -235,6 +230,13 @@ EMPTY_EPOCH_MESSAGE = "an epoch of the training files yielded no records"
 
 def _files_text(files: Sequence[str]) -> str:
   return f"the {len(files)} training files ({', '.join(files[:3])}{', ...' if len(files) > 3 else ''})"
+
+
+def _records_to_train_on(files: Sequence[str], records_per_epoch: int | None) -> int:
+  count = records_per_epoch or records_lib.count_records(files)
+  if not count:
+    raise ValueError(f"{_files_text(files)} hold no records: nothing to train on")
+  return count
 
 
 def _checked_epochs(epochs: tf.data.Dataset, epoch) -> tf.data.Dataset:

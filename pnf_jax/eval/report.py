@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
-import sys
 
 from pnf_jax import cli
 from pnf_jax.eval import hardest, stderr, tables
@@ -105,12 +104,8 @@ def main(argv=None) -> None:
       runs[name] = MotionMetricsAccumulator.load(path)
     except (OSError, KeyError, ValueError) as e:
       parser.error(f"--run {name}={path}: not a metric-records file ({e})")
-  try:
-    report = build_report(runs, args.baseline, args.dataset, args.hardest_fraction,
-                          args.stderr_blocks, args.intersect)
-  except ValueError as e:
-    print(f"pnf_jax.eval.report: error: {e}", file=sys.stderr)
-    raise SystemExit(2) from None
+  report = build_report(runs, args.baseline, args.dataset, args.hardest_fraction,
+                        args.stderr_blocks, args.intersect)
   out = pathlib.Path(args.out)
   out.parent.mkdir(parents=True, exist_ok=True)
   out.with_suffix(".md").write_text(report_markdown(report))

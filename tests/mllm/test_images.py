@@ -120,6 +120,9 @@ def test_image_kind_defaults():
   c.images = "camera"
   with pytest.raises(ValueError, match="camera.log_dir"):
     create.create_image_source(c)
+  c.camera.log_dir = "/no/such/rigs"
+  with pytest.raises(NotADirectoryError, match="/no/such/rigs"):
+    create.create_image_source(c)
   c.images = "photos"
   with pytest.raises(ValueError, match="mllm.images"):
     create.image_kind(c)

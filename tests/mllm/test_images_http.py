@@ -79,7 +79,7 @@ def test_annotate_sends_each_request_its_rendering(api, tmp_path, monkeypatch):
   with fake.FakeLLMServer(responder=_responder(api)) as s:
     c.base_url = s.url if api == "gemini" else s.url + "/v1"
     r = annotate.annotate(paths, out, c)
-    assert r.finished and r.defects == {}, r.table()
+    assert r.finished and r.defects == {} and r.requests_without_images == 0, r.table()
     received = [_sent(api, q["body"]) for q in s.requests]
   with cache.ResponseCache(os.path.join(out, "mllm_cache.sqlite")) as db:
     planned = annotate.Annotator(factory.create_backend(c), db, c, out,

@@ -20,6 +20,7 @@ class Report:
   shards_incomplete: int = 0
   records: int = 0
   requests_planned: int = 0
+  requests_without_images: int = 0  # with an image source on: e.g. no camera saw the agents
   cache_hits: int = 0
   answered: int = 0  # new answers stored by this run
   failed: int = 0  # requests that failed for good (sidecar rows stay zero)

@@ -279,6 +279,8 @@ class Annotator:
         self.report.shards += 1
         self.report.records += len(st.arrays)
         self.report.requests_planned += len(st.planned)
+        if not isinstance(self.images, NoImages):
+          self.report.requests_without_images += sum(not p.request.images for p in st.planned)
         hits = self.cache.get_many([p.key for p in st.planned])
         misses = [i for i, p in enumerate(st.planned) if p.key not in hits]
         for i, p in enumerate(st.planned):

@@ -39,6 +39,14 @@ _LIGHT_COLOURS = {0: (150, 150, 150), 1: (230, 40, 40), 2: (240, 200, 40), 3: (6
                   4: (230, 40, 40), 5: (240, 200, 40), 6: (60, 210, 60), 7: (230, 40, 40),
                   8: (240, 200, 40)}
 
+# The same tables as arrays indexed by type id, for the vectorised passes.
+_ROAD_RGB = np.zeros((womd_spec.NUM_ROADGRAPH_TYPES, 3), np.uint8)
+_ROAD_WIDTH = np.zeros(womd_spec.NUM_ROADGRAPH_TYPES, np.int64)
+for _t, (_rgb, _w) in _ROAD_COLOURS.items():
+  _ROAD_RGB[_t], _ROAD_WIDTH[_t] = _rgb, _w
+_AGENT_RGB = np.array([_AGENT_COLOURS.get(t, _AGENT_COLOURS[4])
+                       for t in range(womd_spec.NUM_AGENT_TYPES)], np.float64)
+
 LEGEND = ("lanes dark grey lines, road lines white and yellow, road edges light grey, "
           "crosswalks white outlines, speed bumps orange outlines, stop signs red squares, "
           "traffic lights as red/yellow/green dots at their stop lines; vehicles blue, "
@@ -164,14 +172,10 @@ def render(scene: SceneArrays, r: int, step: int, view: View, s: BevSettings,
   # Roadgraph lines, one vectorised pass for every type that is drawn as a line.
   rt, rv = scene.road_type[r], scene.road_valid[r]
   px = view.to_pixels(scene.road_xyz[r, :, :2])
-  i0, i1 = _polylines(px, scene.road_id[r], rv & np.isin(rt, list(_ROAD_COLOURS)))
-  lut_c = np.zeros((womd_spec.NUM_ROADGRAPH_TYPES, 3), np.uint8)
-  lut_w = np.zeros(womd_spec.NUM_ROADGRAPH_TYPES, np.int64)
-  for t, (col, w) in _ROAD_COLOURS.items():
-    lut_c[t], lut_w[t] = col, w
-  order = np.argsort(lut_w[rt[i0]], kind="stable")  # thick lines (edges, yellow) on top
+  i0, i1 = _polylines(px, scene.road_id[r], rv & (_ROAD_WIDTH[rt] > 0))
+  order = np.argsort(_ROAD_WIDTH[rt[i0]], kind="stable")  # thick lines (edges, yellow) on top
   i0, i1 = i0[order], i1[order]
-  _paint_segments(canvas, px[i0], px[i1], lut_c[rt[i0]], lut_w[rt[i0]])
+  _paint_segments(canvas, px[i0], px[i1], _ROAD_RGB[rt[i0]], _ROAD_WIDTH[rt[i0]])
 
   # Agent trails: segments between consecutive valid history steps, fading with age.
   first = max(0, step - s.trail_steps)
@@ -180,8 +184,7 @@ def render(scene: SceneArrays, r: int, step: int, view: View, s: BevSettings,
     hp = view.to_pixels(scene.xyz[r, :, first:step + 1, :2])  # [A,T,2]
     join = hist_ok[:, :-1] & hist_ok[:, 1:]
     a_idx, t_idx = np.nonzero(join)
-    base = np.array([_AGENT_COLOURS.get(int(k), _AGENT_COLOURS[4])
-                     for k in range(5)], np.float64)[np.clip(scene.agent_type[r, a_idx], 0, 4)]
+    base = _AGENT_RGB[np.clip(scene.agent_type[r, a_idx], 0, womd_spec.NUM_AGENT_TYPES - 1)]
     fade = 0.35 + 0.5 * (t_idx + 1) / max(join.shape[1], 1)
     col = (np.asarray(BACKGROUND) * (1 - fade[:, None]) + base * fade[:, None]).astype(np.uint8)
     _paint_segments(canvas, hp[a_idx, t_idx], hp[a_idx, t_idx + 1], col,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 from pnf_jax.mllm.images.bev import BevImages, BevSettings
 from pnf_jax.mllm.images.source import ImageSource, NoImages
 
@@ -30,7 +32,9 @@ def create_image_source(c) -> ImageSource:
   cc = c.camera
   if not cc.log_dir:
     raise ValueError("mllm.images=camera needs mllm.camera.log_dir: a folder with one "
-                     "<scenario_id>/rig.json per scenario (see pnf_jax/mllm/images/camera.py)")
+                     "<scenario_id>/rig.json per scenario (see pnf_jax/mllm/images/camera_rig.py)")
+  if not os.path.isdir(cc.log_dir):  # else every scenario would go text-only without a word
+    raise NotADirectoryError(f"mllm.camera.log_dir={cc.log_dir} is not a folder")
   return camera.CameraImages(
       camera_rig.DirectoryCameraLog(cc.log_dir), crop_size=int(cc.crop_size),
       crop_step_stride=int(cc.crop_step_stride), num_past_crops=int(cc.num_past_crops),
