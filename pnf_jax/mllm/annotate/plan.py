@@ -57,9 +57,7 @@ def plan_requests(shard: str, a: ScenarioArrays, c, images: ImageSource | None =
   out = []
   for r in (range(len(a)) if records is None else records):
     sid = a.scenario_ids[r]
-    for type_id, cls in vocab.WOMD_TYPE_TO_CLASS.items():
-      if cls not in classes:
-        continue
+    for type_id, cls in vocab.WOMD_TYPE_TO_CLASS.items():  # unasked classes: none selected
       slots = np.flatnonzero(selected[r] & (a.agent_type[r] == type_id))
       if not len(slots):
         continue
