@@ -16,23 +16,17 @@ tiny) but demo: there is no synthetic nuScenes.
 
 from __future__ import annotations
 
-import importlib.util
-import os
-
 from ml_collections import config_dict
 
+from pnf_jax import config_args
+
 # The WOMD config is the base; this file changes the data, the mode count and the ranking.
-_SPEC = importlib.util.spec_from_file_location(
-    "womd_wayformer_config", os.path.join(os.path.dirname(__file__), "womd_wayformer.py"))
-_WOMD = importlib.util.module_from_spec(_SPEC)
-_SPEC.loader.exec_module(_WOMD)
+_WOMD = config_args.sibling_config(__file__, "womd_wayformer.py")
 
 
 def get_config(arg: str = "") -> config_dict.ConfigDict:
   """The experiment config of variant `arg` (see the module docstring)."""
-  demo = [v.strip().lower() for k, _, v in (t.partition("=") for t in (arg or "").split(","))
-          if k.strip() == "demo"]
-  if demo and demo[-1] in ("", "true", "1", "yes"):
+  if config_args.has_flag(arg, "demo"):
     raise ValueError("configs/nuscenes_wayformer.py has no demo variant (there is no synthetic "
                      "nuScenes): set --config.data.nuscenes_root")
   config = _WOMD.get_config(arg)

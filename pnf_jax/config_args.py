@@ -6,6 +6,9 @@ with `parse_arg(arg, **defaults)`.
 
 from __future__ import annotations
 
+import importlib.util
+import os
+
 from ml_collections import config_dict
 
 _TRUE, _FALSE = ("true", "1", "yes"), ("false", "0", "no")
@@ -43,3 +46,24 @@ def parse_arg(arg: str | None, **defaults) -> config_dict.ConfigDict:
       except ValueError:
         raise ValueError(f"config variant {key}={text!r}: expected a {kind.__name__}") from None
   return config_dict.ConfigDict(values)
+
+
+def has_flag(arg: str | None, key: str) -> bool:
+  """Whether `arg` turns the bool variant `key` on (its last `key` or `key=true` token wins),
+  for a config file that builds on another's variants."""
+  on = False
+  for token in (t.strip() for t in (arg or "").split(",")):
+    name, has_value, text = token.partition("=")
+    if name.strip() == key:
+      on = not has_value or text.strip().lower() in _TRUE
+  return on
+
+
+def sibling_config(this_file: str, name: str):
+  """The config module `name` (e.g. "womd_wayformer.py") beside `this_file`, loaded by path as
+  ml_collections loads config files (configs/ is not a package)."""
+  path = os.path.join(os.path.dirname(os.path.abspath(this_file)), name)
+  spec = importlib.util.spec_from_file_location(name.rsplit(".", 1)[0] + "_config", path)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module

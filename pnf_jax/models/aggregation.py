@@ -13,6 +13,9 @@ Methods (`agg_config.method`):
     `multipath_iterations` rounds of probability-weighted k-means in trajectory space
     (centroid = weighted mean of its member trajectories, score = member mass).
 Outputs are sorted by score, highest first.
+
+MotionLM's sampled rollouts are aggregated by `rollout_modes` (NMS-seeded k-means on their
+endpoints, each mode scored by its share of the rollouts).
 """
 
 from __future__ import annotations
@@ -93,3 +96,45 @@ def aggregate_modes(prediction: Prediction,
   scores = jnp.take_along_axis(scores, order, axis=-1)
   centers = jnp.take_along_axis(centers, order[:, :, None, None], axis=1)
   return centers.reshape(b, t, n, f, 2), scores.reshape(b, t, n)
+
+
+def rollout_modes(paths: jax.Array, num_modes: int, threshold: float,
+                  iterations: int) -> tuple[jax.Array, jax.Array]:
+  """Sampled rollouts -> scored modes: paths [E,R,F,2] -> (modes [E,N,F,2], mass [E,N]).
+
+  Seeds: greedy NMS on the endpoints, each rollout ranked by the share of rollouts ending
+  within `threshold` metres of it (dense regions first). Then `iterations` rounds of k-means
+  on the endpoints (an emptied cluster keeps its centre). A mode is the mean of its member
+  rollouts (an empty one: its seed rollout) and its score the members' share, so scores sum
+  to 1. Sorted by score, highest first.
+  """
+  e, r = paths.shape[:2]
+  if r < num_modes:
+    raise ValueError(f"{r} rollouts cannot make {num_modes} modes")
+  paths = paths.astype(jnp.float32)
+  endpoints = paths[:, :, -1]  # [E,R,2]
+  dist = jnp.linalg.norm(endpoints[:, :, None] - endpoints[:, None], axis=-1)  # [E,R,R]
+  density = jnp.mean((dist < threshold).astype(jnp.float32), axis=-1)
+  seeds = nms_select(endpoints, density, num_modes, threshold)  # [E,N]
+  centers = jnp.take_along_axis(endpoints, seeds[:, :, None], axis=1)  # [E,N,2]
+  for _ in range(iterations):
+    members = _assign(endpoints, centers)  # [E,R,N]
+    count = jnp.sum(members, axis=1)
+    refit = jnp.einsum("ern,erd->end", members, endpoints) / jnp.maximum(count, 1.0)[..., None]
+    centers = jnp.where(count[..., None] > 0, refit, centers)
+  members = _assign(endpoints, centers)
+  count = jnp.sum(members, axis=1)  # [E,N]
+  means = jnp.einsum("ern,erfd->enfd", members, paths) / jnp.maximum(count, 1.0)[..., None, None]
+  seed_paths = jnp.take_along_axis(paths, seeds[:, :, None, None], axis=1)
+  modes = jnp.where(count[..., None, None] > 0, means, seed_paths)
+  mass = count / r
+  order = jnp.argsort(-mass, axis=-1)
+  return (jnp.take_along_axis(modes, order[:, :, None, None], axis=1),
+          jnp.take_along_axis(mass, order, axis=-1))
+
+
+def scored_modes(prediction: Prediction) -> tuple[jax.Array, jax.Array]:
+  """(trajectories [B,T,K,F,2], scores [B,T,K]) of a prediction whose modes are already the
+  output modes (MotionLM's `forecast`): its means, and softmax of its logits."""
+  return (prediction.gmm[..., :2].astype(jnp.float32),
+          jax.nn.softmax(prediction.mode_logits.astype(jnp.float32), axis=-1))

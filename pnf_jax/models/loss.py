@@ -1,4 +1,5 @@
-"""Winner-takes-all GMM loss: bivariate Gaussian NLL of the winning mode + mode cross-entropy.
+"""Winner-takes-all GMM loss: bivariate Gaussian NLL of the winning mode + mode cross-entropy;
+and MotionLM's next-token cross-entropy (`token_loss`).
 
 The winner is the mode whose trajectory is closest ("closest_trajectory") or the mode whose
 intention point is nearest the final position ("intention_point", MTR; needs intention points).
@@ -16,7 +17,7 @@ import jax.numpy as jnp
 from ml_collections import config_dict
 
 from pnf_jax.data.batch import Batch
-from pnf_jax.models.outputs import Prediction
+from pnf_jax.models.outputs import Prediction, TokenLogits
 
 
 def step_weights(batch: Batch) -> jax.Array:
@@ -154,6 +155,33 @@ def compute_loss(prediction: Prediction, batch: Batch,
       "classification": jnp.sum(ce * target_weight) / denom,
       "min_ade": jnp.sum(ade * target_weight) / denom,
       "min_fde": jnp.sum(fde * target_weight) / denom,
+      "num_targets": num_targets,
+  }
+  return loss, metrics
+
+
+def token_loss(output: TokenLogits, batch: Batch,
+               loss_config: config_dict.ConfigDict) -> tuple[jax.Array, dict[str, jax.Array]]:
+  """MotionLM's loss: the cross-entropy of each ground-truth action, averaged over a target's
+  steps with a known true position, then over the counted targets weighted by
+  `loss.type_weights` (as `compute_loss`). Metrics: loss, token_nll (unweighted mean per
+  target), token_accuracy (over the counted steps), num_targets."""
+  targets = batch.targets
+  weights = (output.valid & targets.valid[..., None, None]
+             & batch.scenario_valid[:, None, None, None]).astype(jnp.float32)  # [B,T,N,S]
+  log_probs = jax.nn.log_softmax(output.logits.astype(jnp.float32), axis=-1)
+  nll = -jnp.take_along_axis(log_probs, output.tokens[..., None], axis=-1)[..., 0]
+  steps = jnp.sum(weights, axis=(2, 3))  # [B,T]
+  per_target = jnp.sum(nll * weights, axis=(2, 3)) / jnp.maximum(steps, 1.0)
+  target_weight = (steps > 0).astype(jnp.float32)
+  weighted = target_weight * type_weight(targets.type, loss_config.type_weights)
+  loss = jnp.sum(per_target * weighted) / jnp.maximum(jnp.sum(weighted), 1e-6)
+  num_targets = jnp.sum(target_weight)
+  hits = (jnp.argmax(log_probs, axis=-1) == output.tokens).astype(jnp.float32)
+  metrics = {
+      "loss": loss,
+      "token_nll": jnp.sum(per_target * target_weight) / jnp.maximum(num_targets, 1.0),
+      "token_accuracy": jnp.sum(hits * weights) / jnp.maximum(jnp.sum(weights), 1.0),
       "num_targets": num_targets,
   }
   return loss, metrics

@@ -31,3 +31,21 @@ class Prediction:
   def means(self) -> jax.Array:
     """[B,T,K,F,2] mode trajectories (the GMM means)."""
     return self.gmm[..., :2]
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass
+class TokenLogits:
+  """MotionLM's teacher-forced output: next-token logits against the ground-truth tokens.
+
+  Shapes: B scenarios, T targets, N modelled agents, S token steps, V actions
+  (`pnf_jax.models.motion_tokens`).
+
+  Attributes:
+    logits: [B,T,N,S,V] float32, unnormalised log-probabilities of each step's action.
+    tokens: [B,T,N,S] int32, the ground-truth actions (greedy tokenisation).
+    valid: [B,T,N,S] bool, steps whose true position is known (the loss counts these).
+  """
+  logits: Any
+  tokens: Any
+  valid: Any

@@ -173,3 +173,34 @@ def default_input_sizes(preset: str) -> dict:
   if preset == "paper":
     return {}
   raise ValueError(f"unknown model preset {preset!r}; expected one of {PRESETS}")
+
+
+def as_motionlm(model_config: config_dict.ConfigDict) -> config_dict.ConfigDict:
+  """The MotionLM model config of a Wayformer one: the same width, encoder and PnF; the GMM
+  decoder, its loss terms and its aggregation method give way to the token decoder
+  (`pnf_jax.models.motionlm`), its sampling and the rollout aggregation."""
+  c = config_dict.ConfigDict(model_config.to_dict())
+  c.name = "motionlm"
+  del c.decoder
+  c.loss = config_dict.ConfigDict({"type_weights": model_config.loss.type_weights})
+  c.aggregation = config_dict.ConfigDict()
+  c.aggregation.num_output_modes = model_config.aggregation.num_output_modes
+  c.aggregation.nms_threshold = model_config.aggregation.nms_threshold  # metres, endpoints
+  c.aggregation.kmeans_iterations = 3  # k-means rounds on the rollouts' endpoints
+
+  m = c.motionlm = config_dict.ConfigDict()
+  m.num_layers = 3  # decoder layers: causal self-attention, cross-attention, MLP
+  m.token_interval_s = 0.5  # one token per 0.5 s (2 Hz), a whole number of record steps
+  m.num_bins = 13  # per axis: 13 x 13 actions (+ a start token)
+  # The grid's reach on each axis: the largest change of displacement per token step. 2 m per
+  # 0.5 s step is 8 m/s^2, beyond a car's braking; finer bins would fail harder manoeuvres.
+  m.max_delta_m = 2.0
+  # Rollouts sampled per target at inference, aggregated into num_output_modes modes; each
+  # mode's score is its share of them, so more rollouts resolve the scores more finely.
+  m.num_rollouts = 64
+  m.temperature = 1.0  # 0: greedy (every rollout the same)
+  m.top_k = 0  # sample among the top_k actions only; 0: all
+  m.top_p = 1.0  # nucleus: the fewest most probable actions holding top_p; 1: all
+  m.kv_cache = True  # False reruns the whole sequence at every step (same tokens, slower)
+  m.sample_seed = 0  # with the scenario id and target index, keys each example's rollouts
+  return c

@@ -194,8 +194,9 @@ def run_config(config: ml_collections.ConfigDict, train_glob: str, eval_glob: st
   c.model.pnf.enabled = pnf
   # Both runs fit the same intention points (same files and seed): fitted once, kept with the
   # dataset.
-  c.model.decoder.intention_points_cache_dir = (config.model.decoder.intention_points_cache_dir
-                                                or os.path.dirname(train_glob))
+  if "decoder" in c.model:  # Wayformer's (MotionLM has no intention points)
+    c.model.decoder.intention_points_cache_dir = (
+        config.model.decoder.intention_points_cache_dir or os.path.dirname(train_glob))
   if config.demo.compilation_cache and not c.train.compilation_cache_dir:
     c.train.compilation_cache_dir = os.path.join(_cache_root(), "jax_compilation")
   return c

@@ -136,7 +136,9 @@ def make_train_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation,
 def make_eval_step(graphdef: nnx.GraphDef, aggregate_fn: AggregateFn, *,
                    compute_dtype: str = "float32"
                    ) -> Callable[[Any, Any, Batch], tuple[jax.Array, jax.Array]]:
-  """Builds `eval_step(params, model_state, batch) -> (trajectories, scores)`.
+  """Builds `eval_step(params, model_state, batch) -> (trajectories, scores)`: the model's
+  `forecast` (Wayformer: its GMM without dropout; MotionLM: aggregated rollouts), then
+  `aggregate_fn`.
 
   Trajectories [B,T,6,F,2] and scores [B,T,6] are the aggregated modes in the target frame.
   """
@@ -144,7 +146,7 @@ def make_eval_step(graphdef: nnx.GraphDef, aggregate_fn: AggregateFn, *,
 
   def eval_step(params, model_state, batch: Batch):
     model = nnx.merge(graphdef, _cast_floats(params, dtype), model_state)
-    prediction = model(_cast_floats(batch, dtype), deterministic=True)
+    prediction = model.forecast(_cast_floats(batch, dtype))
     trajectories, scores = aggregate_fn(_cast_floats(prediction, jnp.float32))
     return trajectories.astype(jnp.float32), scores.astype(jnp.float32)
 

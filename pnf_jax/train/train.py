@@ -14,7 +14,6 @@ Workdir layout: `config.json`, `checkpoints/<step>/`, `tensorboard/`, `eval/metr
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import logging
 import os
@@ -40,7 +39,7 @@ from pnf_jax.data.batch import Batch, BatchLayout
 from pnf_jax.eval import stderr as stderr_lib
 from pnf_jax.metrics import womd
 from pnf_jax.mllm import manifest, vocab
-from pnf_jax.models import aggregation, factory, intention_points, loss as loss_lib
+from pnf_jax.models import factory, intention_points
 
 
 # ----------------------------------------------------------------------------------------------
@@ -89,7 +88,7 @@ def batch_layout(config: ml_collections.ConfigDict) -> BatchLayout:
 def setup_run(config: ml_collections.ConfigDict) -> Run:
   """Builds the mesh, the layout and the model/optimizer constructors (no arrays yet)."""
   use_compilation_cache(config.train.compilation_cache_dir)  # before anything compiles
-  aggregation.check_method(config.model.aggregation.method)
+  factory.check_config(config.model)
   mesh = parallel.make_mesh(config.train.num_devices)
   layout = batch_layout(config)
   tx, schedule = step_lib.make_optimizer(config.train)
@@ -126,8 +125,8 @@ def jit_train_step(run: Run):
   `(leaves, batch) -> (leaves, metrics)`, leaves donated (`jax.tree.leaves(state)`; `run.state`
   rebuilds the TrainState). Jitted on the TrainState itself, every call would flatten and
   rebuild its hundreds of nnx Variables in Python, host time each step."""
-  loss_fn = functools.partial(_loss, loss_config=run.config.model.loss)
-  step = step_lib.make_train_step(run.graphdef, run.tx, run.schedule, loss_fn,
+  step = step_lib.make_train_step(run.graphdef, run.tx, run.schedule,
+                                  factory.loss_fn(run.config.model),
                                   ema_decay=run.config.train.ema_decay,
                                   compute_dtype=run.config.train.compute_dtype)
 
@@ -141,19 +140,10 @@ def jit_train_step(run: Run):
 
 def jit_eval_step(run: Run):
   """Model + mode aggregation as one jitted function: (params, model_state, batch) -> modes."""
-  aggregate = functools.partial(_aggregate, agg_config=run.config.model.aggregation)
-  step = step_lib.make_eval_step(run.graphdef, aggregate,
+  step = step_lib.make_eval_step(run.graphdef, factory.output_modes_fn(run.config.model),
                                  compute_dtype=run.config.train.compute_dtype)
   sharded = parallel.batch_sharded(run.mesh)
   return jax.jit(step, out_shardings=(sharded, sharded))
-
-
-def _loss(prediction, batch, loss_config):
-  return loss_lib.compute_loss(prediction, batch, loss_config)
-
-
-def _aggregate(prediction, agg_config):
-  return aggregation.aggregate_modes(prediction, agg_config)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -202,9 +192,9 @@ def fit_intention_points(run: Run) -> Optional[np.ndarray]:
   Every process reads the same files from the start (no shuffle, no cache), so all processes
   fit the same points.
   """
-  d = run.config.model.decoder
-  if d.intention_points == "none":
+  if not factory.uses_intention_points(run.config.model):
     return None
+  d = run.config.model.decoder
   c = _process_data_config(run.config.data, run.mesh)  # a copy
   c.cache_examples = False
 

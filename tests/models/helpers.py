@@ -69,3 +69,23 @@ def scramble_padding(batch, rng):
     x = fields[ids]  # any id where there is nothing, -1 included
     x[pad] = rng.integers(-1, depth, size=x.shape, dtype=np.int8)[pad]
   return batch_lib.unflatten(fields)
+
+
+def with_weights_of(model, state):
+  """(graphdef, state) of `model` (a split model) with every variable it shares with `state`
+  copied from there: a baseline with a +PnF model's weights."""
+  graphdef, own = model
+  source = dict(nnx.to_flat_state(state))
+  return graphdef, nnx.from_flat_state([(path, source[path])
+                                        for path, _ in nnx.to_flat_state(own)])
+
+
+def opened_gates(state):
+  """The state with every PnF gate parameter moved off its closed initial value (as training
+  would), so that answers reach the forecast."""
+  def open_gate(path, x):
+    names = [str(getattr(p, "key", getattr(p, "name", p))) for p in path]
+    if "pnf" in names and "gain" in names:
+      return x + 0.5
+    return x
+  return jax.tree_util.tree_map_with_path(open_gate, state)

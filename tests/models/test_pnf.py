@@ -20,24 +20,9 @@ from tests.models import helpers
 
 def _baseline_with_same_weights(pnf_graphdef, pnf_state):
   """The same model without PnF, its weights copied from the PnF model."""
-  graphdef, state = helpers.build(helpers.tiny_config(enabled=False), seed=123)
-  pnf_flat = dict(nnx.to_flat_state(pnf_state))
-  flat = nnx.to_flat_state(state)
-  copied = [(path, pnf_flat[path]) for path, _ in flat]
-  return graphdef, nnx.from_flat_state(copied)
-
-
-def _opened_gates(state):
-  """The state with every PnF gate parameter moved off its closed initial value (as training
-  would), so that answers reach the forecast."""
-  def open_gate(path, x):
-    names = [str(p) for p in path]
-    if "pnf" in names and "gain" in names:
-      return x + 0.5
-    return x
-  return jax.tree_util.tree_map_with_path(
-      lambda path, x: open_gate([getattr(p, "key", getattr(p, "name", p)) for p in path], x),
-      state)
+  del pnf_graphdef
+  return helpers.with_weights_of(helpers.build(helpers.tiny_config(enabled=False), seed=123),
+                                 pnf_state)
 
 
 @pytest.mark.parametrize("gain", ["learned", "constant"])
@@ -63,7 +48,7 @@ def test_the_gate_starts_closed_and_opens_under_the_gradient(gain):
 @pytest.mark.parametrize("gain", ["learned", "constant", "none"])
 def test_zero_multihots_equal_the_model_without_pnf(gain):
   graphdef, state = helpers.build(helpers.tiny_config(enabled=True, gain=gain))
-  state = _opened_gates(state)
+  state = helpers.opened_gates(state)
   base_graphdef, base_state = _baseline_with_same_weights(graphdef, state)
   batch = helpers.batch(seed=3)
   zero = batch_lib.replace_fields(batch, {
@@ -81,7 +66,7 @@ def test_zero_multihots_equal_the_model_without_pnf(gain):
 def test_disabled_groups_are_masked_out():
   groups = [g for g in vocab.GROUPS if g != "signal"]
   graphdef, state = helpers.build(helpers.tiny_config(enabled=True, groups=groups))
-  state = _opened_gates(state)
+  state = helpers.opened_gates(state)
   batch = helpers.batch(seed=4)
   base = helpers.forward(graphdef, state, batch)
   signal = batch_lib.replace_fields(batch, {"mllm/agent_multihot":

@@ -6,7 +6,7 @@ import re
 import pytest
 from ml_collections import config_dict
 
-from configs import nuscenes_wayformer, womd_wayformer
+from configs import nuscenes_wayformer, womd_motionlm, womd_wayformer
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
 # Files that define config keys (a key written there is not a key read).
@@ -46,6 +46,18 @@ def test_every_nuscenes_key_is_read_and_there_is_no_demo(variant):
   _assert_every_key_read(config)
   with pytest.raises(ValueError, match="no demo variant"):
     nuscenes_wayformer.get_config("demo")
+
+
+@pytest.mark.parametrize("variant", ["", "baseline", "tiny", "demo", "demo,baseline",
+                                     "gain=constant,no_scene,tiny"])
+def test_every_motionlm_key_is_read_and_it_shares_the_wayformer_encoder(variant):
+  config = womd_motionlm.get_config(variant)
+  _assert_every_key_read(config)
+  wayformer = womd_wayformer.get_config(variant)
+  assert config.model.name == "motionlm" and "decoder" not in config.model
+  for shared in ("encoder", "pnf", "d_model", "num_heads", "ffn_dim"):
+    assert config.model[shared] == wayformer.model[shared], shared
+  assert config.data == wayformer.data and config.train == wayformer.train
 
 
 def _assert_every_key_read(config):
