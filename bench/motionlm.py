@@ -9,10 +9,11 @@ Prints one table:
     cache's speed-up; the two give the same tokens (tests/models/test_motionlm.py);
   - the train step (forward, loss, backward, AdamW) of MotionLM and of the Wayformer of the
     same config variant (configs/womd_wayformer.py), scenarios per second;
-  - the motion tokens' quantisation error (metres): ground truth -> greedy tokens -> positions,
-    at the token steps and at every record step (with the interpolation between tokens), mean
-    and 99th percentile, on the real WOMD record in ../shared/fixtures/womd (when present) and
-    on the synthetic demo's validation split (generated if not cached).
+  - the motion tokens' quantisation error (metres): every agent valid at the current step, in
+    its own frame, ground truth -> greedy tokens -> positions, at the token steps and at every
+    record step (with the interpolation between tokens), mean and 99th percentile, on the real
+    WOMD record in ../shared/fixtures/womd (when present) and on the synthetic demo's
+    validation split (generated if not cached).
 Inputs of the speed rows are random arrays of the run's layout (`random_batch`), not data.
 """
 
@@ -40,7 +41,7 @@ from flax import nnx  # noqa: E402
 
 from pnf_jax import config_args  # noqa: E402
 from pnf_jax.data import pipeline  # noqa: E402
-from pnf_jax.data.batch import flatten_targets, random_batch  # noqa: E402
+from pnf_jax.data.batch import random_batch  # noqa: E402
 from pnf_jax.mllm import vocab  # noqa: E402
 from pnf_jax.models import factory  # noqa: E402
 from pnf_jax.train import demo  # noqa: E402
@@ -103,25 +104,33 @@ def _train_seconds(config, layout, batch) -> float:
   return _median_seconds(run, _STEPS.value)
 
 
-def _quantisation(tokenizer, batches) -> tuple[str, ...]:
-  """(token-step mean, p99, all-step mean, p99, targets) over the batches' valid targets."""
-  at_tokens, at_steps, targets = [], [], 0
+def _quantisation(tokenizer, batches, timing) -> tuple[str, ...]:
+  """(token-step mean, p99, all-step mean, p99, agents) over every agent of the batches' tracks
+  valid at the current step, each in its own frame (origin and heading now), as a target."""
+  at_tokens, at_steps, agents = [], [], 0
+  now, steps = timing.current_index, tokenizer.token_step_indices()
   for batch in batches:
-    t = flatten_targets(batch.targets)
-    agents = flatten_targets(batch.agents)
-    keep = np.asarray(t.valid)
-    xy, v = np.asarray(agents.xy[:, 0, -1])[keep], np.asarray(agents.velocity[:, 0, -1])[keep]
-    future, valid = np.asarray(t.future_xy)[keep], np.asarray(t.future_valid)[keep]
-    tokens, _ = tokenizer.tokenize(future, valid, xy, v)
-    back = np.asarray(tokenizer.detokenize(tokens, xy, v))
-    path = np.asarray(tokenizer.upsample(back, xy))
-    steps = tokenizer.token_step_indices()
-    at_tokens.append(np.linalg.norm(back - future[:, steps], axis=-1)[valid[:, steps]])
-    at_steps.append(np.linalg.norm(path - future, axis=-1)[valid])
-    targets += int(keep.sum())
+    tracks = np.asarray(batch.tracks.trajectory, np.float64)  # [B,N,G,7]
+    valid = np.asarray(batch.tracks.valid)
+    keep = valid[:, :, now]
+    track, ok = tracks[keep], valid[keep]  # [K,G,7], [K,G]
+    heading = track[:, now, 4]
+    rotation = np.stack([np.stack([np.cos(heading), np.sin(heading)], -1),
+                         np.stack([-np.sin(heading), np.cos(heading)], -1)], -2)  # [K,2,2]
+    frame = lambda xy: np.einsum("kij,k...j->k...i", rotation, xy)  # noqa: E731
+    future = frame(track[:, now + 1:, :2] - track[:, now, None, :2]).astype(np.float32)
+    velocity = frame(track[:, now, 5:7]).astype(np.float32)
+    start = np.zeros_like(velocity)
+    future_ok = ok[:, now + 1:]
+    tokens, _ = tokenizer.tokenize(future, future_ok, start, velocity)
+    back = np.asarray(tokenizer.detokenize(tokens, start, velocity))
+    path = np.asarray(tokenizer.upsample(back, start))
+    at_tokens.append(np.linalg.norm(back - future[:, steps], axis=-1)[future_ok[:, steps]])
+    at_steps.append(np.linalg.norm(path - future, axis=-1)[future_ok])
+    agents += int(keep.sum())
   tok, allsteps = np.concatenate(at_tokens), np.concatenate(at_steps)
   return (f"{tok.mean():.3f}", f"{np.percentile(tok, 99):.3f}", f"{allsteps.mean():.3f}",
-          f"{np.percentile(allsteps, 99):.3f}", str(targets))
+          f"{np.percentile(allsteps, 99):.3f}", str(agents))
 
 
 def main(argv):
@@ -167,14 +176,14 @@ def main(argv):
         f" +-{tokenizer.max_delta_m} m per {tokenizer.interval_s} s step "
         f"({tokenizer.bin_m:.3f} m bins)")
   header = (f"{'data':<34} {'tokens mean':>11} {'p99':>7} {'all steps mean':>14} {'p99':>7} "
-            f"{'targets':>8}")
+            f"{'agents':>8}")
   print(header + "\n" + "-" * len(header))
   fixture = os.path.join(_SHARED.value, "fixtures", "womd", "motion_data_one_example.tfrecord")
   if os.path.exists(fixture):
     c = _copy(config.data)
     c.num_roadgraph_samples = 20000
     rows = _quantisation(tokenizer, pipeline.iterate_batches(fixture, c, layout, training=False,
-                                                             seed=0))
+                                                             seed=0), layout.timing)
     print(f"{'real WOMD (shared fixture)':<34} " + _row(rows))
   else:
     print(f"{'real WOMD (shared fixture)':<34} absent: {fixture}")
@@ -183,7 +192,7 @@ def main(argv):
   c.num_roadgraph_samples = config.demo.synthetic.num_roadgraph_samples
   batches = pipeline.iterate_batches(splits.validation, c, layout, training=False, seed=0)
   rows = _quantisation(tokenizer, (batch for _, batch in zip(range(_QUANT_RECORDS.value),
-                                                            batches)))
+                                                            batches)), layout.timing)
   print(f"{'SYNTHETIC demo validation split':<34} " + _row(rows))
   print(f"(retained heap: {_RETAINED})")
 

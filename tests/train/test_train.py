@@ -22,7 +22,7 @@ import ml_collections
 import numpy as np
 import pytest
 
-from configs import womd_wayformer
+from configs import womd_motionlm, womd_wayformer
 from pnf_jax.train import predict, train
 from pnf_jax.data import womd_spec
 
@@ -106,6 +106,24 @@ def test_evaluate_and_predict_a_checkpoint(reference):
   assert got.metadata["checkpoint_step"] == NUM_STEPS
   # The GT in the file lets minADE be recomputed without the dataset (up to 2 Hz sampling).
   assert np.isfinite(got.trajectory).all()
+
+
+def test_motionlm_with_pnf_trains_evaluates_and_forecasts_the_same_from_its_checkpoint(
+    dataset, tmp_path, compilation_cache_env):
+  """The MotionLM config through the same loop: it trains on the sidecars, its evaluation
+  samples rollouts keyed by scenario, so the checkpoint's evaluation equals the run's."""
+  del compilation_cache_env
+  base = _config(dataset)
+  config = womd_motionlm.get_config("tiny")
+  config.data, config.train, config.checkpoint = base.data, base.train, base.checkpoint
+  config.train.num_steps, config.train.eval_every_steps = 4, 4
+  assert config.model.pnf.enabled and config.model.name == "motionlm"
+  metrics = train.train_and_evaluate(config, str(tmp_path))
+  assert np.isfinite(metrics["minADE"]) and metrics["num_scenarios"] > 0
+  config.eval.checkpoint = "latest"
+  again = train.evaluate(config, str(tmp_path))
+  assert again["minADE"] == pytest.approx(metrics["minADE"], rel=1e-6)
+  assert again["mAP"] == pytest.approx(metrics["mAP"], rel=1e-6, abs=1e-9)
 
 
 def _latest_finished_step(workdir) -> int:
