@@ -55,11 +55,11 @@ def main(argv):
   host_memory.retain_freed_memory_on_cpu()  # as `python -m pnf_jax.main` does, before JAX starts
   import jax  # pylint: disable=g-import-not-at-top
   import numpy as np  # pylint: disable=g-import-not-at-top
-  from pnf_jax.train import demo, parallel, train  # pylint: disable=g-import-not-at-top
+  from pnf_jax.train import demo, parallel, sidecars, train  # pylint: disable=g-import-not-at-top
 
   base = _CONFIG.value
   splits = demo.ensure_dataset(base)
-  sidecars = demo.ensure_sidecars(base, splits) if base.model.pnf.enabled else ""
+  sidecars = sidecars.ensure_sidecars(base, splits) if base.model.pnf.enabled else ""
   config = demo.run_config(base, splits.train, splits.validation, sidecars,
                            base.model.pnf.enabled)
   warmup = FLAGS.log_every

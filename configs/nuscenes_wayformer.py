@@ -10,6 +10,10 @@ version's): v1.0-trainval trains on "train", chooses on "train_val" and reports 
 v1.0-mini trains on "mini_train" and evaluates on "mini_val". Evaluation scores K = 1, 5, 10
 as the devkit does and writes the challenge JSON and the paper's table under workdir/eval.
 
++PnF reads the sidecars of `data.sidecar_dir` (tools/annotate.py with a real backend and
+`--mllm.images=camera`); left empty, the run makes and reads the simulated backend's answers
+from the annotators' labels once (pnf_jax/train/sidecars.py), and its tables say so.
+
 Variants are those of configs/womd_wayformer.py (baseline, gain=, groups=, no_G, preset=,
 tiny) but demo: there is no synthetic nuScenes.
 """

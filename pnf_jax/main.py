@@ -78,6 +78,9 @@ def main(argv):
                        "--distributed")
     from pnf_jax.data.nuscenes import prepare  # pylint: disable=g-import-not-at-top
     prepare.point_config_at_converted(config, progress=config.logging.progress_bar)
+    if config.model.pnf.enabled and not config.data.sidecar_dir:
+      from pnf_jax.train import sidecars  # pylint: disable=g-import-not-at-top
+      config.data.sidecar_dir = sidecars.nuscenes_label_sidecars(config)
   if _MODE.value == "train_and_evaluate" and not config.data.train_files:
     from pnf_jax.train import demo  # pylint: disable=g-import-not-at-top
     demo.run_demo(demo_config(), workdir)

@@ -42,12 +42,12 @@ import ml_collections
 from pnf_jax.train import host_memory
 from pnf_jax.train import logs
 from pnf_jax.train import processes
+from pnf_jax.train import sidecars as sidecars_lib
 from pnf_jax.data import paths
 from pnf_jax.data.synthetic import config as synthetic_config_lib
 from pnf_jax.data.synthetic import writer as synthetic_writer
 from pnf_jax.eval import stderr, tables
 from pnf_jax.metrics import womd
-from pnf_jax.mllm import parse, prompts, vocab
 
 SYNTHETIC_LABEL = ("SYNTHETIC DATA: generated WOMD-format scenes with SIMULATED MLLM answers; "
                    "these numbers are not WOMD results")
@@ -127,61 +127,6 @@ def ensure_dataset(config: ml_collections.ConfigDict) -> Splits:
   return Splits(*(os.path.join(directory, f"{split}.tfrecord-*") for split, _ in counts))
 
 
-def _mllm_setting(config: ml_collections.ConfigDict) -> str:
-  c = config.mllm
-  return json.dumps({"model": c.model, "mode": c.mode, "simulated": c.simulated.to_dict(),
-                     "agent_classes": c.agent_classes, "images": c.images, "bev": c.bev.to_dict()},
-                    sort_keys=True, default=str)
-
-
-def sidecar_dir(config: ml_collections.ConfigDict, train_glob: str) -> str:
-  """Where `ensure_sidecars` keeps the answers of `config.mllm` for the dataset of train_glob.
-
-  One folder per MLLM setting (the annotate job refuses to mix settings in one folder), so
-  demo ablations over the simulated backend's accuracy or rates each get their own answers.
-  """
-  c = config.mllm
-  digest = hashlib.sha256(_mllm_setting(config).encode()).hexdigest()[:8]
-  return os.path.join(os.path.dirname(train_glob),
-                      f"mllm_{c.backend}_k{int(c.time_offset_s)}_{digest}")
-
-
-def ensure_sidecars(config: ml_collections.ConfigDict, globs: Sequence[str]) -> str:
-  """Annotates every shard with `config.mllm` (simulated by default); returns the sidecar dir.
-
-  A finished annotation is marked `COMPLETE` with what it was made from (the shards' names,
-  sizes and modification times, the MLLM settings, the parser, prompt and vocabulary versions);
-  while that still holds, nothing runs.
-  """
-  # TensorFlow loads here, in the +PnF run's process: the parent that waits on the runs never
-  # imports it (its pages would count once more in the side-by-side memory).
-  from pnf_jax.data import files  # pylint: disable=g-import-not-at-top
-  from pnf_jax.mllm import annotate as annotate_lib  # pylint: disable=g-import-not-at-top
-  c = config.mllm
-  setting = _mllm_setting(config)
-  directory = sidecar_dir(config, globs[0])
-  shards = files.list_shards(",".join(g for g in globs if g))
-  # What the sidecars were made from. When `COMPLETE` holds the same, the annotation is not run
-  # again: a run over cached answers still reads, plans and rewrites every shard.
-  stats = [(os.path.basename(s), os.stat(s)) for s in shards]
-  made_from = json.dumps({"shards": [(name, st.st_size, st.st_mtime_ns) for name, st in stats],
-                          "settings": setting, "parser": parse.PARSER_VERSION,
-                          "prompts": prompts.PROMPT_VERSION, "vocab": vocab.VOCAB_VERSION},
-                         sort_keys=True)
-  complete = os.path.join(directory, "COMPLETE")
-  if os.path.exists(complete):
-    with open(complete, encoding="utf-8") as f:
-      if f.read() == made_from:
-        return directory
-  report = annotate_lib.annotate(shards, directory, c)
-  if not report.finished:
-    raise RuntimeError(f"MLLM annotation stopped early ({report.stopped or 'incomplete'}); "
-                       f"re-run to continue:\n{report.table()}")
-  with open(complete, "w", encoding="utf-8") as f:
-    f.write(made_from)
-  return directory
-
-
 def run_config(config: ml_collections.ConfigDict, train_glob: str, eval_glob: str,
                sidecar_dir: str, pnf: bool, test_glob: str = "") -> ml_collections.ConfigDict:
   """The config of one demo run: the given config on the generated data, PnF on or off."""
@@ -233,7 +178,7 @@ def prepare_dataset(config_dict: dict) -> tuple[Splits, float]:
 
 def prepare_sidecars(config_dict: dict, globs: Sequence[str]) -> None:
   """`ensure_sidecars` from the config as a dict: the +PnF run's `prepare` work."""
-  ensure_sidecars(ml_collections.ConfigDict(config_dict), globs)
+  sidecars_lib.ensure_sidecars(ml_collections.ConfigDict(config_dict), globs)
 
 
 def _run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
@@ -250,7 +195,7 @@ def _run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]
     splits, data_s = prepare_dataset(config.to_dict())
   splits = Splits(*splits)
   t_data = time.perf_counter()
-  sidecars = sidecar_dir(config, splits.train)
+  sidecars = sidecars_lib.sidecar_dir(config, splits.train)
   # The +PnF run's MLLM annotation is its `prepare` work: side by side, in its own process
   # while the baseline already starts (that process loads TensorFlow to train anyway).
   annotate = functools.partial(prepare_sidecars, config.to_dict(), list(splits))

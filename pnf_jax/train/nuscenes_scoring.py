@@ -24,7 +24,10 @@ KS = (1, 5, 10)
 class ChallengeScorer:
   """Pools the predictions of an evaluation pass over converted nuScenes shards."""
 
-  def __init__(self, files: str):
+  def __init__(self, files: str, answers_label: str = ""):
+    """answers_label: how the MLLM answers the run read were made (the sidecar manifest's
+    label, e.g. simulated), printed with the table; "" for none or real answers."""
+    self.answers_label = answers_label
     self.index = convert.SplitIndex.of_shards(files_lib.list_shards(files))
     self.accumulator = nuscenes_metrics.PredictionAccumulator()
 
@@ -75,5 +78,5 @@ class ChallengeScorer:
       f.write(nuscenes_metrics.paper_table(
           metrics, f"nuScenes prediction challenge, {tag} at step {step} "
           f"({len(self.accumulator.tokens)} of the split's {len(self.index.tokens)} "
-          "instances)"))
+          "instances)" + (f"; {self.answers_label}" if self.answers_label else "")))
     return metrics, files

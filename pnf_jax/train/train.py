@@ -224,8 +224,7 @@ def fit_intention_points(run: Run) -> Optional[np.ndarray]:
 
 _NO_SIDECARS = (
     "PnF is enabled (config.model.pnf.enabled) but config.data.sidecar_dir is empty: make the "
-    "MLLM sidecars (tools/annotate.py; on nuScenes --mllm.backend=simulated answers from the "
-    "annotators' labels) or run the baseline (:baseline)")
+    "MLLM sidecars (tools/annotate.py) or run the baseline (:baseline)")
 
 
 def _sidecar_dir(run: Run) -> Optional[str]:
@@ -293,7 +292,9 @@ def _evaluate_nuscenes(run: Run, eval_step, state: step_lib.TrainState, workdir:
   the pooled predictions and the paper's table (`nuscenes_scoring.ChallengeScorer.write`)."""
   if jax.process_count() > 1:
     raise NotImplementedError("nuScenes evaluation runs on one process (its splits are small)")
-  scorer = nuscenes_scoring.ChallengeScorer(files or run.config.data.eval_files)
+  made = manifest.read_manifest(run.config.data.sidecar_dir) if run.uses_mllm else None
+  scorer = nuscenes_scoring.ChallengeScorer(files or run.config.data.eval_files,
+                                            answers_label=(made or {}).get("label", ""))
   for host_batch, _, trajectories, scores in infer(run, eval_step, state, files):
     scorer.add(host_batch, parallel.to_local(trajectories), parallel.to_local(scores))
     if stop():

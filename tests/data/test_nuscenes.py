@@ -312,10 +312,11 @@ def test_the_labels_are_the_simulated_mllm_present_answers(converted, tmp_path):
     annotate.annotate(shards, str(tmp_path / "oracle"), c)
 
 
-def test_train_evaluate_and_the_devkit_scores_our_json(converted, sidecars, tmp_path):
-  """`python -m pnf_jax.main` (+PnF, the sidecars above) on the tree: trains on mini_train,
-  evaluates on mini_val, writes the table and the challenge JSON; the devkit's compute_metrics
-  of that JSON equals ours."""
+def test_train_evaluate_and_the_devkit_scores_our_json(converted, tmp_path):
+  """`python -m pnf_jax.main` (+PnF with no sidecar folder: it makes the simulated answers
+  from the labels) on the tree: trains on mini_train, evaluates on mini_val, writes the table
+  (labelled simulated) and the challenge JSON; the devkit's compute_metrics of that JSON
+  equals ours."""
   from nuscenes.eval.prediction import metrics as devkit_metrics  # pylint: disable=g-import-not-at-top
   from nuscenes.eval.prediction.compute_metrics import compute_metrics  # pylint: disable=g-import-not-at-top
   from nuscenes.eval.prediction.config import PredictionConfig  # pylint: disable=g-import-not-at-top
@@ -326,12 +327,14 @@ def test_train_evaluate_and_the_devkit_scores_our_json(converted, sidecars, tmp_
   env = {**os.environ, "PNF_JAX_CACHE": str(tmp_path / "cache"), "JAX_PLATFORMS": "cpu"}
   done = subprocess.run(
       [sys.executable, "-m", "pnf_jax.main", "--config=configs/nuscenes_wayformer.py:tiny",
-       f"--config.data.sidecar_dir={sidecars[0]}",
        f"--workdir={workdir}", f"--config.data.nuscenes_root={facts.root}",
        "--config.data.nuscenes_version=v1.0-mini",
        f"--config.data.nuscenes_converted_dir={config.data.nuscenes_converted_dir}"],
       capture_output=True, text=True, timeout=600, cwd=REPO, env=env, check=False)
   assert done.returncode == 0, done.stderr[-3000:]
+  assert "PnF reads SIMULATED MLLM answers from the nuScenes annotators' labels" in done.stdout
+  made = json.loads((workdir / "config.json").read_text())["data"]["sidecar_dir"]
+  assert made and os.path.isdir(made)
   step = config.train.num_steps
   # --mode=predict, in this process (one compile, no second start): the latest checkpoint is
   # the final state, so its challenge JSON is the last evaluation's (to the rounding of this
@@ -339,7 +342,7 @@ def test_train_evaluate_and_the_devkit_scores_our_json(converted, sidecars, tmp_
   predict_config = nuscenes_wayformer.get_config("tiny")
   predict_config.data.update(nuscenes_root=facts.root, nuscenes_version="v1.0-mini",
                              nuscenes_converted_dir=config.data.nuscenes_converted_dir,
-                             sidecar_dir=sidecars[0])
+                             sidecar_dir=made)
   predict_config.eval.checkpoint = "latest"
   prepare.point_config_at_converted(predict_config, progress=False)
   train.predict(predict_config, str(workdir))
@@ -353,6 +356,7 @@ def test_train_evaluate_and_the_devkit_scores_our_json(converted, sidecars, tmp_
   ours = ours.get("metrics", ours)
   table = (workdir / "eval" / f"nuscenes_eval_{step}.md").read_text()
   assert "| minADE_1 | minADE_5 | minFDE_1 | minFDE_5 | MissRate@2m_5 |" in table
+  assert "SIMULATED" in table.splitlines()[0], table.splitlines()[0]
   predictions = json.loads((workdir / "eval" / f"nuscenes_eval_{step}.json").read_text())
   assert len(predictions) == len(facts.splits["mini_val"]) == ours["num_predictions"]
   helper = PredictHelper(NuScenes("v1.0-mini", dataroot=facts.root, verbose=False))

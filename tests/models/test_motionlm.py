@@ -1,6 +1,7 @@
 """MotionLM: motion tokens, the causal mask, the KV cache, sampling masks, rollout modes, PnF."""
 
 import dataclasses
+import re
 
 import jax
 import jax.numpy as jnp
@@ -10,7 +11,8 @@ from flax import nnx
 
 from pnf_jax.data import batch as batch_lib
 from pnf_jax.data import womd_spec
-from pnf_jax.models import aggregation, factory, loss, motionlm, presets
+from pnf_jax.mllm import vocab
+from pnf_jax.models import aggregation, factory, loss, motionlm, presets, summary
 from pnf_jax.models.motion_tokens import MotionTokenizer
 from tests.models import helpers
 
@@ -190,3 +192,15 @@ def test_zero_multihots_equal_motionlm_without_pnf():
   without = run(base_graphdef, base_state, zero)
   np.testing.assert_allclose(run(graphdef, state, zero), without, rtol=1e-5, atol=1e-5)
   assert not np.allclose(run(graphdef, state, batch), without, atol=1e-4)  # answers reach it
+
+
+@pytest.mark.parametrize("pnf", [True, False])
+def test_the_summary_of_the_motionlm_config_ends_with_its_counts(pnf):
+  from configs import womd_motionlm  # pylint: disable=g-import-not-at-top
+  config = womd_motionlm.get_config("" if pnf else "baseline")
+  layout = summary.preset_layout("paper", vocab.multihot_dims(pnf))
+  table = summary.format_table(summary.abstract_model(config.model, layout))
+  total, pnf_params = map(int, re.fullmatch(r"total_params=(\d+) pnf_params=(\d+)",
+                                            table.splitlines()[-1]).groups())
+  assert total > 1_000_000 and (pnf_params > 0) == pnf
+  assert "decoder/layers" in table and "encoder/" in table

@@ -29,11 +29,11 @@ def tiny_demo(tmp_path_factory) -> tuple[str, str]:
   """(data dir, sidecar dir): a small synthetic WOMD dataset with simulated MLLM sidecars,
   made by the demo's helpers."""
   from configs import womd_wayformer  # pylint: disable=g-import-not-at-top
-  from pnf_jax.train import demo  # pylint: disable=g-import-not-at-top
+  from pnf_jax.train import demo, sidecars  # pylint: disable=g-import-not-at-top
   config = womd_wayformer.get_config("demo,tiny")
   config.demo.data_dir = str(tmp_path_factory.mktemp("synthetic"))
   splits = demo.ensure_dataset(config)
-  sidecar_dir = demo.ensure_sidecars(config, splits)
+  sidecar_dir = sidecars.ensure_sidecars(config, splits)
   return config.demo.data_dir, sidecar_dir
 
 

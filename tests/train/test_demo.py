@@ -14,6 +14,7 @@ from configs import womd_wayformer
 from pnf_jax.train import demo
 from pnf_jax.train import logs
 from pnf_jax.train import processes
+from pnf_jax.train import sidecars
 from pnf_jax.metrics import womd
 from pnf_jax.mllm import parse
 
@@ -164,19 +165,19 @@ def test_finished_sidecars_are_not_annotated_again(tiny_demo, tmp_path, monkeypa
   monkeypatch.setattr(annotate_lib, "annotate",
                       lambda *a, **k: calls.append(a) or annotate(*a, **k))
   copied_sidecars = str(copy / os.path.basename(sidecar_dir))
-  assert demo.ensure_sidecars(config, splits) == copied_sidecars
+  assert sidecars.ensure_sidecars(config, splits) == copied_sidecars
   assert not calls  # marked COMPLETE by the fixture's annotation: nothing ran
   monkeypatch.setattr(parse, "PARSER_VERSION", "pnf-parse-test")  # the answers need re-parsing
-  assert demo.ensure_sidecars(config, splits) == copied_sidecars
+  assert sidecars.ensure_sidecars(config, splits) == copied_sidecars
   assert len(calls) == 1
-  assert demo.ensure_sidecars(config, splits) == copied_sidecars
+  assert sidecars.ensure_sidecars(config, splits) == copied_sidecars
   assert len(calls) == 1  # marked again
   os.remove(os.path.join(copied_sidecars, "COMPLETE"))  # e.g. a killed annotation
-  demo.ensure_sidecars(config, splits)
+  sidecars.ensure_sidecars(config, splits)
   assert len(calls) == 2
   shard = sorted(glob.glob(train_glob))[0]
   os.utime(shard, ns=(os.stat(shard).st_atime_ns, os.stat(shard).st_mtime_ns + 10**9))
-  demo.ensure_sidecars(config, splits)  # a shard written again
+  sidecars.ensure_sidecars(config, splits)  # a shard written again
   assert len(calls) == 3
 
 
@@ -203,7 +204,7 @@ def test_demo_annotation_renders_images_when_asked(tiny_demo, tmp_path):
   config.mllm.images = "bev"
   config.mllm.simulated.request_log = str(tmp_path / "requests.jsonl")
   splits = demo.ensure_dataset(config)
-  with_images = demo.ensure_sidecars(config, splits)
+  with_images = sidecars.ensure_sidecars(config, splits)
   with open(tmp_path / "requests.jsonl", encoding="utf-8") as f:
     logged = [json.loads(line) for line in f]
   assert logged and all(r["images"] == 1 for r in logged)

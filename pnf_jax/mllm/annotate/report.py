@@ -5,7 +5,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-SIMULATED_LABEL = "SIMULATED MLLM answers (from synthetic hidden variables, no model called)"
+SIMULATED_LABEL = ("SIMULATED MLLM answers (from the records' hidden variables: the synthetic "
+                   "generator's, or nuScenes annotators' labels; no model called)")
 
 
 @dataclasses.dataclass
