@@ -1,6 +1,7 @@
 """Prints a model's parameter table per module and a final `total_params=N pnf_params=M` line.
 
   python tools/model_summary.py --config=configs/womd_wayformer.py
+  python tools/model_summary.py --config=configs/womd_motionlm.py   # the MotionLM decoder
   python tools/model_summary.py --preset=unitraj_parity   # a preset with its default layout
 
 With --config the layout is the run's (`pnf_jax.train.train.batch_layout`).
