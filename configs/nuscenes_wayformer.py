@@ -42,6 +42,7 @@ def get_config(arg: str = "") -> config_dict.ConfigDict:
   d.nuscenes_converted_dir = ""  # "" = under $PNF_JAX_CACHE/nuscenes, keyed by the settings
   d.nuscenes_map_radius_m = 100.0  # map elements kept around the ego
   d.nuscenes_num_shards = 8
+  d.num_roadgraph_samples = 20000  # what the converter writes into each record
   # Challenge instances per record: a sample has a few (a sample with more is written as
   # several records), and a record's bytes grow with the slots, filled or not.
   d.num_targets = 4 if d.num_targets > 2 else d.num_targets

@@ -78,7 +78,8 @@ def _data_config() -> config_dict.ConfigDict:
   c.eval_files = ""  # the validation split: every evaluation and choice reads it
   c.test_files = ""  # evaluated once, by the final state only ("" none)
   c.sidecar_dir = ""  # the MLLM sidecars of both splits (tools/annotate.py); PnF needs them
-  c.num_roadgraph_samples = 20000  # in each record: 20000 for WOMD v1.0/v1.1, 30000 for v1.2+
+  # In each record: 20000 for WOMD v1.0/v1.1, 30000 for v1.2+; 0 reads it from the first record.
+  c.num_roadgraph_samples = 0
   c.num_targets = 8  # targets per scenario (tracks_to_predict)
   c.num_agents = 32  # context agents per target, the target included
   c.num_polylines = 256  # nearest roadgraph segments per target

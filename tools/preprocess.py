@@ -47,6 +47,7 @@ def main(argv):
   layout = train.batch_layout(config)
   files = pipeline.process_files(files_lib.list_shards(data.train_files), _SHARD_INDEX.value,
                                  _SHARD_COUNT.value)
+  pipeline.resolve_roadgraph_samples(data)
   records_lib.check_first_record(files[0], data.num_roadgraph_samples, timing=layout.timing)
   stats = records_lib.PipelineStats()
   start = time.perf_counter()

@@ -29,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import itertools
+import logging
 import os
 import re
 from typing import Any, Iterator, Sequence
@@ -60,6 +61,36 @@ def layout_from_config(data_config, multihot_dims: tuple[int, int] = (0, 0)
       num_polylines=data_config.num_polylines,
       points_per_polyline=data_config.points_per_polyline,
       agent_multihot_dim=multihot_dims[0], scene_multihot_dim=multihot_dims[1])
+
+
+def resolve_roadgraph_samples(data_config, files: Sequence[str] | None = None) -> int:
+  """Sets `data_config.num_roadgraph_samples` when it is 0 ("read it from the data"): the
+  roadgraph length of the first record of `files`, or of the first train (else eval, else
+  test) shard, 20000 for WOMD v1.0/v1.1 and 30000 for v1.2+. Every shard is then checked
+  against it as before. Returns the value."""
+  if data_config.num_roadgraph_samples:
+    return int(data_config.num_roadgraph_samples)
+  candidates = [list(files)] if files else [
+      files_lib.list_shards(f) for f in (data_config.get("train_files"),
+                                         data_config.get("eval_files"),
+                                         data_config.get("test_files")) if f]
+  for shards in candidates:
+    if not shards:
+      continue
+    example = records_lib.read_first_example(shards[0])
+    if example is None:
+      raise ValueError(f"{shards[0]} has no records to read the roadgraph length from: set "
+                       "data.num_roadgraph_samples (20000 for WOMD v1.0/v1.1, 30000 for v1.2+)")
+    try:
+      n = womd_spec.detect_roadgraph_samples(example)
+    except womd_spec.SchemaError as e:
+      raise womd_spec.SchemaError(f"{shards[0]}: record 0: {e}") from None
+    logging.info("data.num_roadgraph_samples=%d (%s), read from %s", n,
+                 womd_spec.format_version(n), shards[0])
+    data_config.num_roadgraph_samples = n
+    return n
+  raise ValueError("data.num_roadgraph_samples=0 reads the roadgraph length from the data, "
+                   "but no train, eval or test files are set")
 
 
 def process_files(files: Sequence[str], process_index: int, process_count: int) -> list[str]:
@@ -402,6 +433,8 @@ def iterate_batches(files: str | Sequence[str], data_config, layout: batch_lib.B
   """numpy `Batch`es for this process (see `build_dataset`); `stats` is updated as it goes."""
   stats = stats if stats is not None else records_lib.PipelineStats()
   all_files = files_lib.list_shards(files) if isinstance(files, str) else list(files)
+  if not data_config.num_roadgraph_samples:  # 0: the first record says
+    resolve_roadgraph_samples(data_config, all_files)
   mine = process_files(all_files, process_index, process_count)
   records_lib.check_first_record(mine[0], data_config.num_roadgraph_samples,
                                  data_config.skip_corrupt, layout.timing)

@@ -50,13 +50,22 @@ def check_first_record(path: str, num_roadgraph_samples: int,
   Read through `RecordReader`, as the pipeline reads: a corrupt or truncated first record is
   a CorruptRecordError naming file and record, or under `skip_corrupt` left to the pipeline,
   which skips and counts it."""
+  example = read_first_example(path, skip_corrupt)
+  if example is not None:
+    womd_spec.check_example_schema(example, num_roadgraph_samples, path, 0, timing)
+
+
+def read_first_example(path: str, skip_corrupt: bool = False) -> tf.train.Example | None:
+  """The first record of `path` read as the pipeline reads it (a corrupt one is a
+  CorruptRecordError naming file and record; under `skip_corrupt`, None), as a tf.Example;
+  None for a file without records."""
   reader = RecordReader(PipelineStats(), skip_corrupt)  # its counts are the pipeline's to keep
   for raw in itertools.islice(reader(path), 1):
     try:
-      example = tf.train.Example.FromString(raw)
+      return tf.train.Example.FromString(raw)
     except message_lib.DecodeError as e:
       raise womd_spec.SchemaError(f"{path}: record 0: not a tf.Example ({e})") from None
-    womd_spec.check_example_schema(example, num_roadgraph_samples, path, 0, timing)
+  return None
 
 
 def diagnose_schema(files: Sequence[str], num_roadgraph_samples: int,

@@ -364,6 +364,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
   several runs share one terminal (`pnf_jax.train.processes`).
   """
   check_inputs(config, workdir)
+  pipeline.resolve_roadgraph_samples(config.data)  # before config.json records it
   os.makedirs(workdir, exist_ok=True)
   _write_config(config, workdir)
   run = setup_run(config)
@@ -513,6 +514,7 @@ def _restore_for_inference(config, workdir) -> tuple[Run, step_lib.TrainState, i
     raise ValueError(
         "config.data.eval_files is empty: pass --config.data.eval_files=... (and the run's "
         "sizes; a demo run's full config is in DIR/baseline/config.json and DIR/pnf/config.json)")
+  pipeline.resolve_roadgraph_samples(config.data)
   run = setup_run(config)
   with make_checkpointer(config, workdir) as checkpointer:
     step = checkpointer.resolve_step(str(config.eval.checkpoint))

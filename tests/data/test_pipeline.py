@@ -190,12 +190,8 @@ def test_schema_error_names_file_record_key_and_shapes(womd_fixture, tmp_path):
 
 def test_v12_record_with_v10_config_fails_fast_with_the_fix(womd_fixture, tmp_path):
   (example,) = womd_records.read_examples(womd_fixture)
-  def grow(f):
-    for key, per in (("xyz", 3), ("dir", 3)):
-      f[f"roadgraph_samples/{key}"].float_list.value.extend([0.0] * 10000 * per)
-    for key in ("type", "id", "valid"):
-      f[f"roadgraph_samples/{key}"].int64_list.value.extend([0] * 10000)
-  path = womd_records.write_records(tmp_path / "v12.tfrecord", [womd_records.variant(example, grow)])
+  path = womd_records.write_records(tmp_path / "v12.tfrecord",
+                                    [womd_records.variant(example, _grow_roadgraph)])
   cfg = data_config()
   layout = pipeline.layout_from_config(cfg)
   with pytest.raises(womd_spec.SchemaError, match="num_roadgraph_samples=30000"):
@@ -203,6 +199,35 @@ def test_v12_record_with_v10_config_fails_fast_with_the_fix(womd_fixture, tmp_pa
   cfg = data_config(num_roadgraph_samples=30000)
   (batch,) = list(pipeline.iterate_batches(str(path), cfg, layout, training=False, seed=0))
   assert batch.scenario_valid[0] and batch.roadgraph.valid[0].any()
+
+
+def test_the_roadgraph_length_is_read_from_the_first_record_when_unset(womd_fixture, tmp_path):
+  """data.num_roadgraph_samples=0: a v1.0/v1.1 record (20000) and a v1.2+ one (30000) each
+  set it, and both read as with the number given."""
+  (example,) = womd_records.read_examples(womd_fixture)
+  v12 = womd_records.write_records(tmp_path / "v12.tfrecord",
+                                   [womd_records.variant(example, _grow_roadgraph)])
+  v10 = womd_records.write_records(tmp_path / "v10.tfrecord", [example])
+  for path, length in ((v10, 20000), (v12, 30000)):
+    cfg = data_config(num_roadgraph_samples=0, train_files="", eval_files=str(path))
+    assert pipeline.resolve_roadgraph_samples(cfg) == length == cfg.num_roadgraph_samples
+    auto = data_config(num_roadgraph_samples=0)
+    layout = pipeline.layout_from_config(auto)
+    (got,) = list(pipeline.iterate_batches(str(path), auto, layout, training=False, seed=0))
+    (want,) = list(pipeline.iterate_batches(str(path), data_config(num_roadgraph_samples=length),
+                                            layout, training=False, seed=0))
+    for name, value in batch_lib.flatten(want).items():
+      np.testing.assert_array_equal(batch_lib.flatten(got)[name], value, err_msg=name)
+  with pytest.raises(ValueError, match="no train, eval or test files"):
+    pipeline.resolve_roadgraph_samples(data_config(num_roadgraph_samples=0, train_files="",
+                                                   eval_files="", test_files=""))
+
+
+def _grow_roadgraph(f):
+  for key, per in (("xyz", 3), ("dir", 3)):
+    f[f"roadgraph_samples/{key}"].float_list.value.extend([0.0] * 10000 * per)
+  for key in ("type", "id", "valid"):
+    f[f"roadgraph_samples/{key}"].int64_list.value.extend([0] * 10000)
 
 
 def test_nan_states_become_invalid_and_no_target_scenarios_are_counted(womd_fixture, tmp_path):

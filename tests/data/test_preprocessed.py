@@ -128,6 +128,7 @@ def test_the_womd_configs_folders_keep_their_names():
   bytes alone (a new setting that WOMD does not use must stay out of their digest)."""
   from configs import womd_wayformer  # pylint: disable=g-import-not-at-top
   cfg = womd_wayformer.get_config("").data
+  cfg.num_roadgraph_samples = 20000  # as read from a v1.0/v1.1 record (the default 0 reads it)
   assert preprocessed.format_folder(pipeline.layout_from_config(cfg), cfg) == "v2-771ab1bca685"
   assert preprocessed.format_folder(pipeline.layout_from_config(
       cfg, multihot_dims=vocab.MULTIHOT_DIMS), cfg) == "v2-f7d173f4b378"

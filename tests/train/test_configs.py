@@ -6,7 +6,7 @@ import re
 import pytest
 from ml_collections import config_dict
 
-from configs import nuscenes_wayformer, womd_motionlm, womd_wayformer
+from configs import nuscenes_motionlm, nuscenes_wayformer, womd_motionlm, womd_wayformer
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
 # Files that define config keys (a key written there is not a key read).
@@ -58,6 +58,19 @@ def test_every_motionlm_key_is_read_and_it_shares_the_wayformer_encoder(variant)
   for shared in ("encoder", "pnf", "d_model", "num_heads", "ffn_dim"):
     assert config.model[shared] == wayformer.model[shared], shared
   assert config.data == wayformer.data and config.train == wayformer.train
+
+
+@pytest.mark.parametrize("variant", ["", "baseline", "tiny"])
+def test_nuscenes_motionlm_tokens_run_at_the_records_2_hz(variant):
+  from pnf_jax.models import summary  # pylint: disable=g-import-not-at-top
+  from pnf_jax.train import train  # pylint: disable=g-import-not-at-top
+  config = nuscenes_motionlm.get_config(variant)
+  _assert_every_key_read(config)
+  assert config.data.dataset == "nuscenes" and config.model.name == "motionlm"
+  model = summary.abstract_model(config.model, train.batch_layout(config))
+  tokens = model.motion_tokens
+  assert (tokens.stride, tokens.num_steps) == (1, 12)  # 0.5 s tokens on 0.5 s steps, 6 s
+  assert config.model.aggregation.num_output_modes == 10 <= config.model.motionlm.num_rollouts
 
 
 def _assert_every_key_read(config):
