@@ -78,7 +78,9 @@ def main(argv):
                        "--distributed")
     from pnf_jax.data.nuscenes import prepare  # pylint: disable=g-import-not-at-top
     prepare.point_config_at_converted(config, progress=config.logging.progress_bar)
-    if config.model.pnf.enabled and not config.data.sidecar_dir:
+    # Training only: a checkpoint evaluated later must be given the answers it was trained on.
+    if (_MODE.value == "train_and_evaluate" and config.model.pnf.enabled
+        and not config.data.sidecar_dir):
       from pnf_jax.train import sidecars  # pylint: disable=g-import-not-at-top
       config.data.sidecar_dir = sidecars.nuscenes_label_sidecars(config)
   if _MODE.value == "train_and_evaluate" and not config.data.train_files:

@@ -65,32 +65,30 @@ def layout_from_config(data_config, multihot_dims: tuple[int, int] = (0, 0)
 
 def resolve_roadgraph_samples(data_config, files: Sequence[str] | None = None) -> int:
   """Sets `data_config.num_roadgraph_samples` when it is 0 ("read it from the data"): the
-  roadgraph length of the first record of `files`, or of the first train (else eval, else
-  test) shard, 20000 for WOMD v1.0/v1.1 and 30000 for v1.2+. Every shard is then checked
+  roadgraph length of the first readable record of `files`, or else of the train (then eval,
+  then test) shards, 20000 for WOMD v1.0/v1.1 and 30000 for v1.2+. Every shard is then checked
   against it as before. Returns the value."""
   if data_config.num_roadgraph_samples:
     return int(data_config.num_roadgraph_samples)
-  candidates = [list(files)] if files else [
-      files_lib.list_shards(f) for f in (data_config.get("train_files"),
-                                         data_config.get("eval_files"),
-                                         data_config.get("test_files")) if f]
-  for shards in candidates:
-    if not shards:
-      continue
-    example = records_lib.read_first_example(shards[0])
-    if example is None:
-      raise ValueError(f"{shards[0]} has no records to read the roadgraph length from: set "
-                       "data.num_roadgraph_samples (20000 for WOMD v1.0/v1.1, 30000 for v1.2+)")
-    try:
-      n = womd_spec.detect_roadgraph_samples(example)
-    except womd_spec.SchemaError as e:
-      raise womd_spec.SchemaError(f"{shards[0]}: record 0: {e}") from None
-    logging.info("data.num_roadgraph_samples=%d (%s), read from %s", n,
-                 womd_spec.format_version(n), shards[0])
-    data_config.num_roadgraph_samples = n
-    return n
+  splits = [list(files)] if files else [
+      f for f in (data_config.get("train_files"), data_config.get("eval_files"),
+                  data_config.get("test_files")) if f]
+  for split in splits:  # listed one at a time: a later split is not globbed if unneeded
+    for shard in (split if isinstance(split, list) else files_lib.list_shards(split)):
+      example = records_lib.read_first_example(shard, data_config.get("skip_corrupt", False))
+      if example is None:  # no records (or, under skip_corrupt, a corrupt first one)
+        continue
+      try:
+        n = womd_spec.detect_roadgraph_samples(example)
+      except womd_spec.SchemaError as e:
+        raise womd_spec.SchemaError(f"{shard}: record 0: {e}") from None
+      logging.info("data.num_roadgraph_samples=%d (%s), read from %s", n,
+                   womd_spec.format_version(n), shard)
+      data_config.num_roadgraph_samples = n
+      return n
   raise ValueError("data.num_roadgraph_samples=0 reads the roadgraph length from the data, "
-                   "but no train, eval or test files are set")
+                   "but no file has a readable record: set it (20000 for WOMD v1.0/v1.1, "
+                   "30000 for v1.2+)")
 
 
 def process_files(files: Sequence[str], process_index: int, process_count: int) -> list[str]:

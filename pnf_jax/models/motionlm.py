@@ -20,6 +20,10 @@ them into `aggregation.num_output_modes` scored modes (`aggregation.rollout_mode
 the same `Prediction` type as Wayformer. Each example's random stream is keyed by its scenario
 id and target index, so a forecast does not depend on batch composition or device count.
 
+The decoder's layers take `model.dropout` (residual dropout); `model.attention_dropout` and
+`model.remat` apply to the shared encoder only. The ground truth is tokenised from float32
+targets whatever the compute dtype (`pnf_jax.train.step` keeps the targets uncast).
+
 Shapes: B scenarios, T targets, E = B*T examples, R rollouts, N modelled agents, S token steps,
 V actions, M encoding tokens, D width, H heads.
 """

@@ -96,6 +96,13 @@ def _cast_floats(tree: Any, dtype: Any) -> Any:
       lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
 
 
+def _model_inputs(batch: Batch, dtype: Any) -> Batch:
+  """The batch the model reads, its floats in the compute dtype but the targets': what a
+  model derives its supervision from (MotionLM's tokens of the future positions) keeps
+  float32, since bfloat16 rounds positions past 32 m by a quarter metre and more."""
+  return dataclasses.replace(_cast_floats(batch, dtype), targets=batch.targets)
+
+
 def make_train_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation,
                     schedule: optax.Schedule, loss_fn: LossFn, *, ema_decay: float = 0.0,
                     compute_dtype: str = "float32"
@@ -112,7 +119,7 @@ def make_train_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation,
     def objective(params):
       # copy=True: dropout RNG state is updated inside value_and_grad (a fresh trace context).
       model = nnx.merge(graphdef, _cast_floats(params, dtype), state.model_state, copy=True)
-      prediction = model(_cast_floats(batch, dtype), deterministic=False)
+      prediction = model(_model_inputs(batch, dtype), deterministic=False)
       loss, aux = loss_fn(_cast_floats(prediction, jnp.float32), batch)
       _, _, model_state = nnx.split(model, nnx.Param, ...)
       return loss, (aux, model_state)
@@ -146,7 +153,7 @@ def make_eval_step(graphdef: nnx.GraphDef, aggregate_fn: AggregateFn, *,
 
   def eval_step(params, model_state, batch: Batch):
     model = nnx.merge(graphdef, _cast_floats(params, dtype), model_state)
-    prediction = model.forecast(_cast_floats(batch, dtype))
+    prediction = model.forecast(_model_inputs(batch, dtype))
     trajectories, scores = aggregate_fn(_cast_floats(prediction, jnp.float32))
     return trajectories.astype(jnp.float32), scores.astype(jnp.float32)
 

@@ -514,7 +514,7 @@ def _restore_for_inference(config, workdir) -> tuple[Run, step_lib.TrainState, i
     raise ValueError(
         "config.data.eval_files is empty: pass --config.data.eval_files=... (and the run's "
         "sizes; a demo run's full config is in DIR/baseline/config.json and DIR/pnf/config.json)")
-  pipeline.resolve_roadgraph_samples(config.data)
+  pipeline.resolve_roadgraph_samples(config.data, files_lib.list_shards(config.data.eval_files))
   run = setup_run(config)
   with make_checkpointer(config, workdir) as checkpointer:
     step = checkpointer.resolve_step(str(config.eval.checkpoint))
@@ -551,6 +551,7 @@ def predict(config: ml_collections.ConfigDict, workdir: str) -> str:
   scorer = nuscenes_scoring.ChallengeScorer(config.data.eval_files) if nuscenes else None
   with predict_lib.PredictionWriter(path, metadata={
       "checkpoint_step": step, "eval_files": config.data.eval_files,
+      "num_params": step_lib.count_params(state.params),
       "model": json.loads(config.model.to_json_best_effort())}) as writer:
     for host_batch, batch, trajectories, scores in infer(run, jit_eval_step(run), state):
       writer.add(host_batch, parallel.to_local(trajectories), parallel.to_local(scores))

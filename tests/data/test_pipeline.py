@@ -218,7 +218,7 @@ def test_the_roadgraph_length_is_read_from_the_first_record_when_unset(womd_fixt
                                             layout, training=False, seed=0))
     for name, value in batch_lib.flatten(want).items():
       np.testing.assert_array_equal(batch_lib.flatten(got)[name], value, err_msg=name)
-  with pytest.raises(ValueError, match="no train, eval or test files"):
+  with pytest.raises(ValueError, match="no file has a readable record"):
     pipeline.resolve_roadgraph_samples(data_config(num_roadgraph_samples=0, train_files="",
                                                    eval_files="", test_files=""))
 

@@ -204,3 +204,12 @@ def test_the_summary_of_the_motionlm_config_ends_with_its_counts(pnf):
                                             table.splitlines()[-1]).groups())
   assert total > 1_000_000 and (pnf_params > 0) == pnf
   assert "decoder/layers" in table and "encoder/" in table
+
+
+def test_the_steps_keep_the_targets_float32_under_bfloat16():
+  from pnf_jax.train import step  # pylint: disable=g-import-not-at-top
+  batch = helpers.batch(seed=1, layout=LAYOUT)
+  cast = step._model_inputs(batch, jnp.bfloat16)  # pylint: disable=protected-access
+  assert cast.agents.features.dtype == jnp.bfloat16
+  assert cast.targets.future_xy.dtype == np.float32
+  np.testing.assert_array_equal(cast.targets.future_xy, batch.targets.future_xy)
