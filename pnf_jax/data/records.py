@@ -216,3 +216,20 @@ def read_parsed(path: str, parse_fn, batch_size: int, what: str) -> dict[str, np
                   f"{e.message.splitlines()[0] if e.message else e})") from e
   return {k: np.concatenate(v) for k, v in parts.items()}
 
+
+
+def objects_to_predict(files: Sequence[str]) -> dict[str, list[int]]:
+  """{scenario id: the `state/id` of each `tracks_to_predict` agent} over every record of
+  `files` (WOMD tf.Examples), in file order: what a challenge submission must cover."""
+  spec = {"scenario/id": tf.io.FixedLenFeature([], tf.string),
+          "state/tracks_to_predict": tf.io.FixedLenFeature([womd_spec.NUM_AGENTS], tf.int64),
+          "state/id": tf.io.FixedLenFeature([womd_spec.NUM_AGENTS], tf.float32)}
+  out: dict[str, list[int]] = {}
+  for path in files:
+    for chunk in tf.data.TFRecordDataset(path).batch(256):
+      parsed = tf.io.parse_example(chunk, spec)
+      for sid, wanted, ids in zip(parsed["scenario/id"].numpy(),
+                                  parsed["state/tracks_to_predict"].numpy(),
+                                  parsed["state/id"].numpy()):
+        out[sid.decode("utf-8")] = [int(i) for i in ids[wanted > 0]]
+  return out

@@ -15,7 +15,8 @@ targets and padding scenarios are dropped), in eval-split order:
   gt_trajectory  [R,91,7]     float32 the target's ground truth, global frame, columns
                               (x, y, length, width, heading, velocity_x, velocity_y)
   gt_valid       [R,91]       bool
-  metadata       []           str   JSON: format version, checkpoint step, eval files, model config
+  metadata       []           str   JSON: format version, checkpoint step, eval files, the
+                              model's parameter count (num_params) and config
 
 With the target's ground truth in the file, per-target metrics (minADE, minFDE, miss rate, mAP
 buckets) and per-agent reports such as the hardest-split need no dataset; the overlap rate needs
