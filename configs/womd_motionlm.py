@@ -8,6 +8,9 @@ r"""MotionLM + Plug-and-Forecast on the Waymo Open Motion Dataset.
 The encoder, data, PnF and training settings are configs/womd_wayformer.py's; the decoder is
 MotionLM's (`config.model.motionlm`, pnf_jax/models/motionlm.py): motion tokens at 2 Hz on a
 13 x 13 grid, a causal transformer, rollouts sampled at evaluation and aggregated into 6 modes.
+On WOMD's interactive split (its two tracks_to_predict are the interacting pair) add
+`--config.model.motionlm.joint_pairs=True --config.data.num_targets=2`: the pair is decoded
+jointly and each agent scored on the marginal metrics (the joint metrics are not computed).
 With no data configured, `pnf_jax.main` runs the same synthetic demo as the Wayformer config
 (baseline vs +PnF) with this file's `demo` variant.
 

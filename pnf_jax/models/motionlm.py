@@ -9,9 +9,8 @@ Sequence: position s*N + n holds agent n's input at token step s: the start toke
 else its action of step s-1 (teacher forcing: the ground truth shifted by one), plus step,
 agent and current-state embeddings. A step's prediction reads every modelled agent's earlier
 actions (`causal_mask`): agents act simultaneously within a step, as in MotionLM.
-The model feeds N = 1 agent per example (the marginal task: every target is its own example);
-the decoder is written for any N, so WOMD's interactive pairs need only a batch that carries
-both agents' tokens in one frame.
+N = 1 agent per example for the marginal task (every target is its own example), N = 2 with
+`motionlm.joint_pairs` (targets 2p and 2p+1 decoded jointly in 2p's frame: `MotionLM`).
 
 Inference (`forecast`) samples `num_rollouts` rollouts per example in one jitted loop over the
 S steps, with a key-value cache (each step runs the N new tokens only) or without (each step
@@ -30,6 +29,7 @@ V actions, M encoding tokens, D width, H heads.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -38,7 +38,9 @@ import numpy as np
 from flax import nnx
 from ml_collections import config_dict
 
-from pnf_jax.data.batch import Batch, BatchLayout, flatten_targets
+from pnf_jax.data import frames
+from pnf_jax.data.batch import AGENT_FEATURES, Batch, BatchLayout
+from pnf_jax.data.batch import columns as batch_columns
 from pnf_jax.models import aggregation
 from pnf_jax.models import cpu_kernels as cpu
 from pnf_jax.models.attention import Mlp
@@ -318,7 +320,14 @@ class MotionDecoder(nnx.Module):
 
 class MotionLM(SceneEncoderModel):
   """`model(batch, deterministic=...) -> TokenLogits` (teacher forcing, for the loss);
-  `forecast(batch) -> Prediction` (rollouts aggregated into scored modes)."""
+  `forecast(batch) -> Prediction` (rollouts aggregated into scored modes).
+
+  With `motionlm.joint_pairs` the targets 2p and 2p+1 of a scenario are one joint group (WOMD's
+  interactive split lists its pair as the two tracks_to_predict): both are decoded in target
+  2p's frame from its scene encoding, each reading the other's earlier actions; target 2p+1's
+  state and future are moved into that frame for the tokens and its rollouts back into its
+  own frame for the output, so the Prediction (per target, the marginal of the joint
+  rollouts) and the loss keep their per-target layout."""
 
   def __init__(self, config: config_dict.ConfigDict, layout: BatchLayout, *, rngs: nnx.Rngs,
                intention_points=None, pnf_column_masks=None):
@@ -326,12 +335,17 @@ class MotionLM(SceneEncoderModel):
     del intention_points
     common = self._build_encoder(config, layout, rngs)
     m = config.motionlm
+    self.joint_pairs = bool(m.joint_pairs)
+    if self.joint_pairs and layout.num_targets % 2:
+      raise ValueError(f"motionlm.joint_pairs pairs targets 2p and 2p+1: data.num_targets="
+                       f"{layout.num_targets} must be even")
     self.motion_tokens = nnx.static(MotionTokenizer.for_layout(
         m.num_bins, m.max_delta_m, m.token_interval_s, layout.timing.step_seconds,
         layout.num_future))
     self.decoder = MotionDecoder(self.motion_tokens, config.d_model, config.num_heads,
-                                 config.ffn_dim, m.num_layers, 1, dropout=config.dropout,
-                                 rngs=rngs, cpu_kernels=common["cpu_kernels"])
+                                 config.ffn_dim, m.num_layers, 2 if self.joint_pairs else 1,
+                                 dropout=config.dropout, rngs=rngs,
+                                 cpu_kernels=common["cpu_kernels"])
     check_sampling(config)
     self.num_rollouts = int(m.num_rollouts)
     self.sampling = nnx.static(Sampling(float(m.temperature), int(m.top_k), float(m.top_p),
@@ -343,33 +357,69 @@ class MotionLM(SceneEncoderModel):
     self.kmeans_iterations = int(a.kmeans_iterations)
     self._build_pnf(config, layout, rngs, pnf_column_masks)
 
-  def _current(self, batch: Batch):
-    """The target's (slot 0) position [E,1,2], velocity [E,1,2] and state [E,1,8] now."""
-    agents = flatten_targets(batch.agents)
-    now = lambda x: x[:, :1, -1]  # noqa: E731
-    return now(agents.xy), now(agents.velocity), now(agents.features)
+  def _groups(self, batch: Batch) -> "_Groups":
+    """The decoded groups: G = B*T single targets, or G = B*T/2 pairs in their first
+    target's frame."""
+    b, t = batch.targets.valid.shape
+    now = batch.agents.features[:, :, 0, -1]  # [B,T,8] each target now, own frame
+    targets = batch.targets
+    if not self.joint_pairs:
+      flat = lambda x: x.reshape((b * t, 1) + x.shape[2:])  # noqa: E731
+      return _Groups(batch, flat(now), flat(targets.future_xy), flat(targets.future_valid),
+                     None)
+    first = lambda x: x[:, 0::2]  # noqa: E731
+    second = lambda x: x[:, 1::2]  # noqa: E731
+    pair = _PairFrame.of(targets.frame_origin, targets.frame_heading)
+    moved = second(now)
+    moved = jnp.concatenate([pair.to_first(columns(moved, "x", "y")),
+                             pair.rotate(columns(moved, "cos_heading", "sin_heading")),
+                             pair.rotate(columns(moved, "velocity_x", "velocity_y")),
+                             columns(moved, "length", "width")], axis=-1)
+    g = b * (t // 2)
+    stack = lambda u, v: jnp.stack([u, v], axis=2).reshape((g, 2) + u.shape[2:])  # noqa: E731
+    encoded = dataclasses.replace(
+        batch, agents=jax.tree.map(first, batch.agents),
+        roadgraph=jax.tree.map(first, batch.roadgraph),
+        traffic_lights=jax.tree.map(first, batch.traffic_lights),
+        targets=jax.tree.map(first, batch.targets),
+        mllm=dataclasses.replace(batch.mllm, agent_multihot=first(batch.mllm.agent_multihot)))
+    return _Groups(encoded, stack(first(now), moved),
+                   stack(first(targets.future_xy), pair.to_first(second(targets.future_xy))),
+                   stack(first(targets.future_valid), second(targets.future_valid)), pair)
 
   def __call__(self, batch: Batch, *, deterministic: bool) -> TokenLogits:
     b, t = batch.targets.valid.shape
-    encoding = self.encode(batch, deterministic=deterministic)
-    xy, velocity, state = self._current(batch)
-    targets = flatten_targets(batch.targets)
-    tokens, valid = self.motion_tokens.tokenize(targets.future_xy[:, None],
-                                            targets.future_valid[:, None], xy, velocity)
-    logits = self.decoder.teacher_forced(encoding, state, tokens, deterministic=deterministic)
-    lead = (b, t, 1, self.motion_tokens.num_steps)
+    groups = self._groups(batch)
+    encoding = self.encode(groups.encoded, deterministic=deterministic)
+    xy, velocity = columns(groups.now, "x", "y"), columns(groups.now, "velocity_x", "velocity_y")
+    tokens, valid = self.motion_tokens.tokenize(groups.future_xy, groups.future_valid, xy,
+                                                velocity)  # [G,N,S]
+    logits = self.decoder.teacher_forced(encoding, groups.now, tokens,
+                                         deterministic=deterministic)
+    lead = (b, t, 1, self.motion_tokens.num_steps)  # group-major, agent-minor: target order
     return TokenLogits(logits=logits.reshape(lead + logits.shape[-1:]),
                        tokens=tokens.reshape(lead), valid=valid.reshape(lead))
 
   def rollouts(self, batch: Batch) -> jax.Array:
-    """[E,R,F,2] sampled trajectories of each example's target at the record's steps."""
-    encoding = self.encode(batch, deterministic=True)
-    xy, velocity, state = self._current(batch)
-    keys = example_keys(self.sample_seed, batch.scenario_id, batch.targets.valid.shape[1])
-    tokens = self.decoder.sample(encoding, state, keys, self.num_rollouts,
-                                 **self.sampling._asdict())[:, :, 0]  # [E,R,S]
-    start, v0 = xy[:, None, 0], velocity[:, None, 0]  # [E,1,2]
-    return self.motion_tokens.upsample(self.motion_tokens.detokenize(tokens, start, v0), start)
+    """[E,R,F,2] sampled trajectories of each example's target in its own frame at the
+    record's steps."""
+    b, t = batch.targets.valid.shape
+    groups = self._groups(batch)
+    encoding = self.encode(groups.encoded, deterministic=True)
+    keys = example_keys(self.sample_seed, batch.scenario_id, t)
+    if self.joint_pairs:
+      keys = keys.reshape(b, t)[:, 0::2].reshape(-1)
+    tokens = self.decoder.sample(encoding, groups.now, keys, self.num_rollouts,
+                                 **self.sampling._asdict())  # [G,R,N,S]
+    start = columns(groups.now, "x", "y")[:, None]  # [G,1,N,2]
+    v0 = columns(groups.now, "velocity_x", "velocity_y")[:, None]
+    paths = self.motion_tokens.upsample(self.motion_tokens.detokenize(tokens, start, v0),
+                                        start)  # [G,R,N,F,2]
+    if groups.pair is not None:  # the second agent back into its own frame
+      g, r, n, f, _ = paths.shape
+      own = groups.pair.from_first(paths[:, :, 1].reshape(b, t // 2, r, f, 2))
+      paths = paths.at[:, :, 1].set(own.reshape(g, r, f, 2))
+    return jnp.swapaxes(paths, 1, 2).reshape((b * t,) + paths.shape[1:2] + paths.shape[3:])
 
   def forecast(self, batch: Batch) -> Prediction:
     b, t = batch.targets.valid.shape
@@ -379,6 +429,62 @@ class MotionLM(SceneEncoderModel):
     gmm = jnp.concatenate([modes, jnp.zeros(modes.shape[:-1] + (3,), modes.dtype)], axis=-1)
     return Prediction(gmm=gmm.reshape((b, t) + gmm.shape[1:]),
                       mode_logits=jnp.log(jnp.maximum(mass, 1e-9)).reshape(b, t, -1))
+
+
+class _Groups(NamedTuple):
+  """What the decoder reads per group of G: the batch its encoding comes from (one example
+  per group), each agent's state now [G,N,8], future [G,N,F,2] and validity [G,N,F] in the
+  group's frame, and the pair frames (None for single targets)."""
+  encoded: Batch
+  now: jax.Array
+  future_xy: jax.Array
+  future_valid: jax.Array
+  pair: "_PairFrame | None"
+
+
+class _PairFrame(NamedTuple):
+  """Target 2p+1's frame seen from target 2p's: relative heading [B,P] and origin [B,P,2]."""
+  cos: jax.Array
+  sin: jax.Array
+  origin: jax.Array
+
+  @classmethod
+  def of(cls, frame_origin, frame_heading) -> "_PairFrame":
+    h0, h1 = frame_heading[:, 0::2], frame_heading[:, 1::2]
+    delta = frame_origin[:, 1::2] - frame_origin[:, 0::2]
+    c0, s0 = jnp.cos(h0), jnp.sin(h0)
+    origin = jnp.stack(frames.rotate(delta[..., 0], delta[..., 1], c0, -s0), axis=-1)
+    return cls(jnp.cos(h1 - h0), jnp.sin(h1 - h0), origin)
+
+  def rotate(self, v: jax.Array) -> jax.Array:
+    """Vectors [B,P,...,2] of the second frame in the first's axes."""
+    c, s = self._expand(self.cos, v), self._expand(self.sin, v)
+    return jnp.stack(frames.rotate(v[..., 0], v[..., 1], c, s), axis=-1)
+
+  def to_first(self, xy: jax.Array) -> jax.Array:
+    """Points [B,P,...,2] of the second frame -> the first frame."""
+    return self.rotate(xy) + self._expand_point(self.origin, xy)
+
+  def from_first(self, xy: jax.Array) -> jax.Array:
+    """Points [B,P,...,2] of the first frame -> the second frame."""
+    v = xy - self._expand_point(self.origin, xy)
+    c, s = self._expand(self.cos, v), self._expand(self.sin, v)
+    return jnp.stack(frames.rotate(v[..., 0], v[..., 1], c, -s), axis=-1)
+
+  @staticmethod
+  def _expand(value: jax.Array, like: jax.Array) -> jax.Array:
+    """[B,P] -> broadcastable against like[..., 0] ([B,P,...])."""
+    return value.reshape(value.shape + (1,) * (like.ndim - 1 - value.ndim))
+
+  @staticmethod
+  def _expand_point(point: jax.Array, like: jax.Array) -> jax.Array:
+    """[B,P,2] -> broadcastable against like ([B,P,...,2])."""
+    return point.reshape(point.shape[:2] + (1,) * (like.ndim - 3) + (2,))
+
+
+def columns(features: jax.Array, first: str, last: str) -> jax.Array:
+  """AGENT_FEATURES columns first..last of [..., 8] features."""
+  return batch_columns(features, AGENT_FEATURES, first, last)
 
 
 def check_sampling(config: config_dict.ConfigDict) -> None:

@@ -202,5 +202,8 @@ def as_motionlm(model_config: config_dict.ConfigDict) -> config_dict.ConfigDict:
   m.top_k = 0  # sample among the top_k actions only; 0: all
   m.top_p = 1.0  # nucleus: the fewest most probable actions holding top_p; 1: all
   m.kv_cache = True  # False reruns the whole sequence at every step (same tokens, slower)
+  # True: targets 2p and 2p+1 are decoded jointly in 2p's frame (WOMD's interactive pairs,
+  # data.num_targets=2 on that split); False: each target alone (the marginal task).
+  m.joint_pairs = False
   m.sample_seed = 0  # with the scenario id and target index, keys each example's rollouts
   return c

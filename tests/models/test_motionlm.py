@@ -213,3 +213,59 @@ def test_the_steps_keep_the_targets_float32_under_bfloat16():
   assert cast.agents.features.dtype == jnp.bfloat16
   assert cast.targets.future_xy.dtype == np.float32
   np.testing.assert_array_equal(cast.targets.future_xy, batch.targets.future_xy)
+
+
+def test_pair_frames_agree_with_the_global_transform():
+  from pnf_jax.data import frames  # pylint: disable=g-import-not-at-top
+  rng = np.random.default_rng(3)
+  origin = rng.normal(size=(2, 4, 2)) * 300
+  heading = rng.uniform(-np.pi, np.pi, (2, 4))
+  pair = motionlm._PairFrame.of(jnp.asarray(origin, jnp.float32),  # pylint: disable=protected-access
+                                jnp.asarray(heading, jnp.float32))
+  points = rng.normal(size=(2, 2, 5, 2)) * 20  # [B,P,F,2] in the second targets' frames
+  world = frames.to_global(points, origin[:, 1::2], heading[:, 1::2], np, np.float64)
+  c, s = np.cos(heading[:, 0::2])[..., None], np.sin(heading[:, 0::2])[..., None]
+  d = world - origin[:, 0::2, None]
+  want = np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
+  got = pair.to_first(jnp.asarray(points, jnp.float32))
+  np.testing.assert_allclose(got, want, atol=2e-3)
+  np.testing.assert_allclose(pair.from_first(got), points, atol=2e-3)
+
+
+def test_joint_pairs_decode_the_second_target_in_the_first_targets_frame():
+  """Every target at constant velocity in its own frame: in joint mode the second target's
+  state and future, moved into its partner's frame, still tokenise to constant velocity (the
+  centre action) only if position, heading and velocity are all moved alike."""
+  config = _config()
+  config.motionlm.joint_pairs = True
+  graphdef, state = _build(config)
+  batch = helpers.batch(seed=4, layout=LAYOUT)
+  rng = np.random.default_rng(4)
+  velocity = rng.normal(size=(2, 2, 2)).astype(np.float32) * 5
+  steps = (np.arange(1, 21, dtype=np.float32) * 0.1)[:, None]
+  features = np.array(batch.agents.features)
+  features[:, :, 0, -1, :6] = np.concatenate(
+      [np.zeros((2, 2, 2)), np.ones((2, 2, 1)), np.zeros((2, 2, 1)), velocity], -1)
+  batch = batch_lib.replace_fields(batch, {
+      "agents/features": features,
+      "targets/future_xy": (velocity[:, :, None] * steps).astype(np.float32),
+      "targets/future_valid": np.ones((2, 2, 20), bool),
+      "targets/valid": np.ones((2, 2), bool), "scenario_valid": np.ones(2, bool),
+      "targets/frame_origin": rng.normal(size=(2, 2, 2)).astype(np.float32) * 50,
+      "targets/frame_heading": rng.uniform(-3, 3, (2, 2)).astype(np.float32)})
+
+  @jax.jit
+  def run(state):
+    model = nnx.merge(graphdef, state)
+    return model(batch, deterministic=True), model.rollouts(batch)
+
+  out, paths = run(state)
+  centre = motionlm.MotionTokenizer.for_layout(13, 2.0, 0.5, 0.1, 20).centre_action
+  assert out.tokens.shape == (2, 2, 1, 4) and np.all(np.asarray(out.tokens) == centre)
+  assert paths.shape == (4, 8, 20, 2) and np.isfinite(paths).all()
+  # Rollouts of constant velocity come back to each target's own frame as its future.
+  model = nnx.merge(graphdef, state)
+  model.decoder.sample = lambda encoding, now, keys, r, **kw: jnp.full(  # noqa: E731
+      (now.shape[0], r, 2, 4), centre, jnp.int32)
+  np.testing.assert_allclose(model.rollouts(batch), np.broadcast_to(
+      batch.targets.future_xy.reshape(4, 1, 20, 2), (4, 8, 20, 2)), atol=2e-3)
