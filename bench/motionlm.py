@@ -155,7 +155,7 @@ def main(argv):
   mlm_train = _train_seconds(config, layout, batch)
   wf_train = _train_seconds(wayformer, layout, batch)
 
-  print(f"\nbench/motionlm.py --config=...:{_variant_arg()}  (batch {b} scenarios x "
+  print(f"\nbench/motionlm.py --config={_config_arg()}  (batch {b} scenarios x "
         f"{layout.num_targets} targets = {examples} examples; {m.num_rollouts} rollouts each; "
         f"{m.num_layers} decoder layers, d_model {config.model.d_model})")
   print(f"machine: {platform.processor() or platform.machine()}, os.cpu_count()="
@@ -200,6 +200,15 @@ def main(argv):
 def _row(values) -> str:
   tok_mean, tok_p99, all_mean, all_p99, targets = values
   return f"{tok_mean:>11} {tok_p99:>7} {all_mean:>14} {all_p99:>7} {targets:>8}"
+
+
+def _config_arg() -> str:
+  for arg in sys.argv[1:]:
+    if arg.startswith("--config="):
+      return os.path.relpath(arg[len("--config="):], _REPO) if ":" not in arg else (
+          os.path.relpath(arg[len("--config="):].partition(":")[0], _REPO) + ":"
+          + _variant_arg())
+  return "configs/womd_motionlm.py:demo"
 
 
 def _variant_arg() -> str:
