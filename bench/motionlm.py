@@ -205,9 +205,8 @@ def _row(values) -> str:
 def _config_arg() -> str:
   for arg in sys.argv[1:]:
     if arg.startswith("--config="):
-      return os.path.relpath(arg[len("--config="):], _REPO) if ":" not in arg else (
-          os.path.relpath(arg[len("--config="):].partition(":")[0], _REPO) + ":"
-          + _variant_arg())
+      path, colon, variant = arg[len("--config="):].partition(":")
+      return os.path.relpath(path, _REPO) + colon + variant
   return "configs/womd_motionlm.py:demo"
 
 
