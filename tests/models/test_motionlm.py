@@ -254,17 +254,14 @@ def test_joint_pairs_decode_the_second_target_in_the_first_targets_frame():
       "targets/frame_origin": rng.normal(size=(2, 2, 2)).astype(np.float32) * 50,
       "targets/frame_heading": rng.uniform(-3, 3, (2, 2)).astype(np.float32)})
 
-  @jax.jit
-  def run(state):
-    model = nnx.merge(graphdef, state)
-    return model(batch, deterministic=True), model.rollouts(batch)
-
-  out, paths = run(state)
+  out = jax.jit(lambda state: nnx.merge(graphdef, state)(batch, deterministic=True))(state)
   centre = motionlm.MotionTokenizer.for_layout(13, 2.0, 0.5, 0.1, 20).centre_action
-  assert out.tokens.shape == (2, 2, 1, 4) and np.all(np.asarray(out.tokens) == centre)
-  assert paths.shape == (4, 8, 20, 2) and np.isfinite(paths).all()
-  # Rollouts of constant velocity come back to each target's own frame as its future.
+  assert out.logits.shape == (2, 2, 1, 4, 169) and np.isfinite(out.logits).all()
+  assert np.all(np.asarray(out.tokens) == centre)
+  # Rollouts of constant velocity (the decoder's draws replaced by the centre action; the
+  # N = 2 sampling itself is tested above) come back to each target's frame as its future.
   model = nnx.merge(graphdef, state)
+  model.encode = lambda batch, deterministic: None  # noqa: E731
   model.decoder.sample = lambda encoding, now, keys, r, **kw: jnp.full(  # noqa: E731
       (now.shape[0], r, 2, 4), centre, jnp.int32)
   np.testing.assert_allclose(model.rollouts(batch), np.broadcast_to(
