@@ -30,6 +30,13 @@ _MODE = flags.DEFINE_enum("mode", "train_and_evaluate",
                           ["train_and_evaluate", "evaluate", "predict"], "What to run.")
 _DISTRIBUTED = flags.DEFINE_bool("distributed", False,
                                  "Call jax.distributed.initialize() (multi-host runs).")
+_COORDINATOR = flags.DEFINE_string(
+    "coordinator_address", "", "With --distributed where no cluster is detected (e.g. processes "
+    "on one machine): host:port of process 0's coordinator.")
+_NUM_PROCESSES = flags.DEFINE_integer("num_processes", 0, "With --coordinator_address: how "
+                                      "many processes.")
+_PROCESS_ID = flags.DEFINE_integer("process_id", -1, "With --coordinator_address: this "
+                                   "process's index.")
 _RETAIN_HEAP = flags.DEFINE_bool(
     "retain_heap", True,
     "Where no JAX GPU/TPU plugin is installed: keep freed memory in the process heap instead "
@@ -68,7 +75,13 @@ def main(argv):
   # all for --help. The demo's parent process never loads TensorFlow (pnf_jax.train.demo).
   import jax  # pylint: disable=g-import-not-at-top
   if _DISTRIBUTED.value:
-    jax.distributed.initialize()
+    # CPU devices of several processes reduce over gloo (the CPU client's collectives).
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    explicit = {}
+    if _COORDINATOR.value:
+      explicit = dict(coordinator_address=_COORDINATOR.value,
+                      num_processes=_NUM_PROCESSES.value, process_id=_PROCESS_ID.value)
+    jax.distributed.initialize(**explicit)
   logging.info("JAX %s: process %d of %d, devices %s", jax.__version__, jax.process_index(),
                jax.process_count(), jax.devices())
   config, workdir = _CONFIG.value, _WORKDIR.value

@@ -305,7 +305,11 @@ def _evaluate_nuscenes(run: Run, eval_step, state: step_lib.TrainState, workdir:
 def add_records(accumulator, host_batch: Batch, batch: Batch, trajectories, scores) -> None:
   """Adds one batch's per-group metric records; they are computed on the devices."""
   # Records are computed on the devices; each process keeps the rows of its own scenarios.
+  # The compiler may hand some of them back replicated: laid out as the batch again first, so
+  # that every process reads its own rows.
   records = scoring.group_records(batch, trajectories, scores, config=accumulator.config)
+  sharding = batch.scenario_valid.sharding
+  records = jax.tree.map(lambda r: jax.device_put(r, sharding), records)
   accumulator.add(jax.tree.map(parallel.to_local, records), host_batch.scenario_ids(),
                   host_batch.scenario_valid)
 

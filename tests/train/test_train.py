@@ -220,6 +220,39 @@ def test_one_device_matches_eight_devices(reference, dataset, tmp_path):
   assert compared > 0.8 * len(jax.tree.leaves(one))
 
 
+def test_two_processes_train_checkpoint_and_evaluate_as_one(dataset, tmp_path,
+                                                           compilation_cache_env):
+  """Two local processes (jax.distributed on 127.0.0.1, gloo, 2 CPU devices each) train the
+  tiny baseline over one 4-device mesh, write one checkpoint between them and pool their
+  evaluation records; a single process evaluating that checkpoint gets the same metrics."""
+  import socket  # pylint: disable=g-import-not-at-top
+  with socket.socket() as s:
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+  train_glob, eval_glob, _ = dataset
+  workdir = tmp_path / "two"
+  env = {**compilation_cache_env, "JAX_NUM_CPU_DEVICES": "2"}
+  runs = [subprocess.Popen(
+      [sys.executable, "-m", "pnf_jax.main", "--config=configs/womd_wayformer.py:tiny,baseline",
+       f"--workdir={workdir}", "--distributed", f"--coordinator_address=127.0.0.1:{port}",
+       "--num_processes=2", f"--process_id={i}", f"--config.data.train_files={train_glob}",
+       f"--config.data.eval_files={eval_glob}", "--config.train.num_steps=4",
+       "--config.train.eval_every_steps=4"], cwd=REPO, env=env, stdout=subprocess.PIPE,
+      stderr=subprocess.PIPE, text=True) for i in range(2)]
+  outputs = [r.communicate(timeout=300) for r in runs]
+  for r, (_, err) in zip(runs, outputs):
+    assert r.returncode == 0, err[-3000:]
+  pooled = json.load(open(workdir / "eval" / "metrics_eval_4.json"))
+  pooled = pooled.get("metrics", pooled)
+  config = womd_wayformer.get_config("tiny,baseline")
+  config.data.train_files, config.data.eval_files = train_glob, eval_glob
+  config.eval.checkpoint = "latest"
+  alone = train.evaluate(config, str(workdir))
+  assert pooled["num_scenarios"] == alone["num_scenarios"] > 0
+  for key in ("minADE", "minFDE", "MissRate", "mAP"):
+    assert pooled[key] == pytest.approx(alone[key], rel=1e-5, abs=1e-7), key
+
+
 def test_intention_points_are_fitted_on_the_training_split_and_checkpointed(dataset, tmp_path,
                                                                             monkeypatch):
   config = _config(dataset, num_steps=2, eval_every_steps=2)
