@@ -44,6 +44,7 @@ from pnf_jax.data import pipeline  # noqa: E402
 from pnf_jax.data.batch import random_batch  # noqa: E402
 from pnf_jax.mllm import vocab  # noqa: E402
 from pnf_jax.models import factory  # noqa: E402
+from pnf_jax.models.motion_tokens import MotionTokenizer  # noqa: E402
 from pnf_jax.train import demo  # noqa: E402
 from pnf_jax.train import step as step_lib  # noqa: E402
 from pnf_jax.train import train  # noqa: E402
@@ -170,8 +171,8 @@ def main(argv):
   print(f"{'train step, Wayformer (scenarios/s)':<44} {wf_train:>9.4f} {b / wf_train:>14,.1f}")
   print(f"{'  MotionLM step / Wayformer step':<44} {'':>9} {mlm_train / wf_train:>13.2f}x")
 
-  graphdef, params, rest = _model(config, layout)
-  tokenizer = nnx.merge(graphdef, params, rest).motion_tokens
+  tokenizer = MotionTokenizer.for_layout(m.num_bins, m.max_delta_m, m.token_interval_s,
+                                        layout.timing.step_seconds, layout.num_future)
   print(f"\nquantisation error (metres) of the {tokenizer.num_bins} x {tokenizer.num_bins} grid,"
         f" +-{tokenizer.max_delta_m} m per {tokenizer.interval_s} s step "
         f"({tokenizer.bin_m:.3f} m bins)")

@@ -179,17 +179,16 @@ def count_records(files: Sequence[str]) -> int:
 
 
 def first_example(path: str) -> tf.train.Example | None:
-  """The first record of `path` as a tf.Example; None for a file without records. A read
-  failure (a missing or corrupt file) is an IOError naming the file."""
+  """The first record of `path` as a tf.Example (`read_first_example`); None for a file
+  without records. Any failure (a missing or corrupt file, a record that is not a
+  tf.Example) is an IOError naming the file."""
   try:
-    for raw in tf.data.TFRecordDataset(path).take(1):
-      return tf.train.Example.FromString(raw.numpy())
+    return read_first_example(path)
   except tf.errors.OpError as e:
     raise IOError(f"{path}: cannot read its first record ({type(e).__name__}: "
                   f"{e.message.splitlines()[0] if e.message else e})") from e
-  except message_lib.DecodeError as e:
-    raise IOError(f"{path}: its first record is not a tf.Example ({e})") from None
-  return None
+  except womd_spec.SchemaError as e:
+    raise IOError(str(e)) from None
 
 
 def first_record_timing(path: str) -> womd_spec.Timing:

@@ -67,9 +67,7 @@ def sampling_logits(logits: jax.Array, temperature: float, top_k: int,
   top_k largest (0: no limit) and outside the nucleus, the fewest most probable actions whose
   probability reaches top_p (1: no limit; the most probable action is always kept). Ties at a
   boundary are kept. Temperature 0 is greedy: the logits unchanged (the caller takes argmax)."""
-  if temperature < 0 or top_k < 0 or not 0.0 < top_p <= 1.0:
-    raise ValueError(f"sampling: temperature={temperature} (>= 0), top_k={top_k} (>= 0), "
-                     f"top_p={top_p} (in (0, 1])")
+  _check_settings(temperature, top_k, top_p)
   if temperature == 0:
     return logits
   x = logits / temperature
@@ -84,6 +82,12 @@ def sampling_logits(logits: jax.Array, temperature: float, top_k: int,
     threshold = jnp.take_along_axis(ordered, last, axis=-1)
     x = jnp.where(x >= threshold, x, -jnp.inf)
   return x
+
+
+def _check_settings(temperature: float, top_k: int, top_p: float) -> None:
+  if temperature < 0 or top_k < 0 or not 0.0 < top_p <= 1.0:
+    raise ValueError(f"sampling: temperature={temperature} (>= 0), top_k={top_k} (>= 0), "
+                     f"top_p={top_p} (in (0, 1])")
 
 
 def draw(logits: jax.Array, gumbel: jax.Array, temperature: float) -> jax.Array:
@@ -490,7 +494,7 @@ def columns(features: jax.Array, first: str, last: str) -> jax.Array:
 def check_sampling(config: config_dict.ConfigDict) -> None:
   """Raises ValueError on sampling or aggregation settings MotionLM cannot use."""
   m = config.motionlm
-  sampling_logits(jnp.zeros((2,)), float(m.temperature), int(m.top_k), float(m.top_p))
+  _check_settings(float(m.temperature), int(m.top_k), float(m.top_p))
   n = config.aggregation.num_output_modes
   if m.num_rollouts < n:
     raise ValueError(f"motionlm.num_rollouts={m.num_rollouts}: fewer rollouts than the "

@@ -70,6 +70,10 @@ def to_local(x: jax.Array) -> np.ndarray:
   """This process's rows of a batch-sharded global array, in order, as numpy."""
   if x.is_fully_addressable:
     return np.asarray(x)
+  if any(s.data.shape[0] == x.shape[0] for s in x.addressable_shards) and x.shape[0] > 1:
+    # Every process holds all rows: which are this process's is not in the array.
+    raise ValueError(f"to_local: an array of {x.shape[0]} rows replicated over processes; "
+                     "lay it out as the batch first (jax.device_put with its sharding)")
   shards = {s.index[0].start or 0: s.data for s in x.addressable_shards}
   return np.concatenate([np.asarray(shards[k]) for k in sorted(shards)], axis=0)
 
