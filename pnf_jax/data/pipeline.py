@@ -212,7 +212,9 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
       files, data_config, layout, training=training, sidecar_dir=sidecar_dir, stats=stats,
       preprocessed=preprocessed)
   interleave = _interleave_options(files)
-  chunk = min(data_config.parse_batch_size, batch_size)
+  # A preprocessed chunk decodes with a few ops whatever its size: one call per batch, and no
+  # rebatch copying every field again.
+  chunk = batch_size if preprocessed else min(data_config.parse_batch_size, batch_size)
   num_calls = _num_calls(data_config)
 
   if training and data_config.cache_examples:
@@ -241,7 +243,14 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
     first_epoch, skip = 0, start_batch * batch_size
     if skip:
       first_epoch, skip = divmod(skip, _records_to_train_on(files, records_per_epoch))
-    ds = _checked_epochs(tf.data.Dataset.range(first_epoch, 2**62), epoch).skip(skip)
+    epochs = tf.data.Dataset.range(first_epoch, 2**62)
+    if preprocessed or not data_config.skip_corrupt:
+      # Every record is yielded or the read fails, so an epoch is empty only if the files are:
+      # checked here once, sparing the per-record marks of `_checked_epochs`.
+      _check_files_hold_records(files, records_per_epoch)
+      ds = epochs.flat_map(epoch).skip(skip)
+    else:
+      ds = _checked_epochs(epochs, epoch).skip(skip)
   else:
     ds = tf.data.Dataset.range(len(files)).interleave(read_file, **interleave)
   # Parse in chunks of parse_batch_size so that several map calls run in parallel on a large
@@ -268,6 +277,14 @@ def _records_to_train_on(files: Sequence[str], records_per_epoch: int | None) ->
   if not count:
     raise ValueError(f"{_files_text(files)} hold no records: nothing to train on")
   return count
+
+
+def _check_files_hold_records(files: Sequence[str], records_per_epoch: int | None) -> None:
+  """Fails unless `files` hold a record: their count when known, else a non-empty file (a
+  file of any bytes holds a record or fails to read)."""
+  if records_per_epoch == 0 or (records_per_epoch is None and not any(
+      tf.io.gfile.stat(f).length for f in files)):
+    raise ValueError(f"{_files_text(files)} hold no records: nothing to train on")
 
 
 def _checked_epochs(epochs: tf.data.Dataset, epoch) -> tf.data.Dataset:
