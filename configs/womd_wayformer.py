@@ -149,6 +149,8 @@ def _logging_config() -> config_dict.ConfigDict:
   c = config_dict.ConfigDict()
   c.tensorboard = True
   c.progress_bar = True
+  # Scenes drawn per evaluation (the split's first ones): workdir/viz/ and TensorBoard; 0: none.
+  c.eval_pictures = 4
   return c
 
 
@@ -171,6 +173,7 @@ def _demo_section() -> config_dict.ConfigDict:
   c.side_by_side = True
   c.side_by_side_min_available_gb = 8.0
   c.compilation_cache = True  # keep the runs' programs in $PNF_JAX_CACHE/jax_compilation
+  c.pictures = 3  # the report's scenes where +PnF gained most, and as many where it lost most
   return c
 
 

@@ -4,6 +4,9 @@ per-horizon breakdowns, and the hardest-split analysis, as Markdown and JSON.
   python -m pnf_jax.eval.report --run wayformer=base.npz --run pnf=pnf.npz \
       --baseline wayformer --dataset "synthetic WOMD-format data" --out reports/womd
 
+writes reports/womd.md and .json (the tables) and reports/womd.png (`write_comparison_plot`:
+per type and horizon, standard-error bars).
+
 Each .npz is a `MotionMetricsAccumulator.save` of one run on the same scenarios: runs scored
 on different scenario sets are refused (a comparison of them would mix scenario difficulty into
 the deltas), unless `--intersect` restricts every run to the scenarios all of them have, which
@@ -19,6 +22,7 @@ import pathlib
 from pnf_jax import cli
 from pnf_jax.eval import hardest, stderr, tables
 from pnf_jax.metrics.womd.accumulator import MotionMetricsAccumulator
+from pnf_jax.viz import plots
 
 
 def same_scenarios(runs: dict[str, MotionMetricsAccumulator], baseline: str,
@@ -96,6 +100,16 @@ def load_runs(parser: argparse.ArgumentParser, specs: list[str], load, what: str
   return runs
 
 
+def write_comparison_plot(path: str, runs: dict[str, MotionMetricsAccumulator], title: str,
+                          num_blocks: int = stderr.NUM_BLOCKS) -> str:
+  """The runs' chart (`viz.plots`): every type x horizon breakdown, jackknife error bars."""
+  keys = tuple(k for k, _ in plots.breakdowns())
+  return plots.write_comparison(
+      path, {n: acc.result() for n, acc in runs.items()},
+      {n: stderr.jackknife_standard_errors(acc, num_blocks, breakdowns=keys)
+       for n, acc in runs.items()}, title)
+
+
 @cli.user_errors_as_one_line("pnf_jax.eval.report")
 def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -115,11 +129,15 @@ def main(argv=None) -> None:
                         args.stderr_blocks, args.intersect)
   out = pathlib.Path(args.out)
   out.parent.mkdir(parents=True, exist_ok=True)
-  out.with_suffix(".md").write_text(report_markdown(report))
+  plot = out.with_suffix(".png")
+  out.with_suffix(".md").write_text(
+      f"{report_markdown(report)}\n![Per type and horizon, standard-error bars]({plot.name})\n")
   tables_json = {"overall": report["overall"], "hardest": report["hardest"],
                  "hardest_scenarios": report["hardest_scenarios"]}
   out.with_suffix(".json").write_text(json.dumps(
       json.loads(tables.to_json(tables_json)), indent=2))
+  compared, _ = same_scenarios(runs, args.baseline, args.intersect)
+  write_comparison_plot(str(plot), compared, args.dataset, args.stderr_blocks)
   print(report_markdown(report))
 
 

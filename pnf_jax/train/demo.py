@@ -21,7 +21,10 @@ run sizes; `config.demo` says what to generate and how to schedule the two runs)
         ..}, "pnf": {...}, "synthetic": true, "comparison": {...}, "by_type": {"VEHICLE":
         {"minADE": {"baseline", "pnf", "improvement", "paired_stderr"}, ..}, ..},
         "validation": {the same blocks on the validation split}, "meta": {...}}
-     and DIR/demo_report.md (test split, per type and horizon, `pnf_jax.eval.tables` format).
+     and DIR/demo_report.md (test split, per type and horizon, `pnf_jax.eval.tables` format),
+     with DIR/demo_comparison.png (the same per type and horizon, standard-error bars) and
+     the pictures of the `config.demo.pictures` test scenes where +PnF's minADE fell most and
+     rose most, baseline and +PnF side by side (DIR/viz/test_compared/).
 The two runs' configs are the given one with PnF off and on (`run_config`), so every option
 of the config carries over: `--config=configs/womd_wayformer.py:gain=constant` demos that
 ablation.
@@ -46,6 +49,7 @@ from pnf_jax.train import sidecars as sidecars_lib
 from pnf_jax.data import paths
 from pnf_jax.data.synthetic import config as synthetic_config_lib
 from pnf_jax.data.synthetic import writer as synthetic_writer
+from pnf_jax.eval import report as report_lib
 from pnf_jax.eval import stderr, tables
 from pnf_jax.metrics import womd
 
@@ -252,10 +256,49 @@ def _run_demo(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]
                                                         for k in REPORT_METRICS}
                                                     for n, _ in RUNS},
                             title="Demo: baseline vs +PnF, test split")
+  report_lib.write_comparison_plot(os.path.join(workdir, "demo_comparison.png"), accumulators,
+                                   label(config))
+  scenes = []
+  if config.demo.pictures:
+    # Restoring the runs loads TensorFlow: side by side, in a child, as the data preparation.
+    args = ({spec.name: spec.workdir for spec in runs}, splits.test, workdir,
+            config.demo.pictures)
+    scenes = (processes.call_in_child("pictures", draw_demo_scenes, *args)[0] if side_by_side
+              else draw_demo_scenes(*args))
+  report["scenes"] = [{"scenario_id": s, "minADE_change": d, "picture": p} for s, d, p in scenes]
   with open(os.path.join(workdir, "demo_report.md"), "w") as f:
     f.write(tables.to_markdown(table, ("leaderboard", "VEHICLE", "PEDESTRIAN", "CYCLIST",
                                        "3s", "5s", "8s")))
+    f.write("\n![Per type and horizon, standard-error bars](demo_comparison.png)\n")
+    f.write(_scenes_markdown(scenes, workdir))
   return report
+
+
+def draw_demo_scenes(workdirs: dict[str, str], test_glob: str, workdir: str,
+                     count: int) -> list[tuple[str, float, str]]:
+  """Draws the `count` test scenes where +PnF's minADE fell most and the `count` where it
+  rose most, baseline and +PnF side by side, into workdir/viz/test_compared/; returns
+  (scenario id, minADE change, picture path) of each, gains first."""
+  from pnf_jax.train import scene_compare  # pylint: disable=g-import-not-at-top
+  changes = scene_compare.scenario_changes(workdirs["baseline"], workdirs["pnf"], "test")
+  chosen = changes[:count] + [c for c in changes[::-1][:count] if c not in changes[:count]]
+  paths = scene_compare.render_runs(
+      {"baseline": workdirs["baseline"], "+PnF": workdirs["pnf"]}, [s for s, _ in chosen],
+      os.path.join(workdir, "viz", "test_compared"), files=test_glob, checkpoint="latest")
+  return [(s, float(d), p) for (s, d), p in zip(chosen, paths)]
+
+
+def _scenes_markdown(scenes: Sequence[tuple[str, float, str]], workdir: str) -> str:
+  if not scenes:
+    return ""
+  lines = ["", "## Scenes where +PnF gained and lost most (test split, the scenario's minADE)",
+           "", "| scenario | minADE change (m) | picture |", "|---|---|---|"]
+  for scenario_id, change, path in scenes:
+    rel = os.path.relpath(path, workdir)
+    lines.append(f"| {scenario_id} | {change:+.3f} ({'gained' if change < 0 else 'lost'}) | "
+                 f"[{os.path.basename(rel)}]({rel}) |")
+  lines += [""] + [f"![{s}]({os.path.relpath(p, workdir)})" for s, _, p in scenes]
+  return "\n".join(lines) + "\n"
 
 
 def build_report(accumulators: dict[str, womd.MotionMetricsAccumulator]) -> dict[str, Any]:

@@ -1,7 +1,9 @@
 """What a run reports: TensorBoard event files, a terminal progress bar, metrics JSON files.
 
 Layout under the workdir:
-  tensorboard/             event files (tf.summary): train scalars, eval metrics, param count
+  tensorboard/             event files (tf.summary): train scalars, eval metrics, param count,
+                           the evaluations' scene pictures (tag eval/scenes)
+  viz/<tag>_<step>/<scenario id>.png  those pictures (`pnf_jax.train.pictures`)
   eval/metrics_<tag>_<step>.json  one file per evaluation (see `write_metrics_json`)
   eval/metrics.jsonl       the same records appended, one line per evaluation
   eval/records_<tag>_<step>.npz  the evaluation's per-group metric records (`records_path`)
@@ -15,11 +17,13 @@ import math
 import os
 import sys
 import time
-from typing import Any, Mapping, Optional
+from typing import Any, Mapping, Optional, Sequence
 
 import jax
 import numpy as np
 import tqdm
+
+from pnf_jax.mllm.images import codec
 
 
 def _is_writer_process() -> bool:
@@ -27,10 +31,11 @@ def _is_writer_process() -> bool:
 
 
 class ScalarWriter:
-  """Writes scalars to TensorBoard event files under `logdir` (process 0 only).
+  """Writes scalars, text and images to TensorBoard event files under `logdir` (process 0
+  only).
 
-  Uses TF's core `tf.summary.write` with the scalar/text plugin metadata, so no `tensorboard`
-  package is needed to write (only to view: `pip install tensorboard`).
+  Uses TF's core `tf.summary.write` with the scalar/text/image plugin metadata, so no
+  `tensorboard` package is needed to write (only to view: `pip install tensorboard`).
   """
 
   def __init__(self, logdir: str, enabled: bool = True):
@@ -42,7 +47,7 @@ class ScalarWriter:
       self._metadata = {
           plugin: summary_pb2.SummaryMetadata(
               plugin_data=summary_pb2.SummaryMetadata.PluginData(plugin_name=plugin))
-          for plugin in ("scalars", "text")}
+          for plugin in ("scalars", "text", "images")}
       self._writer = tf.summary.create_file_writer(logdir)
 
   def write_scalars(self, step: int, scalars: Mapping[str, Any]) -> None:
@@ -60,6 +65,17 @@ class ScalarWriter:
       return
     with self._writer.as_default(step=step):
       self._tf.summary.write(name, self._tf.constant(text), metadata=self._metadata["text"])
+
+  def write_images(self, step: int, name: str, pngs: Sequence[bytes]) -> None:
+    """PNG-encoded images under one tag: the image plugin's tensor, [width, height, png...]
+    (the width and height of the first image)."""
+    if self._writer is None or not pngs:
+      return
+    width, height = codec.size_of(pngs[0])
+    with self._writer.as_default(step=step):
+      self._tf.summary.write(name, self._tf.constant([str(width).encode(),
+                                                      str(height).encode(), *pngs]),
+                             metadata=self._metadata["images"])
 
   def flush(self) -> None:
     if self._writer is not None:

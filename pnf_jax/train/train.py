@@ -27,6 +27,7 @@ from flax import nnx
 
 from pnf_jax.train import checkpoint as ckpt_lib
 from pnf_jax.train import parallel
+from pnf_jax.train import pictures
 from pnf_jax.train import predict as predict_lib
 from pnf_jax.train import scoring
 from pnf_jax.train import logs
@@ -264,30 +265,56 @@ class EvaluationStopped(Exception):
 
 def evaluate_state(run: Run, eval_step, state: step_lib.TrainState, workdir: str,
                    tag: str = "eval", files: str | None = None,
-                   stop=lambda: False) -> dict[str, float]:
+                   stop=lambda: False, writer: logs.ScalarWriter | None = None
+                   ) -> dict[str, float]:
   """The WOMD metrics of `state` on the eval split (or `files`), flattened for logging.
 
   Also saves the per-group metric records as `workdir/eval/records_<tag>_<step>.npz`
   (`MotionMetricsAccumulator.save`), the input of `python -m pnf_jax.eval.report` (comparison
   tables, standard errors, hardest split). Returns `flatten_metrics` of them. On one process,
   raises EvaluationStopped when `stop()` turns true between batches (with several, every
-  process must finish the pass: the records are merged across them).
+  process must finish the pass: the records are merged across them). Process 0 draws the
+  split's first `config.logging.eval_pictures` scenes (`pictures.EvalPictures`) into
+  `workdir/viz/<tag>_<step>/` and, given a `writer`, TensorBoard.
   """
+  scenes = _eval_pictures(run)
   if run.config.data.get("dataset") == "nuscenes":
-    return _evaluate_nuscenes(run, eval_step, state, workdir, tag, files, stop)
-  accumulator = womd.MotionMetricsAccumulator()
-  for host_batch, batch, trajectories, scores in infer(run, eval_step, state, files):
-    add_records(accumulator, host_batch, batch, trajectories, scores)
-    if jax.process_count() == 1 and stop():
-      raise EvaluationStopped
-  accumulator = _merge_over_processes(accumulator, workdir)
-  if jax.process_index() == 0:
-    accumulator.save(logs.records_path(workdir, tag, int(state.step)))
-  return flatten_metrics(accumulator)
+    metrics = _evaluate_nuscenes(run, eval_step, state, workdir, tag, files, stop, scenes)
+  else:
+    accumulator = womd.MotionMetricsAccumulator()
+    for host_batch, batch, trajectories, scores in infer(run, eval_step, state, files):
+      add_records(accumulator, host_batch, batch, trajectories, scores)
+      _draw(scenes, host_batch, trajectories, scores)
+      if jax.process_count() == 1 and stop():
+        raise EvaluationStopped
+    accumulator = _merge_over_processes(accumulator, workdir)
+    if jax.process_index() == 0:
+      accumulator.save(logs.records_path(workdir, tag, int(state.step)))
+    metrics = flatten_metrics(accumulator)
+  if scenes is not None:
+    pngs = scenes.save(os.path.join(workdir, "viz", f"{tag}_{int(state.step)}"))
+    if writer is not None:
+      writer.write_images(int(state.step), f"{tag}/scenes", pngs)
+  return metrics
+
+
+def _eval_pictures(run: Run) -> pictures.EvalPictures | None:
+  count = (run.config.get("logging") or {}).get("eval_pictures", 0)  # runs of older configs: 0
+  if not count or jax.process_index() != 0:
+    return None
+  return pictures.EvalPictures(count, run.layout.timing)
+
+
+def _draw(scenes: pictures.EvalPictures | None, host_batch: Batch, trajectories,
+          scores) -> None:
+  """Draws the batch's scenes while `scenes` wants more (its outputs come to the host only
+  then)."""
+  if scenes is not None and not scenes.full:
+    scenes.add(host_batch, parallel.to_local(trajectories), parallel.to_local(scores))
 
 
 def _evaluate_nuscenes(run: Run, eval_step, state: step_lib.TrainState, workdir: str, tag: str,
-                       files: str | None, stop) -> dict[str, float]:
+                       files: str | None, stop, scenes) -> dict[str, float]:
   """The nuScenes challenge metrics (K = 1, 5, 10) of `state`; writes the challenge JSON,
   the pooled predictions and the paper's table (`nuscenes_scoring.ChallengeScorer.write`)."""
   if jax.process_count() > 1:
@@ -297,6 +324,7 @@ def _evaluate_nuscenes(run: Run, eval_step, state: step_lib.TrainState, workdir:
                                             answers_label=(made or {}).get("label", ""))
   for host_batch, _, trajectories, scores in infer(run, eval_step, state, files):
     scorer.add(host_batch, parallel.to_local(trajectories), parallel.to_local(scores))
+    _draw(scenes, host_batch, trajectories, scores)
     if stop():
       raise EvaluationStopped
   return scorer.write(workdir, tag, int(state.step))[0]
@@ -424,7 +452,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
       if evaluated:
         try:
           eval_metrics = evaluate_state(run, eval_step, run.state(leaves), workdir,
-                                        stop=lambda: guard.requested)
+                                        stop=lambda: guard.requested, writer=writer)
         except EvaluationStopped:
           evaluated, eval_metrics = False, {}  # saved below, unranked; the loop then stops
       if evaluated:
@@ -447,7 +475,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
       eval_metrics = evaluate_state(run, eval_step, run.state(leaves), workdir)
     if config.data.test_files and step == c.num_steps and not guard.requested:
       test_metrics = evaluate_state(run, eval_step, run.state(leaves), workdir, tag="test",
-                                    files=config.data.test_files)
+                                    files=config.data.test_files, writer=writer)
       writer.write_scalars(step, {f"test/{k}": v for k, v in test_metrics.items()})
       logs.write_metrics_json(workdir, "test", step, test_metrics,
                               extra={"test_files": config.data.test_files})
@@ -513,7 +541,8 @@ def _summary(metrics: dict[str, float]) -> str:
 # 5. A saved checkpoint: evaluate, predict
 # ----------------------------------------------------------------------------------------------
 
-def _restore_for_inference(config, workdir) -> tuple[Run, step_lib.TrainState, int]:
+def restore_for_inference(config, workdir) -> tuple[Run, step_lib.TrainState, int]:
+  """(the run, the state of checkpoint `config.eval.checkpoint` of `workdir`, its step)."""
   if not config.data.eval_files:
     raise ValueError(
         "config.data.eval_files is empty: pass --config.data.eval_files=... (and the run's "
@@ -528,7 +557,7 @@ def _restore_for_inference(config, workdir) -> tuple[Run, step_lib.TrainState, i
 
 def evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[str, float]:
   """Evaluates the checkpoint `config.eval.checkpoint` of `workdir` on the eval split."""
-  run, state, step = _restore_for_inference(config, workdir)
+  run, state, step = restore_for_inference(config, workdir)
   metrics = evaluate_state(run, jit_eval_step(run), state, workdir, tag="evaluate")
   path = logs.write_metrics_json(workdir, "evaluate", step, metrics,
                                           extra={"eval_files": config.data.eval_files})
@@ -545,7 +574,7 @@ def predict(config: ml_collections.ConfigDict, workdir: str) -> str:
   `workdir/eval/nuscenes_predict_<N>.json`, the challenge's submission format (with `.md` and
   `.npz`, `ChallengeScorer.write`). Returns the first path.
   """
-  run, state, step = _restore_for_inference(config, workdir)
+  run, state, step = restore_for_inference(config, workdir)
   path = os.path.join(workdir, "predictions",
                       f"predictions_step{step}_process{jax.process_index()}.npz")
   nuscenes = config.data.get("dataset") == "nuscenes"

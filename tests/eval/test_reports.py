@@ -159,6 +159,7 @@ def test_report_refuses_runs_of_other_scenarios_unless_told_to_intersect(tmp_pat
   main(("base", "base.npz"), ("half", "half.npz"), extra=["--intersect", "--stderr-blocks", "5"])
   md = (tmp_path / "out" / "r.md").read_text()
   assert "the 10 scenarios all runs share (of base 20, half 10)" in md
+  assert "(r.png)" in md and (tmp_path / "out" / "r.png").stat().st_size > 0  # the chart
   # The intersection is exactly the baseline restricted to those scenarios.
   data = json.loads((tmp_path / "out" / "r.json").read_text())
   want = run(offsets[:10]).result()["leaderboard"]["minADE"]

@@ -71,10 +71,21 @@ def test_demo_writes_the_labelled_comparison(tiny_demo_dir, tmp_path, capsys, mo
   assert not json.load(open(tmp_path / "baseline" / "config.json"))["model"]["pnf"]["enabled"]
   pnf_config = json.load(open(tmp_path / "pnf" / "config.json"))
   assert pnf_config["model"]["pnf"]["enabled"] and pnf_config["data"]["sidecar_dir"]
-  assert "SYNTHETIC" in open(tmp_path / "demo_report.md").read()
+  markdown = open(tmp_path / "demo_report.md").read()
+  assert "SYNTHETIC" in markdown and "(demo_comparison.png)" in markdown
+  assert (tmp_path / "demo_comparison.png").stat().st_size > 0
+  # The test scenes where +PnF gained and lost most, drawn baseline | +PnF.
+  scenes = saved["scenes"]
+  changes = [s["minADE_change"] for s in scenes]
+  gains = changes[:config.demo.pictures]
+  assert len(scenes) == min(2 * config.demo.pictures, config.demo.num_test_scenarios)
+  assert gains == sorted(gains) and min(changes) == gains[0]
+  for s in scenes:
+    assert os.path.exists(s["picture"]) and os.path.relpath(s["picture"], tmp_path) in markdown
 
   # In turn, in this process: the same report.
   config.demo.side_by_side = False
+  config.demo.pictures = 0  # drawn above
   in_turn = demo.run_demo(config, str(tmp_path / "in_turn"))
   assert in_turn["meta"]["side_by_side"] is False
   for run in ("baseline", "pnf"):

@@ -21,9 +21,11 @@ import jax
 import ml_collections
 import numpy as np
 import pytest
+import tensorflow as tf
+from PIL import Image
 
 from configs import womd_motionlm, womd_wayformer
-from pnf_jax.train import predict, train
+from pnf_jax.train import predict, scene_compare, train
 from pnf_jax.data import womd_spec
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -93,6 +95,39 @@ def test_run_writes_metrics_logs_and_checkpoints(reference):
     assert set(ckpt.all_steps()) >= {NUM_STEPS - 3, NUM_STEPS}
     assert ckpt.best_step() in (NUM_STEPS // 2, NUM_STEPS)
   assert json.load(open(os.path.join(workdir, "config.json")))["train"]["num_steps"] == NUM_STEPS
+  # Each evaluation drew the split's first scenes, the same ones each time, into viz/ and
+  # TensorBoard.
+  count = reference["config"].logging.eval_pictures
+  drawn = [sorted(os.listdir(os.path.join(workdir, "viz", f"eval_{s}")))
+           for s in (NUM_STEPS // 2, NUM_STEPS)]
+  assert len(drawn[0]) == count and drawn[0] == drawn[1]
+  images = [v for e in tf.compat.v1.train.summary_iterator(glob.glob(os.path.join(
+      workdir, "tensorboard", "events.out.tfevents.*"))[0]) for v in e.summary.value
+      if v.tag == "eval/scenes"]
+  assert len(images) == 2 and images[0].metadata.plugin_data.plugin_name == "images"
+  pngs = tf.make_ndarray(images[-1].tensor)[2:]
+  assert len(pngs) == count and pngs[0] == open(os.path.join(
+      workdir, "viz", f"eval_{NUM_STEPS}", drawn[1][0]), "rb").read()
+
+
+def test_saved_runs_draw_chosen_scenes_side_by_side(reference, tmp_path):
+  workdir = reference["workdir"]
+  changes = scene_compare.scenario_changes(workdir, workdir, "eval")
+  assert changes and all(d == 0 for _, d in changes)
+  worst = scene_compare.highest_min_ade(workdir, "eval")
+  assert [v for _, v in worst] == sorted((v for _, v in worst), reverse=True)
+  wanted = [worst[0][0], worst[-1][0]]
+  paths = scene_compare.render_runs({"a": workdir, "b": workdir}, wanted, str(tmp_path),
+                                    checkpoint="latest")
+  assert [os.path.basename(p) for p in paths] == [f"{s}.png" for s in wanted]
+  with Image.open(paths[0]) as im:
+    width = im.size[0]
+    pixels = np.asarray(im.convert("RGB"))
+  half = (width - 6) // 2
+  below_titles = pixels[30:]  # "a (step N)" | "b (step N)", then one run's picture twice
+  np.testing.assert_array_equal(below_titles[:, :half], below_titles[:, half + 6:])
+  with pytest.raises(ValueError, match="not in the split"):
+    scene_compare.render_runs({"a": workdir}, ["no-such-scenario"], str(tmp_path))
 
 
 def test_evaluate_and_predict_a_checkpoint(reference):

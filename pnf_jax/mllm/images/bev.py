@@ -103,7 +103,7 @@ def _font(px: int):
   return ImageFont.load_default(size=px)
 
 
-def _paint_segments(canvas: np.ndarray, p0: np.ndarray, p1: np.ndarray, colour: np.ndarray,
+def paint_segments(canvas: np.ndarray, p0: np.ndarray, p1: np.ndarray, colour: np.ndarray,
                     width: np.ndarray) -> None:
   """Draws M segments p0->p1 ([M,2] pixels, colour [M,3], width [M] in {1,2}) at once."""
   if not len(p0):
@@ -175,7 +175,7 @@ def render(scene: SceneArrays, r: int, step: int, view: View, s: BevSettings,
   i0, i1 = _polylines(px, scene.road_id[r], rv & (_ROAD_WIDTH[rt] > 0))
   order = np.argsort(_ROAD_WIDTH[rt[i0]], kind="stable")  # thick lines (edges, yellow) on top
   i0, i1 = i0[order], i1[order]
-  _paint_segments(canvas, px[i0], px[i1], _ROAD_RGB[rt[i0]], _ROAD_WIDTH[rt[i0]])
+  paint_segments(canvas, px[i0], px[i1], _ROAD_RGB[rt[i0]], _ROAD_WIDTH[rt[i0]])
 
   # Agent trails: segments between consecutive valid history steps, fading with age.
   first = max(0, step - round(s.trail_s / scene.step_seconds))
@@ -187,7 +187,7 @@ def render(scene: SceneArrays, r: int, step: int, view: View, s: BevSettings,
     base = _AGENT_RGB[np.clip(scene.agent_type[r, a_idx], 0, womd_spec.NUM_AGENT_TYPES - 1)]
     fade = 0.35 + 0.5 * (t_idx + 1) / max(join.shape[1], 1)
     col = (np.asarray(BACKGROUND) * (1 - fade[:, None]) + base * fade[:, None]).astype(np.uint8)
-    _paint_segments(canvas, hp[a_idx, t_idx], hp[a_idx, t_idx + 1], col,
+    paint_segments(canvas, hp[a_idx, t_idx], hp[a_idx, t_idx + 1], col,
                     np.ones(len(a_idx), np.int64))
 
   img = Image.fromarray(canvas, "RGB")
