@@ -83,13 +83,57 @@ def test_demo_writes_the_labelled_comparison(tiny_demo_dir, tmp_path, capsys, mo
   for s in scenes:
     assert os.path.exists(s["picture"]) and os.path.relpath(s["picture"], tmp_path) in markdown
 
-  # In turn, in this process: the same report.
-  config.demo.side_by_side = False
-  config.demo.pictures = 0  # drawn above
-  in_turn = demo.run_demo(config, str(tmp_path / "in_turn"))
+  # In turn, in one process: notebooks/01_quickstart.ipynb at the tiny sizes on the same
+  # data gives the same report; notebooks/03_results.ipynb then reads the side-by-side runs.
+  env = {**compilation_cache_env, "PNF_NOTEBOOK_SMALL": "1",
+         "PNF_NOTEBOOK_DATA_DIR": tiny_demo_dir, "PNF_NOTEBOOK_WORKDIR": str(tmp_path / "in_turn")}
+  cells = _execute_notebook("01_quickstart.ipynb", env)
+  in_turn = json.load(open(tmp_path / "in_turn" / "demo_report.json"))
   assert in_turn["meta"]["side_by_side"] is False
   for run in ("baseline", "pnf"):
-    assert in_turn[run] == report[run]
+    assert in_turn[run] == saved[run]
+  assert _images(cells) >= 4  # the MLLM's view, the chart, two compared scenes
+  cells = _execute_notebook("03_results.ipynb", {**env, "PNF_NOTEBOOK_RUNS": str(tmp_path)})
+  shown = "".join(_texts(cells))
+  assert "2 runs, split: test" in shown and "Hardest" in shown and _images(cells) >= 3
+
+
+def _execute_notebook(name: str, env: dict[str, str]) -> list:
+  """Runs notebooks/<name> in a fresh kernel (working folder notebooks/, `env` added); its
+  cells with their outputs. A failing cell fails the test with the cell's error."""
+  import nbclient  # pylint: disable=g-import-not-at-top
+  import nbformat  # pylint: disable=g-import-not-at-top
+  folder = REPO / "notebooks"
+  book = nbformat.read(folder / name, as_version=4)
+  keys = ("GOOGLE_API_KEY", "GEMINI_API_KEY", "OPENAI_API_KEY")  # never a real call from CI
+  kernel_env = {k: v for k, v in {**os.environ, **env}.items() if k not in keys}
+  client = nbclient.NotebookClient(book, timeout=600, kernel_name="python3",
+                                   resources={"metadata": {"path": str(folder)}})
+  client.execute(env=kernel_env)
+  return book.cells
+
+
+def _outputs(cells) -> list:
+  return [o for c in cells if c.cell_type == "code" for o in c.outputs]
+
+
+def _images(cells) -> int:
+  return sum("image/png" in o.get("data", {}) for o in _outputs(cells))
+
+
+def _texts(cells) -> list[str]:
+  return [o.get("text", "") + o.get("data", {}).get("text/markdown", "")
+          for o in _outputs(cells)]
+
+
+def test_the_mllm_notebook_renders_requests_and_skips_calls_without_a_key(tiny_demo_dir,
+                                                                          tmp_path):
+  cells = _execute_notebook("02_real_mllm.ipynb", {
+      "PNF_NOTEBOOK_SMALL": "1", "PNF_NOTEBOOK_DATA_DIR": tiny_demo_dir,
+      "PNF_NOTEBOOK_WORKDIR": str(tmp_path), "JAX_PLATFORMS": "cpu"})
+  shown = "".join(_texts(cells))
+  assert "No API key found" in shown and "skipped: no API key" in shown
+  assert "requests in the shard" in shown and _images(cells) >= 1
 
 
 def test_run_config_keeps_the_pnf_options_and_switches_only_pnf():
