@@ -143,11 +143,11 @@ class PredictionAccumulator:
                   "probabilities": q.tolist()})
     return out
 
-  def save(self, path: str) -> None:
+  def save(self, path) -> None:
+    """Writes the pooled predictions as an .npz to `path` (a path or a binary file)."""
     pred, prob, gt = self.arrays()
-    with open(path, "wb") as f:
-      np.savez(f, tokens=np.asarray(self._tokens, dtype=str), predictions=pred,
-               probabilities=prob, ground_truth=gt)
+    np.savez(path, tokens=np.asarray(self._tokens, dtype=str), predictions=pred,
+             probabilities=prob, ground_truth=gt)
 
   @classmethod
   def load(cls, path: str) -> "PredictionAccumulator":

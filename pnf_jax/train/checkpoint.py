@@ -27,6 +27,8 @@ import jax
 import orbax.checkpoint as ocp
 from orbax.checkpoint._src.metadata import array_metadata_store
 
+from pnf_jax.train import run_files
+
 _STATE, _DATA = "state", "data"
 
 
@@ -112,7 +114,7 @@ class Checkpointer:
         preservation_policy=ocp.checkpoint_managers.AnyPreservationPolicy(policies),
         best_fn=best_fn, best_mode=best_mode,
         enable_async_checkpointing=async_save, create=True)
-    self._manager = ocp.CheckpointManager(os.path.abspath(directory), options=options,
+    self._manager = ocp.CheckpointManager(run_files.absolute(directory), options=options,
                                           item_names=(_STATE, _DATA))
 
   @property

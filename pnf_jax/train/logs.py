@@ -24,6 +24,7 @@ import numpy as np
 import tqdm
 
 from pnf_jax.mllm.images import codec
+from pnf_jax.train import run_files
 
 
 def _is_writer_process() -> bool:
@@ -110,22 +111,18 @@ def write_metrics_json(workdir: str, tag: str, step: int, metrics: Mapping[str, 
   if not _is_writer_process():
     return None
   directory = os.path.join(workdir, "eval")
-  os.makedirs(directory, exist_ok=True)
   record = {"tag": tag, "step": int(step), "time": time.time(), "metrics": _jsonable(metrics),
             **_jsonable(dict(extra or {}))}
-  path = os.path.join(directory, f"metrics_{tag}_{int(step)}.json")
-  tmp = path + ".tmp"
-  with open(tmp, "w") as f:
-    json.dump(record, f, indent=1, sort_keys=True)
-  os.replace(tmp, path)  # a reader never sees half a file
-  with open(os.path.join(directory, "metrics.jsonl"), "a") as f:
-    f.write(json.dumps(record, sort_keys=True) + "\n")
+  path = run_files.write(os.path.join(directory, f"metrics_{tag}_{int(step)}.json"),
+                         json.dumps(record, indent=1, sort_keys=True))
+  run_files.append_line(os.path.join(directory, "metrics.jsonl"),
+                        json.dumps(record, sort_keys=True))
   return path
 
 
 def records_path(workdir: str, tag: str, step: int) -> str:
   """Where `train.evaluate_state` saves the metric records of an evaluation."""
-  os.makedirs(os.path.join(workdir, "eval"), exist_ok=True)
+  run_files.makedirs(os.path.join(workdir, "eval"))
   return os.path.join(workdir, "eval", f"records_{tag}_{step}.npz")
 
 

@@ -8,15 +8,17 @@ the devkit's (`<split>.index.json`), so the metrics are the devkit's on the same
 
 from __future__ import annotations
 
+import json
 import os
 
 import numpy as np
 
-from pnf_jax.data import frames, paths
+from pnf_jax.data import frames
 from pnf_jax.data import files as files_lib
 from pnf_jax.data.batch import Batch
 from pnf_jax.data.nuscenes import convert
 from pnf_jax.metrics import nuscenes as nuscenes_metrics
+from pnf_jax.train import run_files
 
 KS = (1, 5, 10)
 
@@ -67,16 +69,13 @@ class ChallengeScorer:
     """Writes `eval/nuscenes_<tag>_<step>.json` (the challenge's format, which the devkit's
     compute_metrics reads), `.npz` (the pooled predictions) and `.md` (the paper's table);
     returns (`metrics()`, the paths)."""
-    directory = os.path.join(workdir, "eval")
-    os.makedirs(directory, exist_ok=True)
-    stem = os.path.join(directory, f"nuscenes_{tag}_{step}")
+    stem = os.path.join(workdir, "eval", f"nuscenes_{tag}_{step}")
     files = {"json": stem + ".json", "npz": stem + ".npz", "table": stem + ".md"}
-    paths.write_json(files["json"], self.accumulator.challenge_json())
-    self.accumulator.save(files["npz"])
+    run_files.write(files["json"], json.dumps(self.accumulator.challenge_json()))
+    run_files.save_npz(files["npz"], self.accumulator.save)
     metrics = self.metrics()
-    with open(files["table"], "w") as f:
-      f.write(nuscenes_metrics.paper_table(
-          metrics, f"nuScenes prediction challenge, {tag} at step {step} "
-          f"({len(self.accumulator.tokens)} of the split's {len(self.index.tokens)} "
-          "instances)" + (f"; {self.answers_label}" if self.answers_label else "")))
+    run_files.write(files["table"], nuscenes_metrics.paper_table(
+        metrics, f"nuScenes prediction challenge, {tag} at step {step} "
+        f"({len(self.accumulator.tokens)} of the split's {len(self.index.tokens)} "
+        "instances)" + (f"; {self.answers_label}" if self.answers_label else "")))
     return metrics, files

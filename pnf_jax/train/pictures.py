@@ -16,6 +16,7 @@ import numpy as np
 from pnf_jax.data import womd_spec
 from pnf_jax.data.batch import Batch
 from pnf_jax.mllm.images import bev, codec
+from pnf_jax.train import run_files
 from pnf_jax.viz import scene as scene_lib
 
 
@@ -56,11 +57,9 @@ class EvalPictures:
 
   def save(self, folder: str) -> list[bytes]:
     """Writes the PNGs into `folder`; returns their bytes (for TensorBoard)."""
-    os.makedirs(folder, exist_ok=True)
     pngs = []
     for scenario_id, rgb in self.images:
       png = codec.encode_png(rgb, compress_level=6)
-      with open(os.path.join(folder, file_name(scenario_id)), "wb") as f:
-        f.write(png)
+      run_files.write(os.path.join(folder, file_name(scenario_id)), png)
       pngs.append(png)
     return pngs

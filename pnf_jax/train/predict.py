@@ -27,13 +27,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 from typing import Any, Mapping, Optional
 
 import numpy as np
 
 from pnf_jax.data import frames
 from pnf_jax.data.batch import Batch
+from pnf_jax.train import run_files
 
 FORMAT_VERSION = "pnf-predictions-1"
 
@@ -84,12 +84,9 @@ class PredictionWriter:
     self._rows["gt_valid"].append(np.asarray(tracks.valid)[b, slot])
 
   def close(self) -> None:
-    os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
     arrays = {k: np.concatenate(v) if v else np.zeros((0,)) for k, v in self._rows.items()}
     arrays["metadata"] = np.array(json.dumps(self._metadata, sort_keys=True))
-    tmp = self.path + ".tmp.npz"
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, self.path)
+    run_files.save_npz(self.path, lambda f: np.savez_compressed(f, **arrays))
 
   def __enter__(self) -> "PredictionWriter":
     return self
@@ -105,7 +102,7 @@ def read_predictions(path: str) -> Predictions:
   Raises:
     ValueError: if the file is not in this format.
   """
-  with np.load(path, allow_pickle=False) as data:
+  with run_files.load_npz(path, lambda f: np.load(f, allow_pickle=False)) as data:
     if "metadata" not in data:
       raise ValueError(f"{path}: not a pnf_jax predictions file (no metadata)")
     metadata = json.loads(str(data["metadata"]))

@@ -21,6 +21,7 @@ from pnf_jax.metrics import womd
 from pnf_jax.mllm.images import bev, codec
 from pnf_jax.train import parallel
 from pnf_jax.train import pictures
+from pnf_jax.train import run_files
 from pnf_jax.train import train
 from pnf_jax.viz import scene as scene_lib
 
@@ -35,10 +36,9 @@ def _tuples(value):
 def run_config(workdir: str) -> ml_collections.ConfigDict:
   """The config a run was trained with (its `config.json`)."""
   path = os.path.join(workdir, "config.json")
-  if not os.path.exists(path):
+  if not run_files.exists(path):
     raise FileNotFoundError(f"{path} not found: --workdir must be a training run's folder")
-  with open(path) as f:
-    return ml_collections.ConfigDict(_tuples(json.load(f)))
+  return ml_collections.ConfigDict(_tuples(json.loads(run_files.read(path))))
 
 
 def per_scenario_min_ade(workdir: str, tag: str) -> dict[str, float]:
@@ -46,12 +46,12 @@ def per_scenario_min_ade(workdir: str, tag: str) -> dict[str, float]:
   the step configurations; scenarios without a valid sample left out)."""
   folder = os.path.join(workdir, "eval")
   prefix = f"records_{tag}_"
-  files = [f for f in (os.listdir(folder) if os.path.isdir(folder) else [])
-           if f.startswith(prefix) and f.endswith(".npz")]
+  files = [f for f in run_files.listdir(folder) if f.startswith(prefix) and f.endswith(".npz")]
   if not files:
     raise FileNotFoundError(f"{folder} has no {prefix}*.npz: evaluate the run first")
   latest = max(files, key=lambda f: int(f[len(prefix):-4]))
-  table = womd.MotionMetricsAccumulator.load(os.path.join(folder, latest)).per_scenario()
+  table = run_files.load_npz(os.path.join(folder, latest),
+                             womd.MotionMetricsAccumulator.load).per_scenario()
   return {s: float(v) for s, v in zip(table["scenario_id"], table["minADE_mean"])
           if np.isfinite(v)}
 
@@ -102,12 +102,7 @@ def render_runs(workdirs: dict[str, str], scenario_ids: Sequence[str], out_dir: 
   if missing:
     raise ValueError(f"scenario(s) {', '.join(missing[:5])} not in the split read "
                      f"({files or 'the eval split'}), or without a target to predict")
-  os.makedirs(out_dir, exist_ok=True)
-  paths = []
-  for scenario_id in scenario_ids:
-    path = os.path.join(out_dir, pictures.file_name(scenario_id))
-    with open(path, "wb") as f:
-      f.write(codec.encode_png(scene_lib.side_by_side(drawn[scenario_id]), compress_level=6))
-    paths.append(path)
+  paths = [run_files.write(os.path.join(out_dir, pictures.file_name(s)), codec.encode_png(
+      scene_lib.side_by_side(drawn[s]), compress_level=6)) for s in scenario_ids]
   jax.clear_caches()  # the runs' compiled steps are not needed again
   return paths

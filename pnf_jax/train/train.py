@@ -29,6 +29,7 @@ from pnf_jax.train import checkpoint as ckpt_lib
 from pnf_jax.train import parallel
 from pnf_jax.train import pictures
 from pnf_jax.train import predict as predict_lib
+from pnf_jax.train import run_files
 from pnf_jax.train import scoring
 from pnf_jax.train import logs
 from pnf_jax.train import nuscenes_scoring
@@ -289,7 +290,7 @@ def evaluate_state(run: Run, eval_step, state: step_lib.TrainState, workdir: str
         raise EvaluationStopped
     accumulator = _merge_over_processes(accumulator, workdir)
     if jax.process_index() == 0:
-      accumulator.save(logs.records_path(workdir, tag, int(state.step)))
+      run_files.save_npz(logs.records_path(workdir, tag, int(state.step)), accumulator.save)
     metrics = flatten_metrics(accumulator)
   if scenes is not None:
     pngs = scenes.save(os.path.join(workdir, "viz", f"{tag}_{int(state.step)}"))
@@ -368,10 +369,11 @@ def _merge_over_processes(accumulator, workdir: str):
   if jax.process_count() == 1:
     return accumulator
   directory = os.path.join(workdir, "eval", "records")
-  os.makedirs(directory, exist_ok=True)
-  accumulator.save(os.path.join(directory, f"process{jax.process_index()}.npz"))
+  run_files.save_npz(os.path.join(directory, f"process{jax.process_index()}.npz"),
+                     accumulator.save)
   multihost_utils.sync_global_devices("eval records written")
-  parts = [womd.MotionMetricsAccumulator.load(os.path.join(directory, f"process{i}.npz"))
+  parts = [run_files.load_npz(os.path.join(directory, f"process{i}.npz"),
+                              womd.MotionMetricsAccumulator.load)
            for i in range(jax.process_count())]
   multihost_utils.sync_global_devices("eval records read")
   return womd.MotionMetricsAccumulator.merged(parts)
@@ -397,7 +399,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
   """
   check_inputs(config, workdir)
   pipeline.resolve_roadgraph_samples(config.data)  # before config.json records it
-  os.makedirs(workdir, exist_ok=True)
+  run_files.makedirs(workdir)
   _write_config(config, workdir)
   run = setup_run(config)
   c = config.train
@@ -506,7 +508,7 @@ def _restore_or_init(run: Run, checkpointer: ckpt_lib.Checkpointer
 def check_inputs(config: ml_collections.ConfigDict, workdir: str) -> None:
   """The run's paths, checked before anything is written: a mistyped path fails before a
   workdir and its config.json exist."""
-  if os.path.exists(workdir) and not os.path.isdir(workdir):
+  if run_files.exists(workdir) and not run_files.isdir(workdir):
     raise NotADirectoryError(f"--workdir={workdir} is a file, not a folder")
   d = config.data
   for key in ("train_files", "eval_files", "test_files"):
@@ -527,8 +529,8 @@ def check_inputs(config: ml_collections.ConfigDict, workdir: str) -> None:
 
 def _write_config(config: ml_collections.ConfigDict, workdir: str) -> None:
   if jax.process_index() == 0:
-    with open(os.path.join(workdir, "config.json"), "w") as f:
-      f.write(config.to_json_best_effort(indent=1, sort_keys=True))
+    run_files.write(os.path.join(workdir, "config.json"),
+                    config.to_json_best_effort(indent=1, sort_keys=True))
 
 
 def _summary(metrics: dict[str, float]) -> str:
@@ -595,6 +597,6 @@ def predict(config: ml_collections.ConfigDict, workdir: str) -> str:
   if nuscenes:  # the challenge's submission format, with its scores beside it
     print(f"challenge predictions: {scorer.write(workdir, 'predict', step)[1]['json']}")
   else:
-    accumulator.save(path[:-len(".npz")] + ".records.npz")
+    run_files.save_npz(path[:-len(".npz")] + ".records.npz", accumulator.save)
   print(f"predictions: {path}")
   return path
