@@ -30,6 +30,7 @@ def test_demo_writes_the_labelled_comparison(tiny_demo_dir, tmp_path, capsys, mo
   config = womd_wayformer.get_config("demo,tiny")
   config.demo.data_dir = tiny_demo_dir  # generated and annotated already: both are cached
   config.demo.side_by_side_min_available_gb = 0.0  # whatever memory the test machine has
+  config.demo.pictures = 0  # drawn by the in-turn run below (the notebook), as the same call
   assert config.demo.side_by_side and processes.side_by_side_possible()
   report = demo.run_demo(config, str(tmp_path))
   out = capsys.readouterr().out
@@ -73,15 +74,7 @@ def test_demo_writes_the_labelled_comparison(tiny_demo_dir, tmp_path, capsys, mo
   assert pnf_config["model"]["pnf"]["enabled"] and pnf_config["data"]["sidecar_dir"]
   markdown = open(tmp_path / "demo_report.md").read()
   assert "SYNTHETIC" in markdown and "(demo_comparison.png)" in markdown
-  assert (tmp_path / "demo_comparison.png").stat().st_size > 0
-  # The test scenes where +PnF gained and lost most, drawn baseline | +PnF.
-  scenes = saved["scenes"]
-  changes = [s["minADE_change"] for s in scenes]
-  gains = changes[:config.demo.pictures]
-  assert len(scenes) == min(2 * config.demo.pictures, config.demo.num_test_scenarios)
-  assert gains == sorted(gains) and min(changes) == gains[0]
-  for s in scenes:
-    assert os.path.exists(s["picture"]) and os.path.relpath(s["picture"], tmp_path) in markdown
+  assert (tmp_path / "demo_comparison.png").stat().st_size > 0 and saved["scenes"] == []
 
   # In turn, in one process: notebooks/01_quickstart.ipynb at the tiny sizes on the same
   # data gives the same report; notebooks/03_results.ipynb then reads the side-by-side runs.
@@ -93,6 +86,15 @@ def test_demo_writes_the_labelled_comparison(tiny_demo_dir, tmp_path, capsys, mo
   for run in ("baseline", "pnf"):
     assert in_turn[run] == saved[run]
   assert _images(cells) >= 4  # the MLLM's view, the chart, two compared scenes
+  # The test scenes where +PnF gained most and lost most, drawn baseline | +PnF, in the report.
+  scenes, pictures = in_turn["scenes"], 1  # the quickstart's small setting
+  changes = [s["minADE_change"] for s in scenes]
+  assert len(scenes) == min(2 * pictures, config.demo.num_test_scenarios)
+  assert changes[:pictures] == sorted(changes[:pictures]) and min(changes) == changes[0]
+  markdown = open(tmp_path / "in_turn" / "demo_report.md").read()
+  for s in scenes:
+    assert os.path.exists(s["picture"])
+    assert os.path.relpath(s["picture"], tmp_path / "in_turn") in markdown
   cells = _execute_notebook("03_results.ipynb", {**env, "PNF_NOTEBOOK_RUNS": str(tmp_path)})
   shown = "".join(_texts(cells))
   assert "2 runs, split: test" in shown and "Hardest" in shown and _images(cells) >= 3

@@ -126,8 +126,8 @@ def test_saved_runs_draw_chosen_scenes_side_by_side(reference, tmp_path):
   half = (width - 6) // 2
   below_titles = pixels[30:]  # "a (step N)" | "b (step N)", then one run's picture twice
   np.testing.assert_array_equal(below_titles[:, :half], below_titles[:, half + 6:])
-  with pytest.raises(ValueError, match="not in the split"):
-    scene_compare.render_runs({"a": workdir}, ["no-such-scenario"], str(tmp_path))
+  with pytest.raises(FileNotFoundError, match="config.json not found"):
+    scene_compare.render_runs({"a": str(tmp_path)}, wanted, str(tmp_path))
 
 
 def test_evaluate_and_predict_a_checkpoint(reference):
