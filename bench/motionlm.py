@@ -204,6 +204,8 @@ def _row(values) -> str:
 
 
 def _config_arg() -> str:
+  """The --config flag as given, its path relative to the repository (the default's when
+  absent)."""
   for arg in sys.argv[1:]:
     if arg.startswith("--config="):
       path, colon, variant = arg[len("--config="):].partition(":")
@@ -212,10 +214,7 @@ def _config_arg() -> str:
 
 
 def _variant_arg() -> str:
-  for arg in sys.argv[1:]:
-    if arg.startswith("--config="):
-      return arg.partition(":")[2]
-  return "demo"
+  return _config_arg().partition(":")[2]
 
 
 if __name__ == "__main__":

@@ -43,11 +43,8 @@ def _chosen() -> list[tuple[str, str]]:
     return [(s, "asked") for s in _IDS.value]
   n = _WORST.value
   if _COMPARE.value:
-    changes = scene_compare.scenario_changes(_WORKDIR.value, _COMPARE.value, _TAG.value)
-    gained = changes[:n]
-    lost = [c for c in changes[::-1][:n] if c not in gained]
-    return ([(s, f"minADE {d:+.3f} m (gained)") for s, d in gained]
-            + [(s, f"minADE {d:+.3f} m (lost)") for s, d in lost])
+    return [(s, f"minADE {d:+.3f} m ({'gained' if d < 0 else 'lost'})")
+            for s, d in scene_compare.most_changed(_WORKDIR.value, _COMPARE.value, _TAG.value, n)]
   worst = scene_compare.highest_min_ade(_WORKDIR.value, _TAG.value)[:n]
   return [(s, f"minADE {v:.3f} m") for s, v in worst]
 

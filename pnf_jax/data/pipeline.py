@@ -283,7 +283,7 @@ def _check_files_hold_records(files: Sequence[str], records_per_epoch: int | Non
   """Fails unless `files` hold a record: their count when known, else a non-empty file (a
   file of any bytes holds a record or fails to read)."""
   if records_per_epoch == 0 or (records_per_epoch is None and not any(
-      tf.io.gfile.stat(f).length for f in files)):
+      records_lib.file_size(f) for f in files)):
     raise ValueError(f"{_files_text(files)} hold no records: nothing to train on")
 
 

@@ -280,8 +280,7 @@ def draw_demo_scenes(workdirs: dict[str, str], test_glob: str, workdir: str,
   rose most, baseline and +PnF side by side, into workdir/viz/test_compared/; returns
   (scenario id, minADE change, picture path) of each, gains first."""
   from pnf_jax.train import scene_compare  # pylint: disable=g-import-not-at-top
-  changes = scene_compare.scenario_changes(workdirs["baseline"], workdirs["pnf"], "test")
-  chosen = changes[:count] + [c for c in changes[::-1][:count] if c not in changes[:count]]
+  chosen = scene_compare.most_changed(workdirs["baseline"], workdirs["pnf"], "test", count)
   paths = scene_compare.render_runs(
       {"baseline": workdirs["baseline"], "+PnF": workdirs["pnf"]}, [s for s, _ in chosen],
       os.path.join(workdir, "viz", "test_compared"), files=test_glob, checkpoint="latest")
@@ -293,11 +292,13 @@ def _scenes_markdown(scenes: Sequence[tuple[str, float, str]], workdir: str) -> 
     return ""
   lines = ["", "## Scenes where +PnF gained and lost most (test split, the scenario's minADE)",
            "", "| scenario | minADE change (m) | picture |", "|---|---|---|"]
+  images = [""]
   for scenario_id, change, path in scenes:
     rel = os.path.relpath(path, workdir)
     lines.append(f"| {scenario_id} | {change:+.3f} ({'gained' if change < 0 else 'lost'}) | "
                  f"[{os.path.basename(rel)}]({rel}) |")
-  lines += [""] + [f"![{s}]({os.path.relpath(p, workdir)})" for s, _, p in scenes]
+    images.append(f"![{scenario_id}]({rel})")
+  lines += images
   return "\n".join(lines) + "\n"
 
 

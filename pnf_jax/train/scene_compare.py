@@ -68,6 +68,15 @@ def scenario_changes(workdir: str, other: str, tag: str) -> list[tuple[str, floa
   return sorted(((s, new[s] - base[s]) for s in base if s in new), key=lambda x: x[1])
 
 
+def most_changed(workdir: str, other: str, tag: str, count: int) -> list[tuple[str, float]]:
+  """(scenario id, minADE change) of the `count` scenarios whose minADE fell most from
+  `workdir` to `other`, then of the `count` where it rose most (none twice: a split of fewer
+  than 2 * count scenarios gives each once)."""
+  changes = scenario_changes(workdir, other, tag)
+  gained = changes[:count]
+  return gained + [c for c in changes[::-1][:count] if c not in gained]
+
+
 def render_runs(workdirs: dict[str, str], scenario_ids: Sequence[str], out_dir: str,
                 files: str = "", checkpoint: str = "best",
                 settings: bev.BevSettings = bev.BevSettings()) -> list[str]:
@@ -75,7 +84,8 @@ def render_runs(workdirs: dict[str, str], scenario_ids: Sequence[str], out_dir: 
   runs side by side, into `out_dir/<scenario id>.png`; returns the paths, in the order asked.
 
   files: the split to read (default: the first run's eval split); checkpoint: "best",
-  "latest" or a step. Batches without a wanted scenario are read but not predicted.
+  "latest" or a step. Batches without a wanted scenario are read but not predicted, and a
+  run's read ends at its last wanted scenario.
   """
   wanted = set(scenario_ids)
   drawn: dict[str, list[np.ndarray]] = {s: [] for s in scenario_ids}
@@ -87,17 +97,21 @@ def render_runs(workdirs: dict[str, str], scenario_ids: Sequence[str], out_dir: 
     run, state, step = train.restore_for_inference(config, workdir)
     eval_step = train.jit_eval_step(run)
     params = state.eval_params()
+    left = set(wanted)  # this run's scenes not drawn yet: the read stops when none are
     with parallel.DevicePrefetcher(train.eval_batches(run), parallel.batch_sharded(run.mesh),
                                    size=1) as stream:
       for host_batch, batch in stream:
-        if not wanted & set(host_batch.scenario_ids()):
+        if not left & set(host_batch.scenario_ids()):
           continue
         trajectories, scores = eval_step(params, state.model_state, batch)
         for picture in pictures.pictures_of(host_batch, parallel.to_local(trajectories),
-                                    parallel.to_local(scores), run.layout.timing,
-                                    wanted.__contains__):
+                                            parallel.to_local(scores), run.layout.timing,
+                                            left.__contains__):
           drawn[picture.scenario_id].append(scene_lib.draw_scene(
               picture, settings, title=f"{title} (step {step})"))
+          left.discard(picture.scenario_id)
+        if not left:
+          break
   missing = [s for s, images in drawn.items() if len(images) < len(workdirs)]
   if missing:
     raise ValueError(f"scenario(s) {', '.join(missing[:5])} not in the split read "

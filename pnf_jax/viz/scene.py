@@ -185,8 +185,9 @@ def draw_scene(picture: ScenePicture, settings: bev.BevSettings = bev.BevSetting
   rgb = bev.render(picture.scene, 0, picture.current_step, view, settings,
                    highlight=slots).copy()
   # Every mode's segments in one vectorised pass, the likeliest mode of each target last (on
-  # top); segment i of a mode ends at future step i, in that step's colour.
-  p0, p1, colour = [], [], []
+  # top); segment i of a mode ends at future step i, in that step's colour. The ends, labels
+  # and ground truths are Pillow's, over them.
+  p0, p1, colour, ends, lines = [], [], [], [], []
   for target in picture.targets:
     now = view.to_pixels(picture.scene.xyz[0, target.slot, picture.current_step, :2])
     colours = time_colours(target.modes.shape[1])
@@ -195,26 +196,22 @@ def draw_scene(picture: ScenePicture, settings: bev.BevSettings = bev.BevSetting
       p0.append(pts[:-1])
       p1.append(pts[1:])
       colour.append(colours)
+      ends.append((pts[-1], tuple(int(c) for c in colours[-1]), f"{target.scores[k]:.2f}"))
+    lines.append(np.concatenate([now[None], view.to_pixels(target.future_xy[
+        target.future_valid])], 0))
   if p0:
     p0, p1 = np.concatenate(p0), np.concatenate(p1)
     bev.paint_segments(rgb, p0, p1, np.concatenate(colour), np.full(len(p0), 2))
   img = Image.fromarray(rgb, "RGB")
   draw = ImageDraw.Draw(img)
   font = _font(max(10, settings.label_px - 4))
-  for target in picture.targets:
-    now = view.to_pixels(picture.scene.xyz[0, target.slot, picture.current_step, :2])
-    colours = time_colours(target.modes.shape[1])
-    for k in np.argsort(target.scores):
-      end = view.to_pixels(target.modes[k, -1])
-      draw.ellipse([end[0] - 3, end[1] - 3, end[0] + 3, end[1] + 3],
-                   fill=tuple(int(c) for c in colours[-1]))
-      draw.text((end[0] + 4, end[1] - 6), f"{target.scores[k]:.2f}", fill=(255, 255, 255),
-                font=font)
-    gt = view.to_pixels(target.future_xy[target.future_valid])
+  for end, fill, label in ends:
+    draw.ellipse([end[0] - 3, end[1] - 3, end[0] + 3, end[1] + 3], fill=fill)
+    draw.text((end[0] + 4, end[1] - 6), label, fill=(255, 255, 255), font=font)
+  for gt in lines:  # the target now, then its valid ground truth
+    if len(gt) > 2:
+      draw.line([tuple(p) for p in gt], fill=GROUND_TRUTH, width=2)
     if len(gt) > 1:
-      draw.line([tuple(p) for p in np.concatenate([now[None], gt], 0)], fill=GROUND_TRUTH,
-                width=2)
-    if len(gt):
       draw.ellipse([gt[-1][0] - 3, gt[-1][1] - 3, gt[-1][0] + 3, gt[-1][1] + 3],
                    outline=GROUND_TRUTH, width=2)
   scene_img = np.asarray(img)
