@@ -59,11 +59,18 @@ def has_flag(arg: str | None, key: str) -> bool:
   return on
 
 
-def sibling_config(this_file: str, name: str):
-  """The config module `name` (e.g. "womd_wayformer.py") beside `this_file`, loaded by path as
-  ml_collections loads config files (configs/ is not a package)."""
-  path = os.path.join(os.path.dirname(os.path.abspath(this_file)), name)
-  spec = importlib.util.spec_from_file_location(name.rsplit(".", 1)[0] + "_config", path)
+def load_config_file(path: str):
+  """The config module at `path`, loaded by path as ml_collections loads config files
+  (configs/ is not a package)."""
+  name = os.path.basename(path).rsplit(".", 1)[0] + "_config"
+  spec = importlib.util.spec_from_file_location(name, path)
+  if spec is None or not os.path.isfile(path):
+    raise FileNotFoundError(f"no config file {path}")
   module = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(module)
   return module
+
+
+def sibling_config(this_file: str, name: str):
+  """The config module `name` (e.g. "womd_wayformer.py") beside `this_file`."""
+  return load_config_file(os.path.join(os.path.dirname(os.path.abspath(this_file)), name))

@@ -11,8 +11,6 @@ the config file's `demo` variant, with the command line's overrides applied to i
 On several hosts (TPU pod slices, multi-node GPU) pass --distributed on every process.
 """
 
-import importlib.util
-
 from absl import app
 from absl import flags
 from absl import logging
@@ -21,6 +19,7 @@ from ml_collections.config_flags import config_path
 
 # Neither imports JAX: the heap policy must be set before JAX starts its threads.
 from pnf_jax import cli
+from pnf_jax import config_args
 from pnf_jax.train import host_memory
 
 _CONFIG = config_flags.DEFINE_config_file(
@@ -51,10 +50,7 @@ def demo_config():
   tokens = [t for t in arg.split(",") if t.strip()]
   if "demo" not in tokens:
     tokens.append("demo")
-  spec = importlib.util.spec_from_file_location("demo_config_file", path)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  config = module.get_config(",".join(tokens))
+  config = config_args.load_config_file(path).get_config(",".join(tokens))
   for key, value in config_flags.get_override_values(flags.FLAGS["config"]).items():
     config_path.set_value(key, config, value)
   return config

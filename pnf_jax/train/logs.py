@@ -121,8 +121,13 @@ def write_metrics_json(workdir: str, tag: str, step: int, metrics: Mapping[str, 
 
 
 def records_path(workdir: str, tag: str, step: int) -> str:
-  """Where `train.evaluate_state` saves the metric records of an evaluation."""
+  """Where `train.evaluate_state` saves the metric records of an evaluation (its folder made)."""
   run_files.makedirs(os.path.join(workdir, "eval"))
+  return records_file(workdir, tag, step)
+
+
+def records_file(workdir: str, tag: str, step: int) -> str:
+  """`records_path` without making its folder: to look for a finished evaluation."""
   return os.path.join(workdir, "eval", f"records_{tag}_{step}.npz")
 
 

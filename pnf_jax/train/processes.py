@@ -151,37 +151,66 @@ def train_side_by_side(specs: Sequence[RunSpec]) -> dict[str, RunResult]:
   Blocks until all finish. The children write their progress bars one line each (tqdm
   positions 0, 1, ...) and their logs to this process's stdout/stderr.
   """
+  results, failures = train_in_pool(specs, len(specs))
+  assert not failures  # the first failure raised
+  return results
+
+
+def train_in_pool(specs: Sequence[RunSpec], parallel: int, keep_going: bool = False,
+                  on_done: Optional[Callable[[str, Optional[RunResult]], None]] = None
+                  ) -> tuple[dict[str, RunResult], dict[str, str]]:
+  """Trains the specs in child processes, `parallel` at a time, in their order.
+
+  Returns ({name: result}, {name: why it failed}). A failure raises RunFailed at once (the
+  other runs stopped with SIGTERM, which saves their checkpoints) unless `keep_going`: then
+  the others go on and the failure is returned. `on_done(name, result or None)` is called as
+  each run ends.
+  """
+  if parallel < 1:
+    raise ValueError(f"parallel={parallel}: at least one run at a time")
   ctx = multiprocessing.get_context("spawn")
-  running: dict[Any, tuple[str, Any]] = {}  # receiving end -> (name, process)
+  running: dict[Any, tuple[str, Any, int]] = {}  # receiving end -> (name, process, slot)
+  pending = list(specs)
+  results: dict[str, RunResult] = {}
+  failures: dict[str, str] = {}
   try:
-    for position, spec in enumerate(specs):
-      receive, send = ctx.Pipe(duplex=False)
-      config = spec.config if isinstance(spec.config, dict) else spec.config.to_dict()
-      process = ctx.Process(target=_call_child, name=f"pnf_jax-{spec.name}",
-                            args=(_train_run, (config, spec.workdir, spec.name, position,
-                                               logging.get_verbosity(), spec.prepare), send))
-      process.start()
-      send.close()  # the child holds the only sending end: its exit ends our receive
-      running[receive] = (spec.name, process)
-    results: dict[str, RunResult] = {}
-    while running:
+    while pending or running:
+      free = sorted(set(range(parallel)) - {slot for _, _, slot in running.values()})
+      while pending and free:
+        spec, slot = pending.pop(0), free.pop(0)
+        receive, send = ctx.Pipe(duplex=False)
+        config = spec.config if isinstance(spec.config, dict) else spec.config.to_dict()
+        process = ctx.Process(target=_call_child, name=f"pnf_jax-{spec.name}",
+                              args=(_train_run, (config, spec.workdir, spec.name, slot,
+                                                 logging.get_verbosity(), spec.prepare), send))
+        process.start()
+        send.close()  # the child holds the only sending end: its exit ends our receive
+        running[receive] = (spec.name, process, slot)
       for receive in connection.wait(list(running)):
-        name, process = running.pop(receive)
+        name, process, _ = running.pop(receive)
         status, payload, peak = _receive(receive)
         receive.close()
         process.join()
         if status != "ok":
-          raise _failure(f"training run {name!r}", process, status, payload,
-                         "\nIts workdir keeps every checkpoint it saved; re-run to resume.")
+          error = _failure(f"training run {name!r}", process, status, payload,
+                           "\nIts workdir keeps every checkpoint it saved; re-run to resume.")
+          if not keep_going:
+            raise error
+          failures[name] = str(error)
+          if on_done:
+            on_done(name, None)
+          continue
         metrics, prepare_s = payload
         results[name] = RunResult(metrics=metrics, peak_rss_mb=peak, prepare_s=prepare_s)
-    return results
+        if on_done:
+          on_done(name, results[name])
+    return results, failures
   finally:
     # On a failure or an interrupt, stop the others: SIGTERM makes a run save and exit.
-    for _, process in running.values():
+    for _, process, _ in running.values():
       if process.is_alive():
         process.terminate()
-    for receive, (_, process) in running.items():
+    for receive, (_, process, _) in running.items():
       process.join(timeout=120)
       receive.close()
 
