@@ -80,3 +80,72 @@ def write_comparison(path: str, results: Mapping[str, Mapping], stderrs: Mapping
   """Writes the chart as a PNG at `path`; returns the path."""
   comparison_figure(results, stderrs, title, metrics).savefig(path, dpi=100)
   return path
+
+
+def lead_curve_figure(points: Sequence[Mapping], title: str, x_label: str,
+                      metrics: Sequence[str] = ("minADE", "mAP")):
+  """A curve of leads over the baseline: one panel per metric, a point per entry.
+
+  points: [{"x": number or a label (drawn right of the axis, e.g. ORACLE), "label": str,
+  "per_seed": [lead of each seed] per metric as {metric: [...]}, "paired_stderr": {metric:
+  mean paired standard error}}]. Each seed's lead is a small dot; the mean over seeds a line
+  with the paired standard-error bar; 0 is the baseline.
+  """
+  from matplotlib import figure  # pylint: disable=g-import-not-at-top
+  numeric = [p for p in points if isinstance(p["x"], (int, float))]
+  numeric.sort(key=lambda p: p["x"])
+  off_axis = [p for p in points if not isinstance(p["x"], (int, float))]
+  xs = [float(p["x"]) for p in numeric]
+  step = (max(xs) - min(xs)) / max(len(xs) - 1, 1) if len(xs) > 1 else 1.0
+  off_x = [(max(xs) if xs else 0.0) + step * (i + 1) for i in range(len(off_axis))]
+  fig = figure.Figure(figsize=(4.2 * len(metrics), 3.2))
+  axes = fig.subplots(1, len(metrics), squeeze=False)[0]
+  for ax, metric in zip(axes, metrics):
+    for group, positions, colour, marker in ((numeric, xs, _COLOURS[1], "o"),
+                                             (off_axis, off_x, _COLOURS[4], "s")):
+      if not group:
+        continue
+      means = [float(np.mean(p["per_seed"][metric])) if p["per_seed"][metric] else np.nan
+               for p in group]
+      errors = [p["paired_stderr"][metric] for p in group]
+      ax.errorbar(positions, means, yerr=errors, color=colour, marker=marker, capsize=3,
+                  linestyle="-" if group is numeric else "none")
+      for x, p in zip(positions, group):
+        ax.scatter([x] * len(p["per_seed"][metric]), p["per_seed"][metric], s=9,
+                   color=colour, alpha=0.45)
+    ax.axhline(0.0, color=_COLOURS[0], linewidth=1)
+    ticks = xs + off_x
+    ax.set_xticks(ticks, [f"{x:g}" for x in xs] + [str(p["x"]) for p in off_axis], fontsize=8)
+    ax.set_xlabel(x_label, fontsize=8)
+    better = "lower" if metric in ("minADE", "minFDE", "MissRate") else "higher"
+    ax.set_ylabel(f"{metric} lead over the baseline ({better} {metric} > 0)", fontsize=8)
+    ax.grid(alpha=0.3)
+  fig.suptitle(title, fontsize=9)
+  fig.tight_layout()
+  return fig
+
+
+def lead_bars_figure(bars: Sequence[Mapping], title: str, metrics: Sequence[str] = ("minADE",
+                                                                                  "mAP")):
+  """Horizontal bars of leads over the baseline (the ablations): entries as
+  `lead_curve_figure`'s, drawn by label; the bar is the mean over seeds, its error line the
+  mean paired standard error, the dots every seed."""
+  from matplotlib import figure  # pylint: disable=g-import-not-at-top
+  fig = figure.Figure(figsize=(4.2 * len(metrics), 0.45 * len(bars) + 1.2))
+  axes = fig.subplots(1, len(metrics), squeeze=False)[0]
+  y = np.arange(len(bars))[::-1]
+  for ax, metric in zip(axes, metrics):
+    means = [float(np.mean(b["per_seed"][metric])) if b["per_seed"][metric] else np.nan
+             for b in bars]
+    ax.barh(y, means, xerr=[b["paired_stderr"][metric] for b in bars], capsize=2,
+            color=_COLOURS[2], alpha=0.8)
+    for yy, b in zip(y, bars):
+      ax.scatter(b["per_seed"][metric], [yy] * len(b["per_seed"][metric]), s=9,
+                 color="black", alpha=0.6, zorder=3)
+    ax.axvline(0.0, color=_COLOURS[0], linewidth=1)
+    ax.set_yticks(y, [b["label"] for b in bars], fontsize=8)
+    ax.set_xlabel(f"{metric} lead over the baseline (> 0 better)", fontsize=8)
+    ax.grid(axis="x", alpha=0.3)
+  fig.suptitle(title, fontsize=9)
+  fig.tight_layout()
+  return fig

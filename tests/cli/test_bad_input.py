@@ -109,6 +109,9 @@ def _cases(tmp):
       ("main: nuScenes without a tree", MAIN + [
           "--config=configs/nuscenes_wayformer.py:tiny,baseline", f"--workdir={tmp / 'w7'}"],
        2, "needs data.nuscenes_root", True),
+      ("experiments: seeds that are not numbers", [
+          sys.executable, "-m", "pnf_jax.experiments", f"--workdir={tmp / 'x1'}",
+          "--seeds=0,one"], 2, "a list of integers", True),
       ("eval.report: a run file that is not there", [
           sys.executable, "-m", "pnf_jax.eval.report", "--run", f"a={tmp / 'a.npz'}",
           "--run", f"b={tmp / 'b.npz'}", "--baseline", "a", "--dataset", "x",
@@ -140,7 +143,7 @@ def test_every_entry_point_names_the_culprit_in_one_line(tmp_path):
       failures.append(f"{name}: exit {r.returncode}, stderr tail {r.stderr[-600:]!r}")
   assert not failures, "\n".join(failures)
   assert (tmp_path / "a_file").read_text() == "not a folder"  # nothing overwritten
-  assert not any((tmp_path / w).exists() for w in ("w1", "w2", "w3", "w4/config.json"))
+  assert not any((tmp_path / w).exists() for w in ("w1", "w2", "w3", "w4/config.json", "x1"))
   assert sorted(p.name for p in (tmp_path / "syn2").iterdir()) == before  # kept as it was
 
 

@@ -1,0 +1,248 @@
+"""The suite's tables from its runs' metric records: every number, Markdown, figures.
+
+Per row and seed: the leaderboard metrics on the runs' final split (test where the runs have
+one), each run's jackknife standard error over scenarios, and against the table's baseline at
+the same seed the relative delta, the lead (> 0: the row is better) and the paired standard
+error of that lead. Over seeds: mean and standard deviation (ddof 1), every seed's value kept
+in the JSON. The hardest split: the `fraction` of scenarios with the highest minADE of the
+reference run (a baseline of its own seed, neither of the runs compared), Table 1's rows on
+exactly those scenarios.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from pnf_jax.eval import hardest as hardest_lib
+from pnf_jax.eval import stderr, tables
+from pnf_jax.experiments import runner, suites
+from pnf_jax.metrics.womd.accumulator import MotionMetricsAccumulator
+from pnf_jax.train import logs
+from pnf_jax.train import run_files
+from pnf_jax.viz import plots
+
+METRICS = ("minADE", "minFDE", "MissRate", "mAP", "SoftmAP")
+LEAD_METRICS = ("minADE", "mAP")  # the figures' panels
+
+
+def load_records(runs: Sequence[runner.PlannedRun]) -> dict[tuple[str, int], MotionMetricsAccumulator]:
+  """{(row key, seed): the run's final records} of the finished runs."""
+  out = {}
+  for run in runs:
+    if runner.finished(run):
+      out[(run.row.key, run.seed)] = MotionMetricsAccumulator.load(logs.records_file(
+          run.workdir, runner.records_tag(run.config), run.config.train.num_steps))
+  return out
+
+
+def lead(metric: str, base: float, value: float) -> float:
+  """How much better `value` is than `base` (> 0 better), in the metric's units."""
+  return base - value if tables.LOWER_IS_BETTER[metric] else value - base
+
+
+def _mean_sd(values: Sequence[float]) -> tuple[float, float]:
+  values = [v for v in values if not math.isnan(v)]
+  if not values:
+    return float("nan"), float("nan")
+  return float(np.mean(values)), (float(np.std(values, ddof=1)) if len(values) > 1 else float("nan"))
+
+
+def row_summary(row: suites.Row, base_key: str, seeds: Sequence[int],
+                records: Mapping[tuple[str, int], MotionMetricsAccumulator],
+                subset: Sequence[str] | None = None) -> dict[str, Any]:
+  """One table row over the seeds both it and its baseline finished (on `subset` if given)."""
+  is_base = row.key == base_key
+  row_seeds = [row.seed] if row.seed is not None else list(seeds)
+  done = [s for s in row_seeds if (row.key, s) in records and (base_key, s) in records]
+  out: dict[str, Any] = {"row": row.key, "label": row.label, "baseline": base_key,
+                         "is_baseline": is_base, "seeds": done, "per_seed": {}}
+  for s in done:
+    acc, base = records[(row.key, s)], records[(base_key, s)]
+    if subset is not None:
+      acc, base = acc.subset(subset), base.subset(subset)
+    values = acc.result()["leaderboard"]
+    seed_out = {"metrics": {m: float(values[m]) for m in METRICS},
+                "stderr": {m: float(v) for m, v in
+                           stderr.jackknife_standard_errors(acc)["leaderboard"].items()
+                           if m in METRICS},
+                "num_scenarios": len(acc.scenario_ids)}
+    if not is_base:
+      base_values = base.result()["leaderboard"]
+      paired = stderr.paired_difference_stderr(base, acc, METRICS)
+      seed_out["delta_percent"] = {m: tables.relative_delta(values[m], base_values[m])
+                                   for m in METRICS}
+      seed_out["lead"] = {m: lead(m, base_values[m], values[m]) for m in METRICS}
+      seed_out["paired_stderr"] = {m: float(paired[m]) for m in METRICS}
+    out["per_seed"][str(s)] = seed_out
+
+  def over_seeds(field):
+    return {m: _mean_sd([out["per_seed"][str(s)][field][m] for s in done]) for m in METRICS}
+
+  if done:
+    for field in ("metrics", "stderr") + (() if is_base else
+                                          ("delta_percent", "lead", "paired_stderr")):
+      stats = over_seeds(field)
+      out[field] = {"mean": {m: v[0] for m, v in stats.items()},
+                    "sd": {m: v[1] for m, v in stats.items()}}
+  return out
+
+
+def build(suite: suites.Suite, runs: Sequence[runner.PlannedRun], seeds: Sequence[int],
+          hardest_fraction: float = 0.1) -> dict[str, Any]:
+  """Every table of `suite` from the finished `runs` (JSON-able; NaN where a value is absent)."""
+  records = load_records(runs)
+  planned = {r.row.key for r in runs}
+  out: dict[str, Any] = {"suite": suite.name, "seeds": list(seeds),
+                         "missing": sorted(r.name for r in runs
+                                           if (r.row.key, r.seed) not in records),
+                         "tables": {}}
+  for table in suite.tables:
+    rows = [suite.row(k) for k in table.rows if k in planned]
+    entries = [row_summary(r, table.baseline_of(r.key), seeds, records) for r in rows]
+    if table.baseline in planned and table.baseline not in table.rows:
+      entries.insert(0, row_summary(suite.row(table.baseline), table.baseline, seeds, records))
+    x = dict(zip(table.rows, table.x)) if table.x else {}
+    for e in entries:
+      e["x"] = x.get(e["row"])
+    out["tables"][table.key] = {"title": table.title, "kind": table.kind,
+                                "x_label": table.x_label, "rows": entries}
+  out["hardest"] = _hardest(suite, runs, seeds, records, hardest_fraction)
+  return out
+
+
+def _hardest(suite, runs, seeds, records, fraction) -> dict[str, Any]:
+  reference = [r for r in runs if r.row.key == "reference"]
+  main = next(t for t in suite.tables if t.key == "main")
+  result = {"fraction": fraction, "reference": reference[0].name if reference else None,
+            "rows": []}
+  if not reference or (reference[0].row.key, reference[0].seed) not in records:
+    return result
+  chosen_by = records[(reference[0].row.key, reference[0].seed)]
+  # At least 2 scenarios: a standard error needs them (a small evaluation split).
+  ids = hardest_lib.hardest_scenarios(
+      chosen_by, min(1.0, max(fraction, 2 / max(len(chosen_by.scenario_ids), 1))))
+  planned = {r.row.key for r in runs}
+  result["num_scenarios"] = len(ids)
+  result["rows"] = [row_summary(suite.row(k), main.baseline_of(k), seeds, records, subset=ids)
+                    for k in main.rows if k in planned]
+  return result
+
+
+# ---- Markdown ---------------------------------------------------------------------------------
+
+def _cell(stats: Mapping | None, metric: str, digits: int = 3) -> str:
+  if not stats:
+    return "not run"
+  mean, sd = stats["mean"][metric], stats["sd"][metric]
+  if math.isnan(mean):
+    return "-"
+  return f"{mean:.{digits}f}" + ("" if math.isnan(sd) else f" ± {sd:.{digits}f}")
+
+
+def _row_lines(entry: Mapping, metrics: Sequence[str]) -> list[str]:
+  label = entry["label"] + (f" (x = {entry['x']})" if entry.get("x") is not None else "")
+  if not entry["seeds"]:
+    return [f"| {label} | " + " | ".join("not run" for _ in metrics) + " |"]
+  lines = [f"| {label} | " + " | ".join(_cell(entry["metrics"], m) for m in metrics) + " |",
+           "| ± std. err. | " + " | ".join(f"±{entry['stderr']['mean'][m]:.3f}"
+                                           for m in metrics) + " |"]
+  if not entry["is_baseline"]:
+    d, leads, paired = entry["delta_percent"], entry["lead"], entry["paired_stderr"]
+    lines.append(f"| Δ vs {entry['baseline']} | " + " | ".join(
+        f"{d['mean'][m]:+.2f}%" + ("" if math.isnan(d["sd"][m]) else f" ± {d['sd'][m]:.2f}")
+        for m in metrics) + " |")
+    lines.append("| lead (paired se) | " + " | ".join(
+        f"{leads['mean'][m]:+.3f} ({paired['mean'][m]:.3f})" for m in metrics) + " |")
+  return lines
+
+
+def table_markdown(title: str, entries: Sequence[Mapping], note: str = "",
+                   metrics: Sequence[str] = METRICS) -> str:
+  arrows = {m: "↓" if tables.LOWER_IS_BETTER[m] else "↑" for m in metrics}
+  out = [f"### {title}", ""] + ([note, ""] if note else []) + [
+      "| Method | " + " | ".join(f"{tables.LABELS[m]} ({arrows[m]})" for m in metrics) + " |",
+      "|---|" + "---|" * len(metrics)]
+  for entry in entries:
+    out += _row_lines(entry, metrics)
+  return "\n".join(out) + "\n"
+
+
+def to_markdown(results: Mapping[str, Any], dataset: str, split: str,
+                figures: Mapping[str, str]) -> str:
+  """paper_tables.md: every table, then the figures (`figures`: {table key: file name})."""
+  seeds = ", ".join(str(s) for s in results["seeds"])
+  parts = [f"Data: {dataset}; the {split} split. Each value is the mean over the seeds "
+           f"({seeds}) ± their standard deviation (none for one seed); \"± std. err.\": each "
+           "run's jackknife standard error over scenarios, averaged over the seeds; \"Δ\": the "
+           "relative change against the row named (mean ± sd over the seeds); \"lead\": how "
+           "much better than that row, in the metric's units (> 0 better), with the paired "
+           "standard error of the difference (same scenarios, same seed) averaged over the "
+           "seeds. Each seed's value is in paper_results.json.\n"]
+  for key, table in results["tables"].items():
+    parts.append(table_markdown(table["title"], table["rows"]))
+    if key in figures:
+      parts.append(f"![{table['title']}]({figures[key]})\n")
+  hard = results["hardest"]
+  if hard["rows"]:
+    parts.append(table_markdown(
+        f"Hardest {hard['fraction'] * 100:g}% of scenarios ({hard['num_scenarios']}), by the "
+        f"minADE of {hard['reference']}", hard["rows"],
+        "Selected on the reference run, a baseline of its own seed that is neither of the "
+        "runs compared, so the selection favours neither."))
+  if "ablations" in figures:
+    parts.append(f"![The ablations' leads]({figures['ablations']})\n")
+  if results["missing"]:
+    parts.append("Runs not finished (left out above): " + ", ".join(results["missing"]) + "\n")
+  return "\n".join(parts)
+
+
+def to_json(results: Mapping[str, Any]) -> str:
+  return tables.to_json(dict(results))
+
+
+# ---- Files ------------------------------------------------------------------------------------
+
+def _points(entries: Sequence[Mapping], metrics: Sequence[str]) -> list[dict]:
+  """The figures' points of a table's non-baseline rows that have a finished seed."""
+  points = []
+  for e in entries:
+    if e["is_baseline"] or not e["seeds"]:
+      continue
+    per_seed = {m: [e["per_seed"][str(s)]["lead"][m] for s in e["seeds"]] for m in metrics}
+    points.append({"x": e.get("x"), "label": e["label"], "per_seed": per_seed,
+                   "paired_stderr": {m: e["paired_stderr"]["mean"][m] for m in metrics}})
+  return points
+
+
+def write(results: Mapping[str, Any], workdir: str, dataset: str, split: str) -> dict[str, str]:
+  """Writes DIR/paper_tables.md, DIR/paper_results.json and the figures (DIR/figures/*.png);
+  returns {what: path}."""
+  def save(fig, name):
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=100)
+    run_files.write(os.path.join(workdir, "figures", name), buffer.getvalue())
+    return f"figures/{name}"
+
+  figures = {}
+  for key, table in results["tables"].items():
+    points = _points(table["rows"], LEAD_METRICS)
+    if table["kind"] == "curve" and points:
+      figures[key] = save(plots.lead_curve_figure(points, f"{table['title']} ({dataset})",
+                                                  table["x_label"]), f"{key}.png")
+  entries = {e["row"]: e for key in ("gain", "groups") if key in results["tables"]
+             for e in results["tables"][key]["rows"]}  # a row in both tables drawn once
+  bars = _points(list(entries.values()), LEAD_METRICS)
+  if bars:
+    figures["ablations"] = save(plots.lead_bars_figure(
+        bars, f"The gain and reasoning-group ablations ({dataset})"), "ablations.png")
+  paths = {"markdown": run_files.write(os.path.join(workdir, "paper_tables.md"),
+                                       to_markdown(results, dataset, split, figures)),
+           "json": run_files.write(os.path.join(workdir, "paper_results.json"),
+                                   to_json(results))}
+  paths.update({f"figure_{k}": os.path.join(workdir, v) for k, v in figures.items()})
+  return paths
