@@ -3,6 +3,7 @@ r"""The paper's experiments by one command: every row of a suite, then its table
   python -m pnf_jax.experiments --suite=paper --workdir=DIR --seeds=0,1,2 --parallel=2
   python -m pnf_jax.experiments --suite=smoke --workdir=DIR          # every table, tiny runs
   python -m pnf_jax.experiments --suite=paper --workdir=DIR --dry_run  # the runs and their cost
+  python -m pnf_jax.experiments --suite=paper --workdir=DIR --tables_only  # finished runs only
   # real WOMD: the data as for pnf_jax.main, the sidecars of answers 0, 1, 2 s old in DIR/k0..k2
   python -m pnf_jax.experiments --suite=paper --workdir=DIR \
     --config.data.train_files=... --config.data.eval_files=... --config.data.test_files=... \
@@ -38,6 +39,8 @@ _PARALLEL = flags.DEFINE_integer(
     "parallel", 1, "Runs at a time, each in its own process. On a CPU-only host a core per "
     "run (the demo's small step uses about one); on an accelerator the runs share its memory.")
 _DRY_RUN = flags.DEFINE_bool("dry_run", False, "List the runs and their cost; train nothing.")
+_TABLES_ONLY = flags.DEFINE_bool("tables_only", False, "Train nothing: the tables of the runs "
+                                 "finished so far.")
 _SIDECAR_ROOT = flags.DEFINE_string(
     "sidecar_root", "", "Real data: the PnF rows' sidecars, DIR/k0, DIR/k1, DIR/k2 (answers "
     "made with tools/annotate.py --mllm.time_offset_s=0, 1, 2).")
@@ -64,7 +67,8 @@ def main(argv):
                         overrides=config_flags.get_override_values(flags.FLAGS["config"]),
                         sidecar_root=_SIDECAR_ROOT.value),
       _SUITE.value, seeds, tuple(_MODELS.value), _WORKDIR.value, parallel=_PARALLEL.value,
-      dry_run=_DRY_RUN.value, hardest_fraction=_HARDEST.value, docs_out=_DOCS_OUT.value)
+      dry_run=_DRY_RUN.value, tables_only=_TABLES_ONLY.value, hardest_fraction=_HARDEST.value,
+      docs_out=_DOCS_OUT.value)
 
 
 if __name__ == "__main__":

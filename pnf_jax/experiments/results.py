@@ -144,8 +144,11 @@ def _cell(stats: Mapping | None, metric: str, digits: int = 3) -> str:
   return f"{mean:.{digits}f}" + ("" if math.isnan(sd) else f" ± {sd:.{digits}f}")
 
 
-def _row_lines(entry: Mapping, metrics: Sequence[str]) -> list[str]:
+def _row_lines(entry: Mapping, metrics: Sequence[str], seeds: Sequence[int]) -> list[str]:
   label = entry["label"] + (f" (x = {entry['x']})" if entry.get("x") is not None else "")
+  if entry["seeds"] and list(entry["seeds"]) != list(seeds):  # a fixed seed, or unfinished
+    label += f" [seed{'s' if len(entry['seeds']) > 1 else ''} " + ", ".join(
+        str(s) for s in entry["seeds"]) + "]"
   if not entry["seeds"]:
     return [f"| {label} | " + " | ".join("not run" for _ in metrics) + " |"]
   lines = [f"| {label} | " + " | ".join(_cell(entry["metrics"], m) for m in metrics) + " |",
@@ -161,14 +164,15 @@ def _row_lines(entry: Mapping, metrics: Sequence[str]) -> list[str]:
   return lines
 
 
-def table_markdown(title: str, entries: Sequence[Mapping], note: str = "",
-                   metrics: Sequence[str] = METRICS) -> str:
+def table_markdown(title: str, entries: Sequence[Mapping], seeds: Sequence[int],
+                   note: str = "", metrics: Sequence[str] = METRICS) -> str:
+  """One table; a row finished at other seeds than `seeds` names its own."""
   arrows = {m: "↓" if tables.LOWER_IS_BETTER[m] else "↑" for m in metrics}
   out = [f"### {title}", ""] + ([note, ""] if note else []) + [
       "| Method | " + " | ".join(f"{tables.LABELS[m]} ({arrows[m]})" for m in metrics) + " |",
       "|---|" + "---|" * len(metrics)]
   for entry in entries:
-    out += _row_lines(entry, metrics)
+    out += _row_lines(entry, metrics, seeds)
   return "\n".join(out) + "\n"
 
 
@@ -184,14 +188,14 @@ def to_markdown(results: Mapping[str, Any], dataset: str, split: str,
            "standard error of the difference (same scenarios, same seed) averaged over the "
            "seeds. Each seed's value is in paper_results.json.\n"]
   for key, table in results["tables"].items():
-    parts.append(table_markdown(table["title"], table["rows"]))
+    parts.append(table_markdown(table["title"], table["rows"], results["seeds"]))
     if key in figures:
       parts.append(f"![{table['title']}]({figures[key]})\n")
   hard = results["hardest"]
   if hard["rows"]:
     parts.append(table_markdown(
         f"Hardest {hard['fraction'] * 100:g}% of scenarios ({hard['num_scenarios']}), by the "
-        f"minADE of {hard['reference']}", hard["rows"],
+        f"minADE of {hard['reference']}", hard["rows"], results["seeds"],
         "Selected on the reference run, a baseline of its own seed that is neither of the "
         "runs compared, so the selection favours neither."))
   if "ablations" in figures:

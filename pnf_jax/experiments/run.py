@@ -19,12 +19,14 @@ from pnf_jax.train import processes
 def run_suite(experiment: runner.Experiment, suite_name: str, seeds: Sequence[int],
               models: Sequence[str], workdir: str, parallel: int = 1, dry_run: bool = False,
               hardest_fraction: float = 0.1, docs_out: str = "",
-              step_seconds=None) -> dict[str, Any]:
+              step_seconds=None, tables_only: bool = False) -> dict[str, Any]:
   """Runs suite `suite_name` (see `python -m pnf_jax.experiments`); returns its results.
 
   parallel: runs at a time, each in a child process; 0 trains them in this process, one
   after another (notebooks, tests: a failure then raises).
   step_seconds: for `dry_run`, the seconds per step of a run instead of timing them.
+  tables_only: train nothing; the tables of the runs finished so far (the others listed as
+    missing), e.g. while the suite still runs elsewhere.
   Raises RuntimeError naming the runs that failed, after writing the tables of the others.
   """
   if not seeds or len(set(seeds)) != len(seeds):
@@ -44,10 +46,12 @@ def run_suite(experiment: runner.Experiment, suite_name: str, seeds: Sequence[in
   if dry_run:
     runner.dry_run(runs, parallel, in_process=parallel == 0, step_seconds=step_seconds)
     return {}
-  if not runner.uses_real_data(base):
-    made = runner.prepare_sidecars(runs, in_process=parallel == 0)
-    print(f"[experiments] simulated MLLM answers ready: {len(made)} settings", flush=True)
-  failures = runner.run_all(runs, parallel)
+  failures = {}
+  if not tables_only:
+    if not runner.uses_real_data(base):
+      made = runner.prepare_sidecars(runs, in_process=parallel == 0)
+      print(f"[experiments] simulated MLLM answers ready: {len(made)} settings", flush=True)
+    failures = runner.run_all(runs, parallel)
   results = results_lib.build(suite, runs, seeds, hardest_fraction)
   real = runner.uses_real_data(base)
   dataset = (f"{base.data.dataset} ({base.data.test_files or base.data.eval_files})" if real

@@ -123,6 +123,10 @@ def row_config(experiment: Experiment, row: suites.Row, seed: int, smoke: bool
     return config
 
   config = build([])
+  if config.data.get("dataset") == "nuscenes":
+    raise ValueError("the suites run on WOMD-format data (the synthetic demo's or WOMD); for "
+                     "nuScenes train the rows with pnf_jax.main and compare them with "
+                     "pnf_jax.eval.nuscenes_report")
   return config if uses_real_data(config) or "demo" in tokens else build(["demo"])
 
 

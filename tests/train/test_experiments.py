@@ -60,6 +60,9 @@ def test_real_data_plans_leave_out_simulated_rows_and_need_each_delays_sidecars(
   assert runner.records_tag(reference[0].config) == "eval"  # no test split: validation
   with pytest.raises(ValueError, match="set by the suite"):
     runner.plan(runner.Experiment(CONFIG, variant="baseline"), suite, [0], str(tmp_path))
+  nuscenes = CONFIG.replace("womd_wayformer", "nuscenes_wayformer")
+  with pytest.raises(ValueError, match="nuScenes"):
+    runner.plan(runner.Experiment(nuscenes), suite, [0], str(tmp_path))
 
 
 def test_the_smoke_suite_writes_every_table_and_figure_and_skips_finished_runs(
