@@ -9,7 +9,8 @@ MotionLM config file beside it. A table names its rows, so one run serves severa
   paper   Table 1 (baseline, +PnF per model), the gain ablation, each reasoning group alone
           and removed, the latency curve (answers 0, 1, 2 s old), the simulated answers'
           accuracy swept and the ORACLE, and the reference run of the hardest split.
-  smoke   one row of each kind at the `tiny` sizes: every table and figure, in seconds a run.
+  smoke   at the `tiny` sizes, the fewest rows that make every table and figure (one group
+          removed, answers 2 s old, the ORACLE), in seconds a run.
 """
 
 from __future__ import annotations
@@ -103,9 +104,8 @@ def get_suite(name: str, models: tuple[str, ...] = ("wayformer", "motionlm"),
   if unknown or "wayformer" not in models:
     raise ValueError(f"models {list(models)}: expected wayformer, optionally with motionlm")
   smoke = name == "smoke"
-  groups = ("intention",) if smoke else vocab.GROUPS
   delays = (2,) if smoke else DELAYS
-  accuracies = (0.5,) if smoke else tuple(a for a in ACCURACIES if a != base_accuracy)
+  accuracies = () if smoke else tuple(a for a in ACCURACIES if a != base_accuracy)
   rows = []
   for model in models:
     rows += [Row(f"{model}_baseline", f"{_NAMES[model]}", model, "baseline"),
@@ -113,8 +113,10 @@ def get_suite(name: str, models: tuple[str, ...] = ("wayformer", "motionlm"),
   rows += [Row("gain_none", "gain none (plain addition)", variant="gain=none")]
   if not smoke:
     rows += [Row("gain_constant", "gain constant (tanh c)", variant="gain=constant")]
-  rows += [Row(f"only_{g}", f"{g} alone", variant=f"groups={g}") for g in groups]
-  rows += [Row(f"no_{g}", f"without {g}", variant=f"no_{g}") for g in groups]
+  alone = () if smoke else vocab.GROUPS
+  removed = ("intention",) if smoke else vocab.GROUPS
+  rows += [Row(f"only_{g}", f"{g} alone", variant=f"groups={g}") for g in alone]
+  rows += [Row(f"no_{g}", f"without {g}", variant=f"no_{g}") for g in removed]
   rows += [Row(f"delay_{k}", f"answers {k} s old", variant=f"delay={k}") for k in delays]
   rows += [Row(_accuracy_key(a), f"simulated accuracy {a:g}",
                overrides=(("mllm.simulated.accuracy", a),), simulated_only=True)
@@ -132,8 +134,8 @@ def get_suite(name: str, models: tuple[str, ...] = ("wayformer", "motionlm"),
             against=tuple(f"{m}_baseline" for m in models for _ in range(2))),
       Table("gain", "The PnF gain", "wayformer_baseline", tuple(gains)),
       Table("groups", "Reasoning groups: each alone and each removed", "wayformer_baseline",
-            ("wayformer_pnf",) + tuple(f"only_{g}" for g in groups)
-            + tuple(f"no_{g}" for g in groups)),
+            ("wayformer_pnf",) + tuple(f"only_{g}" for g in alone)
+            + tuple(f"no_{g}" for g in removed)),
       Table("latency", "Latency: answers from images k seconds old", "wayformer_baseline",
             ("wayformer_pnf",) + tuple(f"delay_{k}" for k in delays), kind="curve",
             x=(0,) + delays, x_label="age of the MLLM answers (s)"),

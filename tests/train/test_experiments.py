@@ -97,7 +97,7 @@ def test_the_smoke_suite_writes_every_table_and_figure_and_skips_finished_runs(
   assert hard["num_scenarios"] >= 2 and {e["row"] for e in hard["rows"]} == {
       "wayformer_baseline", "wayformer_pnf"}
   quality = saved["tables"]["quality"]["rows"]
-  assert [e["x"] for e in quality if not e["is_baseline"]] == [0.5, 0.85, "ORACLE"]
+  assert [e["x"] for e in quality if not e["is_baseline"]] == [0.85, "ORACLE"]
   markdown = (suite_dir / "paper_tables.md").read_text()
   for title in ("Table 1", "The PnF gain", "Reasoning groups", "Latency", "answer quality",
                 "Hardest"):
@@ -108,23 +108,24 @@ def test_the_smoke_suite_writes_every_table_and_figure_and_skips_finished_runs(
     assert f"(results/{name}.png)" in docs.read_text()
   assert "commit" in docs.read_text().splitlines()[2]
 
-  # Again: nothing to train, the same tables. Without one run's final records: that run
-  # alone resumes (from its last checkpoint) and writes them again.
+  # Again: nothing to train, the same tables (a killed run resumes through the training
+  # loop's own resume, tests/train/test_train.py).
   capsys.readouterr()
   again = run.run_suite(experiment, "smoke", [0], ("wayformer",), str(suite_dir), parallel=0)
-  assert "9 of 9 runs finished already" in capsys.readouterr().out
+  assert "7 of 7 runs finished already" in capsys.readouterr().out
   assert _same(again["tables"], out["tables"])
-  os.remove(logs.records_file(str(suite_dir / "runs" / "delay_2" / "seed_0"), "test", 6))
-  third = run.run_suite(experiment, "smoke", [0], ("wayformer",), str(suite_dir), parallel=0)
-  assert "8 of 9 runs finished already; 1 to train" in capsys.readouterr().out
-  assert _same(third["tables"]["latency"], out["tables"]["latency"])
   # The dry run lists every run with its state (its step timing is the benchmark's concern).
   os.remove(logs.records_file(str(suite_dir / "runs" / "oracle" / "seed_0"), "test", 6))
   run.run_suite(experiment, "smoke", [0], ("wayformer",), str(suite_dir), parallel=0,
                 dry_run=True, step_seconds=lambda r: 0.5)
   listing = capsys.readouterr().out
-  assert listing.count(" finished ") == 8 and "resumes at step 6" in listing
+  assert listing.count(" finished ") == 6 and "resumes at step 6" in listing
   assert "about 0.0 min of one run's time" in listing
+  partial = run.run_suite(experiment, "smoke", [0], ("wayformer",), str(suite_dir),
+                          parallel=0, tables_only=True)  # nothing trained: oracle missing
+  assert partial["missing"] == ["oracle/seed_0"]
+  assert "Runs not finished (left out above): oracle/seed_0" in (
+      suite_dir / "paper_tables.md").read_text()
 
 
 def _same(a, b) -> bool:
