@@ -101,11 +101,18 @@ def build(suite: suites.Suite, runs: Sequence[runner.PlannedRun], seeds: Sequenc
                          "missing": sorted(r.name for r in runs
                                            if (r.row.key, r.seed) not in records),
                          "tables": {}}
+  summaries: dict[tuple[str, str], dict] = {}  # a row in several tables is summarised once
+
+  def summary(row: suites.Row, base_key: str) -> dict:
+    if (row.key, base_key) not in summaries:
+      summaries[(row.key, base_key)] = row_summary(row, base_key, seeds, records)
+    return dict(summaries[(row.key, base_key)])
+
   for table in suite.tables:
     rows = [suite.row(k) for k in table.rows if k in planned]
-    entries = [row_summary(r, table.baseline_of(r.key), seeds, records) for r in rows]
+    entries = [summary(r, table.baseline_of(r.key)) for r in rows]
     if table.baseline in planned and table.baseline not in table.rows:
-      entries.insert(0, row_summary(suite.row(table.baseline), table.baseline, seeds, records))
+      entries.insert(0, summary(suite.row(table.baseline), table.baseline))
     x = dict(zip(table.rows, table.x)) if table.x else {}
     for e in entries:
       e["x"] = x.get(e["row"])

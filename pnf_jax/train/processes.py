@@ -10,17 +10,20 @@ TensorFlow state, no forked threads); it applies the process-heap policy before 
 (`host_memory`), does its spec's `prepare` work, runs `train.train_and_evaluate` and sends
 back its final metrics and peak RSS.
 A run that fails raises `RunFailed` naming it, after the other runs were stopped with SIGTERM
-(which saves a checkpoint); re-running resumes every run from its last checkpoint.
+(which saves a checkpoint); re-running resumes every run from its last checkpoint. SIGTERM or
+Ctrl-C to the parent stops its runs the same way (none trains on as an orphan).
 
 This module imports no JAX or TensorFlow itself, so that the children start clean.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import multiprocessing
 import os
 import resource
+import signal
 import threading
 import time
 import traceback
@@ -168,6 +171,36 @@ def train_in_pool(specs: Sequence[RunSpec], parallel: int, keep_going: bool = Fa
   """
   if parallel < 1:
     raise ValueError(f"parallel={parallel}: at least one run at a time")
+  with _stopped_by_sigterm():
+    return _train_in_pool(specs, parallel, keep_going, on_done)
+
+
+class _Terminated(BaseException):
+  """SIGTERM reached this process while its runs train."""
+
+
+@contextlib.contextmanager
+def _stopped_by_sigterm():
+  """SIGTERM to this process stops it as Ctrl-C does: its children are sent SIGTERM (and save
+  their checkpoints) before it exits, instead of training on as orphans."""
+  if threading.current_thread() is not threading.main_thread():
+    yield
+    return
+
+  def stop(signum, frame):
+    del signum, frame
+    raise _Terminated()
+
+  previous = signal.signal(signal.SIGTERM, stop)
+  try:
+    yield
+  except _Terminated:
+    raise SystemExit(128 + signal.SIGTERM) from None
+  finally:
+    signal.signal(signal.SIGTERM, previous)
+
+
+def _train_in_pool(specs, parallel, keep_going, on_done):
   ctx = multiprocessing.get_context("spawn")
   running: dict[Any, tuple[str, Any, int]] = {}  # receiving end -> (name, process, slot)
   pending = list(specs)
