@@ -62,7 +62,7 @@ def run_suite(experiment: runner.Experiment, suite_name: str, seeds: Sequence[in
                      "machine": _machine(), "workdir": workdir}
   paths = results_lib.write(results, workdir, dataset, split)
   if docs_out:
-    write_docs(docs_out, paths, workdir, suite_name, seeds, results["meta"])
+    write_docs(docs_out, paths, workdir, suite_name, seeds, results["meta"], tables_only)
   print(open(paths["markdown"], encoding="utf-8").read())
   print(f"[experiments] {paths['markdown']}, {paths['json']}")
   if failures:
@@ -71,7 +71,7 @@ def run_suite(experiment: runner.Experiment, suite_name: str, seeds: Sequence[in
 
 
 def write_docs(out: str, paths: dict, workdir: str, suite_name: str, seeds: Sequence[int],
-               meta: dict) -> None:
+               meta: dict, tables_only: bool = False) -> None:
   """`out` (docs/results.md): how it was made, then paper_tables.md; the figures copied into
   the folder of its name beside it (docs/results/)."""
   figures = os.path.splitext(os.path.abspath(out))[0]
@@ -84,8 +84,9 @@ def write_docs(out: str, paths: dict, workdir: str, suite_name: str, seeds: Sequ
                                   f"]({os.path.basename(figures)}/{os.path.basename(path)})")
   header = (f"# Results of `python -m pnf_jax.experiments --suite={suite_name} "
             f"--seeds={','.join(str(s) for s in seeds)}`\n\n"
-            f"Written by that command (`--docs_out`), not by hand: {meta['date']}, commit "
-            f"{meta['commit']}, {meta['machine']}.\n\n")
+            f"Written by that command (`--docs_out`"
+            + (", `--tables_only`: the runs finished by then" if tables_only else "")
+            + f"), not by hand: {meta['date']}, commit {meta['commit']}, {meta['machine']}.\n\n")
   with open(out, "w", encoding="utf-8") as f:
     f.write(header + markdown)
 
