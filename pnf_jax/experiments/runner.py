@@ -30,6 +30,7 @@ from pnf_jax.experiments import suites
 from pnf_jax.train import demo
 from pnf_jax.train import logs
 from pnf_jax.train import processes
+from pnf_jax.train import run_files
 from pnf_jax.train import sidecars as sidecars_lib
 
 # The variants a suite sets itself: the experiment's config may not fix them.
@@ -73,7 +74,6 @@ def records_tag(config: ml_collections.ConfigDict) -> str:
 
 def finished(run: PlannedRun) -> bool:
   """Whether the run's final records (of `records_tag`) exist."""
-  from pnf_jax.train import run_files  # pylint: disable=g-import-not-at-top
   return run_files.exists(logs.records_file(run.workdir, records_tag(run.config),
                                             run.config.train.num_steps))
 
@@ -194,10 +194,8 @@ def prepare_sidecars(runs: Sequence[PlannedRun], in_process: bool = False) -> li
     c = run.config
     if c.model.pnf.enabled and c.data.sidecar_dir and c.mllm.backend == "simulated":
       todo.setdefault(c.data.sidecar_dir, c.to_dict())
-  globs = None
-  for run in runs:
-    globs = [run.config.data.train_files, run.config.data.eval_files, run.config.data.test_files]
-    break
+  data = runs[0].config.data if runs else None  # every run reads the same demo splits
+  globs = [data.train_files, data.eval_files, data.test_files] if data else []
   for config_dict in todo.values():
     if in_process:
       demo.prepare_sidecars(config_dict, globs)
