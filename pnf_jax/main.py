@@ -5,6 +5,7 @@ r"""Command line: train and evaluate, evaluate a checkpoint, or write prediction
   python -m pnf_jax.main --config=configs/womd_wayformer.py:baseline --workdir=/tmp/base ...
   python -m pnf_jax.main --config=... --workdir=/tmp/pnf --mode=evaluate --config.eval.checkpoint=best
   python -m pnf_jax.main --config=... --workdir=/tmp/pnf --mode=predict
+  python -m pnf_jax.main --config=... --workdir=/tmp/pnf --mode=gate_opening
 
 With no `config.data.train_files`, training runs the synthetic demo (pnf_jax/train/demo.py):
 the config file's `demo` variant, with the command line's overrides applied to it.
@@ -26,7 +27,9 @@ _CONFIG = config_flags.DEFINE_config_file(
     "config", None, "Config file, e.g. configs/womd_wayformer.py[:variant].", lock_config=True)
 _WORKDIR = flags.DEFINE_string("workdir", None, "Directory for checkpoints, logs and reports.")
 _MODE = flags.DEFINE_enum("mode", "train_and_evaluate",
-                          ["train_and_evaluate", "evaluate", "predict"], "What to run.")
+                          ["train_and_evaluate", "evaluate", "predict", "gate_opening"],
+                          "What to run (gate_opening: how far the PnF gates are open at each "
+                          "kept checkpoint, on the eval split).")
 _DISTRIBUTED = flags.DEFINE_bool("distributed", False,
                                  "Call jax.distributed.initialize() (multi-host runs).")
 _COORDINATOR = flags.DEFINE_string(
@@ -101,6 +104,9 @@ def main(argv):
     train.evaluate(config, workdir)
   elif _MODE.value == "predict":
     train.predict(config, workdir)
+  elif _MODE.value == "gate_opening":
+    for step, stats in train.gate_opening(config, workdir).items():
+      print(f"checkpoint step {step}: " + ", ".join(f"{k} {v:.4g}" for k, v in stats.items()))
   else:
     train.train_and_evaluate(config, workdir)
 

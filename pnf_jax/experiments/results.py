@@ -12,6 +12,7 @@ exactly those scenarios.
 from __future__ import annotations
 
 import io
+import json
 import math
 import os
 from typing import Any, Mapping, Sequence
@@ -28,6 +29,7 @@ from pnf_jax.viz import plots
 
 METRICS = ("minADE", "minFDE", "MissRate", "mAP", "SoftmAP")
 LEAD_METRICS = ("minADE", "mAP")  # the figures' panels
+GATE_STATS = ("agent_gate", "agent_offset", "scene_gate", "scene_offset")
 
 
 def load_records(runs: Sequence[runner.PlannedRun]) -> dict[tuple[str, int], MotionMetricsAccumulator]:
@@ -119,7 +121,40 @@ def build(suite: suites.Suite, runs: Sequence[runner.PlannedRun], seeds: Sequenc
     out["tables"][table.key] = {"title": table.title, "kind": table.kind,
                                 "x_label": table.x_label, "rows": entries}
   out["hardest"] = _hardest(suite, runs, seeds, records, hardest_fraction)
+  out["gates"] = gate_summary(runs, gate_rows(suite))
   return out
+
+
+def gate_rows(suite: suites.Suite) -> tuple[str, ...]:
+  """The rows whose gates are measured: the gain ablation's."""
+  return next((t.rows for t in suite.tables if t.key == "gain"), ())
+
+
+def gate_summary(runs: Sequence[runner.PlannedRun], rows: Sequence[str]) -> list[dict]:
+  """Per row of `rows` and kept checkpoint step: each gate statistic's mean and sd over the
+  seeds whose `eval/gate_opening.json` exists (`runner.measure_gates`)."""
+  measured: dict[str, dict[int, dict]] = {}
+  for run in runs:
+    path = runner.gate_opening_file(run)
+    if run.row.key in rows and run_files.exists(path):
+      measured.setdefault(run.row.key, {})[run.seed] = json.loads(run_files.read(path))
+  out = []
+  for key in rows:
+    per_seed = measured.get(key, {})
+    steps = sorted({int(s) for v in per_seed.values() for s in v})
+    for step in steps:
+      values = [v[str(step)] for v in per_seed.values() if str(step) in v]
+      entry = {"row": key, "label": runs_label(runs, key), "step": step,
+               "seeds": sorted(s for s, v in per_seed.items() if str(step) in v)}
+      for stat in GATE_STATS:
+        mean, sd = _mean_sd([v[stat] for v in values if stat in v])
+        entry[stat] = {"mean": mean, "sd": sd}
+      out.append(entry)
+  return out
+
+
+def runs_label(runs: Sequence[runner.PlannedRun], key: str) -> str:
+  return next(r.row.label for r in runs if r.row.key == key)
 
 
 def _hardest(suite, runs, seeds, records, fraction) -> dict[str, Any]:
@@ -207,9 +242,30 @@ def to_markdown(results: Mapping[str, Any], dataset: str, split: str,
         "runs compared, so the selection favours neither."))
   if "ablations" in figures:
     parts.append(f"![The ablations' leads]({figures['ablations']})\n")
+  if results.get("gates"):
+    parts.append(gates_markdown(results["gates"], results["seeds"]))
   if results["missing"]:
     parts.append("Runs not finished (left out above): " + ", ".join(results["missing"]) + "\n")
   return "\n".join(parts)
+
+
+def gates_markdown(entries: Sequence[Mapping], seeds: Sequence[int]) -> str:
+  """The gates' opening table: per gain row and kept checkpoint, alpha and |alpha z|."""
+  out = ["### How far the gates open", "",
+         "On the validation split, at each kept checkpoint: the mean |α| over the answered "
+         "agents (per target) and scenes, and the mean norm of the offset α·z it adds to the "
+         "features (mean ± sd over the seeds). At step 0 a learned or constant gate is "
+         "closed (α = config.model.pnf.initial_gain, 0 by default); with gain none α is 1 "
+         "throughout, so its offset is the embedding's own norm.", "",
+         "| Method | step | agent \\|α\\| | agent ‖α·z‖ | scene \\|α\\| | scene ‖α·z‖ |",
+         "|---|---|---|---|---|---|"]
+  for e in entries:
+    label = e["label"] + ("" if e["seeds"] == list(seeds) else
+                          " [seeds " + ", ".join(str(s) for s in e["seeds"]) + "]")
+    out.append(f"| {label} | {e['step']} | " + " | ".join(
+        _cell({"mean": {k: e[k]["mean"]}, "sd": {k: e[k]["sd"]}}, k) for k in GATE_STATS)
+        + " |")
+  return "\n".join(out) + "\n"
 
 
 def to_json(results: Mapping[str, Any]) -> str:

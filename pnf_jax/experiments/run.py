@@ -52,6 +52,7 @@ def run_suite(experiment: runner.Experiment, suite_name: str, seeds: Sequence[in
       made = runner.prepare_sidecars(runs, in_process=parallel == 0)
       print(f"[experiments] simulated MLLM answers ready: {len(made)} settings", flush=True)
     failures = runner.run_all(runs, parallel)
+  runner.measure_gates(runs, results_lib.gate_rows(suite), in_process=parallel == 0)
   results = results_lib.build(suite, runs, seeds, hardest_fraction)
   real = runner.uses_real_data(base)
   dataset = (f"{base.data.dataset} ({base.data.test_files or base.data.eval_files})" if real

@@ -235,6 +235,30 @@ def run_all(runs: Sequence[PlannedRun], parallel: int,
   return failures
 
 
+def measure_gates(runs: Sequence[PlannedRun], rows: Sequence[str], in_process: bool = False,
+                  log: Callable[[str], None] = print) -> None:
+  """Writes `eval/gate_opening.json` (`train.gate_opening`: the PnF gates' opening at every
+  kept checkpoint) for the finished runs of `rows` that lack it; each in a child process unless
+  `in_process`."""
+  todo = [r for r in runs if r.row.key in rows and r.config.model.pnf.enabled and finished(r)
+          and not run_files.exists(gate_opening_file(r))]
+  for run in todo:
+    if in_process:
+      _gate_opening(run.config.to_dict(), run.workdir)
+    else:
+      processes.call_in_child("gates", _gate_opening, run.config.to_dict(), run.workdir)
+    log(f"[experiments] gate opening measured: {run.name}")
+
+
+def gate_opening_file(run: PlannedRun) -> str:
+  return os.path.join(run.workdir, "eval", "gate_opening.json")
+
+
+def _gate_opening(config_dict: dict, workdir: str) -> None:
+  from pnf_jax.train import train  # pylint: disable=g-import-not-at-top
+  train.gate_opening(ml_collections.ConfigDict(config_dict), workdir)
+
+
 def time_train_step(config_dict: dict, steps: int = 3) -> float:
   """Seconds per train step of `config_dict`'s model on a random batch of its sizes (after
   compiling): the dry run's estimate. Run in a child (`processes.call_in_child`)."""

@@ -86,14 +86,26 @@ class GatedEmbedding(nnx.Module):
     self.kept_columns = None if len(kept) == in_dim else kept
     self.in_dim = in_dim
 
-  def __call__(self, x: jax.Array, dtype=jnp.float32) -> jax.Array:
+  def _masked(self, x: jax.Array) -> jax.Array:
     x = x.astype(jnp.float32)
     if self.kept_columns is not None:
       mask = np.zeros(self.in_dim, np.float32)
       mask[list(self.kept_columns)] = 1.0
       x = x * mask
-    z = self.embed(x)
+    return x
+
+  def __call__(self, x: jax.Array, dtype=jnp.float32) -> jax.Array:
+    z = self.embed(self._masked(x))
     return (self.gain(z) * z).astype(dtype)
+
+  def opening(self, x: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """x [..., in_dim] -> (|alpha| [...], ||alpha * z|| [...], answered [...] bool): how far
+    the gate is open (its sign the embedding can absorb) and the size of what it adds, per
+    row; a row is answered where a kept column is non-zero."""
+    x = self._masked(x)
+    z = self.embed(x).astype(jnp.float32)
+    alpha = jnp.abs(self.gain(z)[..., 0].astype(jnp.float32))
+    return alpha, alpha * jnp.linalg.norm(z, axis=-1), jnp.any(x != 0, axis=-1)
 
 
 class PnfFusion(nnx.Module):
@@ -133,6 +145,25 @@ class PnfFusion(nnx.Module):
     keep = cpu.keep_mask(self.answer_drop.rngs(), multihot.shape[:-1] + (1,),
                          float(self.answer_drop.rate), self.cpu_kernels)
     return jnp.where(keep, multihot, jnp.zeros_like(multihot))
+
+  def opening(self, agent_multihot: jax.Array, scene_multihot: jax.Array
+              ) -> dict[str, jax.Array]:
+    """How far each path's gate is open: over the answered rows (agents [..., A, D_a], scenes
+    [..., D_s]), the mean |alpha| (`<path>_gate`) and the mean norm of the offset it adds
+    (`<path>_offset`), NaN where no row is answered, and how many are (`<path>_answered`).
+    Without answer dropout: what evaluation adds."""
+    out = {}
+    for name, path, x in (("agent", self.agent, agent_multihot),
+                          ("scene", self.scene, scene_multihot)):
+      if path is None:
+        continue
+      alpha, size, answered = path.opening(x)
+      count = jnp.sum(answered)
+      mean = lambda v: jnp.where(count > 0, jnp.sum(jnp.where(answered, v, 0.0)) /
+                                 jnp.maximum(count, 1), jnp.nan)
+      out[f"{name}_gate"], out[f"{name}_offset"] = mean(alpha), mean(size)
+      out[f"{name}_answered"] = count
+    return out
 
   def agent_offset(self, agent_multihot: jax.Array, dtype=jnp.float32, *,
                    deterministic: bool = True) -> jax.Array | None:

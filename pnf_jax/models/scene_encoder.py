@@ -74,6 +74,12 @@ class SceneEncoderModel(nnx.Module):
                       rngs=rngs, cpu_kernels=cpu.enabled(config.cpu_kernels))
     self.pnf = nnx.data(pnf)
 
+  def pnf_opening(self, batch: Batch) -> dict[str, jax.Array]:
+    """`PnfFusion.opening` on the batch's answers ({} without PnF): the gates' opening."""
+    if self.pnf is None:
+      return {}
+    return self.pnf.opening(batch.mllm.agent_multihot, batch.mllm.scene_multihot)
+
   def encode(self, batch: Batch, *, deterministic: bool) -> jax.Array:
     """The scene encoding [B*T, M, D] that the decoder reads (PnF scene offset included)."""
     t = batch.targets.valid.shape[1]

@@ -121,6 +121,9 @@ def make_train_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation,
       model = nnx.merge(graphdef, _cast_floats(params, dtype), state.model_state, copy=True)
       prediction = model(_model_inputs(batch, dtype), deterministic=False)
       loss, aux = loss_fn(_cast_floats(prediction, jnp.float32), batch)
+      # The gates' opening is logged, not trained on (train/pnf_agent_gate, ...).
+      aux = {**aux, **{f"pnf_{k}": jax.lax.stop_gradient(v)
+                       for k, v in model.pnf_opening(batch).items()}}
       _, _, model_state = nnx.split(model, nnx.Param, ...)
       return loss, (aux, model_state)
 

@@ -543,14 +543,19 @@ def _summary(metrics: dict[str, float]) -> str:
 # 5. A saved checkpoint: evaluate, predict
 # ----------------------------------------------------------------------------------------------
 
-def restore_for_inference(config, workdir) -> tuple[Run, step_lib.TrainState, int]:
-  """(the run, the state of checkpoint `config.eval.checkpoint` of `workdir`, its step)."""
+def _inference_run(config) -> Run:
+  """The run of a saved checkpoint's mode: it reads the eval split."""
   if not config.data.eval_files:
     raise ValueError(
         "config.data.eval_files is empty: pass --config.data.eval_files=... (and the run's "
         "sizes; a demo run's full config is in DIR/baseline/config.json and DIR/pnf/config.json)")
   pipeline.resolve_roadgraph_samples(config.data, files_lib.list_shards(config.data.eval_files))
-  run = setup_run(config)
+  return setup_run(config)
+
+
+def restore_for_inference(config, workdir) -> tuple[Run, step_lib.TrainState, int]:
+  """(the run, the state of checkpoint `config.eval.checkpoint` of `workdir`, its step)."""
+  run = _inference_run(config)
   with make_checkpointer(config, workdir) as checkpointer:
     step = checkpointer.resolve_step(str(config.eval.checkpoint))
     state, _ = checkpointer.restore(step, run.abstract_state)
@@ -565,6 +570,51 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[str, float
                                           extra={"eval_files": config.data.eval_files})
   print(f"checkpoint step {step}: {_summary(metrics)}\nmetrics: {path}")
   return metrics
+
+
+def gate_opening(config: ml_collections.ConfigDict, workdir: str) -> dict[int, dict[str, float]]:
+  """How far the PnF gates are open at every kept checkpoint of `workdir`, on the eval split.
+
+  Per checkpoint step and path (agent, scene): `<path>_gate`, the mean |alpha| over the
+  answered agents / scenes; `<path>_offset`, the mean norm of the offset alpha * z it adds;
+  `<path>_answered`, how many rows were answered (`SceneEncoderModel.pnf_opening`, the
+  evaluation parameters). Written to `workdir/eval/gate_opening.json`; returned.
+  """
+  if not config.model.pnf.enabled:
+    raise ValueError("config.model.pnf.enabled is False: the run has no PnF gates to measure")
+  run = _inference_run(config)
+  with make_checkpointer(config, workdir) as checkpointer:
+    steps = checkpointer.all_steps()
+    if not steps:
+      raise FileNotFoundError(f"{workdir}/checkpoints holds no checkpoint")
+    states = {s: checkpointer.restore(s, run.abstract_state)[0] for s in steps}
+
+  @jax.jit
+  def opening(params, model_state, batch):
+    return nnx.merge(run.graphdef, params, model_state).pnf_opening(batch)
+
+  # Per step and path: [answered rows, sum of alpha, sum of offset norms] over the split.
+  sums = {s: {} for s in steps}
+  with parallel.DevicePrefetcher(eval_batches(run), parallel.batch_sharded(run.mesh),
+                                 size=run.config.train.prefetch) as stream:
+    for _, batch in stream:
+      for s, state in states.items():
+        out = jax.device_get(opening(state.eval_params(), state.model_state, batch))
+        for path in ("agent", "scene"):
+          n = float(out.get(f"{path}_answered", 0))
+          if n > 0:
+            total = sums[s].setdefault(path, np.zeros(3))
+            total += (n, n * out[f"{path}_gate"], n * out[f"{path}_offset"])
+  result = {}
+  for s in steps:
+    result[s] = {}
+    for path, (n, gate, offset) in sorted(sums[s].items()):
+      result[s].update({f"{path}_gate": gate / n, f"{path}_offset": offset / n,
+                        f"{path}_answered": int(n)})
+  if jax.process_index() == 0:
+    run_files.write(os.path.join(workdir, "eval", "gate_opening.json"),
+                    json.dumps({str(s): v for s, v in result.items()}, indent=1))
+  return result
 
 
 def predict(config: ml_collections.ConfigDict, workdir: str) -> str:

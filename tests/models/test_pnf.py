@@ -156,3 +156,22 @@ def test_embedding_init_follows_the_columns_a_row_activates():
   row[vocab.agent_flag_column("vehicle")] = 1.0
   z = np.asarray(active.agent.embed(jnp.asarray(row)))
   assert 0.7 < float(np.std(z)) < 1.3
+
+
+def test_opening_averages_the_gate_over_answered_rows_only():
+  from pnf_jax.models.pnf import PnfFusion  # pylint: disable=g-import-not-at-top
+  masks = vocab.column_masks(vocab.GROUPS)
+  rng = np.random.default_rng(1)
+  agents = rng.integers(0, 2, (2, 6, vocab.AGENT_MULTIHOT_DIM)).astype(np.float32)
+  agents[:, 4:] = 0.0  # unanswered agents: left out of the means
+  scenes = np.zeros((2, vocab.SCENE_MULTIHOT_DIM), np.float32)
+  plain = PnfFusion(16, *masks, gain="none", rngs=nnx.Rngs(0))
+  out = plain.opening(jnp.asarray(agents), jnp.asarray(scenes))
+  assert float(out["agent_gate"]) == 1.0 and int(out["agent_answered"]) == 8
+  norms = np.linalg.norm(np.asarray(plain.agent_offset(jnp.asarray(agents)))[:, :4], axis=-1)
+  np.testing.assert_allclose(float(out["agent_offset"]), norms.mean(), rtol=1e-5)
+  assert int(out["scene_answered"]) == 0 and np.isnan(float(out["scene_gate"]))
+  half = PnfFusion(16, *masks, gain="learned", initial_gain=-0.5, rngs=nnx.Rngs(0))
+  np.testing.assert_allclose(float(half.opening(jnp.asarray(agents),
+                                                jnp.asarray(scenes))["agent_gate"]), 0.5,
+                             rtol=1e-6)  # |alpha|: the sign is the embedding's to absorb

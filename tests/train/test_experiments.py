@@ -96,11 +96,16 @@ def test_the_smoke_suite_writes_every_table_and_figure_and_skips_finished_runs(
   assert hard["reference"] == f"reference/seed_{suites.REFERENCE_SEED}"
   assert hard["num_scenarios"] >= 2 and {e["row"] for e in hard["rows"]} == {
       "wayformer_baseline", "wayformer_pnf"}
+  # The gain rows' gates, measured at their kept checkpoint (the smoke runs save only the last).
+  gates = {(e["row"], e["step"]): e for e in saved["gates"]}
+  assert set(gates) == {(r, s) for r in ("gain_none", "wayformer_pnf") for s in (6,)}
+  assert gates[("gain_none", 6)]["agent_gate"]["mean"] == 1.0
+  assert 0 < gates[("wayformer_pnf", 6)]["agent_gate"]["mean"] < 1
   quality = saved["tables"]["quality"]["rows"]
   assert [e["x"] for e in quality if not e["is_baseline"]] == [0.85, "ORACLE"]
   markdown = (suite_dir / "paper_tables.md").read_text()
   for title in ("Table 1", "The PnF gain", "Reasoning groups", "Latency", "answer quality",
-                "Hardest"):
+                "Hardest", "How far the gates open"):
     assert title in markdown
   for name in ("latency", "quality", "ablations"):
     assert (suite_dir / "figures" / f"{name}.png").stat().st_size > 0

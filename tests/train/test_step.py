@@ -65,6 +65,9 @@ def test_step_updates_params_and_ema(compute_dtype):
   assert int(new.step) == 1
   assert np.isfinite(float(metrics["loss"])) and float(metrics["grad_norm"]) > 0
   assert float(metrics["learning_rate"]) == pytest.approx(1e-3)
+  # The gates' opening is logged: closed at initialisation, over the batch's answered rows.
+  assert model_config.pnf.enabled and float(metrics["pnf_agent_answered"]) > 0
+  assert float(metrics["pnf_agent_gate"]) == 0.0 == float(metrics["pnf_scene_gate"])
   for old, p, e in zip(jax.tree.leaves(state.params), jax.tree.leaves(new.params),
                        jax.tree.leaves(new.ema_params)):
     assert p.dtype == jnp.float32  # master copy stays float32 whatever the compute dtype

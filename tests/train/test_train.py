@@ -383,3 +383,8 @@ def test_a_stop_request_ends_an_evaluation_pass_between_batches(monkeypatch, tmp
     run = types.SimpleNamespace(config=ml_collections.ConfigDict({"data": {"dataset": "womd"}}))
     train.evaluate_state(run, None, None, str(tmp_path), stop=lambda: len(served) >= 3)
   assert len(served) == 3 and not os.listdir(tmp_path)  # no records file of a partial pass
+
+
+def test_gate_opening_of_a_run_without_pnf_is_a_clear_error(tmp_path):
+  with pytest.raises(ValueError, match="no PnF gates"):
+    train.gate_opening(womd_wayformer.get_config("tiny,baseline"), str(tmp_path))
