@@ -133,6 +133,9 @@ def get_suite(name: str, models: tuple[str, ...] = ("wayformer", "motionlm"),
       Table("main", "Table 1: baseline and + PnF", "wayformer_baseline", tuple(main),
             against=tuple(f"{m}_baseline" for m in models for _ in range(2))),
       Table("gain", "The PnF gain", "wayformer_baseline", tuple(gains)),
+      # The paper's claim is learned >= none: the two compared head to head, paired.
+      Table("gain_vs_none", "The PnF gain against plain addition (gain none)", "gain_none",
+            tuple(g for g in gains if g != "gain_none")),
       Table("groups", "Reasoning groups: each alone and each removed", "wayformer_baseline",
             ("wayformer_pnf",) + tuple(f"only_{g}" for g in alone)
             + tuple(f"no_{g}" for g in removed)),

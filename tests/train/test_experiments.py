@@ -80,7 +80,8 @@ def test_the_smoke_suite_writes_every_table_and_figure_and_skips_finished_runs(
     seed = row.seed if row.seed is not None else 0
     assert (suite_dir / "runs" / row.key / f"seed_{seed}" / "config.json").exists()
   saved = json.load(open(suite_dir / "paper_results.json"))
-  assert set(saved["tables"]) == {"main", "gain", "groups", "latency", "quality"}
+  assert set(saved["tables"]) == {"main", "gain", "gain_vs_none", "groups", "latency",
+                                  "quality"}
   assert saved["meta"]["split"] == "test" and "SYNTHETIC" in saved["meta"]["dataset"]
   # Every number comes from the runs' own test records.
   records = {key: womd.MotionMetricsAccumulator.load(logs.records_file(
