@@ -53,7 +53,7 @@ def repeated_fixture(root: pathlib.Path, copies: int, shards: int) -> list[str]:
 def measure(files, cfg, batches: int, threads: int, preprocessed: bool) -> tuple[float, float]:
   layout = pipeline.layout_from_config(cfg)
   ds = pipeline.build_dataset(files, cfg, layout, training=True, seed=0, threadpool_size=threads,
-                              preprocessed=preprocessed)
+                              source="preprocessed" if preprocessed else "raw")
   it = ds.as_numpy_iterator()
   for _ in range(3):  # warm-up: tracing, file opening, shuffle-buffer fill
     next(it)

@@ -6,11 +6,18 @@ serialized records -> one `tf.io.parse_example` per batch -> vectorised agent-ce
 
 Order is a pure function of (files, seed, process shard): epoch e shuffles the file list and
 the records with seeds derived from (seed, e), so a resumed run skips to batch k by skipping
-raw (unparsed) records of the current epoch only.
+raw (unparsed) records of the current epoch only. On several processes, `data.process_sharding`
+"files" gives each process its own shards (reading scales with the hosts); "rows" has every
+process read every shard in the one global order and parse only its rows of each global batch,
+so the training batches are those of one process whatever the process count (a run resumes
+exactly on another host count; each host reads every byte).
 
 `data.preprocessed_dir` (real WOMD): each training shard is read, parsed and transformed once
 into a file of its scenarios there (`preprocessed.py`), which later epochs and runs read with a
 copy per scenario; the batches, their order and resume are those of the raw shards.
+
+`data.tfds_dir`: the training split is the train split of a built `womd_pnf` TFDS dataset
+(pnf_jax/data/tfds, made on Apache Beam), its files shuffled, sharded and resumed as raw shards.
 
 `data.cache_examples` (small datasets such as the synthetic demo): the training split is read,
 parsed and transformed once, in file order, kept in memory as transformed scenarios, and every
@@ -34,6 +41,7 @@ import os
 import re
 from typing import Any, Iterator, Sequence
 
+import numpy as np
 import tensorflow as tf
 
 from pnf_jax.data import batch as batch_lib
@@ -43,6 +51,7 @@ from pnf_jax.data import records as records_lib
 from pnf_jax.data import sidecar as sidecar_lib
 from pnf_jax.data import transform as transform_lib
 from pnf_jax.data import womd_spec
+from pnf_jax.data.tfds import reader as tfds_reader
 
 # TF is only the input pipeline here: it must neither grab accelerators nor every CPU thread.
 for _kind in ("GPU", "TPU"):
@@ -121,21 +130,23 @@ _graph_function = tf.autograph.experimental.do_not_convert
 
 def _scenario_reader(files: Sequence[str], data_config, layout: batch_lib.BatchLayout, *,
                      training: bool, sidecar_dir: str | None, stats: records_lib.PipelineStats,
-                     preprocessed: bool):
+                     source: str):
   """(read_file, to_fields): file index -> its records, and a chunk of records [n] -> the
-  chunk's (flat Batch fields, counters), for raw shards (parse, transform, join the sidecars) or preprocessed ones
-  (decode)."""
+  chunk's (flat Batch fields, counters), for raw shards (parse, transform, join the sidecars),
+  or for the scenarios of preprocessed files or of a womd_pnf TFDS dataset (decode)."""
   file_names = tf.constant(files)
-  if preprocessed:
+  if source in ("preprocessed", "tfds"):
+    decoder = preprocessed_lib.decode if source == "preprocessed" else tfds_reader.decode
+
     @_graph_function
-    def read_preprocessed(index):
+    def read_stored(index):
       return tf.data.TFRecordDataset(tf.gather(file_names, index))
 
     @_graph_function
     def decode(serialized):
-      fields, counters = preprocessed_lib.decode(serialized, layout)
+      fields, counters = decoder(serialized, layout)
       return _with_empty_eval_only_fields(fields, layout), counters
-    return read_preprocessed, decode
+    return read_stored, decode
 
   reader = records_lib.RecordReader(stats, data_config.skip_corrupt)
   use_sidecar = bool(sidecar_dir)
@@ -194,28 +205,46 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
                   sidecar_dir: str | None = None,
                   stats: records_lib.PipelineStats | None = None,
                   records_per_epoch: int | None = None, threadpool_size: int | None = None,
-                  preprocessed: bool = False) -> tf.data.Dataset:
+                  source: str = "raw", row_shard: tuple[int, int] | None = None
+                  ) -> tf.data.Dataset:
   """The tf.data pipeline over `files` (already this process's share), yielding flat
   "part/field" dicts of tensors (`batch.unflatten` makes the Batch).
 
   training: shuffled and repeated forever, starting at batch `start_batch`.
   not training: one pass in file order, the last batch padded with scenario_valid=False rows.
-  preprocessed (training only): `files` are `preprocessed.py` files, made from raw shards whose
-  records they hold one for one, so the batches are those the raw shards give.
+  source: "raw" shards; "preprocessed" (training only): `preprocessed.py` files, made from raw
+  shards whose records they hold one for one, so the batches are those the raw shards give;
+  "tfds": the record files of a womd_pnf split (`tfds/reader.py`), without the tracks.
+  row_shard (training only): (process index, process count): `files` are every process's, read
+  in the one global order, and this process keeps its rows of each global batch of
+  batch_size * count records, parsing only those.
   """
-  if preprocessed and not training:
+  if source not in SOURCES:
+    raise ValueError(f"source {source!r}: expected one of {SOURCES}")
+  if source == "preprocessed" and not training:
     raise ValueError("preprocessed files hold training fields only (no eval-only tracks)")
+  stored = source != "raw"
   stats = stats if stats is not None else records_lib.PipelineStats()
   files = list(files)
   batch_size = data_config.batch_size if training else data_config.eval_batch_size
   read_file, parse_and_transform = _scenario_reader(
       files, data_config, layout, training=training, sidecar_dir=sidecar_dir, stats=stats,
-      preprocessed=preprocessed)
+      source=source)
   interleave = _interleave_options(files)
-  # A preprocessed chunk decodes with a few ops whatever its size: one call per batch, and no
+  # A stored chunk decodes with a few ops whatever its size: one call per batch, and no
   # rebatch copying every field again.
-  chunk = batch_size if preprocessed else min(data_config.parse_batch_size, batch_size)
+  chunk = batch_size if stored else min(data_config.parse_batch_size, batch_size)
   num_calls = _num_calls(data_config)
+  if row_shard is not None and not training:
+    raise ValueError("row_shard is for training; evaluation reads each process's own files")
+  index, count = row_shard or (0, 1)
+  global_batch = batch_size * count
+
+  def own_rows(ds: tf.data.Dataset) -> tf.data.Dataset:
+    """Global batches of elements (records, or cached scenarios) -> this process's rows."""
+    rows = slice(index * batch_size, (index + 1) * batch_size)
+    return ds.batch(global_batch, drop_remainder=True).map(_graph_function(
+        lambda *x: tf.nest.map_structure(lambda t: t[rows], x if len(x) > 1 else x[0])))
 
   if training and data_config.cache_examples:
     # Transform once in file order, keep the scenarios in memory, shuffle them per epoch. The
@@ -225,9 +254,11 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
                  .batch(chunk).map(parse_and_transform, num_parallel_calls=num_calls,
                                    deterministic=True)
                  .unbatch().cache())
-    count = _records_to_train_on(files, records_per_epoch)
-    ds = (scenarios.shuffle(count, seed=_seed(seed, 2), reshuffle_each_iteration=True)
-          .repeat().skip(start_batch * batch_size).batch(batch_size, drop_remainder=True))
+    scenarios_per_epoch = _records_to_train_on(files, records_per_epoch)
+    ds = (scenarios.shuffle(scenarios_per_epoch, seed=_seed(seed, 2),
+                            reshuffle_each_iteration=True)
+          .repeat().skip(start_batch * global_batch))
+    ds = own_rows(ds) if row_shard else ds.batch(batch_size, drop_remainder=True)
     return ds.with_options(_options(threadpool_size)).prefetch(2)
 
   if training:
@@ -240,17 +271,19 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
       return records.shuffle(data_config.shuffle_buffer, seed=shuffle_seed,
                              reshuffle_each_iteration=False)
 
-    first_epoch, skip = 0, start_batch * batch_size
+    first_epoch, skip = 0, start_batch * global_batch
     if skip:
       first_epoch, skip = divmod(skip, _records_to_train_on(files, records_per_epoch))
     epochs = tf.data.Dataset.range(first_epoch, 2**62)
-    if preprocessed or not data_config.skip_corrupt:
+    if stored or not data_config.skip_corrupt:
       # Every record is yielded or the read fails, so an epoch is empty only if the files are:
       # checked here once, sparing the per-record marks of `_checked_epochs`.
       _check_files_hold_records(files, records_per_epoch)
       ds = epochs.flat_map(epoch).skip(skip)
     else:
       ds = _checked_epochs(epochs, epoch).skip(skip)
+    if row_shard:
+      ds = own_rows(ds).unbatch()
   else:
     ds = tf.data.Dataset.range(len(files)).interleave(read_file, **interleave)
   # Parse in chunks of parse_batch_size so that several map calls run in parallel on a large
@@ -265,6 +298,8 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
   return ds.with_options(_options(threadpool_size)).prefetch(2)
 
 
+SOURCES = ("raw", "preprocessed", "tfds")
+PROCESS_SHARDINGS = ("files", "rows")
 EMPTY_EPOCH_MESSAGE = "an epoch of the training files yielded no records"
 
 
@@ -348,7 +383,7 @@ def _pad_batch(fields: dict[str, tf.Tensor], size: int) -> dict[str, tf.Tensor]:
 @contextlib.contextmanager
 def _errors_explained(files: Sequence[str], data_config, layout: batch_lib.BatchLayout,
                       sidecar_dir: str | None,
-                      preprocessed: bool) -> Iterator[None]:
+                      source: str) -> Iterator[None]:
   """Turns tf.data's errors from reading `files` into ones that name the file, record or fix."""
   try:
     yield
@@ -365,7 +400,10 @@ def _errors_explained(files: Sequence[str], data_config, layout: batch_lib.Batch
       raise ValueError(f"{EMPTY_EPOCH_MESSAGE}: {_files_text(list(files))} are empty, or "
                        "every record was skipped as corrupt (python -m pnf_jax.data.inspect "
                        "lists them)") from None
-    if preprocessed:
+    if source == "tfds":
+      raise ValueError(f"a record of data.tfds_dir={data_config.tfds_dir!r} does not decode "
+                       f"({str(e).splitlines()[0]}): build the dataset again") from None
+    if source == "preprocessed":
       raise ValueError(f"a preprocessed file in {data_config.preprocessed_dir!r} does not "
                        f"decode ({str(e).splitlines()[0]}): delete it to build it "
                        "again") from None
@@ -384,7 +422,7 @@ def _chunks_by_file(files: Sequence[str], data_config, layout: batch_lib.BatchLa
   after another, in record order, so that a file's chunks arrive together and in order."""
   read_file, to_fields = _scenario_reader(list(files), data_config, layout, training=True,
                                           sidecar_dir=sidecar_dir, stats=stats,
-                                          preprocessed=False)
+                                          source="raw")
 
   @_graph_function
   def file_chunks(index):
@@ -395,6 +433,31 @@ def _chunks_by_file(files: Sequence[str], data_config, layout: batch_lib.BatchLa
           .map(_graph_function(lambda index, records: (index, to_fields(*records))),
                num_parallel_calls=_num_calls(data_config), deterministic=True)
           .with_options(_options(None)))
+
+
+def shard_scenarios(shard: str, data_config, layout: batch_lib.BatchLayout, *, training: bool,
+                    sidecar_dir: str | None, stats: records_lib.PipelineStats | None = None
+                    ) -> Iterator[tuple[dict[str, np.ndarray], dict[str, np.ndarray]]]:
+  """(flat Batch fields, counters) of each scenario of `shard`, in record order, each field
+  without the batch axis: what the pipeline's batches hold of them (parsed, transformed,
+  sidecar joined; `training`: with empty tracks). The TFDS builder's examples
+  (pnf_jax/data/tfds)."""
+  stats = stats if stats is not None else records_lib.PipelineStats()
+  read_file, to_fields = _scenario_reader([shard], data_config, layout, training=training,
+                                          sidecar_dir=sidecar_dir, stats=stats,
+                                          source="raw")
+  chunks = (read_file(tf.constant(0, tf.int64)).batch(data_config.parse_batch_size)
+            .map(_graph_function(lambda *records: to_fields(*records)),
+                 num_parallel_calls=_num_calls(data_config), deterministic=True)
+            .with_options(_options(None)).as_numpy_iterator())
+  while True:
+    with _errors_explained([shard], data_config, layout, sidecar_dir, source="raw"):
+      chunk = next(chunks, None)
+    if chunk is None:
+      return
+    fields, counters = chunk
+    for i in range(len(fields["scenario_valid"])):
+      yield ({k: v[i] for k, v in fields.items()}, {k: v[i] for k, v in counters.items()})
 
 
 def preprocess_shards(files: Sequence[str], data_config, layout: batch_lib.BatchLayout, *,
@@ -429,7 +492,7 @@ def preprocess_shards(files: Sequence[str], data_config, layout: batch_lib.Batch
       manifests[k] = preprocessed_lib.write(paths[k], rows, layout,
                                             lambda: {**manifests[k], "corrupt": corrupt()})
 
-    with _errors_explained(sources, data_config, layout, sidecar_dir, preprocessed=False):
+    with _errors_explained(sources, data_config, layout, sidecar_dir, source="raw"):
       for index, group in itertools.groupby(chunks, key=lambda item: int(item[0])):
         build(stale[index], (fields for _, fields in group))
     for k in stale:  # a shard with no records (none, or a corrupt first one) still gets a file
@@ -444,26 +507,45 @@ def preprocess_shards(files: Sequence[str], data_config, layout: batch_lib.Batch
 def iterate_batches(files: str | Sequence[str], data_config, layout: batch_lib.BatchLayout, *,
                     training: bool, seed: int, start_batch: int = 0, process_index: int = 0,
                     process_count: int = 1, sidecar_dir: str | None = None,
-                    stats: records_lib.PipelineStats | None = None) -> Iterator[batch_lib.Batch]:
-  """numpy `Batch`es for this process (see `build_dataset`); `stats` is updated as it goes."""
+                    stats: records_lib.PipelineStats | None = None,
+                    tfds_split: str | None = None) -> Iterator[batch_lib.Batch]:
+  """numpy `Batch`es for this process (see `build_dataset`); `stats` is updated as it goes.
+
+  tfds_split: read that split of `data_config.tfds_dir` instead of `files` (the train split:
+  its scenarios carry no tracks)."""
   stats = stats if stats is not None else records_lib.PipelineStats()
-  all_files = files_lib.list_shards(files) if isinstance(files, str) else list(files)
-  if not data_config.num_roadgraph_samples:  # 0: the first record says
-    resolve_roadgraph_samples(data_config, all_files)
-  mine = process_files(all_files, process_index, process_count)
-  records_lib.check_first_record(mine[0], data_config.num_roadgraph_samples,
-                                 data_config.skip_corrupt, layout.timing)
-  preprocessed, records_per_epoch = False, None
-  if training and data_config.preprocessed_dir:
+  source, records_per_epoch = "raw", None
+  # "rows": every process reads every file and keeps its rows of each global batch.
+  by_rows = training and process_count > 1 and data_config.get("process_sharding") == "rows"
+  if training and data_config.get("process_sharding", "files") not in PROCESS_SHARDINGS:
+    raise ValueError(f"data.process_sharding={data_config.process_sharding!r}: expected one "
+                     f"of {PROCESS_SHARDINGS}")
+  shard = (lambda f: list(f)) if by_rows else (
+      lambda f: process_files(f, process_index, process_count))
+  if tfds_split:
+    all_files, lengths = tfds_reader.split_files(data_config.tfds_dir, tfds_split)
+    tfds_reader.check_layout(data_config.tfds_dir, layout)
+    mine = shard(all_files)
+    records_per_epoch = sum(lengths if by_rows else lengths[process_index::process_count])
+    source, sidecar_dir = "tfds", None  # the examples hold the sidecars' multi-hots
+  else:
+    all_files = files_lib.list_shards(files) if isinstance(files, str) else list(files)
+    if not data_config.num_roadgraph_samples:  # 0: the first record says
+      resolve_roadgraph_samples(data_config, all_files)
+    mine = shard(all_files)
+    records_lib.check_first_record(mine[0], data_config.num_roadgraph_samples,
+                                   data_config.skip_corrupt, layout.timing)
+  if training and data_config.preprocessed_dir and source == "raw":
     mine, records_per_epoch = preprocess_shards(mine, data_config, layout,
                                                 sidecar_dir=sidecar_dir, stats=stats)
-    preprocessed, sidecar_dir = True, None  # the files hold the sidecars' multi-hots
+    source, sidecar_dir = "preprocessed", None  # the files hold the sidecars' multi-hots
   ds = build_dataset(mine, data_config, layout, training=training, seed=seed,
                      start_batch=start_batch, sidecar_dir=sidecar_dir, stats=stats,
-                     records_per_epoch=records_per_epoch, preprocessed=preprocessed)
+                     records_per_epoch=records_per_epoch, source=source,
+                     row_shard=(process_index, process_count) if by_rows else None)
   iterator = ds.as_numpy_iterator()
   while True:
-    with _errors_explained(mine, data_config, layout, sidecar_dir, preprocessed):
+    with _errors_explained(mine, data_config, layout, sidecar_dir, source):
       element = next(iterator, None)
     if element is None:
       return

@@ -131,7 +131,7 @@ def row_config(experiment: Experiment, row: suites.Row, seed: int, smoke: bool
 
 
 def uses_real_data(config: ml_collections.ConfigDict) -> bool:
-  return bool(config.data.train_files)
+  return bool(config.data.train_files or config.data.get("tfds_dir"))
 
 
 def plan(experiment: Experiment, suite: suites.Suite, seeds: Sequence[int], workdir: str,

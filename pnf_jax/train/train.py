@@ -38,6 +38,7 @@ from pnf_jax.data import files as files_lib
 from pnf_jax.data import pipeline
 from pnf_jax.data import records as records_lib
 from pnf_jax.data.batch import Batch, BatchLayout
+from pnf_jax.data.tfds import reader as tfds_reader
 from pnf_jax.eval import stderr as stderr_lib
 from pnf_jax.metrics import womd
 from pnf_jax.mllm import manifest, vocab
@@ -166,7 +167,20 @@ def train_batches(run: Run, start_batch: int) -> Iterator[Batch]:
   return pipeline.iterate_batches(
       c.train_files, _process_data_config(c, run.mesh), run.layout, training=True, seed=c.seed,
       start_batch=start_batch, process_index=jax.process_index(),
-      process_count=jax.process_count(), sidecar_dir=_sidecar_dir(run))
+      process_count=jax.process_count(), sidecar_dir=_sidecar_dir(run),
+      tfds_split=_tfds_train_split(c))
+
+
+def _tfds_train_split(data_config) -> Optional[str]:
+  """The split of `data.tfds_dir` that stands for train_files ("train"), or None."""
+  return "train" if data_config.get("tfds_dir") else None
+
+
+def _train_file_identities(data_config) -> list[str]:
+  """What the training split is read from: its files' path, size and mtime."""
+  files = (tfds_reader.split_files(data_config.tfds_dir)[0] if data_config.get("tfds_dir")
+           else files_lib.list_shards(data_config.train_files))
+  return [records_lib.file_identity(f) for f in files]
 
 
 def eval_batches(run: Run, files: str | None = None) -> Iterator[Batch]:
@@ -202,7 +216,8 @@ def fit_intention_points(run: Run) -> Optional[np.ndarray]:
 
   def fit() -> np.ndarray:
     batches = pipeline.iterate_batches(c.train_files, c, run.layout, training=False,
-                                       seed=c.seed, sidecar_dir=_sidecar_dir(run))
+                                       seed=c.seed, sidecar_dir=_sidecar_dir(run),
+                                       tfds_split=_tfds_train_split(c))
     points, used = intention_points.fit_from_batches(
         batches, d.num_modes, num_endpoints=d.intention_fit_endpoints,
         seed=run.config.train.seed)
@@ -213,7 +228,7 @@ def fit_intention_points(run: Run) -> Optional[np.ndarray]:
   if not d.intention_points_cache_dir:
     return fit()
   # Everything the fit reads: the files (path, size, mtime), the target selection and seeds.
-  settings = dict(files=[records_lib.file_identity(f) for f in files_lib.list_shards(c.train_files)],
+  settings = dict(files=_train_file_identities(c),
                   num_targets=c.num_targets, num_agents=c.num_agents,
                   num_roadgraph_samples=c.num_roadgraph_samples, skip_corrupt=c.skip_corrupt,
                   num_modes=d.num_modes, num_endpoints=d.intention_fit_endpoints,
@@ -386,7 +401,8 @@ def _merge_over_processes(accumulator, workdir: str):
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
                        progress_label: str = "train",
                        progress_position: int | None = None) -> dict[str, float]:
-  """Trains `config.model` on `config.data.train_files`, evaluating on `eval_files`.
+  """Trains `config.model` on `config.data.train_files` (or the train split of
+  `config.data.tfds_dir`), evaluating on `eval_files`.
 
   `eval_files` is the validation split: every evaluation during training reads it (and the
   checkpoints are ranked by it). `test_files`, when set, is read once, by the final state
@@ -497,8 +513,10 @@ def _restore_or_init(run: Run, checkpointer: ckpt_lib.Checkpointer
         step=0, batches_consumed=0, data_seed=run.config.data.seed,
         process_count=jax.process_count())
   state, position = checkpointer.restore(latest, run.abstract_state)
-  if (position.data_seed, position.process_count) != (run.config.data.seed,
-                                                       jax.process_count()):
+  # With process_sharding "rows" the batches do not depend on the process count.
+  saved_count = (jax.process_count() if run.config.data.get("process_sharding") == "rows"
+                 else position.process_count)
+  if (position.data_seed, saved_count) != (run.config.data.seed, jax.process_count()):
     logging.warning("Resuming with data seed %d / %d processes, saved with %d / %d: the data "
                     "order will differ from an uninterrupted run.", run.config.data.seed,
                     jax.process_count(), position.data_seed, position.process_count)
@@ -511,6 +529,11 @@ def check_inputs(config: ml_collections.ConfigDict, workdir: str) -> None:
   if run_files.exists(workdir) and not run_files.isdir(workdir):
     raise NotADirectoryError(f"--workdir={workdir} is a file, not a folder")
   d = config.data
+  if d.get("tfds_dir"):
+    if d.train_files:
+      raise ValueError("config.data.tfds_dir and config.data.train_files both name the training "
+                       "split: set one of them")
+    tfds_reader.split_files(d.tfds_dir)  # a clear error unless it is a built dataset
   for key in ("train_files", "eval_files", "test_files"):
     if d.get(key):
       try:

@@ -122,6 +122,27 @@ def test_cached_training_transforms_once_and_keeps_the_order_contract(shards, mo
     batch.validate(layout)  # an eval batch has every agent's track
 
 
+@pytest.mark.parametrize("cached", [False, True])
+def test_row_sharding_gives_each_process_its_rows_of_one_processs_batches(shards, cached):
+  """process_sharding "rows": 2 processes' batches (2 rows each) are, side by side, the batches
+  of 1 process (4 rows), from the start and on resume."""
+  one = data_config(batch_size=4, cache_examples=cached)
+  layout = pipeline.layout_from_config(one)
+  alone = _take(pipeline.iterate_batches(shards, one, layout, training=True, seed=0), 5)
+  two = data_config(batch_size=2, cache_examples=cached, process_sharding="rows")
+  for start in (0, 3):
+    parts = [_take(pipeline.iterate_batches(shards, two, layout, training=True, seed=0,
+                                            start_batch=start, process_index=i,
+                                            process_count=2), 5 - start) for i in range(2)]
+    for whole, halves in zip(alone[start:], zip(*parts)):
+      assert whole.scenario_ids() == halves[0].scenario_ids() + halves[1].scenario_ids()
+      np.testing.assert_array_equal(whole.agents.features, np.concatenate(
+          [h.agents.features for h in halves]))
+  with pytest.raises(ValueError, match="process_sharding"):
+    next(pipeline.iterate_batches(shards, data_config(process_sharding="hosts"), layout,
+                                  training=True, seed=0))
+
+
 def test_process_shards_are_disjoint_and_cover_all_files(shards):
   parts = [pipeline.process_files(shards, i, 2) for i in range(2)]
   assert sorted(parts[0] + parts[1]) == sorted(shards) and not set(parts[0]) & set(parts[1])

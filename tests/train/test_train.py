@@ -255,37 +255,69 @@ def test_one_device_matches_eight_devices(reference, dataset, tmp_path):
   assert compared > 0.8 * len(jax.tree.leaves(one))
 
 
-def test_two_processes_train_checkpoint_and_evaluate_as_one(dataset, tmp_path,
-                                                           compilation_cache_env):
-  """Two local processes (jax.distributed on 127.0.0.1, gloo, 2 CPU devices each) train the
-  tiny baseline over one 4-device mesh, write one checkpoint between them and pool their
-  evaluation records; a single process evaluating that checkpoint gets the same metrics."""
+def _free_port() -> int:
   import socket  # pylint: disable=g-import-not-at-top
   with socket.socket() as s:
     s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-  train_glob, eval_glob, _ = dataset
-  workdir = tmp_path / "two"
-  env = {**compilation_cache_env, "JAX_NUM_CPU_DEVICES": "2"}
-  runs = [subprocess.Popen(
-      [sys.executable, "-m", "pnf_jax.main", "--config=configs/womd_wayformer.py:tiny,baseline",
+    return s.getsockname()[1]
+
+
+def _start_two_processes(config, workdir, env):
+  """The tiny run of `config` as 2 local processes (jax.distributed on 127.0.0.1, gloo), 4 CPU
+  devices each: the 8 devices of the in-process reference, over one mesh."""
+  port = _free_port()
+  return [subprocess.Popen(
+      [sys.executable, "-m", "pnf_jax.main", "--config=configs/womd_wayformer.py:tiny",
        f"--workdir={workdir}", "--distributed", f"--coordinator_address=127.0.0.1:{port}",
-       "--num_processes=2", f"--process_id={i}", f"--config.data.train_files={train_glob}",
-       f"--config.data.eval_files={eval_glob}", "--config.train.num_steps=4",
-       "--config.train.eval_every_steps=4"], cwd=REPO, env=env, stdout=subprocess.PIPE,
-      stderr=subprocess.PIPE, text=True) for i in range(2)]
-  outputs = [r.communicate(timeout=300) for r in runs]
-  for r, (_, err) in zip(runs, outputs):
-    assert r.returncode == 0, err[-3000:]
-  pooled = json.load(open(workdir / "eval" / "metrics_eval_4.json"))
+       "--num_processes=2", f"--process_id={i}", *_overrides(config),
+       "--config.data.process_sharding=rows"], cwd=REPO, env={**env, "JAX_NUM_CPU_DEVICES": "4"},
+      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for i in range(2)]
+
+
+def test_two_processes_train_as_one_and_resume_after_kill_9(reference, tmp_path,
+                                                             compilation_cache_env):
+  """Two processes with process_sharding "rows" train the reference's run (same config, same
+  8 devices in all): the same losses; one orbax checkpoint written between them; a kill -9 of
+  one process, then a restart of both, resumes exactly; the evaluation records pooled over
+  the processes give the reference's metrics, and so does one process evaluating the
+  checkpoint."""
+  config, workdir = reference["config"], tmp_path / "two"
+  runs = _start_two_processes(config, workdir, compilation_cache_env)
+  deadline = time.monotonic() + 300
+  while _latest_finished_step(workdir) == 0:  # the first cooperative checkpoint
+    if any(r.poll() is not None for r in runs) or time.monotonic() > deadline:
+      for r in runs:
+        r.kill()
+      pytest.fail("no checkpoint before the end:\n" + runs[0].communicate()[0][-3000:])
+    time.sleep(0.01)
+  runs[1].send_signal(signal.SIGKILL)
+  try:  # its peer, left alone for a moment (it must not break the checkpoint), then killed
+    runs[0].wait(timeout=2)
+  except subprocess.TimeoutExpired:
+    runs[0].send_signal(signal.SIGKILL)
+  for r in runs:
+    r.communicate(timeout=60)
+  killed_at = _latest_finished_step(workdir)
+  assert 0 < killed_at < NUM_STEPS, "the run ended before the kill: lengthen it"
+
+  runs = _start_two_processes(config, workdir, compilation_cache_env)
+  outputs = [r.communicate(timeout=300)[0] for r in runs]
+  for r, out in zip(runs, outputs):
+    assert r.returncode == 0, out[-3000:]
+  assert f"resumed at step {killed_at}" in outputs[0], outputs[0][-3000:]
+  losses, expected = _train_losses(str(workdir)), _train_losses(reference["workdir"])
+  assert sorted(losses) == sorted(expected)
+  for step, loss in losses.items():
+    assert loss == pytest.approx(expected[step], rel=1e-5), step
+  pooled = json.load(open(workdir / "eval" / f"metrics_eval_{NUM_STEPS}.json"))
   pooled = pooled.get("metrics", pooled)
-  config = womd_wayformer.get_config("tiny,baseline")
-  config.data.train_files, config.data.eval_files = train_glob, eval_glob
   config.eval.checkpoint = "latest"
   alone = train.evaluate(config, str(workdir))
-  assert pooled["num_scenarios"] == alone["num_scenarios"] > 0
+  assert pooled["num_scenarios"] == alone["num_scenarios"] == reference["metrics"][
+      "num_scenarios"]
   for key in ("minADE", "minFDE", "MissRate", "mAP"):
     assert pooled[key] == pytest.approx(alone[key], rel=1e-5, abs=1e-7), key
+    assert pooled[key] == pytest.approx(reference["metrics"][key], rel=1e-4, abs=1e-6), key
 
 
 def test_intention_points_are_fitted_on_the_training_split_and_checkpointed(dataset, tmp_path,

@@ -1,0 +1,83 @@
+"""The training input's view of a built `womd_pnf` dataset (`data.tfds_dir`).
+
+The dataset is read through TFDS's own description of it (`tfds.builder_from_directory`: its
+splits' files and example counts, its features), and its records are decoded a batch at a time
+(one `parse_example`, then a `decode_raw` per field: the fields are stored as raw bytes), so the
+pipeline shuffles, shards per process and resumes over these files as over raw shards.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import tensorflow as tf
+
+from pnf_jax.data import batch as batch_lib
+
+COUNTERS_PART = "counters"  # womd_pnf.COUNTERS_PART: the transform's counters
+
+
+def _builder(tfds_dir: str):
+  import tensorflow_datasets as tfds  # pylint: disable=g-import-not-at-top
+  try:
+    return tfds.builder_from_directory(tfds_dir)
+  except Exception as e:  # pylint: disable=broad-except
+    raise FileNotFoundError(
+        f"data.tfds_dir={tfds_dir} is not a built TFDS dataset (the folder holding "
+        f"dataset_info.json, e.g. OUT/womd_pnf/demo_mllm/1.0.0): {e}") from None
+
+
+def split_files(tfds_dir: str, split: str = "train") -> tuple[list[str], list[int]]:
+  """(the split's record files in order, each file's example count)."""
+  info = _builder(tfds_dir).info
+  if split not in info.splits:
+    raise ValueError(f"data.tfds_dir={tfds_dir} has no {split!r} split (it has "
+                     f"{sorted(info.splits)})")
+  split_info = info.splits[split]
+  return [str(p) for p in split_info.filepaths], [int(n) for n in split_info.shard_lengths]
+
+
+def training_fields(layout: batch_lib.BatchLayout) -> list[tuple[str, tuple[int, ...], np.dtype]]:
+  """(name, per-scenario shape, dtype) of the fields training reads: all but the tracks."""
+  spec = batch_lib.flatten(batch_lib.batch_spec(layout, 1, training=True))
+  return [(name, tuple(s.shape[1:]), np.dtype(s.dtype)) for name, s in spec.items()
+          if not name.startswith(batch_lib.EVAL_ONLY_PART + "/")]
+
+
+def check_layout(tfds_dir: str, layout: batch_lib.BatchLayout) -> None:
+  """Fails, naming the first field that differs, unless the dataset was built for `layout`."""
+  features = _builder(tfds_dir).info.features
+  for name, shape, dtype in training_fields(layout):
+    part, _, field = name.partition("/")
+    try:
+      stored = features[part][field] if field else features[part]
+    except KeyError:
+      stored = None
+    if stored is None or tuple(stored.shape) != shape or np.dtype(stored.np_dtype) != dtype:
+      found = "absent" if stored is None else f"{tuple(stored.shape)} {np.dtype(stored.np_dtype)}"
+      raise ValueError(
+          f"data.tfds_dir={tfds_dir} was built for another layout: {name} is {found}, the "
+          f"config's is {shape} {dtype} (build the womd_pnf config of this run's data sizes, "
+          "with _mllm for a +PnF run, or set config.data's sizes to the dataset's)")
+
+
+def decode(serialized: tf.Tensor, layout: batch_lib.BatchLayout
+           ) -> tuple[dict[str, tf.Tensor], dict[str, tf.Tensor]]:
+  """Records [B] -> (training fields without the tracks, counters), each [B, ...]."""
+  fields = training_fields(layout) + [(f"{COUNTERS_PART}/nonfinite_states", (),
+                                       np.dtype(np.int32))]
+  parsed = tf.io.parse_example(serialized, {name: tf.io.FixedLenFeature([], tf.string)
+                                            for name, _, _ in fields})
+  rows = tf.shape(serialized)[0]
+  out: dict[str, Any] = {}
+  for name, shape, dtype in fields:
+    value = tf.io.decode_raw(parsed[name], tf.as_dtype(dtype))  # [B, prod(shape)]
+    with tf.control_dependencies([tf.debugging.assert_equal(
+        tf.shape(value)[1], math.prod(shape),
+        message=f"a womd_pnf record's {name} is not of the layout's size")]):
+      out[name] = tf.reshape(value, tf.concat([[rows], tf.constant(shape, tf.int32)], 0))
+  counters = {k[len(COUNTERS_PART) + 1:]: out.pop(k) for k in list(out)
+              if k.startswith(COUNTERS_PART + "/")}
+  return out, counters
