@@ -1,11 +1,12 @@
 """Building the womd_pnf TFDS dataset on Beam beside tools/preprocess.py, in scenarios/s.
 
-  python bench/tfds_build.py [--workers 1,2] [--layout demo] [--copies 1,4]
+  python bench/tfds_build.py [--workers 1,2] [--layout demo] [--copies 1,4] \
+    [--mode multi_processing]
 
 Both read the synthetic demo's training shards and sidecars (generated and annotated first if
 missing, in $PNF_JAX_CACHE) at the layout's sizes with the MLLM multi-hots, in fresh processes,
 so each figure includes its interpreter's start: `tfds build` with Beam's DirectRunner and N
-worker processes (multi_processing), and tools/preprocess.py (one tf.data pass in one
+workers (`--mode`: multi_processing, multi_threading or in_memory), and tools/preprocess.py (one tf.data pass in one
 process). Each size in --copies links every shard (and its sidecar) that many times under new
 names; the marginal rate between the smallest and largest size leaves the fixed start out.
 Prints a table with the machine.
@@ -67,6 +68,9 @@ def main() -> None:
   parser.add_argument("--workers", default="1,2", help="Beam worker processes, a comma list")
   parser.add_argument("--layout", default="demo", choices=sorted(VARIANTS))
   parser.add_argument("--copies", default="1,4", help="sizes: copies of the training split")
+  parser.add_argument("--mode", default="multi_processing",
+                      choices=["multi_processing", "multi_threading", "in_memory"],
+                      help="the DirectRunner's direct_running_mode")
   args = parser.parse_args()
   data_dir, sidecar_dir, count = _demo_inputs(args.layout)
   sizes = [int(c) for c in args.copies.split(",")]
@@ -78,12 +82,13 @@ def main() -> None:
       for workers in (int(w) for w in args.workers.split(",")):
         config = {"name": f"bench_{args.layout}_{workers}", "layout": args.layout,
                   "mllm": True, "files": "synthetic", "sidecar_dir": sidecars}
-        rows.append((f"tfds build, DirectRunner, {workers} worker(s)", copies, _timed([
+        rows.append((f"tfds build, DirectRunner {args.mode}, {workers} worker(s)", copies,
+                     _timed([
             "tfds", "build", "womd_pnf", "--imports=pnf_jax.data.tfds.womd_pnf",
             f"--config={json.dumps(config)}", f"--manual_dir={shards}",
             f"--data_dir={os.path.join(root, f'tfds{workers}')}",
             f"--beam_pipeline_options=direct_num_workers={workers},"
-            "direct_running_mode=multi_processing"])))
+            f"direct_running_mode={args.mode}"])))
       rows.append(("tools/preprocess.py (one process)", copies, _timed([
           sys.executable, "tools/preprocess.py",
           f"--config=configs/womd_wayformer.py:{VARIANTS[args.layout]}",
