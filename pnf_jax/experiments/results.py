@@ -286,30 +286,47 @@ def _points(entries: Sequence[Mapping], metrics: Sequence[str]) -> list[dict]:
   return points
 
 
-def write(results: Mapping[str, Any], workdir: str, dataset: str, split: str) -> dict[str, str]:
-  """Writes DIR/paper_tables.md, DIR/paper_results.json and the figures (DIR/figures/*.png);
-  returns {what: path}."""
-  def save(fig, name):
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=100)
-    run_files.write(os.path.join(workdir, "figures", name), buffer.getvalue())
-    return f"figures/{name}"
-
-  figures = {}
+def figures(results: Mapping[str, Any], dataset: str) -> dict[str, Any]:
+  """{table key or "ablations": matplotlib Figure}: each curve table's leads (latency,
+  quality) and the gain and group ablations' leads as bars; only those with finished rows."""
+  out = {}
   for key, table in results["tables"].items():
     points = _points(table["rows"], LEAD_METRICS)
     if table["kind"] == "curve" and points:
-      figures[key] = save(plots.lead_curve_figure(points, f"{table['title']} ({dataset})",
-                                                  table["x_label"]), f"{key}.png")
+      out[key] = plots.lead_curve_figure(points, f"{table['title']} ({dataset})",
+                                         table["x_label"])
   entries = {e["row"]: e for key in ("gain", "groups") if key in results["tables"]
              for e in results["tables"][key]["rows"]}  # a row in both tables drawn once
   bars = _points(list(entries.values()), LEAD_METRICS)
   if bars:
-    figures["ablations"] = save(plots.lead_bars_figure(
-        bars, f"The gain and reasoning-group ablations ({dataset})"), "ablations.png")
+    out["ablations"] = plots.lead_bars_figure(
+        bars, f"The gain and reasoning-group ablations ({dataset})")
+  return out
+
+
+def read(path: str) -> dict[str, Any]:
+  """paper_results.json back as `build` made it (null back to NaN)."""
+  def restore(x):
+    if isinstance(x, dict):
+      return {k: restore(v) for k, v in x.items()}
+    if isinstance(x, list):
+      return [restore(v) for v in x]
+    return float("nan") if x is None else x
+  return restore(json.loads(run_files.read(path)))
+
+
+def write(results: Mapping[str, Any], workdir: str, dataset: str, split: str) -> dict[str, str]:
+  """Writes DIR/paper_tables.md, DIR/paper_results.json and the figures (DIR/figures/*.png);
+  returns {what: path}."""
+  saved = {}
+  for key, fig in figures(results, dataset).items():
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=100)
+    run_files.write(os.path.join(workdir, "figures", f"{key}.png"), buffer.getvalue())
+    saved[key] = f"figures/{key}.png"
   paths = {"markdown": run_files.write(os.path.join(workdir, "paper_tables.md"),
-                                       to_markdown(results, dataset, split, figures)),
+                                       to_markdown(results, dataset, split, saved)),
            "json": run_files.write(os.path.join(workdir, "paper_results.json"),
                                    to_json(results))}
-  paths.update({f"figure_{k}": os.path.join(workdir, v) for k, v in figures.items()})
+  paths.update({f"figure_{k}": os.path.join(workdir, v) for k, v in saved.items()})
   return paths

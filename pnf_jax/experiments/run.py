@@ -73,10 +73,11 @@ def run_suite(experiment: runner.Experiment, suite_name: str, seeds: Sequence[in
 
 def write_docs(out: str, paths: dict, workdir: str, suite_name: str, seeds: Sequence[int],
                meta: dict, tables_only: bool = False) -> None:
-  """`out` (docs/results.md): how it was made, then paper_tables.md; the figures copied into
-  the folder of its name beside it (docs/results/)."""
+  """`out` (docs/results.md): how it was made, then paper_tables.md; the figures and
+  paper_results.json copied into the folder of its name beside it (docs/results/)."""
   figures = os.path.splitext(os.path.abspath(out))[0]
   os.makedirs(figures, exist_ok=True)
+  shutil.copy(paths["json"], figures)  # every number, for notebooks/03_results.ipynb
   markdown = open(paths["markdown"], encoding="utf-8").read()
   for key, path in paths.items():
     if key.startswith("figure_"):

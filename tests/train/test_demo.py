@@ -98,6 +98,9 @@ def test_demo_writes_the_labelled_comparison(tiny_demo_dir, tmp_path, capsys, mo
   cells = _execute_notebook("03_results.ipynb", {**env, "PNF_NOTEBOOK_RUNS": str(tmp_path)})
   shown = "".join(_texts(cells))
   assert "2 runs, split: test" in shown and "Hardest" in shown and _images(cells) >= 3
+  # Then the repository's synthetic paper suite (docs/results/paper_results.json): its tables
+  # and its three figures.
+  assert "The PnF gain against plain addition" in shown and _images(cells) >= 6
 
 
 def _execute_notebook(name: str, env: dict[str, str]) -> list:

@@ -113,6 +113,8 @@ def test_the_smoke_suite_writes_every_table_and_figure_and_skips_finished_runs(
     assert (docs.parent / "results" / f"{name}.png").exists()
     assert f"(results/{name}.png)" in docs.read_text()
   assert "commit" in docs.read_text().splitlines()[2]
+  assert _same(results_lib.read(str(docs.parent / "results" / "paper_results.json"))["tables"],
+               out["tables"])  # every number beside the docs, read back as built
 
   # Again: nothing to train, the same tables (a killed run resumes through the training
   # loop's own resume, tests/train/test_train.py).
