@@ -97,8 +97,8 @@ def _data_config() -> config_dict.ConfigDict:
   # Transform each training shard once into this folder and read those files from then on
   # (pnf_jax/data/preprocessed.py): the same batches; "" reads the raw shards every epoch.
   c.preprocessed_dir = ""
-  # A built womd_pnf TFDS dataset (its version folder; pnf_jax/data/tfds): training reads its
-  # train split instead of train_files; evaluation still reads eval_files / test_files.
+  # A built womd_pnf TFDS dataset (its version folder; pnf_jax/data/tfds), whose splits the
+  # files above name as tfds:train, tfds:validation, tfds:test.
   c.tfds_dir = ""
   # Training input on several processes: "files", each reads its own shards (reading scales with
   # the hosts); "rows", each reads every shard and keeps its rows of each global batch, so the

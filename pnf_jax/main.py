@@ -7,7 +7,7 @@ r"""Command line: train and evaluate, evaluate a checkpoint, or write prediction
   python -m pnf_jax.main --config=... --workdir=/tmp/pnf --mode=predict
   python -m pnf_jax.main --config=... --workdir=/tmp/pnf --mode=gate_opening
 
-With no `config.data.train_files` (nor `config.data.tfds_dir`), training runs the synthetic demo (pnf_jax/train/demo.py):
+With no `config.data.train_files`, training runs the synthetic demo (pnf_jax/train/demo.py):
 the config file's `demo` variant, with the command line's overrides applied to it.
 On several hosts (TPU pod slices, multi-node GPU) pass --distributed on every process.
 """
@@ -95,8 +95,7 @@ def main(argv):
         and not config.data.sidecar_dir):
       from pnf_jax.train import sidecars  # pylint: disable=g-import-not-at-top
       config.data.sidecar_dir = sidecars.nuscenes_label_sidecars(config)
-  if (_MODE.value == "train_and_evaluate" and not config.data.train_files
-      and not config.data.get("tfds_dir")):
+  if _MODE.value == "train_and_evaluate" and not config.data.train_files:
     from pnf_jax.train import demo  # pylint: disable=g-import-not-at-top
     demo.run_demo(demo_config(), workdir)
     return

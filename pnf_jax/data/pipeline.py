@@ -16,8 +16,9 @@ exactly on another host count; each host reads every byte).
 into a file of its scenarios there (`preprocessed.py`), which later epochs and runs read with a
 copy per scenario; the batches, their order and resume are those of the raw shards.
 
-`data.tfds_dir`: the training split is the train split of a built `womd_pnf` TFDS dataset
-(pnf_jax/data/tfds, made on Apache Beam), its files shuffled, sharded and resumed as raw shards.
+`tfds:<split>` as a split's files (with `data.tfds_dir`): that split of a built `womd_pnf` TFDS
+dataset (pnf_jax/data/tfds, made on Apache Beam), its files shuffled, sharded and resumed as
+raw shards.
 
 `data.cache_examples` (small datasets such as the synthetic demo): the training split is read,
 parsed and transformed once, in file order, kept in memory as transformed scenarios, and every
@@ -81,7 +82,10 @@ def resolve_roadgraph_samples(data_config, files: Sequence[str] | None = None) -
     return int(data_config.num_roadgraph_samples)
   splits = [list(files)] if files else [
       f for f in (data_config.get("train_files"), data_config.get("eval_files"),
-                  data_config.get("test_files")) if f]
+                  data_config.get("test_files")) if f and not tfds_reader.split_of(f)]
+  if not files and not splits and any(tfds_reader.split_of(data_config.get(k)) for k in (
+      "train_files", "eval_files", "test_files")):
+    return 0  # every split is a TFDS dataset's, transformed already: no raw record is read
   for split in splits:  # listed one at a time: a later split is not globbed if unneeded
     for shard in (split if isinstance(split, list) else files_lib.list_shards(split)):
       example = records_lib.read_first_example(shard, data_config.get("skip_corrupt", False))
@@ -98,6 +102,14 @@ def resolve_roadgraph_samples(data_config, files: Sequence[str] | None = None) -
   raise ValueError("data.num_roadgraph_samples=0 reads the roadgraph length from the data, "
                    "but no file has a readable record: set it (20000 for WOMD v1.0/v1.1, "
                    "30000 for v1.2+)")
+
+
+def tfds_dir(data_config) -> str:
+  """`data.tfds_dir`, which a `tfds:<split>` file spec needs."""
+  if not data_config.get("tfds_dir"):
+    raise ValueError("a split's files are tfds:<split> but config.data.tfds_dir is empty: set "
+                     "it to the built dataset (OUT/womd_pnf/<config>/<version>)")
+  return data_config.tfds_dir
 
 
 def process_files(files: Sequence[str], process_index: int, process_count: int) -> list[str]:
@@ -136,16 +148,17 @@ def _scenario_reader(files: Sequence[str], data_config, layout: batch_lib.BatchL
   or for the scenarios of preprocessed files or of a womd_pnf TFDS dataset (decode)."""
   file_names = tf.constant(files)
   if source in ("preprocessed", "tfds"):
-    decoder = preprocessed_lib.decode if source == "preprocessed" else tfds_reader.decode
-
     @_graph_function
     def read_stored(index):
       return tf.data.TFRecordDataset(tf.gather(file_names, index))
 
     @_graph_function
     def decode(serialized):
-      fields, counters = decoder(serialized, layout)
-      return _with_empty_eval_only_fields(fields, layout), counters
+      if source == "preprocessed":  # training fields only
+        fields, counters = preprocessed_lib.decode(serialized, layout)
+      else:
+        fields, counters = tfds_reader.decode(serialized, layout, training)
+      return (_with_empty_eval_only_fields(fields, layout) if training else fields), counters
     return read_stored, decode
 
   reader = records_lib.RecordReader(stats, data_config.skip_corrupt)
@@ -214,7 +227,7 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
   not training: one pass in file order, the last batch padded with scenario_valid=False rows.
   source: "raw" shards; "preprocessed" (training only): `preprocessed.py` files, made from raw
   shards whose records they hold one for one, so the batches are those the raw shards give;
-  "tfds": the record files of a womd_pnf split (`tfds/reader.py`), without the tracks.
+  "tfds": the record files of a womd_pnf split (`tfds/reader.py`).
   row_shard (training only): (process index, process count): `files` are every process's, read
   in the one global order, and this process keeps its rows of each global batch of
   batch_size * count records, parsing only those.
@@ -507,12 +520,12 @@ def preprocess_shards(files: Sequence[str], data_config, layout: batch_lib.Batch
 def iterate_batches(files: str | Sequence[str], data_config, layout: batch_lib.BatchLayout, *,
                     training: bool, seed: int, start_batch: int = 0, process_index: int = 0,
                     process_count: int = 1, sidecar_dir: str | None = None,
-                    stats: records_lib.PipelineStats | None = None,
-                    tfds_split: str | None = None) -> Iterator[batch_lib.Batch]:
+                    stats: records_lib.PipelineStats | None = None
+                    ) -> Iterator[batch_lib.Batch]:
   """numpy `Batch`es for this process (see `build_dataset`); `stats` is updated as it goes.
 
-  tfds_split: read that split of `data_config.tfds_dir` instead of `files` (the train split:
-  its scenarios carry no tracks)."""
+  files: shards, or `tfds:<split>`, that split of `data_config.tfds_dir` (its train split's
+  scenarios carry no tracks)."""
   stats = stats if stats is not None else records_lib.PipelineStats()
   source, records_per_epoch = "raw", None
   # "rows": every process reads every file and keeps its rows of each global batch.
@@ -522,9 +535,10 @@ def iterate_batches(files: str | Sequence[str], data_config, layout: batch_lib.B
                      f"of {PROCESS_SHARDINGS}")
   shard = (lambda f: list(f)) if by_rows else (
       lambda f: process_files(f, process_index, process_count))
+  tfds_split = tfds_reader.split_of(files)
   if tfds_split:
-    all_files, lengths = tfds_reader.split_files(data_config.tfds_dir, tfds_split)
-    tfds_reader.check_layout(data_config.tfds_dir, layout)
+    all_files, lengths = tfds_reader.split_files(tfds_dir(data_config), tfds_split)
+    tfds_reader.check_layout(tfds_dir(data_config), layout)
     mine = shard(all_files)
     records_per_epoch = sum(lengths if by_rows else lengths[process_index::process_count])
     source, sidecar_dir = "tfds", None  # the examples hold the sidecars' multi-hots

@@ -131,7 +131,7 @@ def row_config(experiment: Experiment, row: suites.Row, seed: int, smoke: bool
 
 
 def uses_real_data(config: ml_collections.ConfigDict) -> bool:
-  return bool(config.data.train_files or config.data.get("tfds_dir"))
+  return bool(config.data.train_files)
 
 
 def plan(experiment: Experiment, suite: suites.Suite, seeds: Sequence[int], workdir: str,
@@ -158,6 +158,11 @@ def plan(experiment: Experiment, suite: suites.Suite, seeds: Sequence[int], work
       config = demo.run_config(config, splits.train, splits.validation, sidecar_dir, row.pnf,
                                test_glob=splits.test)
     else:
+      if any(str(config.data.get(k, "")).startswith("tfds:")
+             for k in ("train_files", "eval_files", "test_files")):
+        raise ValueError("the suites read shards and one sidecar folder per MLLM setting "
+                         "(--sidecar_root); a TFDS dataset holds one setting's answers, or "
+                         "none: give the suite the shards")
       if row.simulated_only and config.mllm.backend != "simulated":
         if seed == seeds[0]:
           notes.append(f"{row.key}: left out (only the simulated MLLM can make it)")

@@ -167,20 +167,15 @@ def train_batches(run: Run, start_batch: int) -> Iterator[Batch]:
   return pipeline.iterate_batches(
       c.train_files, _process_data_config(c, run.mesh), run.layout, training=True, seed=c.seed,
       start_batch=start_batch, process_index=jax.process_index(),
-      process_count=jax.process_count(), sidecar_dir=_sidecar_dir(run),
-      tfds_split=_tfds_train_split(c))
+      process_count=jax.process_count(), sidecar_dir=_sidecar_dir(run))
 
 
-def _tfds_train_split(data_config) -> Optional[str]:
-  """The split of `data.tfds_dir` that stands for train_files ("train"), or None."""
-  return "train" if data_config.get("tfds_dir") else None
-
-
-def _train_file_identities(data_config) -> list[str]:
-  """What the training split is read from: its files' path, size and mtime."""
-  files = (tfds_reader.split_files(data_config.tfds_dir)[0] if data_config.get("tfds_dir")
-           else files_lib.list_shards(data_config.train_files))
-  return [records_lib.file_identity(f) for f in files]
+def split_files(data_config, files: str) -> list[str]:
+  """The files a split's spec reads: its shards, or those of a `tfds:<split>`."""
+  split = tfds_reader.split_of(files)
+  if split:
+    return tfds_reader.split_files(pipeline.tfds_dir(data_config), split)[0]
+  return files_lib.list_shards(files)
 
 
 def eval_batches(run: Run, files: str | None = None) -> Iterator[Batch]:
@@ -216,8 +211,7 @@ def fit_intention_points(run: Run) -> Optional[np.ndarray]:
 
   def fit() -> np.ndarray:
     batches = pipeline.iterate_batches(c.train_files, c, run.layout, training=False,
-                                       seed=c.seed, sidecar_dir=_sidecar_dir(run),
-                                       tfds_split=_tfds_train_split(c))
+                                       seed=c.seed, sidecar_dir=_sidecar_dir(run))
     points, used = intention_points.fit_from_batches(
         batches, d.num_modes, num_endpoints=d.intention_fit_endpoints,
         seed=run.config.train.seed)
@@ -228,7 +222,7 @@ def fit_intention_points(run: Run) -> Optional[np.ndarray]:
   if not d.intention_points_cache_dir:
     return fit()
   # Everything the fit reads: the files (path, size, mtime), the target selection and seeds.
-  settings = dict(files=_train_file_identities(c),
+  settings = dict(files=[records_lib.file_identity(f) for f in split_files(c, c.train_files)],
                   num_targets=c.num_targets, num_agents=c.num_agents,
                   num_roadgraph_samples=c.num_roadgraph_samples, skip_corrupt=c.skip_corrupt,
                   num_modes=d.num_modes, num_endpoints=d.intention_fit_endpoints,
@@ -249,6 +243,10 @@ def _sidecar_dir(run: Run) -> Optional[str]:
     return None
   sidecar_dir = run.config.data.sidecar_dir
   if not sidecar_dir:
+    d = run.config.data
+    if all(tfds_reader.split_of(d.get(k)) for k in ("train_files", "eval_files", "test_files")
+           if d.get(k)):
+      return None  # every split is a TFDS dataset's, its answers inside
     raise ValueError(_NO_SIDECARS)
   made = manifest.read_manifest(sidecar_dir)
   if made is not None:  # sidecars of another vocabulary have other columns
@@ -401,8 +399,8 @@ def _merge_over_processes(accumulator, workdir: str):
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
                        progress_label: str = "train",
                        progress_position: int | None = None) -> dict[str, float]:
-  """Trains `config.model` on `config.data.train_files` (or the train split of
-  `config.data.tfds_dir`), evaluating on `eval_files`.
+  """Trains `config.model` on `config.data.train_files`, evaluating on `eval_files` (shards,
+  or `tfds:<split>` of `config.data.tfds_dir`).
 
   `eval_files` is the validation split: every evaluation during training reads it (and the
   checkpoints are ranked by it). `test_files`, when set, is read once, by the final state
@@ -529,21 +527,18 @@ def check_inputs(config: ml_collections.ConfigDict, workdir: str) -> None:
   if run_files.exists(workdir) and not run_files.isdir(workdir):
     raise NotADirectoryError(f"--workdir={workdir} is a file, not a folder")
   d = config.data
-  if d.get("tfds_dir"):
-    if d.train_files:
-      raise ValueError("config.data.tfds_dir and config.data.train_files both name the training "
-                       "split: set one of them")
-    tfds_reader.split_files(d.tfds_dir)  # a clear error unless it is a built dataset
   for key in ("train_files", "eval_files", "test_files"):
     if d.get(key):
       try:
-        found = files_lib.list_shards(d[key])
-      except FileNotFoundError as e:
-        raise FileNotFoundError(f"config.data.{key}: {e}") from None
+        found = split_files(d, d[key])
+      except (FileNotFoundError, ValueError) as e:
+        raise type(e)(f"config.data.{key}: {e}") from None
       if key == "train_files" and not any(records_lib.file_size(f) for f in found):
         raise ValueError(f"config.data.train_files: {', '.join(found[:3])} "
                          f"{'are' if len(found) > 1 else 'is'} empty: nothing to train on")
-  if config.model.pnf.enabled and not d.get("sidecar_dir"):
+  raw = [k for k in ("train_files", "eval_files", "test_files")
+         if d.get(k) and not tfds_reader.split_of(d[k])]  # the TFDS splits hold the answers
+  if config.model.pnf.enabled and raw and not d.get("sidecar_dir"):
     raise ValueError(_NO_SIDECARS)
   if config.model.pnf.enabled and d.get("sidecar_dir") and not os.path.isdir(d.sidecar_dir):
     raise FileNotFoundError(f"config.data.sidecar_dir={d.sidecar_dir} is not a folder (make "
@@ -572,7 +567,8 @@ def _inference_run(config) -> Run:
     raise ValueError(
         "config.data.eval_files is empty: pass --config.data.eval_files=... (and the run's "
         "sizes; a demo run's full config is in DIR/baseline/config.json and DIR/pnf/config.json)")
-  pipeline.resolve_roadgraph_samples(config.data, files_lib.list_shards(config.data.eval_files))
+  if not tfds_reader.split_of(config.data.eval_files):
+    pipeline.resolve_roadgraph_samples(config.data, files_lib.list_shards(config.data.eval_files))
   return setup_run(config)
 
 

@@ -1,5 +1,5 @@
 """The womd_pnf TFDS dataset: `tfds build` on Beam's DirectRunner with 2 worker processes gives
-the raw pipeline's scenarios, and training reads its train split (`data.tfds_dir`)."""
+the raw pipeline's scenarios, and runs read its splits (`tfds:<split>` with `data.tfds_dir`)."""
 
 import json
 import os
@@ -102,15 +102,15 @@ def test_tfds_build_on_beam_holds_the_raw_pipelines_scenarios(built):
     assert stored["mllm/agent_multihot"].any()  # the sidecars' answers are in
 
 
-def test_training_reads_the_tfds_train_split_shuffled_and_resumable(built, tmp_path,
-                                                                   compilation_cache_env):
+def test_runs_read_its_splits_shuffled_resumable_and_as_the_raw_shards(built, tmp_path,
+                                                                      compilation_cache_env):
   version_dir, data_dir, sidecar_dir = built
-  data = _data_config(tfds_dir=version_dir, train_files="")
+  data = _data_config(tfds_dir=version_dir)
   layout = pipeline.layout_from_config(data, vocab.multihot_dims(True))
 
   def stream(start, count):
-    batches = pipeline.iterate_batches("", data, layout, training=True, seed=0,
-                                       start_batch=start, tfds_split="train")
+    batches = pipeline.iterate_batches("tfds:train", data, layout, training=True, seed=0,
+                                       start_batch=start)
     return [batch_lib.flatten(next(batches)) for _ in range(count)]
 
   full, resumed = stream(0, 5), stream(3, 2)
@@ -123,20 +123,27 @@ def test_training_reads_the_tfds_train_split_shuffled_and_resumable(built, tmp_p
   assert sorted(map(bytes, epoch)) == sorted(map(bytes, raw["scenario_id"]))
   assert [bytes(x) for x in epoch] != [bytes(x) for x in raw["scenario_id"]]
   with pytest.raises(ValueError, match="built for another layout"):
-    next(pipeline.iterate_batches("", _data_config(tfds_dir=version_dir, num_agents=4),
+    next(pipeline.iterate_batches("tfds:train", _data_config(tfds_dir=version_dir, num_agents=4),
                                   pipeline.layout_from_config(_data_config(num_agents=4),
                                                               vocab.multihot_dims(True)),
-                                  training=True, seed=0, tfds_split="train"))
+                                  training=True, seed=0))
 
-  # A +PnF run trains on it and evaluates on the raw validation shards.
+  # A +PnF run trains on its train split; its checkpoint evaluated on the TFDS validation
+  # split and on the raw validation shards gives the same metrics.
   del compilation_cache_env  # the tiny programs other tests compile
   config = womd_wayformer.get_config("tiny")
-  config.data.tfds_dir, config.data.train_files = version_dir, ""
+  config.data.tfds_dir, config.data.train_files = version_dir, "tfds:train"
   config.data.eval_files = os.path.join(data_dir, "validation.tfrecord-*")
   config.data.sidecar_dir = sidecar_dir
   config.train.num_steps = config.train.eval_every_steps = 2
-  metrics = train.train_and_evaluate(config, str(tmp_path / "run"))
+  run_dir = str(tmp_path / "run")
+  metrics = train.train_and_evaluate(config, run_dir)
   assert np.isfinite(metrics["minADE"]) and metrics["num_scenarios"] > 0
-  config.data.train_files = os.path.join(data_dir, "train.tfrecord-*")
-  with pytest.raises(ValueError, match="set one of them"):
-    train.check_inputs(config, str(tmp_path / "both"))
+  config.eval.checkpoint = "latest"
+  config.data.eval_files, config.data.sidecar_dir = "tfds:validation", ""
+  from_tfds = train.evaluate(config, run_dir)
+  for key in ("minADE", "minFDE", "MissRate", "OverlapRate", "mAP", "num_scenarios"):
+    assert from_tfds[key] == pytest.approx(metrics[key], rel=1e-6, abs=1e-9), key
+  config.data.tfds_dir = ""
+  with pytest.raises(ValueError, match="tfds_dir is empty"):
+    train.check_inputs(config, str(tmp_path / "no_dataset"))

@@ -1,6 +1,7 @@
-"""The training input's view of a built `womd_pnf` dataset (`data.tfds_dir`).
+"""The input pipeline's view of a built `womd_pnf` dataset (`data.tfds_dir`).
 
-The dataset is read through TFDS's own description of it (`tfds.builder_from_directory`: its
+`tfds:<split>` in `data.train_files`, `eval_files` or `test_files` names a split of it. The
+dataset is read through TFDS's own description of it (`tfds.builder_from_directory`: its
 splits' files and example counts, its features), and its records are decoded a batch at a time
 (one `parse_example`, then a `decode_raw` per field: the fields are stored as raw bytes), so the
 pipeline shuffles, shards per process and resumes over these files as over raw shards.
@@ -17,6 +18,14 @@ import tensorflow as tf
 from pnf_jax.data import batch as batch_lib
 
 COUNTERS_PART = "counters"  # womd_pnf.COUNTERS_PART: the transform's counters
+PREFIX = "tfds:"
+
+
+def split_of(files) -> str | None:
+  """The split a `tfds:<split>` file spec names, or None for shards."""
+  if isinstance(files, str) and files.strip().startswith(PREFIX):
+    return files.strip()[len(PREFIX):]
+  return None
 
 
 def _builder(tfds_dir: str):
@@ -39,17 +48,26 @@ def split_files(tfds_dir: str, split: str = "train") -> tuple[list[str], list[in
   return [str(p) for p in split_info.filepaths], [int(n) for n in split_info.shard_lengths]
 
 
-def training_fields(layout: batch_lib.BatchLayout) -> list[tuple[str, tuple[int, ...], np.dtype]]:
-  """(name, per-scenario shape, dtype) of the fields training reads: all but the tracks."""
-  spec = batch_lib.flatten(batch_lib.batch_spec(layout, 1, training=True))
-  return [(name, tuple(s.shape[1:]), np.dtype(s.dtype)) for name, s in spec.items()
-          if not name.startswith(batch_lib.EVAL_ONLY_PART + "/")]
+def stored_fields(layout: batch_lib.BatchLayout, training: bool = True
+                  ) -> list[tuple[str, tuple[int, ...], np.dtype]]:
+  """(name, per-scenario shape, dtype) of the fields read: all but the tracks when training;
+  the tracks' agent axis is -1 (none in the train split, every agent in the others)."""
+  spec = batch_lib.flatten(batch_lib.batch_spec(layout, 1, training=False))
+  out = []
+  for name, s in spec.items():
+    shape = tuple(s.shape[1:])
+    if name.startswith(batch_lib.EVAL_ONLY_PART + "/"):
+      if training:
+        continue
+      shape = (-1,) + shape[1:]
+    out.append((name, shape, np.dtype(s.dtype)))
+  return out
 
 
 def check_layout(tfds_dir: str, layout: batch_lib.BatchLayout) -> None:
   """Fails, naming the first field that differs, unless the dataset was built for `layout`."""
   features = _builder(tfds_dir).info.features
-  for name, shape, dtype in training_fields(layout):
+  for name, shape, dtype in stored_fields(layout):
     part, _, field = name.partition("/")
     try:
       stored = features[part][field] if field else features[part]
@@ -63,21 +81,23 @@ def check_layout(tfds_dir: str, layout: batch_lib.BatchLayout) -> None:
           "with _mllm for a +PnF run, or set config.data's sizes to the dataset's)")
 
 
-def decode(serialized: tf.Tensor, layout: batch_lib.BatchLayout
+def decode(serialized: tf.Tensor, layout: batch_lib.BatchLayout, training: bool = True
            ) -> tuple[dict[str, tf.Tensor], dict[str, tf.Tensor]]:
-  """Records [B] -> (training fields without the tracks, counters), each [B, ...]."""
-  fields = training_fields(layout) + [(f"{COUNTERS_PART}/nonfinite_states", (),
-                                       np.dtype(np.int32))]
+  """Records [B] -> (fields, counters), each [B, ...]: without the tracks when training."""
+  fields = stored_fields(layout, training) + [(f"{COUNTERS_PART}/nonfinite_states", (),
+                                               np.dtype(np.int32))]
   parsed = tf.io.parse_example(serialized, {name: tf.io.FixedLenFeature([], tf.string)
                                             for name, _, _ in fields})
   rows = tf.shape(serialized)[0]
   out: dict[str, Any] = {}
   for name, shape, dtype in fields:
     value = tf.io.decode_raw(parsed[name], tf.as_dtype(dtype))  # [B, prod(shape)]
-    with tf.control_dependencies([tf.debugging.assert_equal(
-        tf.shape(value)[1], math.prod(shape),
-        message=f"a womd_pnf record's {name} is not of the layout's size")]):
-      out[name] = tf.reshape(value, tf.concat([[rows], tf.constant(shape, tf.int32)], 0))
+    if shape[:1] != (-1,):
+      with tf.control_dependencies([tf.debugging.assert_equal(
+          tf.shape(value)[1], math.prod(shape),
+          message=f"a womd_pnf record's {name} is not of the layout's size")]):
+        value = tf.identity(value)
+    out[name] = tf.reshape(value, tf.concat([[rows], tf.constant(shape, tf.int32)], 0))
   counters = {k[len(COUNTERS_PART) + 1:]: out.pop(k) for k in list(out)
               if k.startswith(COUNTERS_PART + "/")}
   return out, counters

@@ -17,7 +17,9 @@ synthetic generator's `train.tfrecord-*`, ... for `demo` and `tiny`), any of the
 field of `WomdPnfConfig`, e.g. `--config='{"name": "demo_mllm_k1", "layout": "demo", "mllm":
 true, "sidecar_dir": "sidecars_k1"}'`. On a cluster, `--beam_pipeline_options` names the runner
 (`runner=DataflowRunner,project=...,region=...,temp_location=gs://...`, or Flink / Spark);
-WORKSPACE.md has the recipe. Training reads the built folder with `data.tfds_dir`.
+WORKSPACE.md has the recipe. A run reads the built folder's splits with `data.tfds_dir=OUT/
+womd_pnf/<config>/1.0.0` and `data.train_files=tfds:train` (`eval_files=tfds:validation`,
+`test_files=tfds:test`).
 """
 
 from __future__ import annotations
