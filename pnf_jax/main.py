@@ -105,7 +105,7 @@ def main(argv):
   elif _MODE.value == "predict":
     train.predict(config, workdir)
   elif _MODE.value == "gate_opening":
-    for step, stats in train.gate_opening(config, workdir).items():
+    for step, stats in train.gate_opening(config, workdir)["checkpoints"].items():
       print(f"checkpoint step {step}: " + ", ".join(f"{k} {v:.4g}" for k, v in stats.items()))
   else:
     train.train_and_evaluate(config, workdir)

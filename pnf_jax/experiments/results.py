@@ -122,6 +122,7 @@ def build(suite: suites.Suite, runs: Sequence[runner.PlannedRun], seeds: Sequenc
                                 "x_label": table.x_label, "rows": entries}
   out["hardest"] = _hardest(suite, runs, seeds, records, hardest_fraction)
   out["gates"] = gate_summary(runs, gate_rows(suite))
+  out["gate_curves"] = gate_curves(runs, gate_rows(suite))
   return out
 
 
@@ -133,11 +134,8 @@ def gate_rows(suite: suites.Suite) -> tuple[str, ...]:
 def gate_summary(runs: Sequence[runner.PlannedRun], rows: Sequence[str]) -> list[dict]:
   """Per row of `rows` and kept checkpoint step: each gate statistic's mean and sd over the
   seeds whose `eval/gate_opening.json` exists (`runner.measure_gates`)."""
-  measured: dict[str, dict[int, dict]] = {}
-  for run in runs:
-    path = runner.gate_opening_file(run)
-    if run.row.key in rows and run_files.exists(path):
-      measured.setdefault(run.row.key, {})[run.seed] = json.loads(run_files.read(path))
+  measured = {key: {seed: v["checkpoints"] for seed, v in per_seed.items()}
+              for key, per_seed in _gate_files(runs, rows).items()}
   out = []
   for key in rows:
     per_seed = measured.get(key, {})
@@ -150,6 +148,33 @@ def gate_summary(runs: Sequence[runner.PlannedRun], rows: Sequence[str]) -> list
         mean, sd = _mean_sd([v[stat] for v in values if stat in v])
         entry[stat] = {"mean": mean, "sd": sd}
       out.append(entry)
+  return out
+
+
+def _gate_files(runs: Sequence[runner.PlannedRun], rows: Sequence[str]) -> dict[str, dict]:
+  """{row: {seed: its eval/gate_opening.json}} of the measured runs of `rows`."""
+  measured: dict[str, dict[int, dict]] = {}
+  for run in runs:
+    path = runner.gate_opening_file(run)
+    if run.row.key in rows and run_files.exists(path):
+      measured.setdefault(run.row.key, {})[run.seed] = json.loads(run_files.read(path))
+  return measured
+
+
+def gate_curves(runs: Sequence[runner.PlannedRun], rows: Sequence[str]) -> list[dict]:
+  """Per row of `rows` with a logged curve: {"row", "label", "per_seed": {seed: {"steps":
+  [...], stat: [...]}}}, the gates' opening over training as each run logged it."""
+  out = []
+  for key, per_seed in _gate_files(runs, rows).items():
+    curves = {}
+    for seed, measured in sorted(per_seed.items()):
+      training = measured.get("training", {})
+      steps = sorted(training, key=int)
+      if steps:
+        curves[str(seed)] = {"steps": [int(t) for t in steps], **{
+            stat: [training[t].get(stat, float("nan")) for t in steps] for stat in GATE_STATS}}
+    if curves:
+      out.append({"row": key, "label": runs_label(runs, key), "per_seed": curves})
   return out
 
 
@@ -244,6 +269,10 @@ def to_markdown(results: Mapping[str, Any], dataset: str, split: str,
     parts.append(f"![The ablations' leads]({figures['ablations']})\n")
   if results.get("gates"):
     parts.append(gates_markdown(results["gates"], results["seeds"]))
+  if "gates" in figures:
+    parts.append("Over training, as each run logged it (the training batches' answered agents "
+                 "and scenes; each seed a thin line, their mean a thick one):\n")
+    parts.append(f"![How far the gates open over training]({figures['gates']})\n")
   if results["missing"]:
     parts.append("Runs not finished (left out above): " + ", ".join(results["missing"]) + "\n")
   return "\n".join(parts)
@@ -301,6 +330,9 @@ def figures(results: Mapping[str, Any], dataset: str) -> dict[str, Any]:
   if bars:
     out["ablations"] = plots.lead_bars_figure(
         bars, f"The gain and reasoning-group ablations ({dataset})")
+  if results.get("gate_curves"):
+    out["gates"] = plots.gate_curve_figure(
+        results["gate_curves"], f"How far the PnF gates open over training ({dataset})")
   return out
 
 

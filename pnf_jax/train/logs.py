@@ -88,6 +88,22 @@ class ScalarWriter:
       self._writer = None
 
 
+def read_scalars(logdir: str, prefix: str = "") -> dict[str, dict[int, float]]:
+  """{tag: {step: value}} of the scalars `ScalarWriter` wrote into `logdir` whose tag starts
+  with `prefix` (every event file: a resumed run's steps logged twice keep the later file's)."""
+  import tensorflow as tf  # pylint: disable=g-import-not-at-top
+  out: dict[str, dict[int, float]] = {}
+  for path in sorted(run_files.listdir(logdir)):
+    if not path.startswith("events.out.tfevents."):
+      continue
+    for event in tf.compat.v1.train.summary_iterator(os.path.join(logdir, path)):
+      for value in event.summary.value:
+        if value.tag.startswith(prefix) and value.HasField("tensor"):
+          out.setdefault(value.tag, {})[int(event.step)] = float(
+              tf.make_ndarray(value.tensor))
+  return out
+
+
 def _jsonable(value: Any) -> Any:
   if isinstance(value, Mapping):
     return {str(k): _jsonable(v) for k, v in value.items()}

@@ -594,10 +594,12 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[str, float
 def gate_opening(config: ml_collections.ConfigDict, workdir: str) -> dict[int, dict[str, float]]:
   """How far the PnF gates are open at every kept checkpoint of `workdir`, on the eval split.
 
-  Per checkpoint step and path (agent, scene): `<path>_gate`, the mean |alpha| over the
-  answered agents / scenes; `<path>_offset`, the mean norm of the offset alpha * z it adds;
-  `<path>_answered`, how many rows were answered (`SceneEncoderModel.pnf_opening`, the
-  evaluation parameters). Written to `workdir/eval/gate_opening.json`; returned.
+  "checkpoints": per checkpoint step and path (agent, scene): `<path>_gate`, the mean |alpha|
+  over the answered agents / scenes; `<path>_offset`, the mean norm of the offset alpha * z it
+  adds; `<path>_answered`, how many rows were answered (`SceneEncoderModel.pnf_opening`, the
+  evaluation parameters). "training": the same of the training batches as the run logged them
+  (TensorBoard `train/pnf_*`, every `log_every_steps`; empty for runs trained before the train
+  step logged them). Written to `workdir/eval/gate_opening.json`; returned.
   """
   if not config.model.pnf.enabled:
     raise ValueError("config.model.pnf.enabled is False: the run has no PnF gates to measure")
@@ -624,15 +626,21 @@ def gate_opening(config: ml_collections.ConfigDict, workdir: str) -> dict[int, d
           if n > 0:
             total = sums[s].setdefault(path, np.zeros(3))
             total += (n, n * out[f"{path}_gate"], n * out[f"{path}_offset"])
-  result = {}
+  checkpoints = {}
   for s in steps:
-    result[s] = {}
+    checkpoints[s] = {}
     for path, (n, gate, offset) in sorted(sums[s].items()):
-      result[s].update({f"{path}_gate": gate / n, f"{path}_offset": offset / n,
-                        f"{path}_answered": int(n)})
+      checkpoints[s].update({f"{path}_gate": gate / n, f"{path}_offset": offset / n,
+                             f"{path}_answered": int(n)})
+  training: dict[int, dict[str, float]] = {}
+  prefix = "train/pnf_"
+  for tag, values in logs.read_scalars(os.path.join(workdir, "tensorboard"), prefix).items():
+    for s, v in values.items():
+      training.setdefault(s, {})[tag[len(prefix):]] = v
+  result = {"checkpoints": checkpoints, "training": dict(sorted(training.items()))}
   if jax.process_index() == 0:
-    run_files.write(os.path.join(workdir, "eval", "gate_opening.json"),
-                    json.dumps({str(s): v for s, v in result.items()}, indent=1))
+    run_files.write(os.path.join(workdir, "eval", "gate_opening.json"), json.dumps(
+        {k: {str(s): v for s, v in part.items()} for k, part in result.items()}, indent=1))
   return result
 
 

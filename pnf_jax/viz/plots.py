@@ -149,3 +149,35 @@ def lead_bars_figure(bars: Sequence[Mapping], title: str, metrics: Sequence[str]
   fig.suptitle(title, fontsize=9)
   fig.tight_layout()
   return fig
+
+
+def gate_curve_figure(curves: Sequence[Mapping], title: str,
+                      stats: Sequence[tuple[str, str]] = (("agent_gate", "agent |alpha|"),
+                                                          ("scene_gate", "scene |alpha|"))):
+  """The PnF gates' opening over training: one panel per statistic, a colour per entry.
+
+  curves: [{"label": str, "per_seed": {seed: {"steps": [...], stat: [...]}}}]. Each seed a
+  thin line; the mean over the seeds that logged a step a thick one.
+  """
+  from matplotlib import figure  # pylint: disable=g-import-not-at-top
+  fig = figure.Figure(figsize=(4.2 * len(stats), 3.2))
+  axes = fig.subplots(1, len(stats), squeeze=False)[0]
+  for ax, (stat, name) in zip(axes, stats):
+    for k, entry in enumerate(curves):
+      colour = _COLOURS[(k + 1) % len(_COLOURS)]
+      by_step: dict[int, list[float]] = {}
+      for run in entry["per_seed"].values():
+        ax.plot(run["steps"], run[stat], color=colour, alpha=0.35, linewidth=0.8)
+        for step, value in zip(run["steps"], run[stat]):
+          by_step.setdefault(step, []).append(value)
+      steps = sorted(by_step)
+      ax.plot(steps, [float(np.nanmean(by_step[t])) for t in steps], color=colour,
+              linewidth=2, label=entry["label"])
+    ax.set_xlabel("training step", fontsize=8)
+    ax.set_ylabel(name, fontsize=8)
+    ax.set_ylim(-0.02, 1.05)
+    ax.grid(alpha=0.3)
+  axes[0].legend(fontsize=7)
+  fig.suptitle(title, fontsize=9)
+  fig.tight_layout()
+  return fig

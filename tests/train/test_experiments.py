@@ -102,13 +102,18 @@ def test_the_smoke_suite_writes_every_table_and_figure_and_skips_finished_runs(
   assert set(gates) == {(r, s) for r in ("gain_none", "wayformer_pnf") for s in (6,)}
   assert gates[("gain_none", 6)]["agent_gate"]["mean"] == 1.0
   assert 0 < gates[("wayformer_pnf", 6)]["agent_gate"]["mean"] < 1
+  # And over training, as the runs logged it (every 2 steps of the tiny runs).
+  curves = {e["row"]: e["per_seed"]["0"] for e in saved["gate_curves"]}
+  assert set(curves) == {"gain_none", "wayformer_pnf"}
+  assert curves["wayformer_pnf"]["steps"] == [2, 4, 6] and curves["gain_none"]["agent_gate"] == [
+      1.0, 1.0, 1.0]
   quality = saved["tables"]["quality"]["rows"]
   assert [e["x"] for e in quality if not e["is_baseline"]] == [0.85, "ORACLE"]
   markdown = (suite_dir / "paper_tables.md").read_text()
   for title in ("Table 1", "The PnF gain", "Reasoning groups", "Latency", "answer quality",
                 "Hardest", "How far the gates open"):
     assert title in markdown
-  for name in ("latency", "quality", "ablations"):
+  for name in ("latency", "quality", "ablations", "gates"):
     assert (suite_dir / "figures" / f"{name}.png").stat().st_size > 0
     assert (docs.parent / "results" / f"{name}.png").exists()
     assert f"(results/{name}.png)" in docs.read_text()

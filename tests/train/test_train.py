@@ -25,7 +25,7 @@ import tensorflow as tf
 from PIL import Image
 
 from configs import womd_motionlm, womd_wayformer
-from pnf_jax.train import predict, scene_compare, train
+from pnf_jax.train import logs, predict, scene_compare, train
 from pnf_jax.data import womd_spec
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -214,14 +214,7 @@ def test_sigterm_then_sigkill_then_resume_matches_uninterrupted(reference, tmp_p
 
 
 def _train_losses(workdir):
-  import tensorflow as tf  # pylint: disable=g-import-not-at-top
-  losses = {}
-  for path in glob.glob(os.path.join(workdir, "tensorboard", "events.out.tfevents.*")):
-    for event in tf.compat.v1.train.summary_iterator(path):
-      for value in event.summary.value:
-        if value.tag == "train/loss":
-          losses[event.step] = float(tf.make_ndarray(value.tensor))
-  return losses
+  return logs.read_scalars(os.path.join(workdir, "tensorboard"), "train/loss")["train/loss"]
 
 
 def _is_softmax_shift_bias(path) -> bool:
