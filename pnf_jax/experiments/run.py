@@ -9,6 +9,7 @@ import shutil
 import subprocess
 from typing import Any, Sequence
 
+from pnf_jax import file_lock
 from pnf_jax.experiments import results as results_lib
 from pnf_jax.experiments import runner, suites
 from pnf_jax.train import demo
@@ -48,10 +49,18 @@ def run_suite(experiment: runner.Experiment, suite_name: str, seeds: Sequence[in
     return {}
   failures = {}
   if not tables_only:
-    if not runner.uses_real_data(base):
-      made = runner.prepare_sidecars(runs, in_process=parallel == 0)
-      print(f"[experiments] simulated MLLM answers ready: {len(made)} settings", flush=True)
-    failures = runner.run_all(runs, parallel)
+    os.makedirs(workdir, exist_ok=True)
+    try:
+      # One training command per suite folder: a second would train the same runs at once.
+      with file_lock.exclusive(os.path.join(workdir, ".training.lock"), blocking=False):
+        if not runner.uses_real_data(base):
+          made = runner.prepare_sidecars(runs, in_process=parallel == 0)
+          print(f"[experiments] simulated MLLM answers ready: {len(made)} settings",
+                flush=True)
+        failures = runner.run_all(runs, parallel)
+    except file_lock.LockHeld:
+      raise file_lock.LockHeld(f"another suite command is training in {workdir}; wait for it, "
+                               "or read its tables meanwhile with --tables_only") from None
   runner.measure_gates(runs, results_lib.gate_rows(suite), in_process=parallel == 0)
   results = results_lib.build(suite, runs, seeds, hardest_fraction)
   real = runner.uses_real_data(base)

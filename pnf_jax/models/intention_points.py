@@ -21,16 +21,16 @@ Shapes: N endpoints, C = womd_spec.NUM_AGENT_TYPES types, K points per type.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import os
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any, Callable, Iterable
 
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from pnf_jax import file_lock
 from pnf_jax.data import womd_spec
 from pnf_jax.data.batch import Batch
 
@@ -131,7 +131,7 @@ def cached(cache_dir: str, settings: dict[str, Any], k: int,
   path = os.path.join(cache_dir, f"intention_points_{digest[:16]}.npy")
   shape = (womd_spec.NUM_AGENT_TYPES, k, 2)
   os.makedirs(cache_dir, exist_ok=True)
-  with _exclusive(os.path.join(cache_dir, f".fit-{digest[:16]}.lock")):
+  with file_lock.exclusive(os.path.join(cache_dir, f".fit-{digest[:16]}.lock")):
     try:
       points = np.load(path)
       if points.shape == shape and np.isfinite(points).all():
@@ -144,23 +144,6 @@ def cached(cache_dir: str, settings: dict[str, Any], k: int,
       np.save(f, points)
     os.replace(tmp, path)
   return points, False
-
-
-@contextlib.contextmanager
-def _exclusive(lock_path: str) -> Iterator[None]:
-  """Holds an exclusive lock on `lock_path` (flock; released when the holder exits, killed or
-  not). Where the OS has no flock (Windows), holds nothing: runs then may fit twice."""
-  try:
-    import fcntl  # pylint: disable=g-import-not-at-top
-  except ImportError:
-    yield
-    return
-  with open(lock_path, "a") as f:
-    fcntl.flock(f, fcntl.LOCK_EX)
-    try:
-      yield
-    finally:
-      fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def for_targets(points: jnp.ndarray, target_type: jnp.ndarray) -> jnp.ndarray:

@@ -141,6 +141,15 @@ def test_the_smoke_suite_writes_every_table_and_figure_and_skips_finished_runs(
       suite_dir / "paper_tables.md").read_text()
 
 
+def test_a_second_suite_command_on_a_training_folder_stops_at_once(tiny_demo_dir, tmp_path):
+  from pnf_jax import file_lock  # pylint: disable=g-import-not-at-top
+  experiment = runner.Experiment(CONFIG, overrides={"demo.data_dir": tiny_demo_dir})
+  with file_lock.exclusive(str(tmp_path / ".training.lock")):  # the first command's
+    with pytest.raises(file_lock.LockHeld, match="another suite command is training"):
+      run.run_suite(experiment, "smoke", [0], ("wayformer",), str(tmp_path), parallel=0)
+  assert not (tmp_path / "runs").exists()  # nothing trained
+
+
 def _same(a, b) -> bool:
   """Equal as the JSON writes them (NaN, the sd of one seed, as null)."""
   return results_lib.to_json(a) == results_lib.to_json(b)
