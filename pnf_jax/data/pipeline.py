@@ -81,10 +81,8 @@ def resolve_roadgraph_samples(data_config, files: Sequence[str] | None = None) -
   if data_config.num_roadgraph_samples:
     return int(data_config.num_roadgraph_samples)
   splits = [list(files)] if files else [
-      f for f in (data_config.get("train_files"), data_config.get("eval_files"),
-                  data_config.get("test_files")) if f and not tfds_reader.split_of(f)]
-  if not files and not splits and any(tfds_reader.split_of(data_config.get(k)) for k in (
-      "train_files", "eval_files", "test_files")):
+      data_config[k] for k in tfds_reader.raw_split_keys(data_config)]
+  if not splits and tfds_reader.tfds_split_keys(data_config):
     return 0  # every split is a TFDS dataset's, transformed already: no raw record is read
   for split in splits:  # listed one at a time: a later split is not globbed if unneeded
     for shard in (split if isinstance(split, list) else files_lib.list_shards(split)):
@@ -537,8 +535,9 @@ def iterate_batches(files: str | Sequence[str], data_config, layout: batch_lib.B
       lambda f: process_files(f, process_index, process_count))
   tfds_split = tfds_reader.split_of(files)
   if tfds_split:
-    all_files, lengths = tfds_reader.split_files(tfds_dir(data_config), tfds_split)
-    tfds_reader.check_layout(tfds_dir(data_config), layout)
+    dataset = tfds_dir(data_config)
+    all_files, lengths = tfds_reader.split_files(dataset, tfds_split)
+    tfds_reader.check_layout(dataset, layout)
     mine = shard(all_files)
     records_per_epoch = sum(lengths if by_rows else lengths[process_index::process_count])
     source, sidecar_dir = "tfds", None  # the examples hold the sidecars' multi-hots

@@ -26,6 +26,7 @@ import ml_collections
 from ml_collections.config_flags import config_path
 
 from pnf_jax import config_args
+from pnf_jax.data.tfds import reader as tfds_reader
 from pnf_jax.experiments import suites
 from pnf_jax.train import demo
 from pnf_jax.train import logs
@@ -158,8 +159,7 @@ def plan(experiment: Experiment, suite: suites.Suite, seeds: Sequence[int], work
       config = demo.run_config(config, splits.train, splits.validation, sidecar_dir, row.pnf,
                                test_glob=splits.test)
     else:
-      if any(str(config.data.get(k, "")).startswith("tfds:")
-             for k in ("train_files", "eval_files", "test_files")):
+      if tfds_reader.tfds_split_keys(config.data):
         raise ValueError("the suites read shards and one sidecar folder per MLLM setting "
                          "(--sidecar_root); a TFDS dataset holds one setting's answers, or "
                          "none: give the suite the shards")

@@ -243,9 +243,7 @@ def _sidecar_dir(run: Run) -> Optional[str]:
     return None
   sidecar_dir = run.config.data.sidecar_dir
   if not sidecar_dir:
-    d = run.config.data
-    if all(tfds_reader.split_of(d.get(k)) for k in ("train_files", "eval_files", "test_files")
-           if d.get(k)):
+    if not tfds_reader.raw_split_keys(run.config.data):
       return None  # every split is a TFDS dataset's, its answers inside
     raise ValueError(_NO_SIDECARS)
   made = manifest.read_manifest(sidecar_dir)
@@ -527,7 +525,7 @@ def check_inputs(config: ml_collections.ConfigDict, workdir: str) -> None:
   if run_files.exists(workdir) and not run_files.isdir(workdir):
     raise NotADirectoryError(f"--workdir={workdir} is a file, not a folder")
   d = config.data
-  for key in ("train_files", "eval_files", "test_files"):
+  for key in tfds_reader.SPLIT_KEYS:
     if d.get(key):
       try:
         found = split_files(d, d[key])
@@ -536,9 +534,8 @@ def check_inputs(config: ml_collections.ConfigDict, workdir: str) -> None:
       if key == "train_files" and not any(records_lib.file_size(f) for f in found):
         raise ValueError(f"config.data.train_files: {', '.join(found[:3])} "
                          f"{'are' if len(found) > 1 else 'is'} empty: nothing to train on")
-  raw = [k for k in ("train_files", "eval_files", "test_files")
-         if d.get(k) and not tfds_reader.split_of(d[k])]  # the TFDS splits hold the answers
-  if config.model.pnf.enabled and raw and not d.get("sidecar_dir"):
+  # The TFDS splits hold the answers: only shards need sidecars.
+  if config.model.pnf.enabled and tfds_reader.raw_split_keys(d) and not d.get("sidecar_dir"):
     raise ValueError(_NO_SIDECARS)
   if config.model.pnf.enabled and d.get("sidecar_dir") and not os.path.isdir(d.sidecar_dir):
     raise FileNotFoundError(f"config.data.sidecar_dir={d.sidecar_dir} is not a folder (make "
@@ -591,7 +588,8 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[str, float
   return metrics
 
 
-def gate_opening(config: ml_collections.ConfigDict, workdir: str) -> dict[int, dict[str, float]]:
+def gate_opening(config: ml_collections.ConfigDict, workdir: str
+                 ) -> dict[str, dict[int, dict[str, float]]]:
   """How far the PnF gates are open at every kept checkpoint of `workdir`, on the eval split.
 
   "checkpoints": per checkpoint step and path (agent, scene): `<path>_gate`, the mean |alpha|

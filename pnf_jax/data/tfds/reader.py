@@ -13,12 +13,12 @@ import math
 from typing import Any
 
 import numpy as np
-import tensorflow as tf
 
 from pnf_jax.data import batch as batch_lib
 
-COUNTERS_PART = "counters"  # womd_pnf.COUNTERS_PART: the transform's counters
+COUNTERS_PART = "counters"  # the transform's counters, beside the Batch's parts
 PREFIX = "tfds:"
+SPLIT_KEYS = ("train_files", "eval_files", "test_files")  # config.data's splits
 
 
 def split_of(files) -> str | None:
@@ -26,6 +26,17 @@ def split_of(files) -> str | None:
   if isinstance(files, str) and files.strip().startswith(PREFIX):
     return files.strip()[len(PREFIX):]
   return None
+
+
+def raw_split_keys(data_config) -> list[str]:
+  """The SPLIT_KEYS set to shards (not `tfds:<split>`): the splits read, parsed and joined
+  with sidecars."""
+  return [k for k in SPLIT_KEYS if data_config.get(k) and not split_of(data_config[k])]
+
+
+def tfds_split_keys(data_config) -> list[str]:
+  """The SPLIT_KEYS set to a `tfds:<split>`."""
+  return [k for k in SPLIT_KEYS if split_of(data_config.get(k))]
 
 
 def _builder(tfds_dir: str):
@@ -81,9 +92,13 @@ def check_layout(tfds_dir: str, layout: batch_lib.BatchLayout) -> None:
           "with _mllm for a +PnF run, or set config.data's sizes to the dataset's)")
 
 
-def decode(serialized: tf.Tensor, layout: batch_lib.BatchLayout, training: bool = True
-           ) -> tuple[dict[str, tf.Tensor], dict[str, tf.Tensor]]:
-  """Records [B] -> (fields, counters), each [B, ...]: without the tracks when training."""
+def decode(serialized, layout: batch_lib.BatchLayout, training: bool = True
+           ) -> tuple[dict[str, Any], dict[str, Any]]:
+  """Records [B] (a tf.string tensor) -> (fields, counters), tensors [B, ...]: without the
+  tracks when training."""
+  # Here, not at import: the spec helpers above serve processes that never load TensorFlow
+  # (the experiment suites' parent).
+  import tensorflow as tf  # pylint: disable=g-import-not-at-top
   fields = stored_fields(layout, training) + [(f"{COUNTERS_PART}/nonfinite_states", (),
                                                np.dtype(np.int32))]
   parsed = tf.io.parse_example(serialized, {name: tf.io.FixedLenFeature([], tf.string)

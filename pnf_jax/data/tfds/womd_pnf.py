@@ -34,6 +34,7 @@ import tensorflow_datasets as tfds
 from pnf_jax.data import batch as batch_lib
 from pnf_jax.data import files as files_lib
 from pnf_jax.data import pipeline
+from pnf_jax.data.tfds import reader
 
 # The scenario sizes of configs/womd_wayformer.py's default, `demo` and `tiny` variants
 # (tests/data/test_tfds.py holds them equal).
@@ -54,7 +55,7 @@ _RECORDS_PER_SHARD = 10**7
 # The vocabulary's multi-hot widths (D_a, D_s), `pnf_jax.mllm.vocab`'s (which `data` does not
 # import; tests/data/test_tfds.py holds them equal).
 MLLM_WIDTHS = (80, 20)
-COUNTERS_PART = "counters"  # the transform's counters, beside the Batch's parts
+COUNTERS_PART = reader.COUNTERS_PART
 
 
 @dataclasses.dataclass(eq=False)
@@ -114,15 +115,13 @@ def layout_of(config: WomdPnfConfig) -> batch_lib.BatchLayout:
 
 
 def features(layout: batch_lib.BatchLayout) -> tfds.features.FeaturesDict:
-  """Every Batch field of one scenario, raw bytes (no upcast: a batch decodes with one
-  `decode_raw` per field); the tracks of any number of agents (none in the train split)."""
+  """Every Batch field of one scenario (`reader.stored_fields`), raw bytes (no upcast: a batch
+  decodes with one `decode_raw` per field); the tracks of any number of agents (none in the
+  train split)."""
   nested: dict = {}
-  for name, spec in batch_lib.flatten(batch_lib.batch_spec(layout, 1)).items():
-    shape = tuple(spec.shape[1:])
-    if name.startswith(batch_lib.EVAL_ONLY_PART + "/"):
-      shape = (None,) + shape[1:]
-    feature = tfds.features.Tensor(shape=shape, dtype=np.dtype(spec.dtype),
-                                   encoding=tfds.features.Encoding.BYTES)
+  for name, shape, dtype in reader.stored_fields(layout, training=False):
+    feature = tfds.features.Tensor(shape=tuple(None if n == -1 else n for n in shape),
+                                   dtype=dtype, encoding=tfds.features.Encoding.BYTES)
     part, _, field = name.partition("/")
     if field:
       nested.setdefault(part, {})[field] = feature
