@@ -44,8 +44,10 @@ def get_config(arg: str = "") -> config_dict.ConfigDict:
   d.nuscenes_num_shards = 8
   d.num_roadgraph_samples = 20000  # what the converter writes into each record
   # Challenge instances per record: a sample has a few (a sample with more is written as
-  # several records), and a record's bytes grow with the slots, filled or not.
+  # several records). Training rows are packed, every slot an example (data.pack_targets), from
+  # preprocessed files ("" = beside the converted shards).
   d.num_targets = 4 if d.num_targets > 2 else d.num_targets
+  d.pack_targets = True
   # The challenge scores up to 25 modes at K = 1, 5 and 10.
   config.model.aggregation.num_output_modes = min(10, config.model.decoder.num_modes)
   config.checkpoint.best_metric = "minADE_5"

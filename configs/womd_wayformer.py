@@ -97,6 +97,11 @@ def _data_config() -> config_dict.ConfigDict:
   # Transform each training shard once into this folder and read those files from then on
   # (pnf_jax/data/preprocessed.py): the same batches; "" reads the raw shards every epoch.
   c.preprocessed_dir = ""
+  # With preprocessed_dir: its files hold each shard's valid targets num_targets to a row, not
+  # one scenario to a row, so that no slot is padding (preprocessed.pack_targets): for data
+  # whose scenarios fill few slots (nuScenes). Not with motionlm.joint_pairs (a row's targets
+  # come from several scenarios).
+  c.pack_targets = False
   # A built womd_pnf TFDS dataset (its version folder; pnf_jax/data/tfds), whose splits the
   # files above name as tfds:train, tfds:validation, tfds:test.
   c.tfds_dir = ""

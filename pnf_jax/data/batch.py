@@ -4,7 +4,10 @@ A batch is scene-centric: B scenarios, each holding up to T agent-centric exampl
 target to predict). Every per-target array is in that target's own frame: origin at the
 target's position at the current step, +x along its heading. A model that runs the T examples
 of each scenario independently flattens [B,T] into E = B*T (`flatten_targets`); the types
-then hold [E,...] arrays with the same fields.
+then hold [E,...] arrays with the same fields. A training row read from packed preprocessed
+files (`data.pack_targets`, preprocessed.py) holds the examples of consecutive scenarios
+instead of one scenario's, every slot filled: its scenario_id is its first target's
+scenario's, and the SC's answers, a scenario's, are carried per target for this reason.
 
 Shapes use: B scenarios, T targets per scenario, A context agents per target (slot 0 is the
 target itself), H history steps (current last), F future steps, P roadgraph polylines per
@@ -233,7 +236,9 @@ class MllmFeatures:
 
   Attributes:
     agent_multihot: [B,T,A,D_a] float32, per context agent (the VSA's answers).
-    scene_multihot: [B,D_s] float32, per scenario (the SC's answers).
+    scene_multihot: [B,T,D_s] float32, per target: the SC's answers about the target's
+      scenario, zeros for a padding target. Per target rather than per scenario so that a
+      row may hold the examples of several scenarios (`data.pack_targets`).
   """
   agent_multihot: jax.Array
   scene_multihot: jax.Array
@@ -324,7 +329,7 @@ class Batch:
         ("roadgraph.features", self.roadgraph.features, (b, t)),
         ("traffic_lights.features", self.traffic_lights.features, (b, t)),
         ("mllm.agent_multihot", self.mllm.agent_multihot, (b, t)),
-        ("mllm.scene_multihot", self.mllm.scene_multihot, (b,)),
+        ("mllm.scene_multihot", self.mllm.scene_multihot, (b, t)),
         ("tracks.trajectory", self.tracks.trajectory, (b,)),
         ("scenario_id", self.scenario_id, (b,)), ("scenario_valid", self.scenario_valid, (b,))):
       if tuple(value.shape[:len(lead)]) != lead:
@@ -389,6 +394,8 @@ FIELD_NAMES = tuple(
     f"{part}/{f.name}" if part in _PARTS else part
     for part in (f.name for f in dataclasses.fields(Batch))
     for f in (dataclasses.fields(_PARTS[part]) if part in _PARTS else [None]))
+# The fields of a row as a whole; every other part is per target ([B,T,...]) but the tracks.
+ROW_FIELDS = ("scenario_id", "scenario_valid")
 # What only evaluation reads: every agent's track (the overlap metric needs them all), half of
 # a scenario's bytes at small layouts. Training batches carry it with N = 0 slots.
 EVAL_ONLY_PART = "tracks"
@@ -431,7 +438,7 @@ def batch_spec(layout: BatchLayout, batch_size: int, training: bool = False) -> 
                       slot=spec((b, t), i32), type=spec((b, t), i32),
                       frame_origin=spec((b, t, 2), f32), frame_heading=spec((b, t), f32)),
       mllm=MllmFeatures(agent_multihot=spec((b, t, a, layout.agent_multihot_dim), f32),
-                        scene_multihot=spec((b, layout.scene_multihot_dim), f32)),
+                        scene_multihot=spec((b, t, layout.scene_multihot_dim), f32)),
       tracks=Tracks(trajectory=spec((b, n, g, len(TRACK_FEATURES)), f32),
                     valid=spec((b, n, g), bool_), object_id=spec((b, n), i32),
                     object_type=spec((b, n), i32)),

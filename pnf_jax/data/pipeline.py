@@ -14,7 +14,9 @@ exactly on another host count; each host reads every byte).
 
 `data.preprocessed_dir` (real WOMD): each training shard is read, parsed and transformed once
 into a file of its scenarios there (`preprocessed.py`), which later epochs and runs read with a
-copy per scenario; the batches, their order and resume are those of the raw shards.
+copy per scenario; the batches, their order and resume are those of the raw shards. With
+`data.pack_targets` those files hold each shard's targets T to a row instead (nuScenes, whose
+samples fill few slots): the same examples, no padding slot, in rows of their own.
 
 `tfds:<split>` as a split's files (with `data.tfds_dir`): that split of a built `womd_pnf` TFDS
 dataset (pnf_jax/data/tfds, made on Apache Beam), its files shuffled, sharded and resumed as
@@ -192,11 +194,13 @@ def _scenario_reader(files: Sequence[str], data_config, layout: batch_lib.BatchL
       slot = out["agents/slot"]
       rows = tf.gather(agent_rows, tf.maximum(slot, 0), batch_dims=1)
       out["mllm/agent_multihot"] = tf.where((slot >= 0)[..., None], rows, 0.0)
-      out["mllm/scene_multihot"] = side["mllm/scene_multihot"]
+      # Each target carries its scenario's answers (batch.MllmFeatures); padding ones none.
+      out["mllm/scene_multihot"] = tf.where(
+          out["targets/valid"][..., None], side["mllm/scene_multihot"][:, None, :], 0.0)
     else:
       n = tf.shape(out["agents/slot"])
       out["mllm/agent_multihot"] = tf.zeros(tf.concat([n, [layout.agent_multihot_dim]], 0))
-      out["mllm/scene_multihot"] = tf.zeros([n[0], layout.scene_multihot_dim])
+      out["mllm/scene_multihot"] = tf.zeros([n[0], n[1], layout.scene_multihot_dim])
     return (_with_empty_eval_only_fields(out, layout) if training else out), counters
 
   return read_file, parse_and_transform
@@ -500,8 +504,12 @@ def preprocess_shards(files: Sequence[str], data_config, layout: batch_lib.Batch
 
     def build(k, rows):  # the manifest is made once shard k is read: its skipped records known
       corrupt = lambda: [m for m in built.corrupt_files if m.startswith(f"{files[k]}: ")]
-      manifests[k] = preprocessed_lib.write(paths[k], rows, layout,
-                                            lambda: {**manifests[k], "corrupt": corrupt()})
+      packed = {}
+      if data_config.get("pack_targets"):
+        rows = preprocessed_lib.pack_targets(rows, packed)
+      manifests[k] = preprocessed_lib.write(
+          paths[k], rows, layout,
+          lambda: {**manifests[k], "corrupt": corrupt(), **({"packed": packed} if packed else {})})
 
     with _errors_explained(sources, data_config, layout, sidecar_dir, source="raw"):
       for index, group in itertools.groupby(chunks, key=lambda item: int(item[0])):
@@ -548,6 +556,10 @@ def iterate_batches(files: str | Sequence[str], data_config, layout: batch_lib.B
     mine = shard(all_files)
     records_lib.check_first_record(mine[0], data_config.num_roadgraph_samples,
                                    data_config.skip_corrupt, layout.timing)
+  if training and data_config.get("pack_targets") and not (
+      data_config.preprocessed_dir and source == "raw"):
+    raise ValueError("data.pack_targets packs the targets of preprocessed training files: set "
+                     "data.preprocessed_dir (raw shards, not tfds:<split>)")
   if training and data_config.preprocessed_dir and source == "raw":
     mine, records_per_epoch = preprocess_shards(mine, data_config, layout,
                                                 sidecar_dir=sidecar_dir, stats=stats)

@@ -12,9 +12,16 @@ flat fields, then the transform's counters) concatenated in that order. Every fi
 fixed size for a layout, so a batch of records decodes with one `decode_raw`, then a slice and
 a bitcast per field.
 
+Packed (`data.pack_targets`, `pack_targets`): a record is a row of T targets taken in order
+from the shard's consecutive scenarios rather than one scenario's, so that no slot but a file's
+last few is padding and every decoded byte is an example's. For agent-centric data whose
+scenarios fill few of their T slots (a nuScenes sample has a few challenge instances) this
+reads and trains on more examples per byte; the rows are the files' own, not the raw shards'.
+
 Files: `<preprocessed_dir>/v<FORMAT_VERSION>-<settings digest>/<shard name>-<path
 digest>.tfrecord`, and a `.json` beside it naming what it was made from (the shard's and its
-sidecar's path, size and mtime, the record count, the corrupt records skipped). The settings
+sidecar's path, size and mtime, the record count, the corrupt records skipped; packed, the
+counts of scenarios, targets and scenarios without one). The settings
 digest covers the layout (with the records' timing) and the parse settings. FORMAT_VERSION
 names what the code writes:
 bump it by hand whenever the bytes of a scenario change (a field, its shape or dtype, or what
@@ -41,12 +48,14 @@ import tensorflow as tf
 from pnf_jax.data import batch as batch_lib
 from pnf_jax.data import womd_spec
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 
 # Stored after the training fields of `batch_spec(training=True)` (whose tracks are empty, so
 # they cost no bytes here): the transform's counters, for the pipeline's stats.
 _COUNTERS = (("nonfinite_states", (), np.dtype("int32")),)
 _COUNTER_PREFIX = "counters/"
+# Chunks of stored rows: (training fields, counters), dicts of numpy arrays [n, ...].
+Rows = Iterable[tuple[dict[str, np.ndarray], dict[str, np.ndarray]]]
 
 
 def stored_fields(layout: batch_lib.BatchLayout) -> list[tuple[str, tuple[int, ...], np.dtype]]:
@@ -70,6 +79,8 @@ def format_folder(layout: batch_lib.BatchLayout, data_config) -> str:
                   skip_corrupt=data_config.skip_corrupt)
   if layout.timing != womd_spec.WOMD_TIMING:  # WOMD's folders keep the names they had
     settings["timing"] = dataclasses.asdict(layout.timing)
+  if data_config.get("pack_targets"):
+    settings["pack_targets"] = True
   digest = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:12]
   return f"v{FORMAT_VERSION}-{digest}"
 
@@ -91,8 +102,8 @@ def read_manifest(path: str) -> dict[str, Any] | None:
     return None
 
 
-def write(path: str, rows: Iterable[tuple[dict[str, np.ndarray], dict[str, np.ndarray]]],
-          layout: batch_lib.BatchLayout, manifest: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+def write(path: str, rows: Rows, layout: batch_lib.BatchLayout,
+          manifest: Callable[[], dict[str, Any]]) -> dict[str, Any]:
   """Writes `rows` (chunks: (training fields, counters), dicts of numpy arrays [n, ...]) to
   `path` under a temporary name and renames it, then writes `manifest()` (called once the rows
   are consumed) with the record count beside it; returns what it wrote there."""
@@ -121,6 +132,68 @@ def write(path: str, rows: Iterable[tuple[dict[str, np.ndarray], dict[str, np.nd
     f.write(json.dumps(manifest, indent=1))
   tf.io.gfile.rename(f"{temporary}.json", path + ".json", overwrite=True)
   return manifest
+
+
+def pack_targets(rows: Rows, tally: dict[str, int]) -> Rows:
+  """One file's chunks of scenarios, in record order -> chunks of packed rows (`write`'s
+  input, `data.pack_targets`): the valid targets in their order, T to a row, so that every
+  slot holds an example but the last row's spare ones, which repeat one of the file's padding
+  slots (a file with a spare slot has one). A row's scenario_id is its first target's
+  scenario's; a scenario's counters go to the row of its first target. Scenarios without a
+  target are left out, their counters with them; `tally` gets the counts of scenarios, of
+  targets and of scenarios without one."""
+  tally.update(scenarios=0, targets=0, scenarios_without_target=0)
+  pending: list[dict[str, np.ndarray]] = []  # per-target fields [k, ...] not yet in a row
+  padding: dict[str, np.ndarray] | None = None
+  per_target = None
+  for values, counters in rows:
+    valid = np.asarray(values["targets/valid"], bool)  # [n,T]
+    n, t = valid.shape
+    if per_target is None:
+      per_target = [k for k in values if k not in batch_lib.ROW_FIELDS and
+                    not k.startswith(batch_lib.EVAL_ONLY_PART + "/")]
+    scenario, slot = np.nonzero(valid)  # row-major: each scenario's targets in slot order
+    first = np.r_[True, scenario[1:] != scenario[:-1]] if len(scenario) else np.zeros(0, bool)
+    taken = {k: values[k][scenario, slot] for k in per_target}
+    taken["scenario_id"] = values["scenario_id"][scenario]
+    for k, v in counters.items():
+      taken[_COUNTER_PREFIX + k] = np.where(first, v[scenario], 0).astype(v.dtype)
+    if padding is None and not valid.all():
+      spare = np.argwhere(~valid)[0]
+      padding = {k: values[k][spare[0], spare[1]] for k in per_target}
+      padding["scenario_id"] = np.zeros_like(values["scenario_id"][0])
+      padding.update({_COUNTER_PREFIX + k: np.zeros((), v.dtype) for k, v in counters.items()})
+    tally["scenarios"] += n
+    tally["targets"] += len(scenario)
+    tally["scenarios_without_target"] += n - len(np.unique(scenario))
+    pending.append(taken)
+    ready = sum(len(c["scenario_id"]) for c in pending) // t * t
+    if ready:
+      yield _rows_of(pending, ready, t)
+  left = sum(len(c["scenario_id"]) for c in pending)
+  if left:
+    fill = {k: np.repeat(v[None], t - left, axis=0) for k, v in padding.items()}
+    pending.append(fill)
+    yield _rows_of(pending, t, t)
+
+
+def _rows_of(pending: list[dict[str, np.ndarray]], count: int, t: int
+             ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+  """The first `count` (a multiple of t) targets of `pending` as count / t rows; the rest stay
+  in `pending`."""
+  joined = {k: np.concatenate([c[k] for c in pending]) for k in pending[0]}
+  pending[:] = [{k: v[count:] for k, v in joined.items()}]
+  values, counters = {}, {}
+  for k, v in joined.items():
+    v = v[:count].reshape((count // t, t) + v.shape[1:])
+    if k.startswith(_COUNTER_PREFIX):
+      counters[k[len(_COUNTER_PREFIX):]] = v.sum(axis=1, dtype=v.dtype)
+    elif k == "scenario_id":
+      values[k] = v[:, 0]
+    else:
+      values[k] = v
+  values["scenario_valid"] = np.ones(count // t, bool)
+  return values, counters
 
 
 def decode(serialized: tf.Tensor, layout: batch_lib.BatchLayout

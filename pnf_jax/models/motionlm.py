@@ -386,7 +386,7 @@ class MotionLM(SceneEncoderModel):
         roadgraph=jax.tree.map(first, batch.roadgraph),
         traffic_lights=jax.tree.map(first, batch.traffic_lights),
         targets=jax.tree.map(first, batch.targets),
-        mllm=dataclasses.replace(batch.mllm, agent_multihot=first(batch.mllm.agent_multihot)))
+        mllm=jax.tree.map(first, batch.mllm))
     return _Groups(encoded, stack(first(now), moved),
                    stack(first(targets.future_xy), pair.to_first(second(targets.future_xy))),
                    stack(first(targets.future_valid), second(targets.future_valid)), pair)

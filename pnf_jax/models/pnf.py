@@ -14,9 +14,10 @@ The gain g is one of (the paper's ablation):
 Reasoning groups (type, signal, intention, scene) are switched by masking multi-hot columns:
 the caller passes the masks (`pnf_jax.mllm.vocab.column_masks`), so this module knows only
 their widths.
-Answer dropout (`answer_dropout`, training only): each agent's and each scene's answers are
-dropped whole with this probability, as if that agent or scene had not been annotated, so the
-model learns to forecast without them and leans on them less where they mislead.
+Answer dropout (`answer_dropout`, training only): each multi-hot row (an agent's answers in a
+target's example, the scene's answers in a target's example) is dropped whole with this
+probability, as if that agent or scene had not been annotated, so the model learns to forecast
+without them and leans on them less where they mislead.
 
 The module only needs the feature width it adds into, so it plugs into any encoder/decoder
 that has per-agent tokens and a scene encoding (the MotionLM model reuses it).
@@ -149,7 +150,7 @@ class PnfFusion(nnx.Module):
   def opening(self, agent_multihot: jax.Array, scene_multihot: jax.Array
               ) -> dict[str, jax.Array]:
     """How far each path's gate is open: over the answered rows (agents [..., A, D_a], scenes
-    [..., D_s]), the mean |alpha| (`<path>_gate`) and the mean norm of the offset it adds
+    [..., D_s]: per target, so a scenario counts once per target), the mean |alpha| (`<path>_gate`) and the mean norm of the offset it adds
     (`<path>_offset`), NaN where no row is answered, and how many are (`<path>_answered`).
     Without answer dropout: what evaluation adds."""
     out = {}

@@ -8,7 +8,6 @@ Shapes: B scenarios, T targets, E = B*T examples, M encoding tokens, D model wid
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 from ml_collections import config_dict
@@ -82,7 +81,6 @@ class SceneEncoderModel(nnx.Module):
 
   def encode(self, batch: Batch, *, deterministic: bool) -> jax.Array:
     """The scene encoding [B*T, M, D] that the decoder reads (PnF scene offset included)."""
-    t = batch.targets.valid.shape[1]
     agents = flatten_targets(batch.agents)
     agent_offset = None
     if self.pnf is not None:
@@ -99,10 +97,10 @@ class SceneEncoderModel(nnx.Module):
     else:
       encoding = self.encoder(*concatenated(groups), deterministic=deterministic)
     if self.pnf is not None:
-      scene = self.pnf.scene_offset(batch.mllm.scene_multihot, encoding.dtype,
-                                    deterministic=deterministic)  # [B, D]
+      scene = self.pnf.scene_offset(flatten_targets(batch.mllm.scene_multihot),
+                                    encoding.dtype, deterministic=deterministic)  # [E, D]
       if scene is not None:
-        encoding = encoding + jnp.repeat(scene, t, axis=0)[:, None, :]
+        encoding = encoding + scene[:, None, :]
     return encoding
 
 

@@ -92,6 +92,10 @@ def setup_run(config: ml_collections.ConfigDict) -> Run:
   """Builds the mesh, the layout and the model/optimizer constructors (no arrays yet)."""
   use_compilation_cache(config.train.compilation_cache_dir)  # before anything compiles
   factory.check_config(config.model)
+  if config.data.get("pack_targets") and config.model.get("motionlm", {}).get("joint_pairs"):
+    raise ValueError("data.pack_targets fills a row with the targets of several scenarios and "
+                     "motionlm.joint_pairs decodes targets 2p and 2p+1 of one scenario jointly: "
+                     "turn one of them off")
   mesh = parallel.make_mesh(config.train.num_devices)
   layout = batch_layout(config)
   tx, schedule = step_lib.make_optimizer(config.train)

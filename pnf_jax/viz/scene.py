@@ -133,7 +133,7 @@ def from_batch(batch: batch_lib.Batch, b: int, trajectories: np.ndarray, scores:
         slot=int(batch.targets.slot[b, t]), object_type=int(batch.targets.type[b, t]),
         future_xy=future[t], future_valid=np.asarray(batch.targets.future_valid[b, t], bool),
         modes=modes[t], scores=np.asarray(scores[b, t], np.float64), answers=answers))
-  scene_row = np.asarray(batch.mllm.scene_multihot[b])
+  scene_row = np.asarray(batch.mllm.scene_multihot[b, first])  # every target's: the scene's
   return ScenePicture(
       scenario_id=scene.scenario_ids[0], scene=scene, current_step=h - 1, targets=targets,
       scene_answers=encode.decode_scene(scene_row) if scene_row.shape[-1] else {},

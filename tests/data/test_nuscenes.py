@@ -2,9 +2,11 @@
 conversion, the batches it gives, map elements, camera boxes, errors, training, and the
 challenge JSON scored by the devkit's own compute_metrics."""
 
+import glob
 import json
 import math
 import os
+import pathlib
 import subprocess
 import sys
 
@@ -333,6 +335,11 @@ def test_train_evaluate_and_the_devkit_scores_our_json(converted, tmp_path):
       capture_output=True, text=True, timeout=600, cwd=REPO, env=env, check=False)
   assert done.returncode == 0, done.stderr[-3000:]
   assert "PnF reads SIMULATED MLLM answers from the nuScenes annotators' labels" in done.stdout
+  # It trained on packed rows preprocessed beside the converted shards: every instance once.
+  manifests = [json.loads(pathlib.Path(p).read_text()) for p in glob.glob(os.path.join(
+      config.data.nuscenes_converted_dir, "preprocessed", "*", "*.tfrecord.json"))]
+  assert manifests and sum(m["packed"]["targets"] for m in manifests) == len(
+      facts.splits["mini_train"])
   made = json.loads((workdir / "config.json").read_text())["data"]["sidecar_dir"]
   assert made and os.path.isdir(made)
   step = config.train.num_steps

@@ -304,7 +304,9 @@ def test_sidecars_are_zipped_in_and_gathered_per_context_agent(shards, tmp_path)
       slots = b.agents.slot[row]
       expected = np.where(slots >= 0, slots + 1000 * record, 0)
       np.testing.assert_array_equal(b.mllm.agent_multihot[row, ..., 0], expected)
-      assert (b.mllm.scene_multihot[row] == int(sid[1])).all()
+      scene = b.mllm.scene_multihot[row]  # [T,D_s]: the scenario's answers per real target
+      targets = b.targets.valid[row]
+      assert (scene[targets] == int(sid[1])).all() and not scene[~targets].any()
 
 
 def test_misaligned_or_missing_sidecars_are_clear_errors(shards, tmp_path):

@@ -4,6 +4,7 @@ import hashlib
 import json
 import os
 
+import jax
 import numpy as np
 import pytest
 import tensorflow as tf
@@ -13,6 +14,7 @@ from pnf_jax.data import pipeline
 from pnf_jax.data import preprocessed
 from pnf_jax.data import records as records_lib
 from pnf_jax.mllm import vocab
+from tests.data import womd_records
 from tests.data.test_pipeline import (_corrupt_copy, _ids, _take, _write_sidecars, data_config,
                                       shards)  # pylint: disable=unused-import
 
@@ -107,7 +109,7 @@ def test_stale_missing_or_half_written_files_are_built_again(shards, tmp_path, m
 # The stored fields of each FORMAT_VERSION at one fixed layout (a digest of their names, shapes
 # and dtypes in record order). Changing what a record holds needs a new FORMAT_VERSION and its
 # row here; a changed field under the same version fails below.
-STORED_FIELDS_BY_VERSION = {2: "a982fba908132d23"}
+STORED_FIELDS_BY_VERSION = {2: "a982fba908132d23", 3: "bf0023a1da92f7a1"}
 
 
 def test_the_format_version_changes_with_the_stored_fields():
@@ -129,9 +131,9 @@ def test_the_womd_configs_folders_keep_their_names():
   from configs import womd_wayformer  # pylint: disable=g-import-not-at-top
   cfg = womd_wayformer.get_config("").data
   cfg.num_roadgraph_samples = 20000  # as read from a v1.0/v1.1 record (the default 0 reads it)
-  assert preprocessed.format_folder(pipeline.layout_from_config(cfg), cfg) == "v2-771ab1bca685"
+  assert preprocessed.format_folder(pipeline.layout_from_config(cfg), cfg) == "v3-72d60d19e4cc"
   assert preprocessed.format_folder(pipeline.layout_from_config(
-      cfg, multihot_dims=vocab.MULTIHOT_DIMS), cfg) == "v2-f7d173f4b378"
+      cfg, multihot_dims=vocab.MULTIHOT_DIMS), cfg) == "v3-a12d7047bdcc"
 
 
 def test_another_layout_or_parse_setting_gets_its_own_folder():
@@ -240,3 +242,87 @@ def test_the_tool_builds_what_the_training_run_then_reads(shards, tmp_path, monk
   next(pipeline.iterate_batches(config.data.train_files, config.data, layout, training=True,
                                 seed=0))
   assert not seen  # the run found every file built
+
+
+def _target_examples(batches) -> dict[tuple[float, float], dict[str, np.ndarray]]:
+  """Every valid target's per-target fields, by (its scene answer, its own agent answer):
+  the shard and the record and slot under `_write_sidecars`' answers."""
+  out = {}
+  for batch in batches:
+    fields = _arrays(batch)
+    names = [k for k in fields if k not in batch_lib.ROW_FIELDS and
+             not k.startswith(batch_lib.EVAL_ONLY_PART + "/")]
+    for b, t in zip(*np.nonzero(batch.targets.valid)):
+      key = (float(batch.mllm.scene_multihot[b, t, 0]), float(batch.mllm.agent_multihot[b, t, 0, 0]))
+      assert key not in out
+      out[key] = {k: fields[k][b, t] for k in names}
+  return out
+
+
+def _assert_same_examples(got, want):
+  assert got.keys() == want.keys()
+  for key, fields in want.items():
+    for name, value in fields.items():
+      # The transform's float results may differ in the last bits with the chunk it ran in.
+      tolerance = dict(rtol=1e-5, atol=1e-5) if value.dtype == np.float32 else dict(rtol=0, atol=0)
+      np.testing.assert_allclose(got[key][name], value, err_msg=f"{key} {name}", **tolerance)
+
+
+# Targets kept per record of each shard (of the fixture's 8): full, partial and empty scenarios.
+KEPT_TARGETS = ((2, 0, 3), (4, 1, 3), (1, 1, 1))
+
+
+@pytest.fixture(scope="module")
+def uneven_shards(tmp_path_factory, womd_fixture):
+  """3 shards x 3 records (ids s<shard>r<record>) with KEPT_TARGETS targets each."""
+  (example,) = womd_records.read_examples(womd_fixture)
+  root = tmp_path_factory.mktemp("uneven")
+  paths = []
+  for s, kept in enumerate(KEPT_TARGETS):
+    def keep(k):
+      def edit(features):
+        flags = features["state/tracks_to_predict"].int64_list.value
+        on = [i for i, v in enumerate(flags) if v][k:]
+        for i in on:
+          flags[i] = 0
+      return edit
+    examples = [womd_records.variant(example, keep(k), scenario_id=f"s{s}r{r}")
+                for r, k in enumerate(kept)]
+    paths.append(str(womd_records.write_records(root / f"train.tfrecord-{s:05d}-of-00003",
+                                                examples)))
+  return paths
+
+
+def test_packed_files_hold_each_target_once_in_full_rows(uneven_shards, tmp_path):
+  sidecar_dir = str(tmp_path / "sidecars")
+  _write_sidecars(uneven_shards, sidecar_dir)
+  raw_cfg = data_config(num_targets=4, batch_size=2)
+  layout = pipeline.layout_from_config(raw_cfg, multihot_dims=vocab.MULTIHOT_DIMS)
+  def run(cfg, rows):  # the first `rows` rows, each a Batch of one
+    batches = _take(pipeline.iterate_batches(uneven_shards, cfg, layout, training=True, seed=0,
+                                             sidecar_dir=sidecar_dir), -(-rows // 2))
+    return [jax.tree.map(lambda x, i=i: x[i:i + 1], b) for b in batches for i in range(2)][:rows]
+  raw = run(raw_cfg, 9)  # one epoch: a scenario a row
+  want = _target_examples(raw)
+  assert len(want) == sum(map(sum, KEPT_TARGETS))
+  cfg = data_config(num_targets=4, batch_size=2, preprocessed_dir=str(tmp_path / "pre"),
+                    pack_targets=True)
+  paths, rows = pipeline.preprocess_shards(uneven_shards, cfg, layout, sidecar_dir=sidecar_dir,
+                                           stats=records_lib.PipelineStats())
+  assert rows == 5  # 5, 8 and 3 targets, 4 to a row
+  assert [preprocessed.read_manifest(p)["packed"] for p in paths] == [
+      dict(scenarios=3, targets=sum(kept), scenarios_without_target=kept.count(0))
+      for kept in KEPT_TARGETS]
+  packed = run(cfg, rows)  # one epoch of rows
+  _assert_same_examples(_target_examples(packed), want)  # the SC's answers included
+  assert sorted(int(b.targets.valid.sum()) for b in packed) == [1, 3, 4, 4, 4]
+  for b in packed:
+    b.validate(layout, training=True)
+    assert b.scenario_valid.all()
+    spare = ~b.targets.valid
+    assert not b.mllm.scene_multihot[spare].any() and (b.targets.slot[spare] == -1).all()
+  assert sorted(i for b in packed for i in b.scenario_ids()) == [
+      "s0r0", "s0r2", "s1r0", "s1r1", "s2r0"]  # each row's first target's
+  assert preprocessed.format_folder(layout, cfg) != preprocessed.format_folder(layout, raw_cfg)
+  with pytest.raises(ValueError, match="pack_targets.*preprocessed_dir"):
+    run(data_config(num_targets=4, batch_size=2, pack_targets=True), 1)

@@ -73,6 +73,15 @@ def test_nuscenes_motionlm_tokens_run_at_the_records_2_hz(variant):
   assert config.model.aggregation.num_output_modes == 10 <= config.model.motionlm.num_rollouts
 
 
+def test_packed_rows_refuse_joint_pairs():
+  from pnf_jax.train import train  # pylint: disable=g-import-not-at-top
+  config = nuscenes_motionlm.get_config("tiny")
+  assert config.data.pack_targets and not womd_motionlm.get_config("tiny").data.pack_targets
+  config.model.motionlm.joint_pairs = True
+  with pytest.raises(ValueError, match="pack_targets.*joint_pairs"):
+    train.setup_run(config)
+
+
 def _assert_every_key_read(config):
   code = _code()
   unread = []

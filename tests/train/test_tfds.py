@@ -45,7 +45,7 @@ def built(tiny_demo, tmp_path_factory):
       cwd=REPO, capture_output=True, text=True, timeout=600,
       env={**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2", "JAX_PLATFORMS": "cpu"})
   assert result.returncode == 0, result.stderr[-3000:]
-  return str(out / "womd_pnf" / "tiny_mllm_test" / "1.0.0"), data_dir, sidecar_dir
+  return str(out / "womd_pnf" / "tiny_mllm_test" / "1.1.0"), data_dir, sidecar_dir
 
 
 def _data_config(**overrides):

@@ -46,7 +46,7 @@ def _builder(tfds_dir: str):
   except Exception as e:  # pylint: disable=broad-except
     raise FileNotFoundError(
         f"data.tfds_dir={tfds_dir} is not a built TFDS dataset (the folder holding "
-        f"dataset_info.json, e.g. OUT/womd_pnf/demo_mllm/1.0.0): {e}") from None
+        f"dataset_info.json, e.g. OUT/womd_pnf/demo_mllm/1.1.0): {e}") from None
 
 
 def split_files(tfds_dir: str, split: str = "train") -> tuple[list[str], list[int]]:

@@ -18,7 +18,7 @@ field of `WomdPnfConfig`, e.g. `--config='{"name": "demo_mllm_k1", "layout": "de
 true, "sidecar_dir": "sidecars_k1"}'`. On a cluster, `--beam_pipeline_options` names the runner
 (`runner=DataflowRunner,project=...,region=...,temp_location=gs://...`, or Flink / Spark);
 WORKSPACE.md has the recipe. A run reads the built folder's splits with `data.tfds_dir=OUT/
-womd_pnf/<config>/1.0.0` and `data.train_files=tfds:train` (`eval_files=tfds:validation`,
+womd_pnf/<config>/1.1.0` and `data.train_files=tfds:train` (`eval_files=tfds:validation`,
 `test_files=tfds:test`).
 """
 
@@ -157,8 +157,9 @@ def shard_examples(item: tuple[int, str], config: WomdPnfConfig, sidecar_dir: st
 class WomdPnf(tfds.core.GeneratorBasedBuilder):
   """The pipeline's scenarios of WOMD-format shards, per split (see the module docstring)."""
 
-  VERSION = tfds.core.Version("1.0.0")
-  RELEASE_NOTES = {"1.0.0": "The Batch fields of pnf_jax's layouts, per scenario."}
+  VERSION = tfds.core.Version("1.1.0")
+  RELEASE_NOTES = {"1.0.0": "The Batch fields of pnf_jax's layouts, per scenario.",
+                   "1.1.0": "mllm/scene_multihot per target [T, D_s], as the Batch holds it."}
   BUILDER_CONFIGS = _configs()
   builder_config_cls = WomdPnfConfig
   MANUAL_DOWNLOAD_INSTRUCTIONS = (
