@@ -53,7 +53,8 @@ def main(argv):
   start = time.perf_counter()
   paths, records = pipeline.preprocess_shards(
       files, data, layout, sidecar_dir=data.sidecar_dir if use_mllm else None, stats=stats)
-  print(f"{len(paths)} shards, {records} scenarios ready in {os.path.dirname(paths[0])} "
+  rows = "packed rows" if data.get("pack_targets") else "scenarios"
+  print(f"{len(paths)} shards, {records} {rows} ready in {os.path.dirname(paths[0])} "
         f"({time.perf_counter() - start:.1f} s); {stats.corrupt_records} corrupt records skipped")
 
 
