@@ -58,6 +58,8 @@ def main():
                       "batches hold as many target slots")
   parser.add_argument("--repeats", type=int, default=3,
                       help="rounds of every read, one after another (the host's noise)")
+  parser.add_argument("--womd_copies", type=int, default=0,
+                      help="WOMD scenarios read (multiple of 8); 0: as many examples as nuScenes")
   parser.add_argument("--num_targets", type=int, default=4,
                       help="challenge instances per nuScenes record (configs/nuscenes_wayformer.py)")
   args = parser.parse_args()
@@ -108,7 +110,7 @@ def main():
   # holds, each dataset in the bytes it needs for them.
   womd_cfg = input_pipeline.default_data_config(
       num_targets=8, batch_size=args.batch_size, preprocessed_dir=os.path.join(tmp.name, "pre"))
-  copies = max(64, 8 * round(done["challenge_tokens"] / 8 / 8))
+  copies = args.womd_copies or max(64, 8 * round(done["challenge_tokens"] / 8 / 8))
   womd_files = input_pipeline.repeated_fixture(pathlib.Path(tmp.name), copies=copies, shards=8)
   size = lambda name: sum(os.path.getsize(p) for p in built[name][1]) / 1e9  # noqa: E731
   print(f"preprocessed: nuScenes {size('nuScenes packed'):.2f} GB packed, "
