@@ -1,6 +1,7 @@
 """nuScenes loader throughput beside WOMD's: conversion, preprocessing and reading.
 
-  python bench/nuscenes.py [--nuscenes_root DIR --nuscenes_version v1.0-mini] [--batches 1000] [--repeats 3]
+  python bench/nuscenes.py [--nuscenes_root DIR --nuscenes_version v1.0-mini]
+                           [--batches 1000] [--repeats 3] [--womd_copies N]
 
 Without a tree it writes the tests' nuScenes-format tree (tests/data/nuscenes_tree.py, 30
 scenes of 80 samples, half in the train split: a synthetic tree, not nuScenes data) and reads
@@ -113,16 +114,18 @@ def main():
   copies = args.womd_copies or max(64, 8 * round(done["challenge_tokens"] / 8 / 8))
   womd_files = input_pipeline.repeated_fixture(pathlib.Path(tmp.name), copies=copies, shards=8)
   size = lambda name: sum(os.path.getsize(p) for p in built[name][1]) / 1e9  # noqa: E731
+  womd_bytes = copies * preprocessed_lib.record_bytes(pipeline.layout_from_config(womd_cfg))
   print(f"preprocessed: nuScenes {size('nuScenes packed'):.2f} GB packed, "
         f"{size('nuScenes'):.2f} GB unpacked; WOMD: the real fixture x{copies} in 8 shards "
-        f"({copies * 8} examples, {copies * preprocessed_lib.record_bytes(pipeline.layout_from_config(womd_cfg)) / 1e9:.2f} GB)")
+        f"({copies * 8} examples, {womd_bytes / 1e9:.2f} GB)")
   built["WOMD"] = (womd_cfg,) + _preprocessed(womd_files, womd_cfg)
   slots = {"nuScenes packed": args.num_targets, "nuScenes": args.num_targets, "WOMD": 8}
 
   rows = []
+  settings = ((1, 1), (-1, max(2, os.cpu_count() or 2)))
   for _ in range(args.repeats):
     for name, (cfg, paths, seconds) in built.items():
-      for calls, threads in ((1, 1), (-1, max(2, os.cpu_count() or 2))):
+      for calls, threads in settings:
         cfg.num_parallel_calls = calls
         scen, ex = input_pipeline.measure(paths, cfg, args.batches, threads, True)
         rows.append((name, len(paths), seconds, calls, threads, scen, ex))
@@ -132,10 +135,12 @@ def main():
     print(f"{name:>15} {seconds:>17.1f} {'auto' if calls < 0 else calls:>10} {threads:>11} "
           f"{scen:>10.1f} {scen * slots[name]:>9.0f} {ex / (scen * slots[name]):>7.0%} "
           f"{ex:>11.1f}")
-  best = {name: [max(r[6] for r in rows[k * 6:(k + 1) * 6] if r[0] == name)
+  per_round = len(built) * len(settings)
+  best = {name: [max(r[6] for r in rows[k * per_round:(k + 1) * per_round] if r[0] == name)
                  for k in range(args.repeats)] for name in built}
   for name in ("nuScenes packed", "nuScenes"):
-    pairs = ", ".join(f"{n:.0f} vs {w:.0f} ({n / w:.2f}x)" for n, w in zip(best[name], best["WOMD"]))
+    pairs = ", ".join(f"{n:.0f} vs {w:.0f} ({n / w:.2f}x)"
+                      for n, w in zip(best[name], best["WOMD"]))
     print(f"examples/s, best setting per repeat, {name} vs WOMD: {pairs}")
 
 

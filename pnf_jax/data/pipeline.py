@@ -228,7 +228,8 @@ def build_dataset(files: Sequence[str], data_config, layout: batch_lib.BatchLayo
   training: shuffled and repeated forever, starting at batch `start_batch`.
   not training: one pass in file order, the last batch padded with scenario_valid=False rows.
   source: "raw" shards; "preprocessed" (training only): `preprocessed.py` files, made from raw
-  shards whose records they hold one for one, so the batches are those the raw shards give;
+  shards whose records they hold one for one, so the batches are those the raw shards give
+  (packed files, `data.pack_targets`: rows of their own);
   "tfds": the record files of a womd_pnf split (`tfds/reader.py`).
   row_shard (training only): (process index, process count): `files` are every process's, read
   in the one global order, and this process keeps its rows of each global batch of

@@ -150,8 +150,9 @@ class PnfFusion(nnx.Module):
   def opening(self, agent_multihot: jax.Array, scene_multihot: jax.Array
               ) -> dict[str, jax.Array]:
     """How far each path's gate is open: over the answered rows (agents [..., A, D_a], scenes
-    [..., D_s]: per target, so a scenario counts once per target), the mean |alpha| (`<path>_gate`) and the mean norm of the offset it adds
-    (`<path>_offset`), NaN where no row is answered, and how many are (`<path>_answered`).
+    [..., D_s]: per target, so a scenario counts once per target), the mean |alpha|
+    (`<path>_gate`) and the mean norm of the offset it adds (`<path>_offset`), NaN where no
+    row is answered, and how many are (`<path>_answered`).
     Without answer dropout: what evaluation adds."""
     out = {}
     for name, path, x in (("agent", self.agent, agent_multihot),

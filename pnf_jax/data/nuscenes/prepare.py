@@ -94,7 +94,8 @@ def prepare(data_config, progress: bool = True) -> dict[str, str]:
 
 def point_config_at_converted(config, progress: bool = True) -> None:
   """Sets config.data.train/eval/test_files to the converted shards of the nuScenes tree,
-  data.preprocessed_dir beside them when none is set, and the camera log of `mllm.images=camera` to their rigs when none is set."""
+  data.preprocessed_dir beside them when none is set, and the camera log of
+  `mllm.images=camera` to their rigs when none is set."""
   config.data.update(prepare(config.data, progress=progress))
   if not config.data.preprocessed_dir:  # the devkit's work and the transform, both done once
     config.data.preprocessed_dir = os.path.join(converted_dir(config.data), "preprocessed")
