@@ -394,6 +394,9 @@ FIELD_NAMES = tuple(
     f"{part}/{f.name}" if part in _PARTS else part
     for part in (f.name for f in dataclasses.fields(Batch))
     for f in (dataclasses.fields(_PARTS[part]) if part in _PARTS else [None]))
+# The transform's counters, carried beside a batch's fields and summed by
+# `records.PipelineStats`: (name, per-scenario shape, dtype).
+COUNTERS = (("nonfinite_states", (), np.dtype(np.int32)),)
 # The fields of a row as a whole; every other part is per target ([B,T,...]) but the tracks.
 ROW_FIELDS = ("scenario_id", "scenario_valid")
 # What only evaluation reads: every agent's track (the overlap metric needs them all), half of

@@ -433,10 +433,12 @@ def _errors_explained(files: Sequence[str], data_config, layout: batch_lib.Batch
 
 
 def _chunks_by_file(files: Sequence[str], data_config, layout: batch_lib.BatchLayout, *,
-                    sidecar_dir: str | None, stats: records_lib.PipelineStats) -> tf.data.Dataset:
-  """(file index, (training fields, counters) of a chunk of that file's scenarios): one file
-  after another, in record order, so that a file's chunks arrive together and in order."""
-  read_file, to_fields = _scenario_reader(list(files), data_config, layout, training=True,
+                    sidecar_dir: str | None, stats: records_lib.PipelineStats,
+                    training: bool = True) -> tf.data.Dataset:
+  """(file index, (fields, counters) of a chunk of that file's scenarios): one file after
+  another, in record order, so that a file's chunks arrive together and in order;
+  `training`: the training fields (empty tracks)."""
+  read_file, to_fields = _scenario_reader(list(files), data_config, layout, training=training,
                                           sidecar_dir=sidecar_dir, stats=stats,
                                           source="raw")
 
@@ -459,19 +461,14 @@ def shard_scenarios(shard: str, data_config, layout: batch_lib.BatchLayout, *, t
   sidecar joined; `training`: with empty tracks). The TFDS builder's examples
   (pnf_jax/data/tfds)."""
   stats = stats if stats is not None else records_lib.PipelineStats()
-  read_file, to_fields = _scenario_reader([shard], data_config, layout, training=training,
-                                          sidecar_dir=sidecar_dir, stats=stats,
-                                          source="raw")
-  chunks = (read_file(tf.constant(0, tf.int64)).batch(data_config.parse_batch_size)
-            .map(_graph_function(lambda *records: to_fields(*records)),
-                 num_parallel_calls=_num_calls(data_config), deterministic=True)
-            .with_options(_options(None)).as_numpy_iterator())
+  chunks = _chunks_by_file([shard], data_config, layout, sidecar_dir=sidecar_dir, stats=stats,
+                           training=training).as_numpy_iterator()
   while True:
     with _errors_explained([shard], data_config, layout, sidecar_dir, source="raw"):
       chunk = next(chunks, None)
     if chunk is None:
       return
-    fields, counters = chunk
+    _, (fields, counters) = chunk
     for i in range(len(fields["scenario_valid"])):
       yield ({k: v[i] for k, v in fields.items()}, {k: v[i] for k, v in counters.items()})
 

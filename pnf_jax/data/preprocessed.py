@@ -51,8 +51,8 @@ from pnf_jax.data import womd_spec
 FORMAT_VERSION = 3
 
 # Stored after the training fields of `batch_spec(training=True)` (whose tracks are empty, so
-# they cost no bytes here): the transform's counters, for the pipeline's stats.
-_COUNTERS = (("nonfinite_states", (), np.dtype("int32")),)
+# they cost no bytes here): the transform's counters (`batch.COUNTERS`), for the pipeline's
+# stats.
 _COUNTER_PREFIX = "counters/"
 # Chunks of stored rows: (training fields, counters), dicts of numpy arrays [n, ...].
 Rows = Iterable[tuple[dict[str, np.ndarray], dict[str, np.ndarray]]]
@@ -63,7 +63,7 @@ def stored_fields(layout: batch_lib.BatchLayout) -> list[tuple[str, tuple[int, .
   spec = batch_lib.flatten(batch_lib.batch_spec(layout, 1, training=True))
   fields = [(name, tuple(s.shape[1:]), np.dtype(s.dtype)) for name, s in sorted(spec.items())
             if not name.startswith(batch_lib.EVAL_ONLY_PART + "/")]
-  return fields + [(_COUNTER_PREFIX + name, shape, dtype) for name, shape, dtype in _COUNTERS]
+  return fields + [(_COUNTER_PREFIX + name, shape, dtype) for name, shape, dtype in batch_lib.COUNTERS]
 
 
 def record_bytes(layout: batch_lib.BatchLayout) -> int:

@@ -127,7 +127,8 @@ def transform(parsed: dict[str, tf.Tensor], layout: batch_lib.BatchLayout
               ) -> tuple[dict[str, tf.Tensor], dict[str, tf.Tensor]]:
   """(every flat Batch field but the MLLM multi-hots, counters) from a batched parse.
 
-  Counters: `nonfinite_states` [B], the states claimed valid that held NaN/inf.
+  Counters (`batch.COUNTERS`): `nonfinite_states` [B], the states claimed valid that held
+  NaN/inf.
   """
   t, a = layout.num_targets, layout.num_agents
   timing = layout.timing

@@ -282,7 +282,7 @@ def gates_markdown(entries: Sequence[Mapping], seeds: Sequence[int]) -> str:
   """The gates' opening table: per gain row and kept checkpoint, alpha and |alpha z|."""
   out = ["### How far the gates open", "",
          "On the validation split, at each kept checkpoint: the mean |α| over the answered "
-         "agents (per target) and scenes, and the mean norm of the offset α·z it adds to the "
+         "agents and scenes (each counted per target), and the mean norm of the offset α·z it adds to the "
          "features (mean ± sd over the seeds). At step 0 a learned or constant gate is "
          "closed (α = config.model.pnf.initial_gain, 0 by default); with gain none α is 1 "
          "throughout, so its offset is the embedding's own norm.", "",

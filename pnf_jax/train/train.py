@@ -597,7 +597,7 @@ def gate_opening(config: ml_collections.ConfigDict, workdir: str
   """How far the PnF gates are open at every kept checkpoint of `workdir`, on the eval split.
 
   "checkpoints": per checkpoint step and path (agent, scene): `<path>_gate`, the mean |alpha|
-  over the answered agents / scenes; `<path>_offset`, the mean norm of the offset alpha * z it
+  over the answered agents / scenes of each target; `<path>_offset`, the mean norm of the offset alpha * z it
   adds; `<path>_answered`, how many rows were answered (`SceneEncoderModel.pnf_opening`, the
   evaluation parameters). "training": the same of the training batches as the run logged them
   (TensorBoard `train/pnf_*`, every `log_every_steps`; empty for runs trained before the train

@@ -99,8 +99,8 @@ def decode(serialized, layout: batch_lib.BatchLayout, training: bool = True
   # Here, not at import: the spec helpers above serve processes that never load TensorFlow
   # (the experiment suites' parent).
   import tensorflow as tf  # pylint: disable=g-import-not-at-top
-  fields = stored_fields(layout, training) + [(f"{COUNTERS_PART}/nonfinite_states", (),
-                                               np.dtype(np.int32))]
+  fields = stored_fields(layout, training) + [(f"{COUNTERS_PART}/{name}", shape, dtype)
+                                              for name, shape, dtype in batch_lib.COUNTERS]
   parsed = tf.io.parse_example(serialized, {name: tf.io.FixedLenFeature([], tf.string)
                                             for name, _, _ in fields})
   rows = tf.shape(serialized)[0]

@@ -127,13 +127,15 @@ def features(layout: batch_lib.BatchLayout) -> tfds.features.FeaturesDict:
       nested.setdefault(part, {})[field] = feature
     else:
       nested[part] = feature
-  nested[COUNTERS_PART] = {"nonfinite_states": tfds.features.Tensor(
-      shape=(), dtype=np.int32, encoding=tfds.features.Encoding.BYTES)}
+  nested[COUNTERS_PART] = {name: tfds.features.Tensor(
+      shape=shape, dtype=dtype, encoding=tfds.features.Encoding.BYTES)
+                           for name, shape, dtype in batch_lib.COUNTERS}
   return tfds.features.FeaturesDict(nested)
 
 
 def _nested(fields: dict[str, np.ndarray], counters: dict[str, np.ndarray]) -> dict:
-  out: dict = {COUNTERS_PART: {k: np.asarray(v, np.int32) for k, v in counters.items()}}
+  out: dict = {COUNTERS_PART: {name: np.asarray(counters[name], dtype)
+                               for name, _, dtype in batch_lib.COUNTERS}}
   for name, value in fields.items():
     part, _, field = name.partition("/")
     if field:
